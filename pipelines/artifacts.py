@@ -1,0 +1,422 @@
+"""Versioned Zarr artifacts: kinds, schema versions, atomic writes, checked reads, digests, lineage.
+
+Every pdx step writes exactly one artifact, a Zarr (format 3) group whose root attribute
+``pdx`` holds the metadata described in ``docs/artifacts.md``. This module is the one place
+where kinds, their schema versions and their required arrays are defined.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import hashlib
+import json
+import os
+import shutil
+import uuid
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+
+from pipelines import __version__
+from pipelines.errors import PdxError, input_error
+
+META_KEY = "pdx"
+DIGEST_PREFIX = "sha256:"
+_READ_SLAB_BYTES = 64 * 2**20
+
+
+@dataclass(frozen=True)
+class ArtifactKind:
+    """A kind of artifact, its current schema version and the arrays every instance holds."""
+
+    name: str
+    schema_version: int
+    required_arrays: tuple[str, ...] = ()
+
+
+CALIBRATED_OBJECT = ArtifactKind(
+    "calibrated-object",
+    1,
+    ("vertices", "faces", "ratios", "extents_rgbd", "extents_mesh", "views/points_kept", "views/points_removed"),
+)
+
+KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT,)}
+
+
+# --------------------------------------------------------------------------- digests
+
+
+def _canonical_json(obj: Any) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+
+
+def file_digest(path: Path) -> str:
+    """SHA-256 of a file's bytes (a folder: of its files' relative paths and bytes, sorted)."""
+    h = hashlib.sha256()
+    if path.is_dir():
+        for sub in sorted(p for p in path.rglob("*") if p.is_file()):
+            h.update(sub.relative_to(path).as_posix().encode() + b"\0")
+            h.update(bytes.fromhex(file_digest(sub)[len(DIGEST_PREFIX) :]))
+    else:
+        with path.open("rb") as f:
+            for block in iter(lambda: f.read(2**20), b""):
+                h.update(block)
+    return DIGEST_PREFIX + h.hexdigest()
+
+
+def iter_slabs(arr: zarr.Array) -> Iterator[np.ndarray]:
+    """Yield an array's contents in slabs along axis 0, never the whole array at once."""
+    if arr.ndim == 0:
+        yield np.asarray(arr[...])
+        return
+    row_bytes = max(1, arr.dtype.itemsize * int(np.prod(arr.shape[1:], dtype=np.int64)))
+    step = max(int(arr.chunks[0]), (_READ_SLAB_BYTES // row_bytes) // max(1, arr.chunks[0]) * arr.chunks[0])
+    for start in range(0, arr.shape[0], step):
+        yield np.asarray(arr[start : start + step])
+
+
+def _content_digest(root: zarr.Group, meta: Mapping[str, Any]) -> str:
+    """Digest of an artifact's content: arrays, attributes, and the stable part of its metadata.
+
+    ``created`` and ``digest`` are left out, so the same inputs and parameters give the same digest.
+    """
+    h = hashlib.sha256()
+    stable = {k: v for k, v in meta.items() if k not in ("created", "digest")}
+    h.update(_canonical_json(stable))
+    root_attrs = {k: v for k, v in root.attrs.asdict().items() if k != META_KEY}
+    h.update(_canonical_json(root_attrs))
+    for name, member in sorted(root.members(max_depth=None), key=lambda m: m[0]):
+        h.update(name.encode() + b"\0")
+        h.update(_canonical_json(member.attrs.asdict()))
+        if isinstance(member, zarr.Array):
+            h.update(f"{member.dtype.str}{tuple(member.shape)}".encode())
+            for slab in iter_slabs(member):
+                h.update(np.ascontiguousarray(slab, dtype=member.dtype.newbyteorder("<")).tobytes())
+    return DIGEST_PREFIX + h.hexdigest()
+
+
+# --------------------------------------------------------------------------- metadata
+
+
+@dataclass(frozen=True)
+class InputRecord:
+    """One input of a step: a plain file or folder, or another artifact (with its own lineage)."""
+
+    role: str
+    path: str
+    digest: str
+    kind: str | None = None
+    schema_version: int | None = None
+    inputs: tuple[InputRecord, ...] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"role": self.role, "path": self.path, "digest": self.digest}
+        if self.kind is not None:
+            out.update(kind=self.kind, schema_version=self.schema_version)
+            out["inputs"] = [i.to_json() for i in self.inputs]
+        return out
+
+    @classmethod
+    def from_json(cls, d: Mapping[str, Any]) -> InputRecord:
+        return cls(
+            role=str(d["role"]),
+            path=str(d["path"]),
+            digest=str(d["digest"]),
+            kind=d.get("kind"),
+            schema_version=d.get("schema_version"),
+            inputs=tuple(cls.from_json(i) for i in d.get("inputs", ())),
+        )
+
+
+def file_input(role: str, path: Path | str) -> InputRecord:
+    """Describe an input file or folder by its path (as given) and content digest."""
+    p = Path(path)
+    if not p.exists():
+        raise input_error(p, "no such file")
+    return InputRecord(role=role, path=str(path), digest=file_digest(p))
+
+
+def artifact_input(role: str, artifact: Artifact) -> InputRecord:
+    """Describe an input artifact: kind, version, digest and its own inputs (lineage)."""
+    m = artifact.meta
+    return InputRecord(
+        role=role,
+        path=str(artifact.path),
+        digest=m.digest,
+        kind=m.kind,
+        schema_version=m.schema_version,
+        inputs=m.inputs,
+    )
+
+
+@dataclass(frozen=True)
+class ArtifactMeta:
+    """The validated root attribute ``pdx`` of an artifact."""
+
+    kind: str
+    schema_version: int
+    pdx_version: str
+    created: str
+    params: dict[str, Any]
+    inputs: tuple[InputRecord, ...]
+    recipe: str
+    digest: str
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "schema_version": self.schema_version,
+            "pdx_version": self.pdx_version,
+            "created": self.created,
+            "params": self.params,
+            "inputs": [i.to_json() for i in self.inputs],
+            "recipe": self.recipe,
+            "digest": self.digest,
+        }
+
+    @classmethod
+    def from_attrs(cls, attrs: Mapping[str, Any], path: Path) -> ArtifactMeta:
+        raw = attrs.get(META_KEY)
+        if not isinstance(raw, Mapping):
+            raise input_error(path, f"not a pdx artifact (no '{META_KEY}' root attribute)")
+        missing = [k for k in ("kind", "schema_version", "params", "inputs", "digest") if k not in raw]
+        if missing:
+            raise input_error(path, f"damaged pdx artifact: metadata lacks {', '.join(missing)}")
+        try:
+            return cls(
+                kind=str(raw["kind"]),
+                schema_version=int(raw["schema_version"]),
+                pdx_version=str(raw.get("pdx_version", "")),
+                created=str(raw.get("created", "")),
+                params=dict(raw["params"]),
+                inputs=tuple(InputRecord.from_json(i) for i in raw["inputs"]),
+                recipe=str(raw.get("recipe", "")),
+                digest=str(raw["digest"]),
+            )
+        except (KeyError, TypeError, ValueError) as exc:
+            raise input_error(path, f"damaged pdx artifact metadata ({exc})") from None
+
+
+def recipe_digest(kind: ArtifactKind, params: Mapping[str, Any], inputs: Sequence[InputRecord]) -> str:
+    """Digest of what a step was asked to do: kind, schema version, parameters and input digests."""
+    key = {
+        "kind": kind.name,
+        "schema_version": kind.schema_version,
+        "params": params,
+        "inputs": [(i.role, i.digest) for i in inputs],
+    }
+    return DIGEST_PREFIX + hashlib.sha256(_canonical_json(key)).hexdigest()
+
+
+# --------------------------------------------------------------------------- reading
+
+
+@dataclass
+class Artifact:
+    """An opened, checked artifact (read-only)."""
+
+    path: Path
+    root: zarr.Group
+    meta: ArtifactMeta
+    attrs: dict[str, Any] = field(default_factory=dict)
+
+    def array(self, name: str) -> zarr.Array:
+        """The array ``name`` (a path such as ``views/points_kept``), lazily read."""
+        try:
+            member = self.root[name]
+        except KeyError:
+            raise input_error(self.path, f"artifact lacks the array '{name}'") from None
+        if not isinstance(member, zarr.Array):
+            raise input_error(self.path, f"'{name}' is a group, not an array")
+        return member
+
+    def arrays(self) -> list[tuple[str, zarr.Array]]:
+        """Every array with its path, sorted by path."""
+        return sorted(
+            ((n, m) for n, m in self.root.members(max_depth=None) if isinstance(m, zarr.Array)),
+            key=lambda m: m[0],
+        )
+
+    def verify(self) -> bool:
+        """Recompute the content digest and compare it with the stored one."""
+        return _content_digest(self.root, self.meta.to_json()) == self.meta.digest
+
+
+def open_artifact(path: Path | str, expect: ArtifactKind | None = None) -> Artifact:
+    """Open an artifact and check its kind and schema version against ``expect``.
+
+    Raises PdxError with one line naming the expected and found kind/version.
+    """
+    p = Path(path)
+    if not p.exists():
+        raise input_error(p, "no such artifact")
+    try:
+        root = zarr.open_group(str(p), mode="r")
+    except Exception:  # zarr raises several types for a folder that is not a group
+        raise input_error(p, "not a Zarr group (is this a pdx artifact?)") from None
+    attrs = root.attrs.asdict()
+    meta = ArtifactMeta.from_attrs(attrs, p)
+    if expect is not None:
+        if meta.kind != expect.name:
+            raise input_error(p, f"expected a '{expect.name}' artifact, found '{meta.kind}'")
+        if meta.schema_version != expect.schema_version:
+            raise input_error(
+                p,
+                f"expected '{expect.name}' schema version {expect.schema_version}, found version "
+                f"{meta.schema_version} (rebuild it with this pdx, {__version__})",
+            )
+    kind = KINDS.get(meta.kind)
+    if kind is not None and meta.schema_version == kind.schema_version:
+        present = {n for n, m in root.members(max_depth=None) if isinstance(m, zarr.Array)}
+        lacking = [a for a in kind.required_arrays if a not in present]
+        if lacking:
+            raise input_error(p, f"damaged '{meta.kind}' artifact: lacks {', '.join(lacking)}")
+    return Artifact(path=p, root=root, meta=meta, attrs={k: v for k, v in attrs.items() if k != META_KEY})
+
+
+# --------------------------------------------------------------------------- writing
+
+
+@dataclass(frozen=True)
+class OutputPlan:
+    """What writing an artifact to ``path`` will do, decided before any work is done."""
+
+    path: Path
+    kind: ArtifactKind
+    params: dict[str, Any]
+    inputs: tuple[InputRecord, ...]
+    recipe: str
+    up_to_date: bool
+    replaces: bool
+
+
+def plan_output(
+    path: Path | str,
+    kind: ArtifactKind,
+    params: Mapping[str, Any],
+    inputs: Sequence[InputRecord],
+    force: bool = False,
+) -> OutputPlan:
+    """Check the output path before a step runs.
+
+    - nothing there: the step writes a new artifact;
+    - an artifact of the same recipe (kind, version, parameters, input digests): up to date,
+      nothing to do unless ``force``;
+    - anything else there: an error unless ``force``; with ``force`` only a pdx artifact is
+      replaced (a folder that is not one is never deleted).
+    """
+    p = Path(path)
+    params = json.loads(_canonical_json(dict(params)))  # JSON-clean copy; fails early on odd values
+    recipe = recipe_digest(kind, params, inputs)
+    up_to_date = replaces = False
+    if p.exists() or p.is_symlink():
+        try:
+            existing = open_artifact(p).meta
+        except PdxError:
+            existing = None
+        if existing is None:
+            raise input_error(p, "output path exists and is not a pdx artifact; choose another path")
+        if not force:
+            if existing.recipe == recipe and existing.kind == kind.name:
+                up_to_date = True
+            else:
+                raise input_error(p, "output exists (from other inputs or parameters); use --force to replace it")
+        replaces = True
+    return OutputPlan(p, kind, params, tuple(inputs), recipe, up_to_date, replaces)
+
+
+class ArtifactWriter:
+    """Builds an artifact in a temporary sibling folder and renames it into place on success.
+
+    Use as a context manager; any exception (Ctrl-C included) removes the temporary folder and
+    leaves the output path as it was::
+
+        with ArtifactWriter(plan) as w:
+            w.array("vertices", v, units="m")
+            w.attrs(kappa=0.2)
+    """
+
+    def __init__(self, plan: OutputPlan, zarr_format: int = 3) -> None:
+        self.plan = plan
+        self._tmp = plan.path.parent / f".{plan.path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._zarr_format = zarr_format
+        self.root: zarr.Group | None = None
+
+    def __enter__(self) -> ArtifactWriter:
+        self.plan.path.parent.mkdir(parents=True, exist_ok=True)
+        self.root = zarr.open_group(str(self._tmp), mode="w-", zarr_format=self._zarr_format)
+        return self
+
+    def array(self, name: str, data: np.ndarray, chunks: tuple[int, ...] | None = None, **attrs: Any) -> None:
+        """Write an array at ``name`` (``group/name`` creates the group); ``attrs`` describe it."""
+        assert self.root is not None, "use ArtifactWriter as a context manager"
+        data = np.asarray(data)
+        if data.dtype.kind not in "biuf":
+            raise TypeError(f"artifact arrays hold numbers; '{name}' has dtype {data.dtype}")
+        parent, _, leaf = name.rpartition("/")
+        group = self.root.require_group(parent) if parent else self.root
+        arr = group.create_array(leaf, data=data, chunks=chunks if chunks is not None else "auto")
+        if attrs:
+            arr.attrs.update(attrs)
+
+    def group_attrs(self, group: str, **attrs: Any) -> None:
+        """Set JSON attributes on a group (name lists such as ``meta/joint_names``)."""
+        assert self.root is not None
+        self.root.require_group(group).attrs.update(attrs)
+
+    def attrs(self, **attrs: Any) -> None:
+        """Set root attributes besides ``pdx`` (headline figures readable by other programs)."""
+        assert self.root is not None
+        if META_KEY in attrs:
+            raise ValueError(f"'{META_KEY}' is reserved for the artifact metadata")
+        self.root.attrs.update(json.loads(_canonical_json(attrs)))
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            return
+        try:
+            self._finish()
+        except BaseException:
+            shutil.rmtree(self._tmp, ignore_errors=True)
+            raise
+
+    def _finish(self) -> None:
+        assert self.root is not None
+        plan = self.plan
+        meta = {
+            "kind": plan.kind.name,
+            "schema_version": plan.kind.schema_version,
+            "pdx_version": __version__,
+            "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+            "params": plan.params,
+            "inputs": [i.to_json() for i in plan.inputs],
+            "recipe": plan.recipe,
+        }
+        meta["digest"] = _content_digest(self.root, meta)
+        self.root.attrs[META_KEY] = meta
+        self._replace_into_place()
+
+    def _replace_into_place(self) -> None:
+        out = self.plan.path
+        old = None
+        if out.exists() or out.is_symlink():
+            # Only reached with --force on a checked pdx artifact (plan_output).
+            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+            os.replace(out, old)
+        try:
+            os.replace(self._tmp, out)
+        except BaseException:
+            if old is not None:
+                os.replace(old, out)
+            raise
+        if old is not None:
+            if old.is_dir() and not old.is_symlink():
+                shutil.rmtree(old)
+            else:
+                old.unlink()
+

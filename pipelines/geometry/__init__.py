@@ -1,0 +1,1 @@
+"""Pure geometry: cameras, point clouds, rotations, bounding boxes (arrays in, arrays out)."""

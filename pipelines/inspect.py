@@ -1,0 +1,123 @@
+"""Describe an artifact: metadata, lineage, and every array with layout and statistics."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import zarr
+
+from pipelines.artifacts import Artifact, InputRecord, iter_slabs
+
+
+def array_stats(arr: zarr.Array) -> dict[str, Any]:
+    """Min, max, mean, std and non-finite count, computed slab by slab (never the whole array)."""
+    n = 0
+    total = total_sq = 0.0
+    lo, hi = np.inf, -np.inf
+    nonfinite = 0
+    for slab in iter_slabs(arr):
+        x = slab.astype(np.float64, copy=False).ravel()
+        finite = np.isfinite(x)
+        nonfinite += int(x.size - finite.sum())
+        x = x[finite]
+        if x.size == 0:
+            continue
+        n += x.size
+        total += float(x.sum())
+        total_sq += float(np.square(x).sum())
+        lo, hi = min(lo, float(x.min())), max(hi, float(x.max()))
+    if n == 0:
+        return {"count": 0, "nonfinite": nonfinite}
+    mean = total / n
+    var = max(0.0, total_sq / n - mean * mean)
+    return {"count": n, "min": lo, "max": hi, "mean": mean, "std": var**0.5, "nonfinite": nonfinite}
+
+
+def _codec_names(arr: zarr.Array) -> list[str]:
+    codecs = [*arr.filters, arr.serializer, *arr.compressors]
+    return [repr(c) for c in codecs if c is not None]
+
+
+def lineage(inputs: tuple[InputRecord, ...]) -> list[dict[str, Any]]:
+    """The chain of inputs, recursively where they are artifacts."""
+    return [i.to_json() for i in inputs]
+
+
+def describe(artifact: Artifact) -> dict[str, Any]:
+    """Everything ``pdx inspect --json`` prints: metadata, root attributes, arrays with statistics."""
+    arrays = []
+    for name, arr in artifact.arrays():
+        arrays.append(
+            {
+                "name": name,
+                "shape": list(arr.shape),
+                "dtype": str(arr.dtype),
+                "chunks": list(arr.chunks),
+                "codecs": _codec_names(arr),
+                "attrs": arr.attrs.asdict(),
+                "stats": array_stats(arr),
+            }
+        )
+    groups = {
+        name: g.attrs.asdict()
+        for name, g in artifact.root.members(max_depth=None)
+        if isinstance(g, zarr.Group) and g.attrs.asdict()
+    }
+    return {
+        "path": str(artifact.path),
+        "pdx": artifact.meta.to_json(),
+        "attrs": artifact.attrs,
+        "group_attrs": groups,
+        "arrays": arrays,
+    }
+
+
+def _fmt_num(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _lineage_lines(inputs: list[dict[str, Any]], depth: int) -> list[str]:
+    lines = []
+    for i in inputs:
+        kind = f" [{i['kind']} v{i['schema_version']}]" if i.get("kind") else ""
+        lines.append(f"{'  ' * depth}- {i['role']}: {i['path']}{kind} {i['digest'][:19]}")
+        lines += _lineage_lines(i.get("inputs", []), depth + 1)
+    return lines
+
+
+def render_text(desc: dict[str, Any]) -> str:
+    """A human-readable rendering of :func:`describe`'s result."""
+    m = desc["pdx"]
+    lines = [
+        f"{desc['path']}",
+        f"  kind       {m['kind']} (schema version {m['schema_version']})",
+        f"  created    {m['created']} by pdx {m['pdx_version']}",
+        f"  digest     {m['digest']}",
+        "  parameters",
+    ]
+    lines += [f"    {k} = {v!r}" for k, v in sorted(m["params"].items())]
+    if desc["attrs"]:
+        lines.append("  attributes")
+        for k, v in sorted(desc["attrs"].items()):
+            lines.append(f"    {k} = {_fmt_num(v) if isinstance(v, float) else v!r}")
+    for g, attrs in sorted(desc["group_attrs"].items()):
+        lines.append(f"  group {g}: " + ", ".join(f"{k}={v!r}" for k, v in attrs.items()))
+    lines.append("  lineage")
+    lines += ["  " + ln for ln in _lineage_lines(m["inputs"], 1)] or ["    (no inputs)"]
+    lines.append("  arrays")
+    for a in desc["arrays"]:
+        s = a["stats"]
+        stats = (
+            f"min {_fmt_num(s['min'])} max {_fmt_num(s['max'])} mean {_fmt_num(s['mean'])} std {_fmt_num(s['std'])}"
+            if s["count"]
+            else "empty"
+        )
+        if s["nonfinite"]:
+            stats += f" nonfinite {s['nonfinite']}"
+        units = f" [{a['attrs']['units']}]" if "units" in a["attrs"] else ""
+        codecs = "+".join(c.split("(")[0] for c in a["codecs"])
+        lines.append(
+            f"    {a['name']}{units}  {tuple(a['shape'])} {a['dtype']} chunks {tuple(a['chunks'])} {codecs}  {stats}"
+        )
+    return "\n".join(lines)
