@@ -100,7 +100,7 @@ def render_text(desc: dict[str, Any]) -> str:
     if desc["attrs"]:
         lines.append("  attributes")
         for k, v in sorted(desc["attrs"].items()):
-            lines.append(f"    {k} = {_fmt_num(v) if isinstance(v, float) else v!r}")
+            lines.append(f"    {k} = {_fmt_num(v) if isinstance(v, float) else repr(v)}")
     for g, attrs in sorted(desc["group_attrs"].items()):
         lines.append(f"  group {g}: " + ", ".join(f"{k}={v!r}" for k, v in attrs.items()))
     lines.append("  lineage")

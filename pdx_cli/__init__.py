@@ -1,0 +1,1 @@
+"""pdx command-line interface: a thin typer shell over the ``pipelines`` library."""

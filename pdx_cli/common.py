@@ -1,0 +1,51 @@
+"""What every command shares: turning library errors into one line on stderr, progress output."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from typing import TypeVar
+
+import typer
+
+from pipelines.errors import PdxError
+
+F = TypeVar("F", bound=Callable[..., object])
+DEBUG = {"on": False}  # set by the --debug option of the root command
+
+
+def say(message: str) -> None:
+    """Progress and summaries go to stderr, so stdout stays clean for --json output."""
+    typer.echo(message, err=True)
+
+
+def guarded(fn: F) -> F:
+    """Run a command; PdxError -> one line + exit 2, Ctrl-C -> exit 130, anything else -> exit 1."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: object, **kwargs: object) -> object:
+        try:
+            return fn(*args, **kwargs)
+        except PdxError as exc:
+            if DEBUG["on"]:
+                raise
+            typer.echo(f"pdx: error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        except KeyboardInterrupt:
+            typer.echo("pdx: interrupted (no artifact was written)", err=True)
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort):
+            raise
+        except Exception as exc:
+            if DEBUG["on"]:
+                raise
+            typer.echo(f"pdx: internal error: {type(exc).__name__}: {exc} (run 'pdx --debug ...' for the traceback)",
+                       err=True)
+            raise typer.Exit(1) from None
+
+    return wrapper  # type: ignore[return-value]
+
+
+def stdout(text: str) -> None:
+    sys.stdout.write(text + "\n")

@@ -1,0 +1,42 @@
+"""The ``pdx`` console script."""
+
+from __future__ import annotations
+
+import typer
+
+from pdx_cli import calibrate, inspect, run
+from pdx_cli.common import DEBUG
+from pipelines import __version__
+
+app = typer.Typer(
+    name="pdx",
+    help=(
+        "ProxiDex data pipeline: recorded demonstrations -> interaction datasets -> policies.\n\n"
+        "Examples:\n\n"
+        "  pdx run sample_data/pipeline.toml --out runs/sample\n\n"
+        "  pdx calibrate --mesh mesh.obj --depth depth.png --mask mask.png --intrinsics K.json -o object.zarr\n\n"
+        "  pdx inspect object.zarr --json"
+    ),
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    add_completion=False,
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"pdx {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def root(
+    debug: bool = typer.Option(False, "--debug", help="Show tracebacks instead of one-line errors."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version."),
+) -> None:
+    DEBUG["on"] = debug
+
+
+app.command("calibrate", no_args_is_help=True)(calibrate.calibrate)
+app.command("inspect", no_args_is_help=True)(inspect.inspect)
+app.command("run", no_args_is_help=True)(run.run)

@@ -1,0 +1,33 @@
+"""``pdx run``: the whole chain from one pipeline file."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from pdx_cli.common import guarded, say, stdout
+from pipelines.artifacts import open_artifact
+from pipelines.inspect import describe, render_text
+from pipelines.run import run_pipeline
+
+
+@guarded
+def run(
+    pipeline: Path = typer.Argument(..., help="Pipeline file (TOML); its paths are relative to its folder."),
+    out: Path = typer.Option(Path("runs/pipeline"), "--out", help="Folder for the artifacts."),
+    force: bool = typer.Option(False, "--force", help="Rebuild every step, replacing existing artifacts."),
+) -> None:
+    """Run every step of a pipeline file in order, then inspect what it produced.
+
+    A step whose inputs and parameters are unchanged is reported up to date and skipped.
+
+    Examples:
+
+      pdx run sample_data/pipeline.toml --out runs/sample
+
+      pdx run sample_data/pipeline.toml --out runs/sample --force
+    """
+    for result in run_pipeline(pipeline, out, force=force, progress=say):
+        say(f"[{result.step}] {'up to date' if result.up_to_date else 'written'}: {result.path}")
+        stdout(render_text(describe(open_artifact(result.path))))

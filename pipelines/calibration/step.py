@@ -1,0 +1,181 @@
+"""The ``calibrate`` step: input files -> ``calibrated-object`` artifact (and optionally a mesh file)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import uuid
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import trimesh
+
+from pipelines.artifacts import (
+    CALIBRATED_OBJECT,
+    Artifact,
+    ArtifactWriter,
+    file_input,
+    open_artifact,
+    plan_output,
+)
+from pipelines.calibration import METHODS, Calibration, CalibrationConfig, Progress, calibrate
+from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig
+from pipelines.calibration.fit import FitConfig
+from pipelines.calibration.inputs import MESH_SUFFIXES, Mesh, load_intrinsics, load_mesh, load_view
+from pipelines.errors import PdxError, input_error
+
+EXPORT_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
+
+
+@dataclass(frozen=True)
+class CalibrateRequest:
+    """Everything the calibrate step is asked to do. Paths are as the user gave them.
+
+    depth[i], mask[i] (and rgb[i] when given) form view i; ``intrinsics`` holds one file for all
+    views or one per view.
+    """
+
+    mesh: Path
+    depth: tuple[Path, ...]
+    mask: tuple[Path, ...]
+    intrinsics: tuple[Path, ...]
+    rgb: tuple[Path, ...] = ()
+    depth_scale: float = 0.001
+    depth_quantisation: str = "nearest"
+    config: CalibrationConfig = field(default_factory=CalibrationConfig)
+
+    def params(self) -> dict[str, Any]:
+        """The full parameters recorded in the artifact (inputs are recorded with digests separately)."""
+        return {
+            "views": len(self.depth),
+            "depth_scale": self.depth_scale,
+            "depth_quantisation": self.depth_quantisation,
+            "method": self.config.method,
+            "trim": self.config.trim,
+            "cleaning": dataclasses.asdict(self.config.cleaning),
+            "fit": dataclasses.asdict(self.config.fit),
+        }
+
+    def check_shape(self) -> None:
+        if not self.depth:
+            raise PdxError("--depth: at least one depth image is needed")
+        if len(self.mask) != len(self.depth):
+            raise PdxError(f"--mask: {len(self.mask)} masks for {len(self.depth)} depth images (give one per view)")
+        if len(self.intrinsics) not in (1, len(self.depth)):
+            raise PdxError(f"--intrinsics: give one file for all views or one per view, got {len(self.intrinsics)}")
+        if self.rgb and len(self.rgb) != len(self.depth):
+            raise PdxError(f"--rgb: {len(self.rgb)} images for {len(self.depth)} depth images (give one per view)")
+        if self.config.method not in METHODS:
+            raise PdxError(f"--method: unknown method '{self.config.method}' (use {', '.join(METHODS)})")
+
+
+@dataclass(frozen=True)
+class StepOutcome:
+    path: Path
+    up_to_date: bool
+    calibration: Calibration | None = None
+
+
+def _export_mesh(mesh: Mesh, path: Path, force: bool) -> None:
+    """Write the metric mesh atomically (temporary sibling, then rename)."""
+    if path.suffix.lower() not in EXPORT_SUFFIXES:
+        raise input_error(path, f"--export-mesh: unsupported format '{path.suffix}' (use {', '.join(EXPORT_SUFFIXES)})")
+    if path.exists() and not force:
+        raise input_error(path, "exists; use --force to replace it")
+    tmp = path.parent / f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}"
+    try:
+        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(str(tmp))
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_mesh: Path | None = None,
+                  progress: Progress | None = None) -> StepOutcome:
+    """Run the calibrate step; does nothing when ``out`` is up to date (unless ``force``)."""
+    req.check_shape()
+    if req.mesh.suffix.lower() not in MESH_SUFFIXES:
+        raise input_error(req.mesh, f"unsupported mesh format '{req.mesh.suffix}' (use {', '.join(MESH_SUFFIXES)})")
+    inputs = [file_input("mesh", req.mesh)]
+    for i, d in enumerate(req.depth):
+        inputs.append(file_input(f"depth[{i}]", d))
+        inputs.append(file_input(f"mask[{i}]", req.mask[i]))
+        if req.rgb:
+            inputs.append(file_input(f"rgb[{i}]", req.rgb[i]))
+    inputs += [file_input(f"intrinsics[{i}]", p) for i, p in enumerate(req.intrinsics)]
+    plan = plan_output(out, CALIBRATED_OBJECT, req.params(), inputs, force)
+    if plan.up_to_date:
+        if export_mesh is not None and not export_mesh.exists():
+            _export_mesh(load_calibrated_object(out).mesh_m, export_mesh, force=False)
+        return StepOutcome(path=out, up_to_date=True)
+    if export_mesh is not None and export_mesh.exists() and not force:
+        raise input_error(export_mesh, "exists; use --force to replace it")
+
+    mesh = load_mesh(req.mesh)
+    intrinsics = [load_intrinsics(p) for p in req.intrinsics]
+    views = []
+    for i, d in enumerate(req.depth):
+        k = i if len(intrinsics) > 1 else 0
+        views.append(load_view(d, req.mask[i], intrinsics[k], req.intrinsics[k], req.rgb[i] if req.rgb else None,
+                               req.depth_scale, req.depth_quantisation))
+    calib = calibrate(mesh, views, req.config, progress, [str(d) for d in req.depth])
+    with ArtifactWriter(plan) as w:
+        write_calibration(w, calib, [str(d) for d in req.depth])
+    if export_mesh is not None:
+        _export_mesh(calib.mesh_m, export_mesh, force=True)
+    return StepOutcome(path=out, up_to_date=False, calibration=calib)
+
+
+def write_calibration(w: ArtifactWriter, calib: Calibration, view_names: list[str]) -> None:
+    """Fill a ``calibrated-object`` artifact (layout: docs/artifacts.md)."""
+    w.array("vertices", calib.mesh_m.vertices.astype(np.float64), units="m", frame="object")
+    w.array("faces", calib.mesh_m.faces.astype(np.int32))
+    w.array("ratios", calib.ratios)
+    w.array("extents_rgbd", calib.extents_rgbd, units="m")
+    w.array("extents_mesh", calib.extents_mesh, units="mesh")
+    w.array("views/kappa", calib.view_kappas)
+    kept = [c.points for c in calib.clouds]
+    removed = [c.removed for c in calib.clouds]
+    w.array("views/points_kept", np.concatenate(kept).astype(np.float32), units="m", frame="camera")
+    w.array("views/points_kept_view", np.concatenate([np.full(len(p), i, np.uint16) for i, p in enumerate(kept)]))
+    w.array("views/points_removed", np.concatenate(removed).astype(np.float32).reshape(-1, 3), units="m",
+            frame="camera")
+    w.array("views/points_removed_view",
+            np.concatenate([np.full(len(p), i, np.uint16) for i, p in enumerate(removed)]))
+    w.array("views/points_removed_reason", np.concatenate([c.removed_reason for c in calib.clouds]))
+    if calib.pose_cam_obj is not None:
+        w.array("views/pose_cam_obj", calib.pose_cam_obj, units="m", frame="camera")
+    w.group_attrs("views", names=view_names, removal_reasons=list(REMOVAL_REASONS),
+                  masked_pixels=[c.masked_pixels for c in calib.clouds])
+    attrs: dict[str, Any] = {"kappa": calib.kappa, "method": calib.method}
+    if calib.fit is not None:
+        attrs["fit_render_score_m"] = calib.fit.render_scores
+        attrs["fit_hypotheses"] = calib.fit.hypotheses
+    w.attrs(**attrs)
+
+
+@dataclass(frozen=True)
+class CalibratedObject:
+    """A metric object mesh read from a ``calibrated-object`` artifact."""
+
+    mesh_m: Mesh
+    kappa: float
+    artifact: Artifact
+
+
+def load_calibrated_object(path: Path | str) -> CalibratedObject:
+    """Open a ``calibrated-object`` artifact (kind and version checked) and read its mesh."""
+    art = open_artifact(path, CALIBRATED_OBJECT)
+    mesh = Mesh(vertices=np.asarray(art.array("vertices")[...], np.float64),
+                faces=np.asarray(art.array("faces")[...], np.int64))
+    return CalibratedObject(mesh_m=mesh, kappa=float(art.attrs["kappa"]), artifact=art)
+
+
+def config_from_options(method: str, trim: float, cleaning: dict[str, Any], fit: dict[str, Any]) -> CalibrationConfig:
+    """Build a CalibrationConfig from plain option values (CLI flags or a pipeline file)."""
+    try:
+        return CalibrationConfig(method=method, trim=trim, cleaning=CleaningConfig(**cleaning), fit=FitConfig(**fit))
+    except TypeError as exc:
+        raise PdxError(f"unknown calibration setting ({exc})") from None

@@ -1,0 +1,87 @@
+"""Run the chain of steps described by one pipeline file (TOML).
+
+Input paths in the file are relative to the file's folder; each step's ``output`` is relative
+to the run's output folder. Steps run in the chain's order; a step that is up to date is skipped.
+The format is documented in docs/pipeline.md.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipelines.calibration import CalibrationConfig, Progress
+from pipelines.calibration.step import CalibrateRequest, config_from_options, run_calibrate
+from pipelines.errors import PdxError, input_error
+
+STEP_ORDER = ("calibrate",)
+_CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
+                   "method", "trim", "cleaning", "fit", "export_mesh"}
+
+
+@dataclass(frozen=True)
+class StepResult:
+    step: str
+    path: Path
+    up_to_date: bool
+
+
+def _paths(value: Any, base: Path, key: str, file: Path) -> tuple[Path, ...]:
+    items = value if isinstance(value, list) else [value]
+    if not all(isinstance(v, str) for v in items):
+        raise input_error(file, f"'{key}' must be a path or a list of paths")
+    return tuple(base / v for v in items)
+
+
+def _calibrate(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+               progress: Progress | None) -> StepResult:
+    unknown = set(table) - _CALIBRATE_KEYS
+    if unknown:
+        raise input_error(file, f"[calibrate] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in ("output", "mesh", "depth", "mask", "intrinsics"):
+        if key not in table:
+            raise input_error(file, f"[calibrate] lacks '{key}'")
+    defaults = CalibrationConfig()
+    config = config_from_options(table.get("method", defaults.method), float(table.get("trim", defaults.trim)),
+                                 table.get("cleaning", {}), table.get("fit", {}))
+    req = CalibrateRequest(
+        mesh=_paths(table["mesh"], base, "mesh", file)[0],
+        depth=_paths(table["depth"], base, "depth", file),
+        mask=_paths(table["mask"], base, "mask", file),
+        intrinsics=_paths(table["intrinsics"], base, "intrinsics", file),
+        rgb=_paths(table["rgb"], base, "rgb", file) if "rgb" in table else (),
+        depth_scale=float(table.get("depth_scale", 0.001)),
+        depth_quantisation=str(table.get("depth_quantisation", "nearest")),
+        config=config,
+    )
+    out = out_dir / table["output"]
+    export = out_dir / table["export_mesh"] if "export_mesh" in table else None
+    outcome = run_calibrate(req, out, force=force, export_mesh=export, progress=progress)
+    return StepResult("calibrate", out, outcome.up_to_date)
+
+
+def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
+                 ) -> Iterator[StepResult]:
+    """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
+    if not file.is_file():
+        raise input_error(file, "no such pipeline file")
+    try:
+        spec = tomllib.loads(file.read_text())
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise input_error(file, f"not valid TOML ({exc})") from None
+    unknown = set(spec) - set(STEP_ORDER)
+    if unknown:
+        raise input_error(file, f"unknown steps {', '.join(sorted(unknown))} (known: {', '.join(STEP_ORDER)})")
+    if not spec:
+        raise input_error(file, "no steps")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    base = file.parent
+    runners = {"calibrate": _calibrate}
+    for step in STEP_ORDER:
+        if step in spec:
+            if not isinstance(spec[step], dict):
+                raise PdxError(f"{file}: [{step}] must be a table")
+            yield runners[step](spec[step], base, out_dir, file, force, progress)
