@@ -87,10 +87,9 @@ class MeshModel:
         axes = [np.linspace(-h, h, resolution) for h in half]
         grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3).astype(np.float32)
         query = o3d.core.Tensor(grid)
-        if self.watertight:
-            values = self._scene.compute_signed_distance(query)
-        else:  # no inside for an open mesh: unsigned distance
-            values = self._scene.compute_distance(query)
+        # An open mesh has no inside: unsigned distance then.
+        distance = self._scene.compute_signed_distance if self.watertight else self._scene.compute_distance
+        values = distance(query)
         self.grid = values.numpy().reshape((resolution,) * 3).astype(np.float64)
 
     def sdf(self, y: np.ndarray) -> np.ndarray:
@@ -269,8 +268,14 @@ def fit_views(mesh: Mesh, clouds: list[np.ndarray], views: list[View], cfg: FitC
     if len(views) > 1:
         best, cost = _optimise(best, terms, model, model.samples, cfg.fine_iterations, cfg.slack_px)
     else:
-        cost = float(0.5 * np.sum(np.square(terms[0].residuals(best[0].R, best[0].t, best[0].log_s, model,
-                                                               model.samples, cfg.slack_px))))
+        r = terms[0].residuals(best[0].R, best[0].t, best[0].log_s, model, model.samples, cfg.slack_px)
+        cost = float(0.5 * np.sum(np.square(r)))
     scores = [render_score(model, p, v, t.sigma) for p, v, t in zip(best, views, terms, strict=True)]
-    return FitResult(poses=best, pose_cam_obj=np.stack([_metric_pose(model, p) for p in best]), kappa=float(np.exp(best[0].log_s) / model.size), cost=cost,
-                     render_scores=scores, hypotheses=hypotheses)
+    return FitResult(
+        poses=best,
+        pose_cam_obj=np.stack([_metric_pose(model, p) for p in best]),
+        kappa=float(np.exp(best[0].log_s) / model.size),
+        cost=cost,
+        render_scores=scores,
+        hypotheses=hypotheses,
+    )

@@ -80,8 +80,6 @@ class StepOutcome:
 
 def _export_mesh(mesh: Mesh, path: Path, force: bool) -> None:
     """Write the metric mesh atomically (temporary sibling, then rename)."""
-    if path.suffix.lower() not in EXPORT_SUFFIXES:
-        raise input_error(path, f"--export-mesh: unsupported format '{path.suffix}' (use {', '.join(EXPORT_SUFFIXES)})")
     if path.exists() and not force:
         raise input_error(path, "exists; use --force to replace it")
     tmp = path.parent / f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}"
@@ -96,6 +94,9 @@ def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_
                   progress: Progress | None = None) -> StepOutcome:
     """Run the calibrate step; does nothing when ``out`` is up to date (unless ``force``)."""
     req.check_shape()
+    if export_mesh is not None and export_mesh.suffix.lower() not in EXPORT_SUFFIXES:
+        raise input_error(export_mesh, f"--export-mesh: unsupported format '{export_mesh.suffix}' "
+                                       f"(use {', '.join(EXPORT_SUFFIXES)})")
     if req.mesh.suffix.lower() not in MESH_SUFFIXES:
         raise input_error(req.mesh, f"unsupported mesh format '{req.mesh.suffix}' (use {', '.join(MESH_SUFFIXES)})")
     inputs = [file_input("mesh", req.mesh)]

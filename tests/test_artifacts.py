@@ -1,0 +1,173 @@
+"""Artifact round trips, digests, atomicity, version checks, up-to-date and --force rules."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zarr
+
+from pipelines.artifacts import (
+    CALIBRATED_OBJECT,
+    ArtifactKind,
+    ArtifactWriter,
+    artifact_input,
+    file_input,
+    open_artifact,
+    plan_output,
+)
+from pipelines.errors import PdxError
+
+TOY = ArtifactKind("toy", 2, ("values",))
+
+
+def _write(path: Path, values: np.ndarray, params: dict | None = None, inputs=(), force: bool = False,
+           kind: ArtifactKind = TOY) -> None:
+    plan = plan_output(path, kind, params or {"n": len(values)}, list(inputs), force)
+    with ArtifactWriter(plan) as w:
+        w.array("values", values, units="m")
+        w.array("meta/index", np.arange(len(values)))
+        w.group_attrs("meta", names=[f"v{i}" for i in range(len(values))])
+        w.attrs(total=float(values.sum()))
+
+
+def test_round_trip_metadata_and_arrays(tmp_path: Path) -> None:
+    src = tmp_path / "in.txt"
+    src.write_text("hello")
+    out = tmp_path / "a.zarr"
+    _write(out, np.array([1.0, 2.0, 3.5]), inputs=[file_input("source", src)])
+    art = open_artifact(out, TOY)
+    assert art.meta.kind == "toy" and art.meta.schema_version == 2
+    assert art.meta.params == {"n": 3}
+    assert art.meta.inputs[0].path == str(src)
+    assert art.meta.inputs[0].digest == "sha256:2cf24dba5fb0a30e26e83b2ac5b9e29e1b161e5c1fa7425e73043362938b9824"
+    np.testing.assert_array_equal(art.array("values")[...], [1.0, 2.0, 3.5])
+    assert art.array("values").attrs["units"] == "m"
+    assert art.root["meta"].attrs["names"] == ["v0", "v1", "v2"]
+    assert art.attrs["total"] == 6.5
+    assert art.meta.created.endswith("+00:00")
+    assert art.verify()
+
+
+def test_digest_is_stable_and_content_sensitive(tmp_path: Path) -> None:
+    _write(tmp_path / "a.zarr", np.arange(5.0))
+    _write(tmp_path / "b.zarr", np.arange(5.0))
+    _write(tmp_path / "c.zarr", np.arange(5.0) + 1e-9)
+    da, db, dc = (open_artifact(tmp_path / f"{n}.zarr").meta.digest for n in "abc")
+    assert da == db
+    assert da != dc
+
+
+def test_tampered_content_fails_verification(tmp_path: Path) -> None:
+    out = tmp_path / "a.zarr"
+    _write(out, np.arange(5.0))
+    zarr.open_array(str(out / "values"), mode="r+")[0] = 42.0
+    assert not open_artifact(out).verify()
+
+
+@pytest.mark.parametrize("exc", [RuntimeError, KeyboardInterrupt])
+def test_exception_mid_write_leaves_nothing(tmp_path: Path, exc: type[BaseException]) -> None:
+    out = tmp_path / "a.zarr"
+    plan = plan_output(out, TOY, {}, [])
+    with pytest.raises(exc), ArtifactWriter(plan) as w:
+        w.array("values", np.arange(3.0))
+        raise exc()
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_failed_replace_keeps_the_old_artifact(tmp_path: Path) -> None:
+    out = tmp_path / "a.zarr"
+    _write(out, np.arange(3.0))
+    before = open_artifact(out).meta.digest
+    plan = plan_output(out, TOY, {"n": 9}, [], force=True)
+    with pytest.raises(RuntimeError), ArtifactWriter(plan) as w:
+        w.array("values", np.arange(9.0))
+        raise RuntimeError("crash")
+    assert open_artifact(out).meta.digest == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.zarr"]
+
+
+def test_kind_and_version_mismatch_are_one_line_errors(tmp_path: Path) -> None:
+    out = tmp_path / "a.zarr"
+    _write(out, np.arange(3.0))
+    with pytest.raises(PdxError, match=r"expected a 'calibrated-object' artifact, found 'toy'"):
+        open_artifact(out, CALIBRATED_OBJECT)
+    with pytest.raises(PdxError, match=r"expected 'toy' schema version 3, found version 2"):
+        open_artifact(out, ArtifactKind("toy", 3))
+
+
+def test_not_an_artifact(tmp_path: Path) -> None:
+    zarr.open_group(str(tmp_path / "plain.zarr"), mode="w")
+    with pytest.raises(PdxError, match="not a pdx artifact"):
+        open_artifact(tmp_path / "plain.zarr")
+    (tmp_path / "dir").mkdir()
+    with pytest.raises(PdxError, match="not a Zarr group"):
+        open_artifact(tmp_path / "dir")
+    with pytest.raises(PdxError, match="no such artifact"):
+        open_artifact(tmp_path / "missing.zarr")
+
+
+def test_missing_required_array_is_reported(tmp_path: Path) -> None:
+    out = tmp_path / "a.zarr"
+    plan = plan_output(out, CALIBRATED_OBJECT, {}, [])
+    with ArtifactWriter(plan) as w:
+        w.array("vertices", np.zeros((3, 3)))
+    with pytest.raises(PdxError, match="lacks faces"):
+        open_artifact(out, CALIBRATED_OBJECT)
+
+
+def test_up_to_date_exists_and_force(tmp_path: Path) -> None:
+    out = tmp_path / "a.zarr"
+    _write(out, np.arange(3.0))
+    assert plan_output(out, TOY, {"n": 3}, []).up_to_date
+    with pytest.raises(PdxError, match="use --force"):
+        plan_output(out, TOY, {"n": 4}, [])
+    forced = plan_output(out, TOY, {"n": 3}, [], force=True)
+    assert not forced.up_to_date and forced.replaces
+    _write(out, np.arange(4.0), force=True)
+    assert open_artifact(out).meta.params == {"n": 4}
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.zarr"]
+
+
+def test_force_never_replaces_a_foreign_folder(tmp_path: Path) -> None:
+    out = tmp_path / "precious"
+    out.mkdir()
+    (out / "data.txt").write_text("keep me")
+    with pytest.raises(PdxError, match="not a pdx artifact"):
+        plan_output(out, TOY, {}, [], force=True)
+    assert (out / "data.txt").read_text() == "keep me"
+
+
+def test_lineage_of_artifact_inputs_is_recursive(tmp_path: Path) -> None:
+    src = tmp_path / "raw.bin"
+    src.write_bytes(b"\x00\x01")
+    _write(tmp_path / "first.zarr", np.arange(2.0), inputs=[file_input("raw", src)])
+    first = open_artifact(tmp_path / "first.zarr")
+    _write(tmp_path / "second.zarr", np.arange(2.0), inputs=[artifact_input("first", first)])
+    rec = open_artifact(tmp_path / "second.zarr").meta.inputs[0]
+    assert rec.kind == "toy" and rec.digest == first.meta.digest
+    assert rec.inputs[0].role == "raw" and rec.inputs[0].digest == first.meta.inputs[0].digest
+
+
+def test_recipe_depends_on_input_content_not_path(tmp_path: Path) -> None:
+    a, b = tmp_path / "a.txt", tmp_path / "b.txt"
+    a.write_text("same")
+    b.write_text("same")
+    _write(tmp_path / "x.zarr", np.arange(2.0), inputs=[file_input("src", a)])
+    assert plan_output(tmp_path / "x.zarr", TOY, {"n": 2}, [file_input("src", b)]).up_to_date
+    b.write_text("changed")
+    with pytest.raises(PdxError, match="use --force"):
+        plan_output(tmp_path / "x.zarr", TOY, {"n": 2}, [file_input("src", b)])
+
+
+def test_arrays_must_be_numeric_and_params_json(tmp_path: Path) -> None:
+    with pytest.raises(TypeError, match="hold numbers"), \
+            ArtifactWriter(plan_output(tmp_path / "a.zarr", TOY, {}, [])) as w:
+        w.array("names", np.array(["a", "b"]))
+    assert not (tmp_path / "a.zarr").exists()
+    with pytest.raises(TypeError):
+        plan_output(tmp_path / "b.zarr", TOY, {"bad": object()}, [])
+    assert json.loads(json.dumps(plan_output(tmp_path / "c.zarr", TOY, {"p": Path("x").as_posix()}, []).params))

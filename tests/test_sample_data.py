@@ -1,0 +1,47 @@
+"""sample_data/ is exactly what its generator writes, and the README's main command runs on it."""
+
+from __future__ import annotations
+
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+from conftest import REPO, SAMPLE
+
+from pipelines.artifacts import file_digest, open_artifact
+
+
+def test_generator_reproduces_the_committed_files(tmp_path: Path) -> None:
+    subprocess.run([sys.executable, str(REPO / "scripts" / "make_sample_data.py"), "--out", str(tmp_path)],
+                   check=True, capture_output=True)
+    written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
+    committed = sorted(p.relative_to(SAMPLE) for p in SAMPLE.rglob("*") if p.is_file())
+    assert written == committed
+    for rel in written:
+        assert file_digest(tmp_path / rel) == file_digest(SAMPLE / rel), rel
+
+
+def _readme_main_command() -> str:
+    """The README's first code block: set-up && the pdx command that runs the chain."""
+    block = re.search(r"```\n(.*?)\n```", (REPO / "README.md").read_text(), re.S)
+    assert block is not None
+    command = block.group(1).strip()
+    assert command.startswith("bash scripts/setup.sh && ")
+    return command.split("&& ", 1)[1]
+
+
+def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
+    args = shlex.split(_readme_main_command())
+    assert args[0] == ".venv/bin/pdx"
+    out_at = args.index("--out") + 1
+    args[out_at] = str(tmp_path / "runs")
+    pdx = Path(sys.executable).with_name("pdx")
+    result = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "kind       calibrated-object" in result.stdout
+    art = open_artifact(tmp_path / "runs" / "object.zarr")
+    assert art.verify()
+    # Paths in the lineage are as given (relative), never absolute machine paths.
+    assert all(not Path(i.path).is_absolute() for i in art.meta.inputs)
