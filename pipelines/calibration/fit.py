@@ -6,10 +6,13 @@ the mesh is then ``kappa = s / L``. Two terms are minimised with a robust (soft-
 
 - data: every observed point lies on the surface — the signed distance of the point to the
   posed mesh, in units of the depth noise ``sigma``;
-- silhouette: every projected mesh sample falls inside the mask — the pixel distance from the
-  projection to the nearest mask pixel beyond ``slack_px`` (a pixel is in the mask when its centre
-  ray hits, so a sample may lie up to a pixel past the last mask pixel centre).
+- silhouette: every projected mesh sample falls inside the (eroded) mask — the pixel distance
+  from the projection to the nearest mask pixel centre beyond ``slack_px``. A pixel is in the mask
+  when its centre ray hits, so the true outline lies 0 to 1 px past the last mask pixel centre,
+  0.5 px on average. The term is one-sided and the fit settles at its bound, so the default slack
+  is that average (0.5 px; 1 px, the strict bound, measured +0.5 % more scale bias).
 
+A final polish of all views together uses exact signed distances (the grid rounds edges).
 The fit starts from several orientations (the 24 signed permutations aligning the principal axes
 of cloud and mesh, plus random ones), refines the most promising, and keeps the hypothesis whose
 ray-cast depth render best matches the observed depth and mask.
@@ -17,6 +20,7 @@ ray-cast depth render best matches the observed depth and mask.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -48,8 +52,10 @@ class FitConfig:
     fine_points: int = 3000
     fine_samples: int = 1500
     fine_iterations: int = 100
+    polish_points: int = 1500
+    polish_iterations: int = 20
     sdf_resolution: int = 56
-    slack_px: float = 1.0
+    slack_px: float = 0.5
     sigma_m: float = 0.001
     sigma_rel: float = 0.002
     seed: int = 0
@@ -92,8 +98,14 @@ class MeshModel:
         values = distance(query)
         self.grid = values.numpy().reshape((resolution,) * 3).astype(np.float64)
 
+    def sdf_exact(self, y: np.ndarray) -> np.ndarray:
+        """Exact signed distance (normalised units) of points ``y`` (N, 3) to the mesh (slower)."""
+        distance = self._scene.compute_signed_distance if self.watertight else self._scene.compute_distance
+        return distance(o3d.core.Tensor(y.astype(np.float32))).numpy().astype(np.float64)
+
     def sdf(self, y: np.ndarray) -> np.ndarray:
-        """Signed distance (normalised units) of points ``y`` (N, 3) in the normalised mesh frame.
+        """Signed distance (normalised units) of points ``y`` (N, 3) in the normalised mesh frame,
+        interpolated in the grid (fast; edges are rounded by about a cell).
 
         Outside the grid the value at the nearest grid point plus the distance to it."""
         idx = (y - self.grid_lo) / self.grid_step
@@ -127,11 +139,11 @@ class ViewTerms:
         sigma = max(cfg.sigma_m, cfg.sigma_rel * float(np.median(points[:, 2])))
         return cls(points=points[np.sort(pick)], dist_out=dist_out.astype(np.float64), view=view, sigma=sigma)
 
-    def residuals(self, R: np.ndarray, t: np.ndarray, log_s: float, model: MeshModel, samples: np.ndarray,
-                  slack_px: float) -> np.ndarray:
+    def residuals(self, R: np.ndarray, t: np.ndarray, log_s: float, sdf: Callable[[np.ndarray], np.ndarray],
+                  samples: np.ndarray, slack_px: float) -> np.ndarray:
         s = np.exp(log_s)
         y = (self.points - t) @ R / s
-        r_data = s * model.sdf(y) / self.sigma
+        r_data = s * sdf(y) / self.sigma
         x = s * samples @ R.T + t
         K = self.view.intrinsics
         z = np.maximum(x[:, 2], 1e-6)
@@ -163,8 +175,8 @@ def _initial_poses(points: np.ndarray, model: MeshModel, cfg: FitConfig, rng: np
     return poses
 
 
-def _optimise(poses: list[Pose], terms: list[ViewTerms], model: MeshModel, samples: np.ndarray,
-              iterations: int, slack_px: float) -> tuple[list[Pose], float]:
+def _optimise(poses: list[Pose], terms: list[ViewTerms], sdf: Callable[[np.ndarray], np.ndarray],
+              samples: np.ndarray, iterations: int, slack_px: float) -> tuple[list[Pose], float]:
     """Least-squares refinement of per-view poses with one shared scale; returns poses and cost."""
     base = [p.R for p in poses]
     x0 = [float(np.mean([p.log_s for p in poses]))]
@@ -181,7 +193,7 @@ def _optimise(poses: list[Pose], terms: list[ViewTerms], model: MeshModel, sampl
 
     def fun(x: np.ndarray) -> np.ndarray:
         return np.concatenate(
-            [tm.residuals(p.R, p.t, p.log_s, model, samples, slack_px) for tm, p in zip(terms, unpack(x), strict=True)]
+            [tm.residuals(p.R, p.t, p.log_s, sdf, samples, slack_px) for tm, p in zip(terms, unpack(x), strict=True)]
         )
 
     res = least_squares(fun, np.asarray(x0, dtype=np.float64), loss="soft_l1", f_scale=1.0, method="trf",
@@ -255,21 +267,18 @@ def fit_views(mesh: Mesh, clouds: list[np.ndarray], views: list[View], cfg: FitC
         hypotheses += len(starts)
         scored = []
         for start in starts:
-            (pose,), _ = _optimise([start], [coarse], model, coarse_samples, cfg.coarse_iterations,
+            (pose,), _ = _optimise([start], [coarse], model.sdf, coarse_samples, cfg.coarse_iterations,
                                    cfg.slack_px)
             scored.append((render_score(model, pose, view, coarse.sigma, stride=2), pose))
         scored.sort(key=lambda sp: sp[0])
         refined = []
         for _, pose in scored[: cfg.refine_top]:
-            (pose,), _ = _optimise([pose], [fine], model, model.samples, cfg.fine_iterations, cfg.slack_px)
+            (pose,), _ = _optimise([pose], [fine], model.sdf, model.samples, cfg.fine_iterations, cfg.slack_px)
             refined.append((render_score(model, pose, view, fine.sigma), pose))
         best.append(min(refined, key=lambda sp: sp[0])[1])
-    terms = [ViewTerms.build(p, v, cfg.fine_points, rng, cfg) for p, v in zip(clouds, views, strict=True)]
-    if len(views) > 1:
-        best, cost = _optimise(best, terms, model, model.samples, cfg.fine_iterations, cfg.slack_px)
-    else:
-        r = terms[0].residuals(best[0].R, best[0].t, best[0].log_s, model, model.samples, cfg.slack_px)
-        cost = float(0.5 * np.sum(np.square(r)))
+    # Polish all views together (one shared scale) with exact distances: the grid rounds edges.
+    terms = [ViewTerms.build(p, v, cfg.polish_points, rng, cfg) for p, v in zip(clouds, views, strict=True)]
+    best, cost = _optimise(best, terms, model.sdf_exact, model.samples, cfg.polish_iterations, cfg.slack_px)
     scores = [render_score(model, p, v, t.sigma) for p, v, t in zip(best, views, terms, strict=True)]
     return FitResult(
         poses=best,
