@@ -41,6 +41,8 @@ def calibrate(
     trim: float = typer.Option(0.005, help="Quantile trimmed off each end of the box extents ('obb')."),
     seed: int = typer.Option(FitConfig().seed, help="Random seed of the fit (hypotheses, subsampling)."),
     export_mesh: Path | None = typer.Option(None, help="Also write the metric mesh (OBJ, PLY, STL, GLB)."),
+    report: Path | None = typer.Option(None, help="Write view<i>.png per view into this folder: the fitted "
+                                       "mesh outline over the RGB (or depth), to check the result by eye."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ) -> None:
     """Estimate the metric scale kappa of a reconstructed mesh and write a calibrated-object artifact.
@@ -60,12 +62,12 @@ def calibrate(
     req = CalibrateRequest(mesh=mesh, depth=tuple(depth), mask=tuple(mask), intrinsics=tuple(intrinsics),
                            rgb=tuple(rgb), depth_scale=depth_scale, depth_quantisation=depth_quantisation,
                            config=config)
-    outcome = run_calibrate(req, output, force=force, export_mesh=export_mesh, progress=say)
+    outcome = run_calibrate(req, output, force=force, export_mesh=export_mesh, report=report, progress=say)
     if outcome.up_to_date:
         say(f"{output}: up to date (same inputs and parameters); use --force to rebuild")
-        return
     c = outcome.calibration
-    assert c is not None
+    if c is None:
+        return
     ratios = ", ".join(f"{r:.4g}" for r in c.ratios)
     say(f"kappa = {c.kappa:.6g} m per mesh unit ({c.method}, {len(c.clouds)} view(s), {c.seconds:.1f} s); "
-        f"box ratios [{ratios}] -> {output}")
+        f"box ratios [{ratios}] -> {output}" + (f", report in {report}" if report else ""))

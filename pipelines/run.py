@@ -19,7 +19,7 @@ from pipelines.errors import PdxError, input_error
 
 STEP_ORDER = ("calibrate",)
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
-                   "method", "trim", "cleaning", "fit", "export_mesh"}
+                   "method", "trim", "cleaning", "fit", "export_mesh", "report"}
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,8 @@ def _calibrate(table: dict[str, Any], base: Path, out_dir: Path, file: Path, for
     )
     out = out_dir / table["output"]
     export = out_dir / table["export_mesh"] if "export_mesh" in table else None
-    outcome = run_calibrate(req, out, force=force, export_mesh=export, progress=progress)
+    report = out_dir / table["report"] if "report" in table else None
+    outcome = run_calibrate(req, out, force=force, export_mesh=export, report=report, progress=progress)
     return StepResult("calibrate", out, outcome.up_to_date)
 
 

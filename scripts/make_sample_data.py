@@ -31,6 +31,7 @@ PIPELINE = """\
 [calibrate]
 output = "object.zarr"
 export_mesh = "object_metric.obj"
+report = "calibration_report"
 mesh = "object/mesh.obj"
 depth = ["object/view0/depth.png"]
 mask = ["object/view0/mask.png"]

@@ -216,6 +216,16 @@ def test_bad_options(cli, box_view, tmp_path: Path) -> None:
     _one_line_error(cli(*calibrate_args(box_view, out, "--depth-quantisation", "ceil")), "quantisation")
     _one_line_error(cli(*calibrate_args(box_view, out, "--mask", str(box_view["mask"]))), "2 masks for 1 depth")
     _one_line_error(cli(*calibrate_args(box_view, out, "--export-mesh", str(tmp_path / "m.txt"))), "m.txt")
+    taken = tmp_path / "taken"
+    taken.mkdir()
+    (taken / "keep.txt").write_text("mine")
+    _one_line_error(cli(*calibrate_args(box_view, out, "--report", str(taken))), "taken", "not a pdx report")
+    _one_line_error(cli(*calibrate_args(box_view, out, "--report", str(taken), "--force")), "not a pdx report")
+    assert (taken / "keep.txt").read_text() == "mine"
+    earlier = tmp_path / "earlier"
+    earlier.mkdir()
+    (earlier / "view0.png").write_bytes(b"")
+    _one_line_error(cli(*calibrate_args(box_view, out, "--report", str(earlier))), "earlier", "--force")
     assert not out.exists()
 
 
@@ -231,6 +241,8 @@ def test_run_pipeline_and_its_errors(cli, tmp_path: Path) -> None:
     assert r.exit_code == 0, r.output
     assert "calibrated-object" in r.stdout and "lineage" in r.stdout
     assert (out / "object.zarr").is_dir() and (out / "object_metric.obj").is_file()
+    report = cv2.imread(str(out / "calibration_report" / "view0.png"))
+    assert report is not None and report.shape == (480, 640, 3)
     again = cli("run", str(SAMPLE / "pipeline.toml"), "--out", str(out))
     assert again.exit_code == 0 and "up to date" in again.stderr
     bad = tmp_path / "bad.toml"

@@ -105,7 +105,7 @@ def calibrate(mesh: Mesh, views: list[View], config: CalibrationConfig, progress
         fit_inputs = [dataclasses.replace(v, mask=c.support_mask) for v, c in zip(views, clouds, strict=True)]
         fit = fit_views(mesh, [c.points for c in clouds], fit_inputs, config.fit)
         kappa = fit.kappa
-        view_kappas = np.full(len(views), kappa)
+        view_kappas = fit.view_kappas
         pose = fit.pose_cam_obj
     else:
         view_kappas = np.array([float(np.median(r)) for r in view_ratios])

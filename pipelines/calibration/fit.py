@@ -235,6 +235,8 @@ def render_score(model: MeshModel, pose: Pose, view: View, sigma: float, stride:
 class FitResult:
     """Fitted per-view poses with their shared scale, the fit cost and each view's render score.
 
+    view_kappas: each view's own kappa, fitted alone before the joint polish.
+
     pose_cam_obj: (V, 4, 4) pose of the metric mesh (its own frame, scaled by kappa) in each camera.
     """
 
@@ -244,6 +246,7 @@ class FitResult:
     cost: float
     render_scores: list[float]
     hypotheses: int
+    view_kappas: np.ndarray
 
 
 def _metric_pose(model: MeshModel, p: Pose) -> np.ndarray:
@@ -276,6 +279,7 @@ def fit_views(mesh: Mesh, clouds: list[np.ndarray], views: list[View], cfg: FitC
             (pose,), _ = _optimise([pose], [fine], model.sdf, model.samples, cfg.fine_iterations, cfg.slack_px)
             refined.append((render_score(model, pose, view, fine.sigma), pose))
         best.append(min(refined, key=lambda sp: sp[0])[1])
+    view_kappas = np.array([np.exp(p.log_s) / model.size for p in best])
     # Polish all views together (one shared scale) with exact distances: the grid rounds edges.
     terms = [ViewTerms.build(p, v, cfg.polish_points, rng, cfg) for p, v in zip(clouds, views, strict=True)]
     best, cost = _optimise(best, terms, model.sdf_exact, model.samples, cfg.polish_iterations, cfg.slack_px)
@@ -287,4 +291,5 @@ def fit_views(mesh: Mesh, clouds: list[np.ndarray], views: list[View], cfg: FitC
         cost=cost,
         render_scores=scores,
         hypotheses=hypotheses,
+        view_kappas=view_kappas,
     )

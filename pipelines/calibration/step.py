@@ -24,6 +24,7 @@ from pipelines.calibration import METHODS, Calibration, CalibrationConfig, Progr
 from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig
 from pipelines.calibration.fit import FitConfig
 from pipelines.calibration.inputs import MESH_SUFFIXES, Mesh, load_intrinsics, load_mesh, load_view
+from pipelines.calibration.report import check_report_folder, write_report
 from pipelines.errors import PdxError, input_error
 
 EXPORT_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
@@ -91,8 +92,12 @@ def _export_mesh(mesh: Mesh, path: Path, force: bool) -> None:
 
 
 def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_mesh: Path | None = None,
-                  progress: Progress | None = None) -> StepOutcome:
-    """Run the calibrate step; does nothing when ``out`` is up to date (unless ``force``)."""
+                  report: Path | None = None, progress: Progress | None = None) -> StepOutcome:
+    """Run the calibrate step; does nothing when ``out`` is up to date (unless ``force``).
+
+    ``export_mesh`` also writes the metric mesh as a file; ``report`` writes one overlay PNG per
+    view into that folder. Both are checked before any work is done.
+    """
     req.check_shape()
     if export_mesh is not None and export_mesh.suffix.lower() not in EXPORT_SUFFIXES:
         raise input_error(export_mesh, f"--export-mesh: unsupported format '{export_mesh.suffix}' "
@@ -107,12 +112,18 @@ def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_
             inputs.append(file_input(f"rgb[{i}]", req.rgb[i]))
     inputs += [file_input(f"intrinsics[{i}]", p) for i, p in enumerate(req.intrinsics)]
     plan = plan_output(out, CALIBRATED_OBJECT, req.params(), inputs, force)
+    need_export = export_mesh is not None and (force or not export_mesh.exists())
+    need_report = report is not None and (force or not report.exists())
     if plan.up_to_date:
-        if export_mesh is not None and not export_mesh.exists():
+        if need_export:
             _export_mesh(load_calibrated_object(out).mesh_m, export_mesh, force=False)
-        return StepOutcome(path=out, up_to_date=True)
-    if export_mesh is not None and export_mesh.exists() and not force:
-        raise input_error(export_mesh, "exists; use --force to replace it")
+        if not need_report:
+            return StepOutcome(path=out, up_to_date=True)
+    else:
+        if export_mesh is not None and export_mesh.exists() and not force:
+            raise input_error(export_mesh, "--export-mesh: exists; use --force to replace it")
+        if report is not None:
+            check_report_folder(report, force)
 
     mesh = load_mesh(req.mesh)
     intrinsics = [load_intrinsics(p) for p in req.intrinsics]
@@ -122,11 +133,14 @@ def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_
         views.append(load_view(d, req.mask[i], intrinsics[k], req.intrinsics[k], req.rgb[i] if req.rgb else None,
                                req.depth_scale, req.depth_quantisation))
     calib = calibrate(mesh, views, req.config, progress, [str(d) for d in req.depth])
-    with ArtifactWriter(plan) as w:
-        write_calibration(w, calib, [str(d) for d in req.depth])
-    if export_mesh is not None:
-        _export_mesh(calib.mesh_m, export_mesh, force=True)
-    return StepOutcome(path=out, up_to_date=False, calibration=calib)
+    if not plan.up_to_date:
+        with ArtifactWriter(plan) as w:
+            write_calibration(w, calib, [str(d) for d in req.depth])
+        if export_mesh is not None:
+            _export_mesh(calib.mesh_m, export_mesh, force=True)
+    if report is not None:
+        write_report(calib, views, report, force=True)
+    return StepOutcome(path=out, up_to_date=plan.up_to_date, calibration=calib)
 
 
 def write_calibration(w: ArtifactWriter, calib: Calibration, view_names: list[str]) -> None:

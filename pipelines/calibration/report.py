@@ -1,0 +1,101 @@
+"""A picture per view to check a calibration by eye: the fitted mesh outline over the image."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import uuid
+from pathlib import Path
+
+import cv2
+import numpy as np
+import open3d as o3d
+
+from pipelines.calibration import Calibration
+from pipelines.calibration.inputs import View
+from pipelines.errors import input_error
+from pipelines.geometry.camera import pixel_rays, project
+
+MASK_BGR = (0, 215, 255)     # yellow: the input mask's outline
+MESH_BGR = (80, 220, 60)     # green: the fitted metric mesh's outline
+POINTS_BGR = (255, 200, 0)   # cyan: points kept for the estimate
+
+
+def _render_silhouette(view: View, vertices_cam: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(vertices_cam.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    K = view.intrinsics
+    vv, uu = np.mgrid[0 : K.height, 0 : K.width]
+    dirs = pixel_rays(K, uu.ravel().astype(np.float64), vv.ravel().astype(np.float64))
+    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
+    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    return np.isfinite(t).reshape(K.height, K.width)
+
+
+def _outline(img: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> None:
+    contours, _ = cv2.findContours(mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(img, contours, -1, colour, 1, lineType=cv2.LINE_AA)
+
+
+def view_overlay(calib: Calibration, view: View, index: int) -> np.ndarray:
+    """BGR image: RGB (or a colour-mapped depth) with mask outline, kept points and the fitted outline."""
+    if view.rgb is not None:
+        img = cv2.cvtColor(view.rgb, cv2.COLOR_RGB2BGR)
+    else:
+        d = view.depth_m
+        valid = d > 0
+        lo, hi = (np.percentile(d[valid], [1, 99]) if valid.any() else (0.0, 1.0))
+        norm = np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1)
+        img = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
+        img[~valid] = 0
+    img = (0.6 * img).astype(np.uint8)
+    pts = calib.clouds[index].points
+    step = max(1, len(pts) // 3000)
+    uv = np.round(project(pts[::step], view.intrinsics)).astype(int)
+    inside = (uv[:, 0] >= 0) & (uv[:, 0] < img.shape[1]) & (uv[:, 1] >= 0) & (uv[:, 1] < img.shape[0])
+    img[uv[inside, 1], uv[inside, 0]] = POINTS_BGR
+    _outline(img, view.mask, MASK_BGR)
+    if calib.pose_cam_obj is not None:
+        T = calib.pose_cam_obj[index]
+        v = calib.mesh_m.vertices @ T[:3, :3].T + T[:3, 3]
+        _outline(img, _render_silhouette(view, v, calib.mesh_m.faces), MESH_BGR)
+    text = f"kappa {calib.kappa:.5g} m/unit ({calib.method}), view {index}: {calib.view_kappas[index]:.5g}"
+    cv2.putText(img, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    legend = "yellow: mask  cyan: points kept" + ("  green: fitted mesh" if calib.pose_cam_obj is not None else "")
+    cv2.putText(img, legend, (8, img.shape[0] - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return img
+
+
+def check_report_folder(folder: Path, force: bool) -> None:
+    """A report may replace only an earlier report (a folder of view*.png), and only with ``force``."""
+    if not folder.exists():
+        return
+    if not (folder.is_dir() and all(p.name.startswith("view") and p.suffix == ".png" for p in folder.iterdir())):
+        raise input_error(folder, "exists and is not a pdx report folder (only view*.png); choose another path")
+    if not force:
+        raise input_error(folder, "--report: exists; use --force to replace it")
+
+
+def write_report(calib: Calibration, views: list[View], folder: Path, force: bool = False) -> list[Path]:
+    """Write ``view<i>.png`` for every view into ``folder`` (built aside, renamed into place)."""
+    check_report_folder(folder, force)
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    tmp = folder.parent / f".{folder.name}.tmp-{uuid.uuid4().hex[:8]}"
+    tmp.mkdir()
+    try:
+        names = []
+        for i, view in enumerate(views):
+            name = f"view{i}.png"
+            if not cv2.imwrite(str(tmp / name), view_overlay(calib, view, i)):
+                raise input_error(tmp / name, "could not write the report image")
+            names.append(folder / name)
+        if folder.exists():
+            old = folder.parent / f".{folder.name}.old-{uuid.uuid4().hex[:8]}"
+            os.replace(folder, old)
+            os.replace(tmp, folder)
+            shutil.rmtree(old)
+        else:
+            os.replace(tmp, folder)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return names
