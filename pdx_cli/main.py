@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from pdx_cli import calibrate, inspect, run
+from pdx_cli import calibrate, ingest, inspect, run
 from pdx_cli.common import DEBUG
 from pipelines import __version__
 
@@ -15,6 +15,7 @@ app = typer.Typer(
         "Examples:\n\n"
         "  pdx run sample_data/pipeline.toml --out runs/sample\n\n"
         "  pdx calibrate --mesh mesh.obj --depth depth.png --mask mask.png --intrinsics K.json -o object.zarr\n\n"
+        "  pdx ingest demo0.mcap demo1.mcap --extrinsics extrinsics.json -o episodes.zarr\n\n"
         "  pdx inspect object.zarr --json"
     ),
     no_args_is_help=True,
@@ -38,5 +39,6 @@ def root(
 
 
 app.command("calibrate", no_args_is_help=True)(calibrate.calibrate)
+app.command("ingest", no_args_is_help=True)(ingest.ingest)
 app.command("inspect", no_args_is_help=True)(inspect.inspect)
 app.command("run", no_args_is_help=True)(run.run)

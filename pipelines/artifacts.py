@@ -44,7 +44,14 @@ CALIBRATED_OBJECT = ArtifactKind(
     ("vertices", "faces", "ratios", "extents_rgbd", "extents_mesh", "views/points_kept", "views/points_removed"),
 )
 
-KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT,)}
+EPISODES = ArtifactKind(
+    "episodes",
+    1,
+    ("data/timestamp", "data/joint_pos", "data/action", "data/object_pose", "data/pose_valid", "meta/episode_ends",
+     "meta/split"),
+)
+
+KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES)}
 
 
 # --------------------------------------------------------------------------- digests

@@ -77,6 +77,16 @@ def _fmt_num(x: float) -> str:
     return f"{x:.6g}"
 
 
+def _short(value: Any, limit: int = 160) -> str:
+    """A one-line rendering, cut at ``limit`` characters (``--json`` has everything)."""
+    text = repr(value)
+    if len(text) <= limit:
+        return text
+    if isinstance(value, list):
+        return f"[{len(value)} items] {text[: limit - 20]}…"
+    return text[:limit] + "…"
+
+
 def _lineage_lines(inputs: list[dict[str, Any]], depth: int) -> list[str]:
     lines = []
     for i in inputs:
@@ -102,7 +112,8 @@ def render_text(desc: dict[str, Any]) -> str:
         for k, v in sorted(desc["attrs"].items()):
             lines.append(f"    {k} = {_fmt_num(v) if isinstance(v, float) else repr(v)}")
     for g, attrs in sorted(desc["group_attrs"].items()):
-        lines.append(f"  group {g}: " + ", ".join(f"{k}={v!r}" for k, v in attrs.items()))
+        lines.append(f"  group {g}")
+        lines += [f"    {k} = {_short(v)}" for k, v in attrs.items()]
     lines.append("  lineage")
     lines += ["  " + ln for ln in _lineage_lines(m["inputs"], 1)] or ["    (no inputs)"]
     lines.append("  arrays")

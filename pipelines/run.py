@@ -16,10 +16,17 @@ from typing import Any
 from pipelines.calibration import CalibrationConfig, Progress
 from pipelines.calibration.step import CalibrateRequest, config_from_options, run_calibrate
 from pipelines.errors import PdxError, input_error
+from pipelines.ingest.step import IngestRequest, run_ingest
+from pipelines.ingest.sync import SyncConfig
 
-STEP_ORDER = ("calibrate",)
+STEP_ORDER = ("calibrate", "ingest")
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
                    "method", "trim", "cleaning", "fit", "export_mesh", "report"}
+
+
+_INGEST_KEYS = {"output", "recordings", "state_topic", "action_topic", "object_topics", "poses", "extrinsics",
+                "rate", "max_pose_gap", "max_speed", "max_angular_speed", "rigid_tol", "min_frames", "val_fraction",
+                "split_seed"}
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,40 @@ def _calibrate(table: dict[str, Any], base: Path, out_dir: Path, file: Path, for
     return StepResult("calibrate", out, outcome.up_to_date)
 
 
+def _ingest(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+            progress: Progress | None) -> StepResult:
+    unknown = set(table) - _INGEST_KEYS
+    if unknown:
+        raise input_error(file, f"[ingest] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in ("output", "recordings"):
+        if key not in table:
+            raise input_error(file, f"[ingest] lacks '{key}'")
+    d = SyncConfig()
+    sync = SyncConfig(
+        rate_hz=table.get("rate"),
+        max_pose_gap_s=float(table.get("max_pose_gap", d.max_pose_gap_s)),
+        max_speed_m_s=float(table.get("max_speed", d.max_speed_m_s)),
+        max_angular_speed_rad_s=float(table.get("max_angular_speed", d.max_angular_speed_rad_s)),
+        rigid_tol=float(table.get("rigid_tol", d.rigid_tol)),
+        min_frames=int(table.get("min_frames", d.min_frames)),
+    )
+    poses = table.get("poses", {})
+    req = IngestRequest(
+        recordings=_paths(table["recordings"], base, "recordings", file),
+        state_topic=str(table.get("state_topic", "/joint_states")),
+        action_topic=str(table.get("action_topic", "/joint_commands")),
+        object_topics=dict(table.get("object_topics", {"object": "/object_pose"})),
+        pose_folders={n: base / p for n, p in poses.items()},
+        extrinsics=base / table["extrinsics"] if "extrinsics" in table else None,
+        sync=sync,
+        val_fraction=float(table.get("val_fraction", 0.2)),
+        split_seed=int(table.get("split_seed", 0)),
+    )
+    out = out_dir / table["output"]
+    outcome = run_ingest(req, out, force=force, progress=progress)
+    return StepResult("ingest", out, outcome.up_to_date)
+
+
 def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
                  ) -> Iterator[StepResult]:
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
@@ -80,7 +121,7 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
         raise input_error(file, "no steps")
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
-    runners = {"calibrate": _calibrate}
+    runners = {"calibrate": _calibrate, "ingest": _ingest}
     for step in STEP_ORDER:
         if step in spec:
             if not isinstance(spec[step], dict):

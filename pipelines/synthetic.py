@@ -106,3 +106,162 @@ def render_view(mesh_m: Mesh, pose_cam_obj: np.ndarray, K: Intrinsics, sensor: S
     shade = np.clip(np.abs(normals @ light), 0.15, 1.0)
     rgb = np.where(on_object[..., None], (shade[..., None] * np.array([200, 120, 60])), np.array([90, 90, 100]))
     return SyntheticView(depth_m=depth, mask=mask, rgb=rgb.astype(np.uint8), intrinsics=K)
+
+
+# --------------------------------------------------------------------------- demonstrations
+
+SAMPLE_JOINT_NAMES = [f"joint_{i}" for i in range(1, 8)] + [
+    "thumb_proximal_yaw_joint", "thumb_proximal_pitch_joint", "index_proximal_joint", "middle_proximal_joint",
+    "ring_proximal_joint", "pinky_proximal_joint"]
+SAMPLE_JOINT_LOWER = np.array([-3.1, -2.2, -3.1, -2.3, -3.1, -2.2, -6.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+SAMPLE_JOINT_UPPER = np.array([3.1, 2.2, 3.1, 2.3, 3.1, 2.2, 6.2, 1.3, 0.5, 1.7, 1.7, 1.7, 1.7])
+PHASE_TIMES_S = (0.0, 2.0, 3.0, 4.5, 6.0, 6.5)  # start, reached, grasped, lifted, placed, released
+CAN_HALF_HEIGHT_M = 0.061
+
+
+def _min_jerk(tau: np.ndarray) -> np.ndarray:
+    tau = np.clip(tau, 0.0, 1.0)
+    return tau**3 * (10 - 15 * tau + 6 * tau**2)
+
+
+def _blend(t: np.ndarray, times: tuple[float, ...], keys: np.ndarray) -> np.ndarray:
+    """Minimum-jerk blend through keyframes ``keys`` (K, D) at ``times`` (K,); held outside."""
+    out = np.repeat(keys[:1], len(t), axis=0).astype(np.float64)
+    for k in range(1, len(times)):
+        s = _min_jerk((t - times[k - 1]) / (times[k] - times[k - 1]))[:, None]
+        out = out + s * (keys[k] - keys[k - 1])
+    return out
+
+
+@dataclass(frozen=True)
+class Demonstration:
+    """A scripted reach-grasp-lift-place demonstration, as analytic functions of time.
+
+    Times are seconds since ``start_s`` (UNIX seconds); a demonstration of several cycles repeats
+    the 6.5 s motion. Object poses are of the sample can in the robot base frame.
+    """
+
+    index: int
+    start_s: float
+    cycles: int = 1
+
+    @property
+    def duration_s(self) -> float:
+        return PHASE_TIMES_S[-1] * self.cycles
+
+    def _keys(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        rng = np.random.default_rng(1000 + self.index)
+        span = SAMPLE_JOINT_UPPER - SAMPLE_JOINT_LOWER
+        home = SAMPLE_JOINT_LOWER + span * np.r_[rng.uniform(0.45, 0.55, 7), np.full(6, 0.05)]
+        arm = [home[:7] + rng.uniform(-0.4, 0.4, 7) * span[:7] * 0.1 for _ in range(4)]
+        open_hand, closed = span[7:] * 0.05, span[7:] * np.r_[0.5, 0.6, 0.7, 0.7, 0.7, 0.7]
+        keys = np.array([
+            home,
+            np.r_[arm[0], open_hand],
+            np.r_[arm[0], closed],
+            np.r_[arm[1], closed],
+            np.r_[arm[2], closed],
+            np.r_[arm[2], open_hand],
+        ]) + np.r_[np.zeros(7), SAMPLE_JOINT_LOWER[7:]]
+        p0 = np.array([0.45 + 0.04 * self.index, -0.05 + 0.03 * self.index, CAN_HALF_HEIGHT_M])
+        return keys, p0, p0 + np.array([-0.10, 0.15, 0.0])
+
+    def joint_pos(self, t: np.ndarray) -> np.ndarray:
+        """Joint positions (N, 13): radians for the arm, radians for the hand's actuated joints."""
+        keys, _, _ = self._keys()
+        return _blend(np.mod(t, PHASE_TIMES_S[-1]), PHASE_TIMES_S, keys)
+
+    def action(self, t: np.ndarray) -> np.ndarray:
+        """Commanded joint positions (N, 13): the state 0.1 s ahead (the controller lags the command)."""
+        return self.joint_pos(np.minimum(t + 0.1, self.duration_s))
+
+    def object_pose_base(self, t: np.ndarray) -> np.ndarray:
+        """Can poses (N, 4, 4) in the base frame: at rest, lifted 15 cm, carried and placed, turned 0.5 rad."""
+        _, p0, p1 = self._keys()
+        tc = np.mod(t, PHASE_TIMES_S[-1])
+        lift = _min_jerk((tc - PHASE_TIMES_S[2]) / (PHASE_TIMES_S[3] - PHASE_TIMES_S[2]))
+        carry = _min_jerk((tc - PHASE_TIMES_S[3]) / (PHASE_TIMES_S[4] - PHASE_TIMES_S[3]))
+        pos = p0 + carry[:, None] * (p1 - p0)
+        pos[:, 2] += 0.15 * lift * (1 - carry)
+        yaw = 0.5 * carry
+        T = np.zeros((len(t), 4, 4))
+        T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
+        T[:, 2, 2] = T[:, 3, 3] = 1.0
+        T[:, :3, 3] = pos
+        return T
+
+
+def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """T_base_cam of an OpenCV camera at ``eye`` looking at ``target`` (z forward, y down, base z up)."""
+    up = np.array([0.0, 0.0, 1.0])
+    z = target - eye
+    z = z / np.linalg.norm(z)
+    x = np.cross(z, up)
+    x = x / np.linalg.norm(x)
+    y = np.cross(z, x)
+    T = np.eye(4)
+    T[:3, :3] = np.column_stack([x, y, z])
+    T[:3, 3] = eye
+    return T
+
+
+@dataclass(frozen=True)
+class StreamFaults:
+    """Faults written into a recording: a pose dropout [start, end) s, an outlier pose sample at a
+    time (moved by ``outlier_offset_m``), one duplicated and one out-of-order state message."""
+
+    dropout_s: tuple[float, float] | None = None
+    outlier_s: float | None = None
+    outlier_offset_m: float = 0.3
+    duplicate_state: bool = False
+    out_of_order_state: bool = False
+
+
+def demo_times(duration_s: float, rate_hz: float, jitter_s: float, rng: np.random.Generator) -> np.ndarray:
+    """Sample times (s since start) at ``rate_hz`` with Gaussian jitter, kept increasing."""
+    t = np.arange(0.0, duration_s, 1.0 / rate_hz)
+    t = t + rng.normal(0.0, jitter_s, len(t))
+    return np.maximum.accumulate(np.clip(t, 0.0, duration_s))
+
+
+def write_demo_recording(path, demo: Demonstration, T_base_cam: np.ndarray, rng: np.random.Generator,
+                         faults: StreamFaults = StreamFaults(), state_hz: float = 30.0,
+                         pose_hz: float = 10.0) -> dict[str, np.ndarray]:
+    """Write a demonstration as ROS 2 MCAP: /joint_states and /joint_commands (JointState, 30 Hz),
+    /object_pose (PoseStamped, camera frame, 10 Hz). Returns the pose sample times and which were
+    written as outliers, relative to ``demo.start_s``."""
+    from pipelines.geometry.transforms import matrix_to_quat
+    from pipelines.ingest.mcap_io import RecordingWriter
+
+    t_state = demo_times(demo.duration_s, state_hz, 0.002, rng)
+    t_pose = demo_times(demo.duration_s, pose_hz, 0.004, rng)
+    if faults.dropout_s is not None:
+        a, b = faults.dropout_s
+        t_pose = t_pose[(t_pose < a) | (t_pose >= b)]
+    q = demo.joint_pos(t_state)
+    cmd = demo.action(t_state)
+    T_cam_base = np.linalg.inv(T_base_cam)
+    poses_cam = T_cam_base @ demo.object_pose_base(t_pose)
+    outlier = np.zeros(len(t_pose), bool)
+    if faults.outlier_s is not None:
+        k = int(np.argmin(np.abs(t_pose - faults.outlier_s)))
+        outlier[k] = True
+        poses_cam[k, :3, 3] += poses_cam[k, :3, :3] @ np.array([faults.outlier_offset_m, 0.0, 0.0])
+    quats = matrix_to_quat(poses_cam[:, :3, :3])
+    order = list(range(len(t_state)))
+    if faults.out_of_order_state and len(order) > 20:
+        order[10], order[11] = order[11], order[10]
+    if faults.duplicate_state and len(order) > 30:
+        order.insert(30, order[30])
+    with RecordingWriter(path) as w:
+        j = 0
+        for i in order:
+            t = demo.start_s + t_state[i]
+            while j < len(t_pose) and demo.start_s + t_pose[j] <= t:
+                w.pose("/object_pose", demo.start_s + t_pose[j], poses_cam[j, :3, 3], quats[j])
+                j += 1
+            w.joint_state("/joint_states", t, SAMPLE_JOINT_NAMES, q[i])
+            w.joint_state("/joint_commands", t, SAMPLE_JOINT_NAMES, cmd[i])
+        for k in range(j, len(t_pose)):
+            w.pose("/object_pose", demo.start_s + t_pose[k], poses_cam[k, :3, 3], quats[k])
+    return {"pose_times": t_pose, "pose_outlier": outlier, "poses_cam": poses_cam}

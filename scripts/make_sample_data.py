@@ -1,9 +1,15 @@
 """Write sample_data/ deterministically: python scripts/make_sample_data.py [--out sample_data].
 
-Today it holds one object for calibration: a can-shaped mesh at the wrong scale (normalised to a
-largest side of 1, as single-image reconstructions come), one depth + mask + RGB view rendered
-from the true-scale object with realistic sensor faults, the camera intrinsics, the true kappa in
-truth.json, and pipeline.toml for ``pdx run``. Running it again rewrites identical files.
+- object/: a can-shaped mesh at the wrong scale (normalised to a largest side of 1, as
+  single-image reconstructions come), one depth + mask + RGB view rendered from the true-scale
+  object with realistic sensor faults, the camera intrinsics, and the true kappa in truth.json;
+- camera/extrinsics.json: the tracking camera's pose in the robot base frame (T_base_cam);
+- demos/: four reach-grasp-lift-place demonstrations as ROS 2 MCAP (joint states and commands at
+  30 Hz, object poses in the camera frame at 10 Hz, with timestamp jitter): demo1 has a 1 s pose
+  dropout, demo2 an outlier pose, demo3 a duplicated and an out-of-order state message; demo0 is
+  also written as a FoundationPose-style folder (demo0_poses/); truth.json describes all of it;
+- pipeline.toml for ``pdx run``.
+Running it again rewrites identical files.
 """
 
 from __future__ import annotations
@@ -17,7 +23,15 @@ import numpy as np
 import trimesh
 
 from pipelines.calibration.inputs import Mesh
-from pipelines.synthetic import SensorModel, default_intrinsics, render_view
+from pipelines.synthetic import (
+    Demonstration,
+    SensorModel,
+    StreamFaults,
+    default_intrinsics,
+    look_at,
+    render_view,
+    write_demo_recording,
+)
 
 SEED = 20261212
 CAN_RADIUS_M = 0.033
@@ -40,7 +54,56 @@ intrinsics = ["object/intrinsics.json"]
 depth_scale = 0.001
 depth_quantisation = "nearest"
 method = "fit"
+
+[ingest]
+output = "episodes.zarr"
+recordings = ["demos/demo0.mcap", "demos/demo1.mcap", "demos/demo2.mcap", "demos/demo3.mcap"]
+extrinsics = "camera/extrinsics.json"
+val_fraction = 0.25
 """
+DEMO_START_S = 1765500000.0
+DEMO_FAULTS = (
+    StreamFaults(),
+    StreamFaults(dropout_s=(2.0, 3.0)),
+    StreamFaults(outlier_s=4.0),
+    StreamFaults(duplicate_state=True, out_of_order_state=True),
+)
+
+
+def camera_pose() -> np.ndarray:
+    """T_base_cam: a camera 0.6 m to the side of the workspace, looking down at it."""
+    return look_at(np.array([0.5, -0.6, 0.55]), np.array([0.5, 0.0, 0.05]))
+
+
+def _matrix_text(T: np.ndarray) -> str:
+    return "".join(" ".join(f"{x:.9f}" for x in row) + "\n" for row in T)
+
+
+def write_demos(out: Path, rng: np.random.Generator) -> list[dict]:
+    demos_dir, cam_dir = out / "demos", out / "camera"
+    demos_dir.mkdir(parents=True, exist_ok=True)
+    cam_dir.mkdir(parents=True, exist_ok=True)
+    T_base_cam = camera_pose()
+    (cam_dir / "extrinsics.json").write_text(json.dumps({"T_base_cam": T_base_cam.tolist()}, indent=2) + "\n")
+    truth = []
+    for k, faults in enumerate(DEMO_FAULTS):
+        demo = Demonstration(index=k, start_s=DEMO_START_S + 100.0 * k)
+        info = write_demo_recording(demos_dir / f"demo{k}.mcap", demo, T_base_cam, rng, faults)
+        outlier = info["pose_times"][info["pose_outlier"]]
+        truth.append({"file": f"demo{k}.mcap", "index": k, "start_s": demo.start_s,
+                      "dropout_s": list(faults.dropout_s) if faults.dropout_s else None,
+                      "outlier_s": float(outlier[0]) if len(outlier) else None,
+                      "duplicate_state": faults.duplicate_state, "out_of_order_state": faults.out_of_order_state})
+        if k == 0:
+            folder = demos_dir / "demo0_poses" / "ob_in_cam"
+            folder.mkdir(parents=True, exist_ok=True)
+            lines = ["frame,time"]
+            for j, (t, T) in enumerate(zip(info["pose_times"], info["poses_cam"], strict=True)):
+                (folder / f"{j:06d}.txt").write_text(_matrix_text(T))
+                lines.append(f"{j:06d},{demo.start_s + t:.9f}")
+            (demos_dir / "demo0_poses" / "timestamps.txt").write_text("\n".join(lines) + "\n")
+    (demos_dir / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
+    return truth
 
 
 def can_mesh() -> Mesh:
@@ -79,6 +142,7 @@ def write(out: Path) -> dict[str, float]:
     truth = {"kappa": kappa, "depth_scale": DEPTH_SCALE, "seed": SEED}
     (obj / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
     (out / "pipeline.toml").write_text(PIPELINE)
+    write_demos(out, np.random.default_rng(SEED + 1))
     return truth
 
 

@@ -1,0 +1,170 @@
+"""Bringing recorded streams onto one control clock (pure functions; seconds, metres, radians).
+
+Rules (docs/ingest.md):
+- timestamps are sorted (stable) and exact duplicates dropped, keeping the first; both counted;
+- the control clock runs at the state stream's median rate over the span covered by both the
+  state and the action streams; joint values and actions are interpolated linearly;
+- a pose frame is valid only when the pose samples on either side of it are both accepted and at
+  most ``max_pose_gap_s`` apart; translation is interpolated linearly, rotation by SLERP;
+- pose samples are rejected when their matrix is not rigid within ``rigid_tol`` (those within it
+  are re-orthonormalised) or when they are a spike: faster than the speed limits both into and
+  out of the sample while its neighbours agree with each other. Rejected samples are not bridged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipelines.geometry.transforms import (
+    matrix_to_quat,
+    orthonormalise,
+    quat_to_matrix,
+    rigidity_error,
+    rotation_angle,
+    slerp,
+)
+
+
+@dataclass(frozen=True)
+class SyncConfig:
+    """Synchronisation settings.
+
+    rate_hz: control-clock rate; None = the state stream's median rate.
+    max_pose_gap_s: longest interval between two pose samples that is interpolated. The default,
+        0.35 s, bridges up to two missed frames of a 10 Hz tracker (0.3 s), where teleoperated
+        motion is smooth enough for linear/SLERP interpolation, and marks longer dropouts.
+    max_speed_m_s, max_angular_speed_rad_s: a pose sample reached and left faster than this is an
+        outlier (hand-held objects in teleoperation move well below 2 m/s and 2 turns/s).
+    rigid_tol: largest deviation from a rigid matrix that is repaired by re-orthonormalising.
+    min_frames: an episode with fewer control frames is an error.
+    """
+
+    rate_hz: float | None = None
+    max_pose_gap_s: float = 0.35
+    max_speed_m_s: float = 2.0
+    max_angular_speed_rad_s: float = 4 * np.pi
+    rigid_tol: float = 0.01
+    min_frames: int = 10
+
+
+@dataclass(frozen=True)
+class CleanTimes:
+    """A stream with sorted, unique timestamps and what it took to get there."""
+
+    t: np.ndarray
+    values: np.ndarray
+    duplicates: int
+    non_monotonic: int
+
+
+def clean_timestamps(t: np.ndarray, values: np.ndarray) -> CleanTimes:
+    """Sort samples by time (stable) and drop exact duplicate timestamps, keeping the first.
+
+    ``non_monotonic`` counts samples that arrived earlier in time than the one before them.
+    """
+    t = np.asarray(t, dtype=np.float64)
+    non_monotonic = int(np.sum(np.diff(t) < 0))
+    order = np.argsort(t, kind="stable")
+    t, values = t[order], values[order]
+    keep = np.concatenate([[True], np.diff(t) > 0]) if len(t) else np.zeros(0, bool)
+    return CleanTimes(t=t[keep], values=values[keep], duplicates=int(len(t) - keep.sum()), non_monotonic=non_monotonic)
+
+
+def median_rate(t: np.ndarray) -> float:
+    """Median sample rate (Hz) of sorted unique timestamps."""
+    return float(1.0 / np.median(np.diff(t)))
+
+
+def control_clock(t_state: np.ndarray, t_action: np.ndarray, rate_hz: float) -> np.ndarray:
+    """Control-clock times (G,) at ``rate_hz`` over the span both streams cover."""
+    start = max(t_state[0], t_action[0])
+    end = min(t_state[-1], t_action[-1])
+    if end <= start:
+        return np.zeros(0)
+    n = int(np.floor((end - start) * rate_hz + 1e-9)) + 1
+    return start + np.arange(n) / rate_hz
+
+
+def resample_linear(t: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.ndarray:
+    """Linear interpolation of ``values`` (N, D) sampled at ``t`` onto ``grid`` (G,) -> (G, D)."""
+    return np.stack([np.interp(grid, t, values[:, d]) for d in range(values.shape[1])], axis=1)
+
+
+@dataclass(frozen=True)
+class PoseCheck:
+    """Per-sample verdicts for a pose stream (N samples)."""
+
+    poses: np.ndarray        # (N, 4, 4), re-orthonormalised where repaired
+    accepted: np.ndarray     # (N,) bool
+    non_rigid: int
+    repaired: int
+    outliers: int
+
+
+def _spikes(t: np.ndarray, poses: np.ndarray, cfg: SyncConfig) -> np.ndarray:
+    """Samples (n >= 3) reached and left faster than the limits while their neighbours agree."""
+    p, R = poses[:, :3, 3], poses[:, :3, :3]
+
+    def fast(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        dt = t[b] - t[a]
+        v = np.linalg.norm(p[b] - p[a], axis=1) / dt
+        w = rotation_angle(R[a], R[b]) / dt
+        return (v > cfg.max_speed_m_s) | (w > cfg.max_angular_speed_rad_s)
+
+    n = len(t)
+    edge = fast(np.arange(n - 1), np.arange(1, n))
+    spike = np.zeros(n, bool)
+    inner = np.arange(1, n - 1)
+    spike[inner] = edge[inner - 1] & edge[inner] & ~fast(inner - 1, inner + 1)
+    spike[0] = edge[0] and not edge[1]
+    spike[-1] = edge[-1] and not edge[-2]
+    return spike
+
+
+def check_poses(t: np.ndarray, poses: np.ndarray, cfg: SyncConfig) -> PoseCheck:
+    """Repair nearly rigid matrices, reject non-rigid ones and spikes (see module docstring)."""
+    err = rigidity_error(poses)
+    rigid = err <= cfg.rigid_tol
+    repaired = int(np.sum(rigid & (err > 1e-9)))
+    fixed = np.where(rigid[:, None, None], orthonormalise(poses), poses)
+    accepted = rigid.copy()
+    outliers = 0
+    while True:
+        idx = np.flatnonzero(accepted)
+        if len(idx) < 3:
+            break
+        spike = _spikes(t[idx], fixed[idx], cfg)
+        if not spike.any():
+            break
+        accepted[idx[spike]] = False
+        outliers += int(spike.sum())
+    return PoseCheck(poses=fixed, accepted=accepted, non_rigid=int(np.sum(~rigid)), repaired=repaired,
+                     outliers=outliers)
+
+
+def resample_poses(t: np.ndarray, poses: np.ndarray, accepted: np.ndarray, grid: np.ndarray,
+                   max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Poses on the control clock (G, 4, 4) and validity (G,); invalid frames hold NaN."""
+    out = np.full((len(grid), 4, 4), np.nan)
+    valid = np.zeros(len(grid), bool)
+    if len(t) == 0:
+        return out, valid
+    hi = np.searchsorted(t, grid, side="left")        # first sample at or after the frame
+    lo = np.searchsorted(t, grid, side="right") - 1   # last sample at or before the frame
+    inside = (lo >= 0) & (hi < len(t))
+    lo_c, hi_c = np.clip(lo, 0, len(t) - 1), np.clip(hi, 0, len(t) - 1)
+    valid = inside & accepted[lo_c] & accepted[hi_c] & ((t[hi_c] - t[lo_c]) <= max_gap_s)
+    if not valid.any():
+        return out, valid
+    a, b, g = lo_c[valid], hi_c[valid], grid[valid]
+    span = t[b] - t[a]
+    u = np.where(span > 0, (g - t[a]) / np.where(span > 0, span, 1.0), 0.0)
+    q = slerp(matrix_to_quat(poses[a, :3, :3]), matrix_to_quat(poses[b, :3, :3]), u)
+    T = np.zeros((len(g), 4, 4))
+    T[:, :3, :3] = quat_to_matrix(q)
+    T[:, :3, 3] = (1 - u)[:, None] * poses[a, :3, 3] + u[:, None] * poses[b, :3, 3]
+    T[:, 3, 3] = 1.0
+    out[valid] = T
+    return out, valid
