@@ -115,7 +115,7 @@ SAMPLE_JOINT_NAMES = [f"joint_{i}" for i in range(1, 8)] + [
     "ring_proximal_joint", "pinky_proximal_joint"]
 SAMPLE_JOINT_LOWER = np.array([-3.1, -2.2, -3.1, -2.3, -3.1, -2.2, -6.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
 SAMPLE_JOINT_UPPER = np.array([3.1, 2.2, 3.1, 2.3, 3.1, 2.2, 6.2, 1.3, 0.5, 1.7, 1.7, 1.7, 1.7])
-PHASE_TIMES_S = (0.0, 2.0, 3.0, 4.5, 6.0, 6.5)  # start, reached, grasped, lifted, placed, released
+PHASE_TIMES_S = (0.0, 2.0, 3.0, 4.5, 6.0, 6.5, 7.5)  # start, reached, grasped, lifted, placed, released, home
 CAN_HALF_HEIGHT_M = 0.061
 
 
@@ -138,7 +138,8 @@ class Demonstration:
     """A scripted reach-grasp-lift-place demonstration, as analytic functions of time.
 
     Times are seconds since ``start_s`` (UNIX seconds); a demonstration of several cycles repeats
-    the 6.5 s motion. Object poses are of the sample can in the robot base frame.
+    the 7.5 s motion, carrying the can back and forth, so every stream stays continuous. Object
+    poses are of the sample can in the robot base frame.
     """
 
     index: int
@@ -162,14 +163,22 @@ class Demonstration:
             np.r_[arm[1], closed],
             np.r_[arm[2], closed],
             np.r_[arm[2], open_hand],
+            home - np.r_[np.zeros(7), SAMPLE_JOINT_LOWER[7:]],
         ]) + np.r_[np.zeros(7), SAMPLE_JOINT_LOWER[7:]]
         p0 = np.array([0.45 + 0.04 * self.index, -0.05 + 0.03 * self.index, CAN_HALF_HEIGHT_M])
         return keys, p0, p0 + np.array([-0.10, 0.15, 0.0])
 
+    def _cycle(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Time within the cycle and the cycle's index (the end of the last cycle stays in it)."""
+        period = PHASE_TIMES_S[-1]
+        t = np.clip(np.asarray(t, dtype=np.float64), 0.0, self.duration_s)
+        index = np.minimum(np.floor(t / period), self.cycles - 1)
+        return t - index * period, index.astype(int)
+
     def joint_pos(self, t: np.ndarray) -> np.ndarray:
         """Joint positions (N, 13): radians for the arm, radians for the hand's actuated joints."""
         keys, _, _ = self._keys()
-        return _blend(np.mod(t, PHASE_TIMES_S[-1]), PHASE_TIMES_S, keys)
+        return _blend(self._cycle(t)[0], PHASE_TIMES_S, keys)
 
     def action(self, t: np.ndarray) -> np.ndarray:
         """Commanded joint positions (N, 13): the state 0.1 s ahead (the controller lags the command)."""
@@ -177,13 +186,15 @@ class Demonstration:
 
     def object_pose_base(self, t: np.ndarray) -> np.ndarray:
         """Can poses (N, 4, 4) in the base frame: at rest, lifted 15 cm, carried and placed, turned 0.5 rad."""
-        _, p0, p1 = self._keys()
-        tc = np.mod(t, PHASE_TIMES_S[-1])
+        _, a, b = self._keys()
+        tc, cycle = self._cycle(t)
+        forward = (cycle % 2 == 0)[:, None]
+        p0, p1 = np.where(forward, a, b), np.where(forward, b, a)
         lift = _min_jerk((tc - PHASE_TIMES_S[2]) / (PHASE_TIMES_S[3] - PHASE_TIMES_S[2]))
         carry = _min_jerk((tc - PHASE_TIMES_S[3]) / (PHASE_TIMES_S[4] - PHASE_TIMES_S[3]))
         pos = p0 + carry[:, None] * (p1 - p0)
         pos[:, 2] += 0.15 * lift * (1 - carry)
-        yaw = 0.5 * carry
+        yaw = np.where(forward[:, 0], 0.5 * carry, 0.5 * (1 - carry))
         T = np.zeros((len(t), 4, 4))
         T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
         T[:, 2, 2] = T[:, 3, 3] = 1.0

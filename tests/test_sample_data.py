@@ -41,6 +41,7 @@ def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
     result = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     assert "kind       calibrated-object" in result.stdout
+    assert "kind       episodes" in result.stdout
     art = open_artifact(tmp_path / "runs" / "object.zarr")
     assert art.verify()
     # Paths in the lineage are as given (relative), never absolute machine paths.

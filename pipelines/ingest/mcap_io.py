@@ -120,7 +120,9 @@ def read_streams(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> d
 
     Missing topics, wrong types, changing joint-name lists and non-finite values are PdxErrors.
     """
-    wanted = {topic: (role, accepted) for role, (topic, accepted) in roles.items()}
+    wanted: dict[str, list[tuple[str, tuple[str, ...]]]] = {}
+    for role, (topic, accepted) in roles.items():
+        wanted.setdefault(topic, []).append((role, accepted))
     streams: dict[str, RawStream] = {}
     n = 0
     with _open(path) as f:
@@ -129,19 +131,19 @@ def read_streams(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> d
             for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(wanted),
                                                                                   log_time_order=False):
                 n += 1
-                role, accepted = wanted[channel.topic]
                 msg_type = normalise_type(schema.name) if schema else "(no schema)"
-                if msg_type not in accepted:
-                    raise input_error(path, f"topic {channel.topic} has type {msg_type}, "
-                                            f"expected {' or '.join(accepted)}")
-                stream = streams.setdefault(role, RawStream(topic=channel.topic, type=msg_type))
-                _append(stream, decoded, message.log_time, path)
+                for role, accepted in wanted[channel.topic]:
+                    if msg_type not in accepted:
+                        raise input_error(path, f"topic {channel.topic} has type {msg_type}, "
+                                                f"expected {' or '.join(accepted)} for the {role.split(':')[0]}")
+                    stream = streams.setdefault(role, RawStream(topic=channel.topic, type=msg_type))
+                    _append(stream, decoded, message.log_time, path)
         except PdxError:
             raise
         except Exception as exc:  # mcap raises many types on damaged files
             raise input_error(path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); "
                                     f"{n} messages were readable") from None
-    missing = [f"{topic} ({role})" for topic, (role, _) in wanted.items() if role not in streams]
+    missing = [f"{topic} ({role})" for role, (topic, _) in roles.items() if role not in streams]
     if missing:
         present = ", ".join(f"{t.topic} [{t.type}]" for t in list_topics(path)) or "none"
         raise input_error(path, f"missing topic {', '.join(missing)}; topics present: {present}")
