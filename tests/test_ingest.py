@@ -244,6 +244,7 @@ def test_extrinsics_not_rigid(cli, tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("spoil,fragment", [
     ("missing", "no time for pose file"),
+    ("missing_file", "no such pose file"),
     ("unparsable", "unparsable pose file"),
     ("not4x4", "not a 4x4 matrix"),
     ("empty", "no pose files"),
@@ -254,6 +255,8 @@ def test_bad_pose_folders(cli, tmp_path: Path, spoil: str, fragment: str) -> Non
     files = sorted((folder / "ob_in_cam").glob("*.txt"))
     if spoil == "missing":
         (folder / "timestamps.txt").write_text("\n".join((folder / "timestamps.txt").read_text().splitlines()[:-1]))
+    elif spoil == "missing_file":
+        files[5].unlink()
     elif spoil == "unparsable":
         files[3].write_text("1 0 0 x\n")
     elif spoil == "not4x4":

@@ -69,6 +69,10 @@ def _timestamps(folder: Path, stems: list[str]) -> dict[str, float]:
             raise input_error(path, f"{len(rows)} times for {len(stems)} pose files")
         return dict(zip(stems, (t for _, t in rows), strict=True))
     times = {frame: t for frame, t in rows if frame is not None}
+    orphans = sorted(set(times) - set(stems))
+    if orphans:
+        raise input_error(path, f"names frame(s) {', '.join(orphans[:3])}{' …' if len(orphans) > 3 else ''} "
+                                f"but ob_in_cam/ has no such pose file")
     lacking = [s for s in stems if s not in times]
     if lacking:
         raise input_error(path, f"no time for pose file(s) {', '.join(lacking[:3])}{' …' if len(lacking) > 3 else ''}")
