@@ -13,16 +13,16 @@ ingest time (how many times faster than real time).
 from __future__ import annotations
 
 import argparse
+import resource
 import tempfile
 import time
-import resource
 from pathlib import Path
 
 import numpy as np
 
 from pipelines.ingest.mcap_io import list_topics
 from pipelines.ingest.step import IngestRequest, run_ingest
-from pipelines.synthetic import Demonstration, PHASE_TIMES_S, look_at, write_demo_recording
+from pipelines.synthetic import PHASE_TIMES_S, Demonstration, look_at, write_demo_recording
 
 
 def main() -> None:

@@ -11,11 +11,11 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-import open3d as o3d
 import trimesh
 
 from pipelines.calibration.inputs import Mesh
-from pipelines.geometry.camera import Intrinsics, pixel_rays
+from pipelines.geometry.camera import Intrinsics
+from pipelines.geometry.raycast import render_depth
 from pipelines.geometry.rotations import random_rotations
 
 SHAPES = ("box", "cylinder", "cone", "torus", "capsule", "ellipsoid")
@@ -79,16 +79,8 @@ def render_view(mesh_m: Mesh, pose_cam_obj: np.ndarray, K: Intrinsics, sensor: S
                 rng: np.random.Generator, wall_behind_m: float = 0.3) -> SyntheticView:
     """Ray-cast a view of ``mesh_m`` (metres, own frame) posed by ``pose_cam_obj`` in the camera frame."""
     v = mesh_m.vertices @ pose_cam_obj[:3, :3].T + pose_cam_obj[:3, 3]
-    scene = o3d.t.geometry.RaycastingScene()
-    obj_id = scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)),
-                                 o3d.core.Tensor(mesh_m.faces.astype(np.uint32)))
-    vv, uu = np.mgrid[0 : K.height, 0 : K.width]
-    dirs = pixel_rays(K, uu.ravel().astype(np.float64), vv.ravel().astype(np.float64))
-    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
-    hit = scene.cast_rays(o3d.core.Tensor(rays))
-    t = hit["t_hit"].numpy().astype(np.float64).reshape(K.height, K.width)
-    normals = hit["primitive_normals"].numpy().reshape(K.height, K.width, 3)
-    on_object = np.isfinite(t) & (hit["geometry_ids"].numpy().reshape(K.height, K.width) == obj_id)
+    t, normals = render_depth(v, mesh_m.faces, K)
+    on_object = np.isfinite(t)
     wall = float(v[:, 2].max()) + wall_behind_m
     depth = np.where(on_object, t, wall)
     depth = depth + rng.normal(size=depth.shape) * (sensor.sigma_m + sensor.sigma_rel * depth)

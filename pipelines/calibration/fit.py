@@ -31,7 +31,7 @@ from scipy.ndimage import map_coordinates
 from scipy.optimize import least_squares
 
 from pipelines.calibration.inputs import Mesh, View
-from pipelines.geometry.camera import pixel_rays
+from pipelines.geometry.raycast import cast_pixels, mesh_scene
 from pipelines.geometry.rotations import (
     principal_axes,
     proper_signed_permutations,
@@ -83,10 +83,7 @@ class MeshModel:
         self.watertight = bool(tm.is_watertight)
         samples, _ = trimesh.sample.sample_surface(tm, n_samples, seed=int(rng.integers(2**31)))
         self.samples = np.asarray(samples, dtype=np.float64)
-        self._scene = o3d.t.geometry.RaycastingScene()
-        self._scene.add_triangles(
-            o3d.core.Tensor(self.vertices.astype(np.float32)), o3d.core.Tensor(self.faces.astype(np.uint32))
-        )
+        self._scene = mesh_scene(self.vertices, self.faces)
         half = (self.vertices.max(axis=0) - self.vertices.min(axis=0)) / 2 + 0.15
         self.grid_lo = -half
         self.grid_step = 2 * half / (resolution - 1)
@@ -117,10 +114,7 @@ class MeshModel:
 
     def posed_scene(self, pose: Pose) -> o3d.t.geometry.RaycastingScene:
         """A ray-casting scene of the posed mesh (camera frame, metres)."""
-        v = np.exp(pose.log_s) * self.vertices @ pose.R.T + pose.t
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(self.faces.astype(np.uint32)))
-        return scene
+        return mesh_scene(np.exp(pose.log_s) * self.vertices @ pose.R.T + pose.t, self.faces)
 
 
 @dataclass
@@ -216,9 +210,7 @@ def render_score(model: MeshModel, pose: Pose, view: View, sigma: float, stride:
     u0, u1 = max(0, us.min() - mu), min(w, us.max() + mu + 1)
     vv, uu = np.mgrid[v0:v1:stride, u0:u1:stride]
     uu, vv = uu.ravel(), vv.ravel()
-    dirs = pixel_rays(view.intrinsics, uu.astype(np.float64), vv.astype(np.float64))
-    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
-    d_render = model.posed_scene(pose).cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().astype(np.float64)
+    d_render, _ = cast_pixels(model.posed_scene(pose), view.intrinsics, uu, vv)
     hit = np.isfinite(d_render)
     in_mask = view.mask[vv, uu]
     d_obs = view.depth_m[vv, uu]

@@ -9,27 +9,16 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-import open3d as o3d
 
 from pipelines.calibration import Calibration
 from pipelines.calibration.inputs import View
 from pipelines.errors import input_error
-from pipelines.geometry.camera import pixel_rays, project
+from pipelines.geometry.camera import project
+from pipelines.geometry.raycast import render_depth
 
 MASK_BGR = (0, 215, 255)     # yellow: the input mask's outline
 MESH_BGR = (80, 220, 60)     # green: the fitted metric mesh's outline
 POINTS_BGR = (255, 200, 0)   # cyan: points kept for the estimate
-
-
-def _render_silhouette(view: View, vertices_cam: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(vertices_cam.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    K = view.intrinsics
-    vv, uu = np.mgrid[0 : K.height, 0 : K.width]
-    dirs = pixel_rays(K, uu.ravel().astype(np.float64), vv.ravel().astype(np.float64))
-    rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)
-    t = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-    return np.isfinite(t).reshape(K.height, K.width)
 
 
 def _outline(img: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> None:
@@ -58,7 +47,7 @@ def view_overlay(calib: Calibration, view: View, index: int) -> np.ndarray:
     if calib.pose_cam_obj is not None:
         T = calib.pose_cam_obj[index]
         v = calib.mesh_m.vertices @ T[:3, :3].T + T[:3, 3]
-        _outline(img, _render_silhouette(view, v, calib.mesh_m.faces), MESH_BGR)
+        _outline(img, np.isfinite(render_depth(v, calib.mesh_m.faces, view.intrinsics)[0]), MESH_BGR)
     text = f"kappa {calib.kappa:.5g} m/unit ({calib.method}), view {index}: {calib.view_kappas[index]:.5g}"
     cv2.putText(img, text, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     legend = "yellow: mask  cyan: points kept" + ("  green: fitted mesh" if calib.pose_cam_obj is not None else "")
