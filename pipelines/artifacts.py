@@ -51,7 +51,15 @@ EPISODES = ArtifactKind(
      "meta/split"),
 )
 
-KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES)}
+DATASET = ArtifactKind(
+    "dataset",
+    1,
+    ("data/point_cloud", "data/state", "data/action", "data/object_pose", "data/prox", "data/hand_eta", "data/traj",
+     "data/valid", "data/timestamp", "meta/episode_ends", "meta/split", "meta/point_part", "meta/hand_region",
+     "meta/region_sizes"),
+)
+
+KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET)}
 
 
 # --------------------------------------------------------------------------- digests
@@ -369,6 +377,19 @@ class ArtifactWriter:
         arr = group.create_array(leaf, data=data, chunks=chunks if chunks is not None else "auto")
         if attrs:
             arr.attrs.update(attrs)
+
+    def create(self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...],
+               fill_value: Any = 0, **attrs: Any) -> zarr.Array:
+        """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory)."""
+        assert self.root is not None, "use ArtifactWriter as a context manager"
+        if np.dtype(dtype).kind not in "biuf":
+            raise TypeError(f"artifact arrays hold numbers; '{name}' has dtype {dtype}")
+        parent, _, leaf = name.rpartition("/")
+        group = self.root.require_group(parent) if parent else self.root
+        arr = group.create_array(leaf, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value)
+        if attrs:
+            arr.attrs.update(attrs)
+        return arr
 
     def group_attrs(self, group: str, **attrs: Any) -> None:
         """Set JSON attributes on a group (name lists such as ``meta/joint_names``)."""

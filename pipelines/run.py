@@ -15,11 +15,12 @@ from typing import Any
 
 from pipelines.calibration import CalibrationConfig, Progress
 from pipelines.calibration.step import CalibrateRequest, config_from_options, run_calibrate
+from pipelines.dataset import BuildRequest, run_build_dataset
 from pipelines.errors import PdxError, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 
-STEP_ORDER = ("calibrate", "ingest")
+STEP_ORDER = ("calibrate", "ingest", "build-dataset")
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
                    "method", "trim", "cleaning", "fit", "export_mesh", "report"}
 
@@ -105,6 +106,37 @@ def _ingest(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force:
     return StepResult("ingest", out, outcome.up_to_date)
 
 
+_BUILD_KEYS = {"output", "episodes", "objects", "hand", "regions", "sigma", "tau", "hand_points", "object_points",
+               "geometry", "hand_root", "inside_test", "seed", "workers", "zarr_format"}
+
+
+def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+                   progress: Progress | None) -> StepResult:
+    unknown = set(table) - _BUILD_KEYS
+    if unknown:
+        raise input_error(file, f"[build-dataset] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in ("output", "episodes", "objects", "hand"):
+        if key not in table:
+            raise input_error(file, f"[build-dataset] lacks '{key}'")
+    d = BuildRequest(episodes=Path(), objects=(), hand=Path())
+    objects = table["objects"]
+    pairs = tuple((n, out_dir / p) for n, p in objects.items()) if isinstance(objects, dict) else \
+        tuple((None, out_dir / p) for p in objects)
+    req = BuildRequest(
+        episodes=out_dir / table["episodes"], objects=pairs, hand=base / table["hand"],
+        regions=base / table["regions"] if "regions" in table else None,
+        sigma_m=float(table.get("sigma", d.sigma_m)), tau_palm=float(table.get("tau", d.tau_palm)),
+        hand_points=int(table.get("hand_points", d.hand_points)),
+        object_points=int(table.get("object_points", d.object_points)),
+        geometry=str(table.get("geometry", d.geometry)), hand_root=table.get("hand_root"),
+        inside_test=bool(table.get("inside_test", True)), seed=int(table.get("seed", 0)),
+        workers=int(table.get("workers", 1)), zarr_format=int(table.get("zarr_format", 3)),
+    )
+    out = out_dir / table["output"]
+    outcome = run_build_dataset(req, out, force=force, progress=progress)
+    return StepResult("build-dataset", out, outcome.up_to_date)
+
+
 def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
                  ) -> Iterator[StepResult]:
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
@@ -121,7 +153,7 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
         raise input_error(file, "no steps")
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
-    runners = {"calibrate": _calibrate, "ingest": _ingest}
+    runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset}
     for step in STEP_ORDER:
         if step in spec:
             if not isinstance(spec[step], dict):

@@ -105,10 +105,23 @@ def render_view(mesh_m: Mesh, pose_cam_obj: np.ndarray, K: Intrinsics, sensor: S
 SAMPLE_JOINT_NAMES = [f"joint_{i}" for i in range(1, 8)] + [
     "thumb_proximal_yaw_joint", "thumb_proximal_pitch_joint", "index_proximal_joint", "middle_proximal_joint",
     "ring_proximal_joint", "pinky_proximal_joint"]
-SAMPLE_JOINT_LOWER = np.array([-3.1, -2.2, -3.1, -2.3, -3.1, -2.2, -6.2, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
-SAMPLE_JOINT_UPPER = np.array([3.1, 2.2, 3.1, 2.3, 3.1, 2.2, 6.2, 1.3, 0.5, 1.7, 1.7, 1.7, 1.7])
+# The sample robot is a gantry: joint_1..3 move the hand along base x, y, z (metres), joint_4..7 turn it
+# (yaw about z, pitch about y, roll about x, wrist about z; radians); then six actuated hand joints.
+SAMPLE_JOINT_LOWER = np.array([-1.5, -1.5, -1.5, -np.pi, -np.pi, -np.pi, -np.pi, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+SAMPLE_JOINT_UPPER = np.array([1.5, 1.5, 1.5, np.pi, np.pi, np.pi, np.pi, 1.3, 0.5, 1.7, 1.7, 1.7, 1.7])
 PHASE_TIMES_S = (0.0, 2.0, 3.0, 4.5, 6.0, 6.5, 7.5)  # start, reached, grasped, lifted, placed, released, home
+CAN_RADIUS_M = 0.033
 CAN_HALF_HEIGHT_M = 0.061
+PALM_HALF_THICKNESS_M = 0.01
+GRASP_GAP_M = 0.003
+HAND_OPEN = np.array([0.1, 0.05, 0.05, 0.05, 0.05, 0.05])
+HAND_CLOSED = np.array([1.0, 0.4, 1.0, 1.0, 1.0, 1.0])
+
+
+def can_mesh() -> Mesh:
+    """The sample can: a closed cylinder in metres, its axis along z, centred on its origin."""
+    tm = trimesh.creation.cylinder(radius=CAN_RADIUS_M, height=2 * CAN_HALF_HEIGHT_M, sections=48)
+    return Mesh(vertices=np.asarray(tm.vertices, np.float64), faces=np.asarray(tm.faces, np.int64))
 
 
 def _min_jerk(tau: np.ndarray) -> np.ndarray:
@@ -116,22 +129,21 @@ def _min_jerk(tau: np.ndarray) -> np.ndarray:
     return tau**3 * (10 - 15 * tau + 6 * tau**2)
 
 
-def _blend(t: np.ndarray, times: tuple[float, ...], keys: np.ndarray) -> np.ndarray:
-    """Minimum-jerk blend through keyframes ``keys`` (K, D) at ``times`` (K,); held outside."""
-    out = np.repeat(keys[:1], len(t), axis=0).astype(np.float64)
-    for k in range(1, len(times)):
-        s = _min_jerk((t - times[k - 1]) / (times[k] - times[k - 1]))[:, None]
-        out = out + s * (keys[k] - keys[k - 1])
-    return out
+def _rot_z(a: np.ndarray) -> np.ndarray:
+    c, s = np.cos(a), np.sin(a)
+    R = np.zeros((len(a), 3, 3))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1], R[:, 2, 2] = c, -s, s, c, 1.0
+    return R
 
 
 @dataclass(frozen=True)
 class Demonstration:
-    """A scripted reach-grasp-lift-place demonstration, as analytic functions of time.
+    """A scripted reach-grasp-lift-place demonstration of the sample gantry hand and can.
 
-    Times are seconds since ``start_s`` (UNIX seconds); a demonstration of several cycles repeats
-    the 7.5 s motion, carrying the can back and forth, so every stream stays continuous. Object
-    poses are of the sample can in the robot base frame.
+    Analytic functions of time (seconds since ``start_s``, UNIX seconds). The hand approaches the
+    standing can from the side (palm facing it, fingers horizontal), closes, lifts it 15 cm while
+    carrying it 18 cm and turning it 0.5 rad, sets it down, opens and retreats. A demonstration of
+    several cycles carries the can back and forth, so every stream stays continuous.
     """
 
     index: int
@@ -142,23 +154,9 @@ class Demonstration:
     def duration_s(self) -> float:
         return PHASE_TIMES_S[-1] * self.cycles
 
-    def _keys(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        rng = np.random.default_rng(1000 + self.index)
-        span = SAMPLE_JOINT_UPPER - SAMPLE_JOINT_LOWER
-        home = SAMPLE_JOINT_LOWER + span * np.r_[rng.uniform(0.45, 0.55, 7), np.full(6, 0.05)]
-        arm = [home[:7] + rng.uniform(-0.4, 0.4, 7) * span[:7] * 0.1 for _ in range(4)]
-        open_hand, closed = span[7:] * 0.05, span[7:] * np.r_[0.5, 0.6, 0.7, 0.7, 0.7, 0.7]
-        keys = np.array([
-            home,
-            np.r_[arm[0], open_hand],
-            np.r_[arm[0], closed],
-            np.r_[arm[1], closed],
-            np.r_[arm[2], closed],
-            np.r_[arm[2], open_hand],
-            home - np.r_[np.zeros(7), SAMPLE_JOINT_LOWER[7:]],
-        ]) + np.r_[np.zeros(7), SAMPLE_JOINT_LOWER[7:]]
+    def _places(self) -> tuple[np.ndarray, np.ndarray]:
         p0 = np.array([0.45 + 0.04 * self.index, -0.05 + 0.03 * self.index, CAN_HALF_HEIGHT_M])
-        return keys, p0, p0 + np.array([-0.10, 0.15, 0.0])
+        return p0, p0 + np.array([-0.10, 0.15, 0.0])
 
     def _cycle(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Time within the cycle and the cycle's index (the end of the last cycle stays in it)."""
@@ -167,18 +165,9 @@ class Demonstration:
         index = np.minimum(np.floor(t / period), self.cycles - 1)
         return t - index * period, index.astype(int)
 
-    def joint_pos(self, t: np.ndarray) -> np.ndarray:
-        """Joint positions (N, 13): radians for the arm, radians for the hand's actuated joints."""
-        keys, _, _ = self._keys()
-        return _blend(self._cycle(t)[0], PHASE_TIMES_S, keys)
-
-    def action(self, t: np.ndarray) -> np.ndarray:
-        """Commanded joint positions (N, 13): the state 0.1 s ahead (the controller lags the command)."""
-        return self.joint_pos(np.minimum(t + 0.1, self.duration_s))
-
-    def object_pose_base(self, t: np.ndarray) -> np.ndarray:
-        """Can poses (N, 4, 4) in the base frame: at rest, lifted 15 cm, carried and placed, turned 0.5 rad."""
-        _, a, b = self._keys()
+    def _object(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Can centre (N, 3) and yaw (N,) in the base frame."""
+        a, b = self._places()
         tc, cycle = self._cycle(t)
         forward = (cycle % 2 == 0)[:, None]
         p0, p1 = np.where(forward, a, b), np.where(forward, b, a)
@@ -187,11 +176,41 @@ class Demonstration:
         pos = p0 + carry[:, None] * (p1 - p0)
         pos[:, 2] += 0.15 * lift * (1 - carry)
         yaw = np.where(forward[:, 0], 0.5 * carry, 0.5 * (1 - carry))
-        T = np.zeros((len(t), 4, 4))
-        T[:, 0, 0], T[:, 0, 1], T[:, 1, 0], T[:, 1, 1] = np.cos(yaw), -np.sin(yaw), np.sin(yaw), np.cos(yaw)
-        T[:, 2, 2] = T[:, 3, 3] = 1.0
+        return pos, yaw
+
+    def object_pose_base(self, t: np.ndarray) -> np.ndarray:
+        """Can poses (N, 4, 4) in the base frame."""
+        pos, yaw = self._object(t)
+        T = np.zeros((len(pos), 4, 4))
+        T[:, :3, :3] = _rot_z(yaw)
         T[:, :3, 3] = pos
+        T[:, 3, 3] = 1.0
         return T
+
+    def joint_pos(self, t: np.ndarray) -> np.ndarray:
+        """Joint positions (N, 13): hand position (m), yaw/pitch/roll/wrist (rad), hand joints (rad)."""
+        tc, _ = self._cycle(t)
+        pos, yaw = self._object(t)
+        grasp_offset = np.array([-0.01, -(CAN_RADIUS_M + PALM_HALF_THICKNESS_M + GRASP_GAP_M), 0.0])
+        pre = grasp_offset + np.array([0.0, -0.05, 0.0])
+        home = pre + np.array([-0.10, -0.15, 0.15])
+        # Offset of the palm from the can (can frame), by phase: approach, close, carry, open, retreat.
+        approach = _min_jerk(tc / PHASE_TIMES_S[1])[:, None]
+        close = _min_jerk((tc - PHASE_TIMES_S[1]) / (PHASE_TIMES_S[2] - PHASE_TIMES_S[1]))[:, None]
+        retreat = _min_jerk((tc - PHASE_TIMES_S[5]) / (PHASE_TIMES_S[6] - PHASE_TIMES_S[5]))[:, None]
+        offset = np.where(tc[:, None] < PHASE_TIMES_S[1], home + approach * (pre - home),
+                          np.where(tc[:, None] < PHASE_TIMES_S[2], pre + close * (grasp_offset - pre),
+                                   grasp_offset + retreat * (home - grasp_offset)))
+        palm = pos + np.einsum("nij,nj->ni", _rot_z(yaw), offset)
+        opening = _min_jerk((tc - PHASE_TIMES_S[4]) / (PHASE_TIMES_S[5] - PHASE_TIMES_S[4]))[:, None]
+        grip = np.clip(close - opening, 0.0, 1.0)
+        fingers = HAND_OPEN + grip * (HAND_CLOSED - HAND_OPEN)
+        n = len(tc)
+        return np.column_stack([palm, yaw, np.full(n, np.pi / 2), np.zeros(n), np.zeros(n), fingers])
+
+    def action(self, t: np.ndarray) -> np.ndarray:
+        """Commanded joint positions (N, 13): the state 0.1 s ahead (the controller lags the command)."""
+        return self.joint_pos(np.minimum(np.asarray(t) + 0.1, self.duration_s))
 
 
 def look_at(eye: np.ndarray, target: np.ndarray) -> np.ndarray:
@@ -268,3 +287,76 @@ def write_demo_recording(path, demo: Demonstration, T_base_cam: np.ndarray, rng:
         for k in range(j, len(t_pose)):
             w.pose("/object_pose", demo.start_s + t_pose[k], poses_cam[k, :3, 3], quats[k])
     return {"pose_times": t_pose, "pose_outlier": outlier, "poses_cam": poses_cam}
+
+
+# --------------------------------------------------------------------------- sample hand model
+
+_FINGERS = (("index", 0.03), ("middle", 0.01), ("ring", -0.01), ("pinky", -0.03))
+
+
+def _link(name: str, geometry: str = "", origin: str = "0 0 0") -> str:
+    if not geometry:
+        return f'  <link name="{name}"/>\n'
+    return (f'  <link name="{name}">\n    <collision>\n      <origin xyz="{origin}" rpy="0 0 0"/>\n'
+            f'      <geometry>{geometry}</geometry>\n    </collision>\n  </link>\n')
+
+
+def _joint(name: str, kind: str, parent: str, child: str, xyz: str = "0 0 0", rpy: str = "0 0 0",
+           axis: str = "0 0 1", limits: tuple[float, float] | None = None, mimic: str | None = None) -> str:
+    out = (f'  <joint name="{name}" type="{kind}">\n    <parent link="{parent}"/>\n    <child link="{child}"/>\n'
+           f'    <origin xyz="{xyz}" rpy="{rpy}"/>\n')
+    if kind != "fixed":
+        out += f'    <axis xyz="{axis}"/>\n'
+        lo, hi = limits or (-3.1416, 3.1416)
+        out += f'    <limit lower="{lo}" upper="{hi}" effort="10" velocity="3"/>\n'
+    if mimic:
+        out += f'    <mimic joint="{mimic}" multiplier="1.0" offset="0.0"/>\n'
+    return out + "  </joint>\n"
+
+
+def sample_hand_urdf(palm_mesh: str) -> str:
+    """URDF of the sample robot: a 7-joint gantry (no geometry) carrying a five-finger hand.
+
+    Hand frame: palm centred at the origin, palm normal +y (the grasp side), fingers along +z,
+    spread along x; fingers flex towards +y. The palm is a mesh (``palm_mesh``, stored at 10x
+    scale with scale="0.1 0.1 0.1"), the fingers are cylinders, the thumb base a sphere;
+    the intermediate finger joints mimic the proximal ones.
+    """
+    lo, hi = SAMPLE_JOINT_LOWER, SAMPLE_JOINT_UPPER
+    parts = ['<?xml version="1.0"?>\n<robot name="pdx_sample_hand">\n', _link("base_link")]
+    axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0", "0 0 1")
+    parent = "base_link"
+    for i, axis in enumerate(axes):
+        child = f"link_{i + 1}" if i < 6 else "hand_base_link"
+        kind = "prismatic" if i < 3 else "revolute"
+        if child == "hand_base_link":
+            parts.append(_link(child, f'<mesh filename="{palm_mesh}" scale="0.1 0.1 0.1"/>'))
+        else:
+            parts.append(_link(child))
+        parts.append(_joint(f"joint_{i + 1}", kind, parent, child, axis=axis, limits=(lo[i], hi[i])))
+        parent = child
+    for k, (finger, x) in enumerate(_FINGERS):
+        prox, inter = f"{finger}_proximal", f"{finger}_intermediate"
+        parts.append(_link(prox, '<cylinder radius="0.008" length="0.045"/>', "0 0 0.0225"))
+        parts.append(_link(inter, '<cylinder radius="0.007" length="0.035"/>', "0 0 0.0175"))
+        parts.append(_joint(f"{prox}_joint", "revolute", "hand_base_link", prox, f"{x} 0 0.045", axis="-1 0 0",
+                            limits=(lo[9 + k], hi[9 + k])))
+        parts.append(_joint(f"{inter}_joint", "revolute", prox, inter, "0 0 0.045", axis="-1 0 0",
+                            limits=(lo[9 + k], hi[9 + k]), mimic=f"{prox}_joint"))
+    parts.append(_link("thumb_proximal_base", '<sphere radius="0.01"/>'))
+    parts.append(_link("thumb_proximal", '<cylinder radius="0.009" length="0.04"/>', "0 0 0.02"))
+    parts.append(_link("thumb_intermediate", '<cylinder radius="0.008" length="0.03"/>', "0 0 0.015"))
+    parts.append(_joint("thumb_proximal_yaw_joint", "revolute", "hand_base_link", "thumb_proximal_base",
+                        "0.045 0 -0.02", limits=(lo[7], hi[7])))
+    parts.append(_joint("thumb_proximal_pitch_joint", "revolute", "thumb_proximal_base", "thumb_proximal",
+                        rpy="-1.5707963 0 0", axis="-1 0 0", limits=(lo[8], hi[8])))
+    parts.append(_joint("thumb_intermediate_joint", "revolute", "thumb_proximal", "thumb_intermediate",
+                        "0 0 0.04", axis="-1 0 0", limits=(lo[8], hi[8]), mimic="thumb_proximal_pitch_joint"))
+    parts.append("</robot>\n")
+    return "".join(parts)
+
+
+def palm_mesh_obj() -> str:
+    """The palm, a 8 x 2 x 9 cm box centred on the hand origin, written at 10x scale (OBJ text)."""
+    tm = trimesh.creation.box(extents=(0.8, 0.2, 0.9))
+    return trimesh.exchange.obj.export_obj(tm, include_normals=False, include_texture=False, header=None)

@@ -8,6 +8,8 @@
   30 Hz, object poses in the camera frame at 10 Hz, with timestamp jitter): demo1 has a 1 s pose
   dropout, demo2 an outlier pose, demo3 a duplicated and an out-of-order state message; demo0 is
   also written as a FoundationPose-style folder (demo0_poses/); truth.json describes all of it;
+- hand/: the sample robot's URDF (a gantry carrying a five-finger hand, mimic joints, a palm mesh
+  with a scale and primitive fingers);
 - pipeline.toml for ``pdx run``.
 Running it again rewrites identical files.
 """
@@ -22,20 +24,20 @@ import cv2
 import numpy as np
 import trimesh
 
-from pipelines.calibration.inputs import Mesh
 from pipelines.synthetic import (
     Demonstration,
     SensorModel,
     StreamFaults,
+    can_mesh,
     default_intrinsics,
     look_at,
+    palm_mesh_obj,
     render_view,
+    sample_hand_urdf,
     write_demo_recording,
 )
 
 SEED = 20261212
-CAN_RADIUS_M = 0.033
-CAN_HEIGHT_M = 0.122
 DEPTH_SCALE = 0.001
 
 PIPELINE = """\
@@ -60,6 +62,12 @@ output = "episodes.zarr"
 recordings = ["demos/demo0.mcap", "demos/demo1.mcap", "demos/demo2.mcap", "demos/demo3.mcap"]
 extrinsics = "camera/extrinsics.json"
 val_fraction = 0.25
+
+[build-dataset]
+output = "dataset.zarr"
+episodes = "episodes.zarr"
+objects = ["object.zarr"]
+hand = "hand/hand.urdf"
 """
 DEMO_START_S = 1765500000.0
 DEMO_FAULTS = (
@@ -106,12 +114,6 @@ def write_demos(out: Path, rng: np.random.Generator) -> list[dict]:
     return truth
 
 
-def can_mesh() -> Mesh:
-    """A closed cylinder ('can') in metres, its axis along z, centred on its origin."""
-    tm = trimesh.creation.cylinder(radius=CAN_RADIUS_M, height=CAN_HEIGHT_M, sections=48)
-    return Mesh(vertices=np.asarray(tm.vertices, np.float64), faces=np.asarray(tm.faces, np.int64))
-
-
 def pose_cam_can() -> np.ndarray:
     """The can stands on a table seen from above and in front: tilted 35 degrees, 0.5 m away."""
     a = np.deg2rad(-125.0)
@@ -143,6 +145,10 @@ def write(out: Path) -> dict[str, float]:
     (obj / "truth.json").write_text(json.dumps(truth, indent=2) + "\n")
     (out / "pipeline.toml").write_text(PIPELINE)
     write_demos(out, np.random.default_rng(SEED + 1))
+    hand = out / "hand"
+    (hand / "meshes").mkdir(parents=True, exist_ok=True)
+    (hand / "meshes" / "palm.obj").write_text(palm_mesh_obj())
+    (hand / "hand.urdf").write_text(sample_hand_urdf("meshes/palm.obj"))
     return truth
 
 
