@@ -9,6 +9,7 @@ the number of episodes.
 
 from __future__ import annotations
 
+import multiprocessing
 import time
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
@@ -252,7 +253,9 @@ def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progres
         jobs = ((src["joint_pos"][a:b], src["object_pose"][a:b], src["pose_valid"][a:b].astype(bool))
                 for a, b in bounds)
         if req.workers > 1:
-            pool = ProcessPoolExecutor(req.workers, initializer=_worker_init, initargs=(req, joint_names, tracked))
+            # spawn, not fork: torch and open3d hold thread pools that a forked child would inherit locked
+            pool = ProcessPoolExecutor(req.workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_worker_init, initargs=(req, joint_names, tracked))
             results = pool.map(_worker_episode, jobs)
         else:
             pool = None

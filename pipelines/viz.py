@@ -89,8 +89,7 @@ def visualise(dataset: Path, episode: int, frame: int | None, out: Path) -> list
     def proximity_png(path: Path) -> None:
         fig, (ax, ax2) = plt.subplots(2, 1, figsize=(10, 2 + 0.25 * len(names)), sharex=True, layout="constrained",
                                       gridspec_kw={"height_ratios": [max(3, len(names) // 3), 1]})
-        cmap = plt.get_cmap("inferno").copy()
-        cmap.set_bad("0.6")  # invalid frames (proximity unknown) in grey
+        cmap = plt.get_cmap("inferno").with_extremes(bad="0.6")  # invalid frames (proximity unknown) in grey
         im = ax.imshow(np.ma.masked_invalid(prox.T), aspect="auto", origin="lower", cmap=cmap, vmin=0, vmax=1,
                        extent=(t[0], t[-1], -0.5, len(names) - 0.5), interpolation="nearest")
         ax.set_yticks(range(len(names)), names, fontsize=7)

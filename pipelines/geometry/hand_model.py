@@ -16,7 +16,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pytorch_kinematics as pk
+import torch
 import trimesh
+import yourdfpy
 
 from pipelines.errors import PdxError, input_error
 
@@ -71,9 +74,6 @@ class UrdfHand:
     """A URDF hand (or arm + hand): geometry per link and batched FK (pytorch-kinematics)."""
 
     def __init__(self, path: Path, geometry: str = "collision", package_dirs: dict[str, Path] | None = None) -> None:
-        import pytorch_kinematics as pk
-        import yourdfpy
-
         if geometry not in GEOMETRY_KINDS:
             raise PdxError(f"--geometry must be one of {', '.join(GEOMETRY_KINDS)}, got '{geometry}'")
         if not path.is_file():
@@ -97,12 +97,28 @@ class UrdfHand:
             chain = pk.build_chain_from_urdf(text)
         except Exception as exc:
             raise input_error(path, f"URDF does not parse for kinematics ({type(exc).__name__}: {exc})") from None
-        import torch
-
-        self._torch = torch
-        self._chain = chain.to(dtype=torch.float64)
+        chain = chain.to(dtype=torch.float64)
+        self._restore_float64(chain)
+        self._chain = chain
         self.chain_joints = list(self._chain.get_joint_parameter_names())
         self.actuated = [j for j in self.chain_joints if j not in self.mimics]
+
+    def _restore_float64(self, chain) -> None:
+        """pytorch-kinematics parses joint origins and axes in float32 (errors of ~1e-7 per joint); put the
+        float64 values from yourdfpy back into its precomputed offsets and axes."""
+        by_child = {j.child: j for j in self._urdf.robot.joints}
+        offsets = []
+        for i in range(len(chain.idx_to_frame)):
+            joint = by_child.get(chain.idx_to_frame[i])
+            origin = joint.origin if joint is not None and joint.origin is not None else np.eye(4)
+            link = chain.link_offsets[i]
+            offsets.append((link[0].numpy() if link is not None else np.eye(4)) @ origin)
+        chain._static_offsets = torch.as_tensor(np.stack(offsets), dtype=torch.float64)
+        names = chain.get_joint_parameter_names()
+        joints = {j.name: j for j in self._urdf.robot.joints}
+        for k, name in enumerate(names):
+            axis = np.asarray(joints[name].axis if joints[name].axis is not None else (1.0, 0.0, 0.0), float)
+            chain.axes[k] = torch.as_tensor(axis / np.linalg.norm(axis), dtype=torch.float64)
 
     def _resolve(self, filename: str) -> Path:
         if filename.startswith("package://"):
@@ -187,7 +203,7 @@ class UrdfHand:
 
     def link_poses(self, names: list[str], q: np.ndarray, links: list[str]) -> np.ndarray:
         """Poses (T, L, 4, 4) of ``links`` in the model root (robot base) frame for joint values (T, J)."""
-        th = self._torch.as_tensor(self.joint_values(names, q), dtype=self._torch.float64)
+        th = torch.as_tensor(self.joint_values(names, q), dtype=torch.float64)
         fk = self._chain.forward_kinematics(th)
         return np.stack([fk[name].get_matrix().numpy().reshape(len(q), 4, 4) for name in links], axis=1)
 

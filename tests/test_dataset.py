@@ -1,0 +1,283 @@
+"""build-dataset: analytic proximity, FK against yourdfpy, fast path against the reference, artifacts, errors."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import zarr
+from conftest import REPO, SAMPLE
+from test_cli_calibrate import _one_line_error
+
+from pipelines.artifacts import open_artifact
+from pipelines.calibration.inputs import Mesh
+from pipelines.dataset import BuildRequest, build_scene, compute_frames, run_build_dataset
+from pipelines.geometry.hand_model import UrdfHand, allocate
+from pipelines.geometry.proximity import ObjectField, hand_distances, kernel, region_means
+from pipelines.geometry.proximity_reference import reference_distances, reference_hand_points
+from pipelines.ingest.step import load_episodes
+
+ASSEMBLY = REPO.parent / "shared" / "assets" / "dex-urdf" / "robots" / "assembly" / "rm75_inspire"
+HAND = SAMPLE / "hand" / "hand.urdf"
+
+
+def _sphere(r: float = 0.05) -> Mesh:
+    tm = trimesh.creation.icosphere(subdivisions=5, radius=r)
+    return Mesh(np.asarray(tm.vertices), np.asarray(tm.faces))
+
+
+def test_sphere_distances_kernel_and_inside() -> None:
+    field = ObjectField(_sphere(), 40000, 0, inside_test=True)
+    dirs = np.random.default_rng(0).normal(size=(50, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    gaps = np.linspace(0.001, 0.04, 50)
+    outside = dirs * (0.05 + gaps)[:, None]
+    inside = dirs[:10] * 0.03
+    d = field.distances(np.concatenate([outside, inside]), bound_m=0.05)
+    np.testing.assert_allclose(d[:50], gaps, atol=6e-4)   # sample spacing on the sphere bounds the error
+    assert (d[50:] == 0).all()
+    eta = kernel(d, 0.01)
+    np.testing.assert_allclose(eta[:50], np.exp(-0.5 * (gaps / 0.01) ** 2), atol=0.05)
+    assert (eta[50:] == 1.0).all()
+    assert np.isinf(field.distances(np.array([[0.2, 0.0, 0.0]]), bound_m=0.05)).all()
+    assert kernel(np.array([np.inf]), 0.01)[0] == 0.0
+
+
+def test_hand_distances_use_the_object_pose_and_mark_invalid_frames() -> None:
+    field = ObjectField(_sphere(), 20000, 0, inside_test=True)
+    T = np.tile(np.eye(4), (2, 1, 1, 1))
+    T[:, 0, :3, 3] = [1.0, 2.0, 3.0]
+    hand = np.array([[[1.0, 2.0, 3.08]], [[1.0, 2.0, 3.0]]])
+    d = hand_distances(hand, T, np.array([[True], [False]]), [field], 0.1)
+    assert d[0, 0] == pytest.approx(0.03, abs=6e-4)
+    assert np.isnan(d[1, 0])
+
+
+def test_region_means_and_allocation() -> None:
+    eta = np.array([[1.0, 0.0, 0.5, 0.25]])
+    np.testing.assert_allclose(region_means(eta, np.array([0, 0, 1, -1]), 2), [[0.5, 0.5]])
+    np.testing.assert_array_equal(allocate(np.array([1.0, 1.0, 2.0]), 9), [2, 2, 5])
+    assert allocate(np.array([3.0, 1.0, 1.0]), 512).sum() == 512
+
+
+def test_non_watertight_object_is_refused() -> None:
+    m = _sphere()
+    open_mesh = Mesh(m.vertices, m.faces[:-10])
+    with pytest.raises(Exception, match="not watertight"):
+        ObjectField(open_mesh, 100, 0, inside_test=True)
+    ObjectField(open_mesh, 100, 0, inside_test=False)  # the documented fallback
+
+
+@pytest.mark.skipif(not ASSEMBLY.is_dir(), reason="../shared assets absent")
+@pytest.mark.parametrize("side", ["right", "left"])
+def test_fk_matches_yourdfpy_on_rm75_inspire(side: str) -> None:
+    import yourdfpy
+
+    path = ASSEMBLY / f"rm75_inspire_{side}_hand.urdf"
+    hand = UrdfHand(path)
+    assert len(hand.actuated) == 13 and len(hand.mimics) == 6
+    assert {"hand_base_link", "index_proximal"} <= set(hand.meshes)
+    rng = np.random.default_rng(1)
+    robot = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=True)
+    limits = {j.name: (j.limit.lower, j.limit.upper) for j in robot.robot.joints if j.limit is not None}
+    q = np.stack([rng.uniform(*limits[j], size=6) for j in hand.actuated], axis=1)
+    poses = hand.link_poses(hand.actuated, q, hand.link_names)
+    for f in range(len(q)):
+        robot.update_cfg(dict(zip(hand.actuated, q[f], strict=True)))
+        for li, name in enumerate(hand.link_names):
+            np.testing.assert_allclose(poses[f, li], robot.get_transform(name, robot.base_link), atol=1e-9)
+
+
+@pytest.mark.skipif(not ASSEMBLY.is_dir(), reason="../shared assets absent")
+def test_hand_root_limits_samples_to_the_hand() -> None:
+    hand = UrdfHand(ASSEMBLY / "rm75_inspire_right_hand.urdf")
+    links = hand.subtree("hand_base_link")
+    assert "hand_base_link" in links and "rm75_link_3" not in links and "index_tip" in links
+
+
+@pytest.fixture(scope="module")
+def chain_outputs(tmp_path_factory) -> Path:
+    from typer.testing import CliRunner
+
+    from pdx_cli.main import app
+
+    out = tmp_path_factory.mktemp("chain")
+    r = CliRunner().invoke(app, ["run", str(SAMPLE / "pipeline.toml"), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    return out
+
+
+def test_fast_path_matches_the_reference(chain_outputs: Path) -> None:
+    ep = load_episodes(chain_outputs / "episodes.zarr")
+    req = BuildRequest(episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),),
+                       hand=HAND)
+    scene = build_scene(req, ep.joint_names, ep.object_names)
+    frames = np.arange(60, 140, 8)  # approach, grasp and carry of episode 0
+    block = compute_frames(scene, ep.joint_pos[frames], ep.object_pose[frames], ep.pose_valid[frames])
+    n_h = len(scene.samples.points)
+    ref_hand = reference_hand_points(HAND, ep.joint_names, ep.joint_pos[frames], scene.links, scene.samples.link,
+                                     scene.samples.points)
+    np.testing.assert_allclose(block.point_cloud[:, :n_h], ref_hand, atol=1e-6)
+    obj = open_artifact(chain_outputs / "object.zarr")
+    mesh = Mesh(obj.array("vertices")[...], obj.array("faces")[...])
+    d_ref = reference_distances(ref_hand, ep.object_pose[frames], [mesh], [scene.fields[0].samples])
+    near = d_ref < scene.prox.bound_m
+    assert near.any() and (d_ref == 0).any() is not None
+    d_fast = np.sqrt(-2 * np.log(np.maximum(block.hand_eta.astype(np.float64), 1e-300))) * scene.prox.sigma_m
+    np.testing.assert_allclose(d_fast[near], d_ref[near], atol=2e-5)  # eta is stored as float32
+    assert (block.hand_eta[~near] == 0).all()
+
+
+def test_dataset_layout_and_contents(chain_outputs: Path) -> None:
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    ep = load_episodes(chain_outputs / "episodes.zarr")
+    n = art.array("data/point_cloud").shape
+    part = art.array("meta/point_part")[...]
+    assert n[1:] == (1024, 3) and (part >= 0).sum() == 512 and (part == -1).sum() == 512
+    assert art.array("data/point_cloud").dtype == np.float32 and art.array("data/point_cloud").chunks[1:] == (1024, 3)
+    np.testing.assert_array_equal(art.array("meta/episode_ends")[...], ep.episode_ends)
+    np.testing.assert_array_equal(art.array("data/state")[...], ep.joint_pos)
+    valid = art.array("data/valid")[...]
+    np.testing.assert_array_equal(valid, ep.pose_valid.all(axis=1))
+    prox = art.array("data/prox")[...]
+    assert np.isnan(prox[~valid]).all() and np.isfinite(prox[valid]).all()
+    names = art.root["meta"].attrs["region_names"]
+    assert names[0] == "palm" and art.attrs["sigma"] == 0.01 and art.attrs["tau_palm"] == 0.1
+    traj = art.array("data/traj")[...]
+    t = ep.timestamp[: ep.episode_ends[0]] - ep.timestamp[0]
+    # Contact during the carry of episode 0 (3-6 s), none during the approach (0-1.5 s).
+    assert traj[: ep.episode_ends[0]][(t > 3.2) & (t < 6.0)].all()
+    assert not traj[: ep.episode_ends[0]][t < 1.5].any()
+    region = art.array("meta/hand_region")[...]
+    eta = art.array("data/hand_eta")[10]
+    np.testing.assert_allclose(prox[10], [eta[region == k].mean() for k in range(len(names))], atol=1e-6)
+    roles = [i.role for i in art.meta.inputs]
+    assert roles[:3] == ["episodes", "object[object]", "hand"] and "hand-mesh[0]" in roles
+    assert art.verify()
+
+
+def test_determinism_workers_and_zarr2(chain_outputs: Path, tmp_path: Path) -> None:
+    base = dict(episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),), hand=HAND)
+    run_build_dataset(BuildRequest(**base, workers=2), tmp_path / "w2.zarr")
+    assert open_artifact(tmp_path / "w2.zarr").meta.digest != ""
+    a = open_artifact(chain_outputs / "dataset.zarr").meta
+    b = open_artifact(tmp_path / "w2.zarr").meta
+    assert a.digest == b.digest
+    run_build_dataset(BuildRequest(**base, zarr_format=2), tmp_path / "v2.zarr")
+    assert (tmp_path / "v2.zarr" / ".zgroup").is_file()
+    root = zarr.open_group(str(tmp_path / "v2.zarr"), mode="r", zarr_format=2)   # ReplayBuffer-style access
+    np.testing.assert_array_equal(root["meta/episode_ends"][...], open_artifact(chain_outputs / "dataset.zarr")
+                                  .array("meta/episode_ends")[...])
+    assert root["data/point_cloud"].shape[1:] == (1024, 3)
+    np.testing.assert_array_equal(root["data/prox"][...], open_artifact(chain_outputs / "dataset.zarr")
+                                  .array("data/prox")[...])
+
+
+def test_label_lineage_and_viz(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    out = tmp_path / "relabelled.zarr"
+    r = cli("label", str(chain_outputs / "dataset.zarr"), "--tau", "0.5", "-o", str(out))
+    assert r.exit_code == 0, r.output
+    new, old = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
+    assert new.attrs["tau_palm"] == 0.5 and new.meta.inputs[0].digest == old.meta.digest
+    assert new.meta.inputs[0].kind == "dataset" and new.meta.inputs[0].inputs[0].role == "episodes"
+    assert new.array("data/traj")[...].sum() < old.array("data/traj")[...].sum()
+    np.testing.assert_array_equal(new.array("data/point_cloud")[5], old.array("data/point_cloud")[5])
+    v = cli("viz", str(chain_outputs / "dataset.zarr"), "--episode", "1", "--out", str(tmp_path / "viz"))
+    assert v.exit_code == 0, v.output
+    names = sorted(p.name for p in (tmp_path / "viz").iterdir())
+    assert "episode1_proximity.png" in names and any(n.endswith("_cloud.ply") for n in names)
+    ply = trimesh.load(str(next((tmp_path / "viz").glob("*.ply"))))
+    assert len(ply.vertices) > 512
+    _one_line_error(cli("viz", str(chain_outputs / "dataset.zarr"), "--episode", "9"), "--episode 9")
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def _build(cli, chain: Path, tmp_path: Path, *extra: str, hand: Path = HAND, objects=None):
+    out = tmp_path / "out" / "d.zarr"
+    objs = objects if objects is not None else ["--object", str(chain / "object.zarr")]
+    return out, cli("build-dataset", str(chain / "episodes.zarr"), *objs, "--hand", str(hand), "-o", str(out),
+                    *extra)
+
+
+def _bad(cli, chain, tmp_path, fragments, *extra, **kw):
+    out, r = _build(cli, chain, tmp_path, *extra, **kw)
+    _one_line_error(r, *fragments)
+    assert not out.exists() and not (out.parent.exists() and any(out.parent.iterdir()))
+
+
+def test_bad_hand_models(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    broken = tmp_path / "broken.urdf"
+    broken.write_text("<robot name='x'><link name='a'>")
+    _bad(cli, chain_outputs, tmp_path, ["broken.urdf", "does not parse"], hand=broken)
+    folder = tmp_path / "hand"
+    shutil.copytree(HAND.parent, folder)
+    (folder / "meshes" / "palm.obj").unlink()
+    _bad(cli, chain_outputs, tmp_path, ["hand.urdf", "palm.obj is missing"], hand=folder / "hand.urdf")
+    (folder / "meshes" / "palm.obj").write_text("this is not a mesh")
+    _bad(cli, chain_outputs, tmp_path, ["palm.obj"], hand=folder / "hand.urdf")
+    renamed = tmp_path / "renamed.urdf"
+    renamed.write_text(HAND.read_text().replace("joint_7", "wrist_joint").replace("meshes/", f"{HAND.parent}/meshes/"))
+    _bad(cli, chain_outputs, tmp_path, ["joint names do not match", "joint_7", "wrist_joint"], hand=renamed)
+    mjcf = tmp_path / "hand.xml"
+    mjcf.write_text("<mujoco/>")
+    _bad(cli, chain_outputs, tmp_path, ["hand.xml", "MJCF"], hand=mjcf)
+
+
+def test_bad_regions(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    reg = tmp_path / "regions.yaml"
+    reg.write_text("palm: [hand_base_link]\nindex: [index_proximal, no_such_link]\n")
+    _bad(cli, chain_outputs, tmp_path, ["regions.yaml", "no_such_link"], "--regions", str(reg))
+    reg.write_text("index: [index_proximal]\n")
+    _bad(cli, chain_outputs, tmp_path, ["regions.yaml", "palm"], "--regions", str(reg))
+    reg.write_text("palm: [hand_base_link]\narm: [link_3]\n")
+    _bad(cli, chain_outputs, tmp_path, ["regions.yaml", "link_3", "no sampled surface"], "--regions", str(reg))
+
+
+def test_regions_file_with_patches(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    reg = tmp_path / "regions.yaml"
+    reg.write_text("palm: {links: [hand_base_link], patches: 4}\nfingers: [index_proximal, index_intermediate, "
+                   "middle_proximal, middle_intermediate]\n")
+    out, r = _build(cli, chain_outputs, tmp_path, "--regions", str(reg))
+    assert r.exit_code == 0, r.output
+    art = open_artifact(out)
+    assert art.root["meta"].attrs["region_names"] == ["palm.0", "palm.1", "palm.2", "palm.3", "fingers"]
+    region = art.array("meta/hand_region")[...]
+    assert (region == -1).any() and set(np.unique(region)) == {-1, 0, 1, 2, 3, 4}
+
+
+def test_bad_numbers_and_artifacts(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    _bad(cli, chain_outputs, tmp_path, ["--sigma"], "--sigma", "0")
+    _bad(cli, chain_outputs, tmp_path, ["--tau"], "--tau", "1.5")
+    _bad(cli, chain_outputs, tmp_path, ["expected a 'calibrated-object' artifact, found 'episodes'"],
+         objects=["--object", str(chain_outputs / "episodes.zarr")])
+    _bad(cli, chain_outputs, tmp_path, ["2 given", "tracks 1"],
+         objects=["--object", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr")])
+    _bad(cli, chain_outputs, tmp_path, ["tool", "not tracked"], objects=["--object",
+                                                                         f"tool={chain_outputs / 'object.zarr'}"])
+    out = tmp_path / "x.zarr"
+    r = cli("build-dataset", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr"),
+            "--hand", str(HAND), "-o", str(out))
+    _one_line_error(r, "expected a 'episodes' artifact, found 'calibrated-object'")
+
+
+def test_non_watertight_object_from_the_cli(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    from pipelines.artifacts import CALIBRATED_OBJECT, ArtifactWriter, plan_output
+
+    src = open_artifact(chain_outputs / "object.zarr")
+    holed = tmp_path / "holed.zarr"
+    plan = plan_output(holed, CALIBRATED_OBJECT, {}, [])
+    with ArtifactWriter(plan) as w:
+        for name, arr in src.arrays():
+            data = arr[...]
+            w.array(name, data[:-4] if name == "faces" else data)
+        w.attrs(**src.attrs)
+    _bad(cli, chain_outputs, tmp_path, ["not watertight", "--no-inside-test"], objects=["--object", str(holed)])
+    out, r = _build(cli, chain_outputs, tmp_path, "--no-inside-test", objects=["--object", str(holed)])
+    assert r.exit_code == 0, r.output
+    assert json.loads(json.dumps(open_artifact(out).meta.params))["inside_test"] is False
