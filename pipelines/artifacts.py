@@ -26,7 +26,7 @@ from pipelines.errors import PdxError, input_error
 
 META_KEY = "pdx"
 DIGEST_PREFIX = "sha256:"
-_READ_SLAB_BYTES = 64 * 2**20
+_READ_SLAB_BYTES = 8 * 2**20
 
 
 @dataclass(frozen=True)

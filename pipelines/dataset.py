@@ -147,20 +147,28 @@ class FrameBlock:
     valid: np.ndarray         # (F,) bool
 
 
-def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_valid: np.ndarray,
-                   workers: int = 1) -> FrameBlock:
-    """Interaction cloud, eta and region proximity for frames (F) of joint values and object poses."""
+def hand_points_base(scene: Scene, joint_pos: np.ndarray) -> np.ndarray:
+    """Hand samples (F, N_h, 3) in the base frame, float64, for joint values (F, J)."""
     link_T = scene.hand.link_poses(scene.joint_names, joint_pos, scene.links)     # (F, L, 4, 4)
-    per_point = link_T[:, scene.samples.link]                                     # (F, N_h, 4, 4)
-    hand = np.einsum("fnij,nj->fni", per_point[..., :3, :3], scene.samples.points) + per_point[..., :3, 3]
+    out = np.empty((len(joint_pos), len(scene.samples.points), 3))
+    for li in np.unique(scene.samples.link):
+        sel = scene.samples.link == li
+        T = link_T[:, li]
+        out[:, sel] = np.matmul(scene.samples.points[sel], np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
+    return out
+
+
+def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_valid: np.ndarray) -> FrameBlock:
+    """Interaction cloud, eta and region proximity for frames (F) of joint values and object poses."""
+    hand = hand_points_base(scene, joint_pos)
     valid = pose_valid.all(axis=1)
-    d = hand_distances(hand, poses, pose_valid, scene.fields, scene.prox.bound_m, workers)
+    d = hand_distances(hand, poses, pose_valid, scene.fields, scene.prox.bound_m)
     eta = kernel(d, scene.prox.sigma_m)
     gamma = region_means(eta, scene.regions.index, len(scene.regions.names))
     objects = []
     for o, f in enumerate(scene.fields):
         T = poses[:, o]
-        objects.append(np.einsum("fij,nj->fni", T[:, :3, :3], f.samples) + T[:, None, :3, 3])
+        objects.append(np.matmul(f.samples, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3])
     cloud = np.concatenate([hand, *objects], axis=1)
     return FrameBlock(cloud.astype(np.float32), eta.astype(np.float32), gamma.astype(np.float32), valid)
 

@@ -20,7 +20,7 @@ from pipelines.errors import PdxError, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 
-STEP_ORDER = ("calibrate", "ingest", "build-dataset")
+STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz")
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
                    "method", "trim", "cleaning", "fit", "export_mesh", "report"}
 
@@ -32,9 +32,12 @@ _INGEST_KEYS = {"output", "recordings", "state_topic", "action_topic", "object_t
 
 @dataclass(frozen=True)
 class StepResult:
+    """A step's outcome: the artifact it wrote (or found up to date), or for ``viz`` the files it drew."""
+
     step: str
     path: Path
     up_to_date: bool
+    files: tuple[Path, ...] = ()
 
 
 def _paths(value: Any, base: Path, key: str, file: Path) -> tuple[Path, ...]:
@@ -137,6 +140,20 @@ def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path,
     return StepResult("build-dataset", out, outcome.up_to_date)
 
 
+def _viz(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+         progress: Progress | None) -> StepResult:
+    from pipelines.viz import visualise
+
+    unknown = set(table) - {"dataset", "episode", "frame", "output"}
+    if unknown:
+        raise input_error(file, f"[viz] has unknown keys: {', '.join(sorted(unknown))}")
+    if "dataset" not in table:
+        raise input_error(file, "[viz] lacks 'dataset'")
+    folder = out_dir / table.get("output", "viz")
+    files = visualise(out_dir / table["dataset"], int(table.get("episode", 0)), table.get("frame"), folder)
+    return StepResult("viz", folder, False, tuple(files))
+
+
 def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
                  ) -> Iterator[StepResult]:
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
@@ -153,7 +170,7 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
         raise input_error(file, "no steps")
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
-    runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset}
+    runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset, "viz": _viz}
     for step in STEP_ORDER:
         if step in spec:
             if not isinstance(spec[step], dict):

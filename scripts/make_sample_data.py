@@ -68,6 +68,11 @@ output = "dataset.zarr"
 episodes = "episodes.zarr"
 objects = ["object.zarr"]
 hand = "hand/hand.urdf"
+
+[viz]
+dataset = "dataset.zarr"
+episode = 1
+output = "viz"
 """
 DEMO_START_S = 1765500000.0
 DEMO_FAULTS = (

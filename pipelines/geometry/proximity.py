@@ -51,9 +51,16 @@ class ObjectField:
             self.scene.add_triangles(o3d.core.Tensor(mesh_m.vertices.astype(np.float32)),
                                      o3d.core.Tensor(mesh_m.faces.astype(np.uint32)))
 
-    def distances(self, points: np.ndarray, bound_m: float, workers: int = 1) -> np.ndarray:
-        """Distance (M,) of object-frame points to the surface samples; inf beyond ``bound_m``, 0 inside."""
-        d, _ = self.tree.query(points, k=1, distance_upper_bound=bound_m, workers=workers)
+    def distances(self, points: np.ndarray, bound_m: float) -> np.ndarray:
+        """Distance (M,) of object-frame points to the surface samples; inf beyond ``bound_m``, 0 inside.
+
+        Points farther than the bound from the mesh's bounding box cannot be within it of any sample:
+        they are not queried (an exact cull)."""
+        gap = np.maximum(np.maximum(self.lo - points, points - self.hi), 0.0)
+        near = np.flatnonzero(np.einsum("ij,ij->i", gap, gap) <= bound_m * bound_m)
+        d = np.full(len(points), np.inf)
+        if len(near):
+            d[near], _ = self.tree.query(points[near], k=1, distance_upper_bound=bound_m, workers=-1)
         if self.scene is not None:
             box = np.all((points >= self.lo) & (points <= self.hi), axis=1)
             if box.any():
@@ -66,11 +73,11 @@ class ObjectField:
 def to_object_frame(points_base: np.ndarray, T_base_obj: np.ndarray) -> np.ndarray:
     """Points (T, N, 3) in the base frame -> each frame's object frame, given poses (T, 4, 4)."""
     R, t = T_base_obj[:, :3, :3], T_base_obj[:, :3, 3]
-    return np.einsum("tnj,tjk->tnk", points_base - t[:, None, :], R)
+    return np.matmul(points_base - t[:, None, :], R)
 
 
 def hand_distances(hand_base: np.ndarray, poses: np.ndarray, valid: np.ndarray, fields: list[ObjectField],
-                   bound_m: float, workers: int = 1) -> np.ndarray:
+                   bound_m: float) -> np.ndarray:
     """Effective distance (T, N_h) of hand points to the nearest object (inf beyond the bound).
 
     Frames whose pose of any object is invalid get NaN (proximity is unknown there)."""
@@ -81,7 +88,7 @@ def hand_distances(hand_base: np.ndarray, poses: np.ndarray, valid: np.ndarray, 
         if not ok.any():
             continue
         local = to_object_frame(hand_base[ok], poses[ok, o])
-        d[ok] = np.minimum(d[ok], field.distances(local.reshape(-1, 3), bound_m, workers).reshape(-1, N))
+        d[ok] = np.minimum(d[ok], field.distances(local.reshape(-1, 3), bound_m).reshape(-1, N))
     d[~valid.all(axis=1)] = np.nan
     return d
 

@@ -1,0 +1,137 @@
+"""build-dataset speed and memory: the fast path against a straightforward per-frame reference.
+
+    python benchmarks/dataset_speed.py [--frames 3000] [--reference-frames 30] [--memory]
+
+Frames come from the sample demonstration (hand approaching, grasping and carrying the can) at
+30 Hz, with 1024 hand points against 1024 object points. The fast path (pytorch-kinematics FK for
+all frames at once, one bounded KD-tree query per chunk, open3d occupancy) and the reference
+(yourdfpy FK link by link, an unbounded cKDTree, trimesh's signed distance, one frame at a time)
+run on the same frames; the script prints frames/s of each, the speed-up, and the largest
+differences (hand points; distances within the kernel's bound). With --memory it also builds
+datasets of 1x and 10x the sample's episodes in child processes and prints their peak RSS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from pipelines.dataset import Scene, compute_frames, hand_points_base
+from pipelines.geometry.hand_model import UrdfHand, sample_links
+from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances
+from pipelines.geometry.proximity_reference import reference_distances, reference_hand_points
+from pipelines.geometry.regions import derived_regions
+from pipelines.synthetic import (
+    SAMPLE_JOINT_NAMES,
+    Demonstration,
+    can_mesh,
+    palm_mesh_obj,
+    sample_hand_urdf,
+)
+
+_MEMORY_CHILD = """
+import resource, sys
+from pathlib import Path
+from pipelines.dataset import BuildRequest, run_build_dataset
+d = Path(sys.argv[1])
+run_build_dataset(BuildRequest(episodes=d / "episodes.zarr", objects=((None, d / "object.zarr"),),
+                               hand=Path(sys.argv[2])), d / "dataset.zarr")
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+"""
+
+
+def write_hand(folder: Path) -> Path:
+    (folder / "meshes").mkdir(parents=True, exist_ok=True)
+    (folder / "meshes" / "palm.obj").write_text(palm_mesh_obj())
+    (folder / "hand.urdf").write_text(sample_hand_urdf("meshes/palm.obj"))
+    return folder / "hand.urdf"
+
+
+def speed(args: argparse.Namespace, urdf: Path) -> None:
+    hand = UrdfHand(urdf)
+    samples = sample_links(hand.meshes, hand.link_names, args.hand_points, 0)
+    scene = Scene(hand, hand.link_names, samples, derived_regions(samples.link, hand.link_names, hand.parent),
+                  [ObjectField(can_mesh(), args.object_points, 1, True)], ["can"], SAMPLE_JOINT_NAMES,
+                  ProximityConfig())
+    cycles = int(np.ceil(args.frames / 30 / 7.5))
+    demo = Demonstration(0, 0.0, cycles=cycles)
+    t = np.arange(args.frames) / 30.0
+    q, poses = demo.joint_pos(t), demo.object_pose_base(t)[:, None]
+    valid = np.ones((len(t), 1), bool)
+    compute_frames(scene, q[:64], poses[:64], valid[:64])  # warm-up
+    t0 = time.perf_counter()
+    for s in range(0, len(t), 256):
+        compute_frames(scene, q[s:s + 256], poses[s:s + 256], valid[s:s + 256])
+    fast_s = time.perf_counter() - t0
+    fast_fps = len(t) / fast_s
+    print(f"fast path: {len(t)} frames, {args.hand_points} hand + {args.object_points} object points: "
+          f"{fast_s:.2f} s, {fast_fps:,.0f} frames/s")
+
+    pick = np.linspace(0, len(t) - 1, args.reference_frames).astype(int)
+    t0 = time.perf_counter()
+    ref_hand = reference_hand_points(urdf, SAMPLE_JOINT_NAMES, q[pick], hand.link_names, samples.link, samples.points)
+    d_ref = reference_distances(ref_hand, poses[pick], [can_mesh()], [scene.fields[0].samples])
+    ref_s = time.perf_counter() - t0
+    ref_fps = len(pick) / ref_s
+    print(f"reference: {len(pick)} frames: {ref_s:.2f} s, {ref_fps:,.1f} frames/s")
+    print(f"speed-up: {fast_fps / ref_fps:,.0f}x")
+
+    hand_fast = hand_points_base(scene, q[pick])
+    d_fast = hand_distances(hand_fast, poses[pick], valid[pick], scene.fields, scene.prox.bound_m)
+    near = d_ref < scene.prox.bound_m
+    print(f"largest differences: hand points {np.abs(hand_fast - ref_hand).max():.2e} m, distances within the "
+          f"bound {np.abs(d_fast[near] - d_ref[near]).max():.2e} m over {near.sum()} points, "
+          f"beyond it {np.isinf(d_fast[~near]).mean():.3f} of {np.sum(~near)} points get eta = 0")
+
+
+def memory(urdf: Path) -> None:
+    from pipelines.artifacts import CALIBRATED_OBJECT, ArtifactWriter, plan_output
+    from pipelines.ingest.step import IngestRequest, run_ingest
+    from pipelines.synthetic import look_at, write_demo_recording
+
+    T_base_cam = look_at(np.array([0.5, -0.6, 0.55]), np.array([0.5, 0.0, 0.05]))
+    for factor in (1, 10):
+        with tempfile.TemporaryDirectory() as tmp:
+            d = Path(tmp)
+            recs = []
+            for k in range(4 * factor):
+                rec = d / f"demo{k}.mcap"
+                write_demo_recording(rec, Demonstration(k % 4, 1765500000.0 + 100 * k), T_base_cam,
+                                     np.random.default_rng(k))
+                recs.append(rec)
+            run_ingest(IngestRequest(recordings=tuple(recs)), d / "episodes.zarr")
+            can = can_mesh()
+            with ArtifactWriter(plan_output(d / "object.zarr", CALIBRATED_OBJECT, {}, [])) as w:
+                w.array("vertices", can.vertices)
+                w.array("faces", can.faces.astype(np.int32))
+                for name in ("ratios", "extents_rgbd", "extents_mesh", "views/points_kept", "views/points_removed"):
+                    w.array(name, np.ones(3))
+                w.attrs(kappa=1.0)
+            out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(d), str(urdf)], capture_output=True,
+                                 text=True, check=True)
+            print(f"memory: {4 * factor} episodes ({factor}x the sample): peak RSS {float(out.stdout):.0f} MiB")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--frames", type=int, default=3000)
+    parser.add_argument("--reference-frames", type=int, default=60)
+    parser.add_argument("--hand-points", type=int, default=1024)
+    parser.add_argument("--object-points", type=int, default=1024)
+    parser.add_argument("--memory", action="store_true")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        urdf = write_hand(Path(tmp))
+        speed(args, urdf)
+        if args.memory:
+            memory(urdf)
+
+
+if __name__ == "__main__":
+    main()
