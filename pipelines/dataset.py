@@ -30,7 +30,7 @@ from pipelines.artifacts import (
 )
 from pipelines.calibration.step import load_calibrated_object
 from pipelines.errors import PdxError, input_error
-from pipelines.geometry.hand_model import LinkSamples, UrdfHand, load_hand, sample_links
+from pipelines.geometry.hand_model import Hand, LinkSamples, load_hand, sample_links
 from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances, kernel, region_means
 from pipelines.geometry.regions import Regions, derived_regions, regions_from_file
 
@@ -85,7 +85,7 @@ class BuildRequest:
 class Scene:
     """Everything per-frame work needs, built once (and rebuilt identically in worker processes)."""
 
-    hand: UrdfHand
+    hand: Hand
     links: list[str]
     samples: LinkSamples
     regions: Regions
@@ -121,7 +121,7 @@ def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str]) -
     links = hand.subtree(req.hand_root) if req.hand_root else list(hand.link_names)
     sampled = {n: m for n, m in hand.meshes.items() if n in links}
     samples = sample_links(sampled, links, req.hand_points, req.seed)
-    hand.joint_values(joint_names, np.zeros((1, len(joint_names))))  # fails early on a name mismatch
+    hand.check_joints(joint_names)  # fails early on a name mismatch
     if req.regions is not None:
         rest = hand.link_poses(joint_names, np.zeros((1, len(joint_names))), links)[0]
         R, t = rest[samples.link, :3, :3], rest[samples.link, :3, 3]

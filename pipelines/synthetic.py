@@ -360,3 +360,45 @@ def palm_mesh_obj() -> str:
     """The palm, a 8 x 2 x 9 cm box centred on the hand origin, written at 10x scale (OBJ text)."""
     tm = trimesh.creation.box(extents=(0.8, 0.2, 0.9))
     return trimesh.exchange.obj.export_obj(tm, include_normals=False, include_texture=False, header=None)
+
+
+def sample_hand_mjcf(palm_mesh: str) -> str:
+    """The sample robot of :func:`sample_hand_urdf` as MJCF: the same bodies, joints and geometry, the
+    intermediate finger joints coupled to the proximal ones by joint equalities."""
+    inertial = '<inertial pos="0 0 0" mass="0.05" diaginertia="1e-5 1e-5 1e-5"/>'
+    lo, hi = SAMPLE_JOINT_LOWER, SAMPLE_JOINT_UPPER
+
+    def joint(name: str, kind: str, axis: str, k: int) -> str:
+        return f'<joint name="{name}" type="{kind}" axis="{axis}" range="{lo[k]} {hi[k]}" limited="true"/>'
+
+    axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0", "0 0 1")
+    body_open = []
+    for i, axis in enumerate(axes):
+        name = f"link_{i + 1}" if i < 6 else "hand_base_link"
+        kind = "slide" if i < 3 else "hinge"
+        geom = '<geom type="mesh" mesh="palm"/>' if name == "hand_base_link" else ""
+        body_open.append(f'<body name="{name}">{inertial}{joint(f"joint_{i + 1}", kind, axis, i)}{geom}')
+    hand = []
+    for k, (finger, x) in enumerate(_FINGERS):
+        prox, inter = f"{finger}_proximal", f"{finger}_intermediate"
+        hand.append(
+            f'<body name="{prox}" pos="{x} 0 0.045">{inertial}{joint(prox + "_joint", "hinge", "-1 0 0", 9 + k)}'
+            f'<geom type="cylinder" size="0.008 0.0225" pos="0 0 0.0225"/>'
+            f'<body name="{inter}" pos="0 0 0.045">{inertial}{joint(inter + "_joint", "hinge", "-1 0 0", 9 + k)}'
+            f'<geom type="cylinder" size="0.007 0.0175" pos="0 0 0.0175"/></body></body>')
+    hand.append(
+        f'<body name="thumb_proximal_base" pos="0.045 0 -0.02">{inertial}'
+        f'{joint("thumb_proximal_yaw_joint", "hinge", "0 0 1", 7)}<geom type="sphere" size="0.01"/>'
+        f'<body name="thumb_proximal" euler="-1.5707963 0 0">{inertial}'
+        f'{joint("thumb_proximal_pitch_joint", "hinge", "-1 0 0", 8)}'
+        f'<geom type="cylinder" size="0.009 0.02" pos="0 0 0.02"/>'
+        f'<body name="thumb_intermediate" pos="0 0 0.04">{inertial}'
+        f'{joint("thumb_intermediate_joint", "hinge", "-1 0 0", 8)}'
+        f'<geom type="cylinder" size="0.008 0.015" pos="0 0 0.015"/></body></body></body>')
+    couplings = [(f"{f}_intermediate_joint", f"{f}_proximal_joint") for f, _ in _FINGERS]
+    couplings.append(("thumb_intermediate_joint", "thumb_proximal_pitch_joint"))
+    equality = "".join(f'<joint joint1="{a}" joint2="{b}" polycoef="0 1 0 0 0"/>' for a, b in couplings)
+    return (f'<mujoco model="pdx_sample_hand">\n  <compiler angle="radian"/>\n'
+            f'  <asset><mesh name="palm" file="{palm_mesh}" scale="0.1 0.1 0.1"/></asset>\n'
+            f'  <worldbody>\n    {"".join(body_open)}{"".join(hand)}{"</body>" * len(body_open)}\n  </worldbody>\n'
+            f'  <equality>{equality}</equality>\n</mujoco>\n')

@@ -8,8 +8,8 @@
   30 Hz, object poses in the camera frame at 10 Hz, with timestamp jitter): demo1 has a 1 s pose
   dropout, demo2 an outlier pose, demo3 a duplicated and an out-of-order state message; demo0 is
   also written as a FoundationPose-style folder (demo0_poses/); truth.json describes all of it;
-- hand/: the sample robot's URDF (a gantry carrying a five-finger hand, mimic joints, a palm mesh
-  with a scale and primitive fingers);
+- hand/: the sample robot as URDF and as MJCF (a gantry carrying a five-finger hand, mimic or
+  coupled joints, a palm mesh with a scale and primitive fingers);
 - pipeline.toml for ``pdx run``.
 Running it again rewrites identical files.
 """
@@ -33,6 +33,7 @@ from pipelines.synthetic import (
     look_at,
     palm_mesh_obj,
     render_view,
+    sample_hand_mjcf,
     sample_hand_urdf,
     write_demo_recording,
 )
@@ -154,6 +155,7 @@ def write(out: Path) -> dict[str, float]:
     (hand / "meshes").mkdir(parents=True, exist_ok=True)
     (hand / "meshes" / "palm.obj").write_text(palm_mesh_obj())
     (hand / "hand.urdf").write_text(sample_hand_urdf("meshes/palm.obj"))
+    (hand / "hand.xml").write_text(sample_hand_mjcf("meshes/palm.obj"))
     return truth
 
 

@@ -2,12 +2,12 @@
 # Set up pdx on a fresh Debian machine (Python >= 3.11, no GPU): system library, virtual
 # environment in .venv, the CPU build of torch, then pdx itself.
 #   bash scripts/setup.sh          # pdx
-#   bash scripts/setup.sh --dev    # pdx + test tools (pytest, ruff)
+#   bash scripts/setup.sh --dev    # pdx + test tools (pytest, ruff, hypothesis) + MuJoCo for MJCF hands
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 extras=""
-[[ "${1:-}" == "--dev" ]] && extras="[dev]"
+[[ "${1:-}" == "--dev" ]] && extras="[dev,sim]"
 
 py="${PYTHON:-python3}"
 if ! "$py" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then

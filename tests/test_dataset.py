@@ -224,9 +224,9 @@ def test_bad_hand_models(cli, chain_outputs: Path, tmp_path: Path) -> None:
     renamed = tmp_path / "renamed.urdf"
     renamed.write_text(HAND.read_text().replace("joint_7", "wrist_joint").replace("meshes/", f"{HAND.parent}/meshes/"))
     _bad(cli, chain_outputs, tmp_path, ["joint names do not match", "joint_7", "wrist_joint"], hand=renamed)
-    mjcf = tmp_path / "hand.xml"
-    mjcf.write_text("<mujoco/>")
-    _bad(cli, chain_outputs, tmp_path, ["hand.xml", "MJCF"], hand=mjcf)
+    other = tmp_path / "hand.sdf"
+    other.write_text("<sdf/>")
+    _bad(cli, chain_outputs, tmp_path, ["hand.sdf", "unknown hand model format"], hand=other)
 
 
 def test_bad_regions(cli, chain_outputs: Path, tmp_path: Path) -> None:
@@ -281,3 +281,89 @@ def test_non_watertight_object_from_the_cli(cli, chain_outputs: Path, tmp_path: 
     out, r = _build(cli, chain_outputs, tmp_path, "--no-inside-test", objects=["--object", str(holed)])
     assert r.exit_code == 0, r.output
     assert json.loads(json.dumps(open_artifact(out).meta.params))["inside_test"] is False
+
+
+MJCF = """<mujoco>
+  <compiler meshdir="meshes"/>
+  <asset><mesh name="palm" file="palm.obj" scale="0.1 0.1 0.1"/></asset>
+  <worldbody>
+    <body name="forearm">
+      <joint name="slide_x" type="slide" axis="1 0 0"/>
+      <joint name="rot_z" type="hinge" axis="0 0 1"/>
+      <body name="palm" pos="0.1 0 0">
+        <geom type="mesh" mesh="palm"/>
+        <body name="finger" pos="0 0 0.05">
+          <joint name="finger_joint" type="hinge" axis="1 0 0"/>
+          <geom type="capsule" size="0.01 0.02" pos="0 0 0.02"/>
+          <body name="tip" pos="0 0 0.04">
+            <joint name="tip_joint" type="hinge" axis="1 0 0"/>
+            <geom type="sphere" size="0.008"/>
+            <geom type="box" size="0.01 0.01 0.01" contype="0" conaffinity="0"/>
+          </body>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+  <equality><joint joint1="tip_joint" joint2="finger_joint" polycoef="0 0.5 0 0 0"/></equality>
+</mujoco>
+"""
+
+
+def _mjcf(folder: Path) -> Path:
+    from pipelines.synthetic import palm_mesh_obj
+
+    (folder / "meshes").mkdir(parents=True, exist_ok=True)
+    (folder / "meshes" / "palm.obj").write_text(palm_mesh_obj())
+    (folder / "hand.xml").write_text(MJCF)
+    return folder / "hand.xml"
+
+
+def test_mjcf_hand_kinematics_geometry_and_coupling(tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    from pipelines.geometry.hand_model import MjcfHand
+    from pipelines.geometry.rotations import rotvec_to_matrix
+
+    hand = MjcfHand(_mjcf(tmp_path))
+    assert hand.actuated == ["slide_x", "rot_z", "finger_joint"] and "tip_joint" in hand.coupled
+    assert set(hand.meshes) == {"palm", "finger", "tip"}
+    assert np.ptp(hand.meshes["palm"].vertices, axis=0) == pytest.approx([0.08, 0.02, 0.09])
+    assert set(MjcfHand(tmp_path / "hand.xml", "visual").meshes) == {"tip"}
+    assert hand.parent == {"palm": "forearm", "finger": "palm", "tip": "finger"}
+    a, th, phi = 0.2, 0.7, 0.4
+    T = hand.link_poses(["slide_x", "rot_z", "finger_joint"], np.array([[a, th, phi]]), ["palm", "tip"])[0]
+    Rz = rotvec_to_matrix(np.array([0, 0, th]))
+    palm = np.array([a + 0.1 * np.cos(th), 0.1 * np.sin(th), 0.0])
+    np.testing.assert_allclose(T[0, :3, 3], palm, atol=1e-12)
+    tip = palm + Rz @ np.array([0, 0, 0.05]) + Rz @ rotvec_to_matrix(np.array([phi, 0, 0])) @ np.array([0, 0, 0.04])
+    np.testing.assert_allclose(T[1, :3, 3], tip, atol=1e-12)
+    np.testing.assert_allclose(T[1, :3, :3], Rz @ rotvec_to_matrix(np.array([1.5 * phi, 0, 0])), atol=1e-12)
+    with pytest.raises(Exception, match="joint names do not match"):
+        hand.check_joints(["slide_x", "rot_z"])
+
+
+def test_mjcf_errors(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody><body><geom type='sphere'/></body>")
+    _bad(cli, chain_outputs, tmp_path, ["bad.xml", "MJCF does not compile"], hand=bad)
+    path = _mjcf(tmp_path / "m")
+    (tmp_path / "m" / "meshes" / "palm.obj").unlink()
+    _bad(cli, chain_outputs, tmp_path, ["hand.xml", "palm.obj"], hand=path)
+    _bad(cli, chain_outputs, tmp_path, ["joint names do not match", "slide_x"], hand=_mjcf(tmp_path / "n"))
+
+
+def test_sample_hand_mjcf_matches_urdf(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    pytest.importorskip("mujoco")
+    from pipelines.geometry.hand_model import MjcfHand
+    from pipelines.synthetic import SAMPLE_JOINT_LOWER, SAMPLE_JOINT_NAMES, SAMPLE_JOINT_UPPER
+
+    urdf, mjcf = UrdfHand(HAND), MjcfHand(SAMPLE / "hand" / "hand.xml")
+    assert sorted(mjcf.actuated) == sorted(SAMPLE_JOINT_NAMES) and set(mjcf.meshes) == set(urdf.meshes)
+    q = np.random.default_rng(2).uniform(SAMPLE_JOINT_LOWER, SAMPLE_JOINT_UPPER, size=(5, 13))
+    links = sorted(urdf.meshes)
+    np.testing.assert_allclose(mjcf.link_poses(SAMPLE_JOINT_NAMES, q, links),
+                               urdf.link_poses(SAMPLE_JOINT_NAMES, q, links), atol=1e-9)
+    out, r = _build(cli, chain_outputs, tmp_path, hand=SAMPLE / "hand" / "hand.xml")
+    assert r.exit_code == 0, r.output
+    a, b = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
+    assert abs(a.attrs["contact_fraction"] - b.attrs["contact_fraction"]) < 0.02

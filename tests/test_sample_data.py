@@ -42,6 +42,8 @@ def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
     assert result.returncode == 0, result.stderr
     assert "kind       calibrated-object" in result.stdout
     assert "kind       episodes" in result.stdout
+    assert "kind       dataset" in result.stdout
+    assert (tmp_path / "runs" / "viz" / "episode1_proximity.png").is_file()
     art = open_artifact(tmp_path / "runs" / "object.zarr")
     assert art.verify()
     # Paths in the lineage are as given (relative), never absolute machine paths.

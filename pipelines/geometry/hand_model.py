@@ -4,7 +4,10 @@ URDF: yourdfpy parses the model (links, joints, mimic joints, collision/visual g
 are loaded here with trimesh so a missing or unreadable file is an error naming it (yourdfpy only
 logs and drops it). Kinematics: pytorch-kinematics, batched over frames, float64, with mimic
 joints filled in as ``q = multiplier * q_source + offset`` (pytorch-kinematics treats them as free
-joints). MJCF models are not read yet (docs/dataset.md says why and what is planned).
+joints), with joint origins and axes restored to float64. MJCF: MuJoCo's own compiled model (the
+optional ``mujoco`` package, ``pdx[sim]``): exact kinematics for any joint arrangement, including
+bodies with several joints (Adroit's forearm), which pytorch-kinematics' MJCF loader rejects;
+joint equality constraints (MuJoCo's coupled joints) are filled in like URDF mimic joints.
 
 Frames: link frames as the model defines them; FK gives link poses in the model's root frame,
 which is the robot base frame of the episodes.
@@ -168,27 +171,14 @@ class UrdfHand:
 
     def subtree(self, root: str) -> list[str]:
         """Links at or below ``root``."""
-        if root not in self.link_names:
-            raise input_error(self.path, f"--hand-root: no link '{root}' (links: {', '.join(self.link_names)})")
-        keep = []
-        for name in self.link_names:
-            n = name
-            while n is not None and n != root:
-                n = self.parent.get(n)
-            if n == root:
-                keep.append(name)
-        return keep
+        return _subtree(self.link_names, self.parent, root, self.path)
 
     def joint_values(self, names: list[str], q: np.ndarray) -> np.ndarray:
         """Chain joint values (T, n_chain) from episode joints ``names`` (T, J); mimics filled in.
 
         A model joint the episodes lack, or an episode joint the model lacks, is a PdxError listing both."""
-        missing = [j for j in self.actuated if j not in names]
-        extra = [n for n in names if n not in self.chain_joints]
-        if missing or extra:
-            raise input_error(self.path, f"joint names do not match: model lacks {extra or 'none'}, episodes lack "
-                                         f"{missing or 'none'} (model: {', '.join(self.actuated)}; episodes: "
-                                         f"{', '.join(names)})")
+        if [j for j in self.actuated if j not in names] or [n for n in names if n not in self.chain_joints]:
+            raise _mismatch(self.path, self.actuated, names)
         values = {n: q[:, i] for i, n in enumerate(names)}
 
         def value(j: str, depth: int = 0) -> np.ndarray:
@@ -201,6 +191,10 @@ class UrdfHand:
 
         return np.stack([value(j) for j in self.chain_joints], axis=1)
 
+    def check_joints(self, names: list[str]) -> None:
+        """Fail with a PdxError listing both sides unless ``names`` are exactly the actuated joints."""
+        self.joint_values(names, np.zeros((1, len(names))))
+
     def link_poses(self, names: list[str], q: np.ndarray, links: list[str]) -> np.ndarray:
         """Poses (T, L, 4, 4) of ``links`` in the model root (robot base) frame for joint values (T, J)."""
         th = torch.as_tensor(self.joint_values(names, q), dtype=torch.float64)
@@ -208,10 +202,135 @@ class UrdfHand:
         return np.stack([fk[name].get_matrix().numpy().reshape(len(q), 4, 4) for name in links], axis=1)
 
 
-def load_hand(path: Path, geometry: str = "collision", package_dirs: dict[str, Path] | None = None) -> UrdfHand:
-    """Load a hand model by its file type (URDF)."""
+def _subtree(link_names: list[str], parent: dict[str, str], root: str, path: Path) -> list[str]:
+    if root not in link_names:
+        raise input_error(path, f"--hand-root: no link '{root}' (links: {', '.join(link_names)})")
+    keep = []
+    for name in link_names:
+        n: str | None = name
+        while n is not None and n != root:
+            n = parent.get(n)
+        if n == root:
+            keep.append(name)
+    return keep
+
+
+def _mismatch(path: Path, model: list[str], names: list[str]) -> PdxError:
+    missing = [j for j in model if j not in names]
+    extra = [n for n in names if n not in model]
+    return input_error(path, f"joint names do not match: model lacks {extra or 'none'}, episodes lack "
+                             f"{missing or 'none'} (model: {', '.join(model)}; episodes: {', '.join(names)})")
+
+
+class MjcfHand:
+    """An MJCF hand: bodies are the links; kinematics and geometry from MuJoCo's compiled model."""
+
+    def __init__(self, path: Path, geometry: str = "collision") -> None:
+        try:
+            import mujoco
+        except ImportError:
+            raise input_error(path, "MJCF hand models need MuJoCo: pip install 'pdx[sim]' (or mujoco)") from None
+        if geometry not in GEOMETRY_KINDS:
+            raise PdxError(f"--geometry must be one of {', '.join(GEOMETRY_KINDS)}, got '{geometry}'")
+        if not path.is_file():
+            raise input_error(path, "no such hand model")
+        self.path = path
+        self._mj = mujoco
+        try:
+            spec = mujoco.MjSpec.from_file(str(path))
+            self.model = spec.compile()
+        except Exception as exc:  # mujoco raises ValueError with the compiler's message
+            raise input_error(path, f"MJCF does not compile ({str(exc).splitlines()[0]})") from None
+        m = self.model
+        meshdir = path.parent / (spec.meshdir or "")
+        self.mesh_files = sorted({meshdir / mesh.file for mesh in spec.meshes if mesh.file})
+        name = lambda kind, i: mujoco.mj_id2name(m, kind, i) or f"{kind.name[6:].lower()}{i}"  # noqa: E731
+        self.link_names = [name(mujoco.mjtObj.mjOBJ_BODY, b) for b in range(1, m.nbody)]
+        self.parent = {self.link_names[b - 1]: self.link_names[m.body_parentid[b] - 1]
+                       for b in range(1, m.nbody) if m.body_parentid[b] > 0}
+        scalar = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
+        self._qadr = {name(mujoco.mjtObj.mjOBJ_JOINT, j): int(m.jnt_qposadr[j]) for j in range(m.njnt)
+                      if int(m.jnt_type[j]) in scalar}
+        self.coupled: dict[str, tuple[str, np.ndarray]] = {}
+        for e in range(m.neq):
+            if int(m.eq_type[e]) == int(mujoco.mjtEq.mjEQ_JOINT) and m.eq_obj2id[e] >= 0:
+                dep = name(mujoco.mjtObj.mjOBJ_JOINT, m.eq_obj1id[e])
+                src = name(mujoco.mjtObj.mjOBJ_JOINT, m.eq_obj2id[e])
+                self.coupled[dep] = (src, np.array(m.eq_data[e, :5], dtype=np.float64))
+        self.actuated = [j for j in self._qadr if j not in self.coupled]
+        self.meshes = self._geoms(geometry)
+
+    def _geoms(self, geometry: str) -> dict[str, trimesh.Trimesh]:
+        mj, m = self._mj, self.model
+        G = mj.mjtGeom
+        parts: dict[str, list[trimesh.Trimesh]] = {}
+        for g in range(m.ngeom):
+            collides = bool(m.geom_contype[g] or m.geom_conaffinity[g])
+            if (geometry == "collision") != collides or m.geom_bodyid[g] == 0:
+                continue
+            kind, size = int(m.geom_type[g]), m.geom_size[g]
+            if kind == int(G.mjGEOM_MESH):
+                k = m.geom_dataid[g]
+                v = m.mesh_vert[m.mesh_vertadr[k]:m.mesh_vertadr[k] + m.mesh_vertnum[k]]
+                f = m.mesh_face[m.mesh_faceadr[k]:m.mesh_faceadr[k] + m.mesh_facenum[k]]
+                tm = trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False)
+            elif kind == int(G.mjGEOM_BOX):
+                tm = trimesh.creation.box(extents=2 * size)
+            elif kind == int(G.mjGEOM_SPHERE):
+                tm = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+            elif kind == int(G.mjGEOM_CAPSULE):
+                tm = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=(12, 12))
+            elif kind == int(G.mjGEOM_CYLINDER):
+                tm = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
+            elif kind == int(G.mjGEOM_ELLIPSOID):
+                tm = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+                tm.apply_scale(size)
+            else:  # planes, height fields: not part of a hand
+                continue
+            T = np.eye(4)
+            T[:3, :3] = trimesh.transformations.quaternion_matrix(m.geom_quat[g])[:3, :3]
+            T[:3, 3] = m.geom_pos[g]
+            tm.apply_transform(T)
+            parts.setdefault(self.link_names[m.geom_bodyid[g] - 1], []).append(tm)
+        return {k: trimesh.util.concatenate(v) for k, v in parts.items()}
+
+    def subtree(self, root: str) -> list[str]:
+        """Links (bodies) at or below ``root``."""
+        return _subtree(self.link_names, self.parent, root, self.path)
+
+    def check_joints(self, names: list[str]) -> None:
+        if sorted(names) != sorted(self.actuated):
+            raise _mismatch(self.path, self.actuated, names)
+
+    def link_poses(self, names: list[str], q: np.ndarray, links: list[str]) -> np.ndarray:
+        """Poses (T, L, 4, 4) of bodies ``links`` in the world frame of the model for joint values (T, J)."""
+        self.check_joints(names)
+        mj, m = self._mj, self.model
+        data = mj.MjData(m)
+        values = {n: q[:, i] for i, n in enumerate(names)}
+        for dep, (src, c) in self.coupled.items():
+            x = values[src]
+            values[dep] = c[0] + c[1] * x + c[2] * x**2 + c[3] * x**3 + c[4] * x**4
+        adr = np.array([self._qadr[j] for j in values])
+        Q = np.stack(list(values.values()), axis=1)
+        ids = np.array([self.link_names.index(name) + 1 for name in links])
+        out = np.zeros((len(q), len(links), 4, 4))
+        out[:, :, 3, 3] = 1.0
+        for f in range(len(q)):
+            data.qpos[adr] = Q[f]
+            mj.mj_kinematics(m, data)
+            out[f, :, :3, :3] = data.xmat[ids].reshape(-1, 3, 3)
+            out[f, :, :3, 3] = data.xpos[ids]
+        return out
+
+
+Hand = UrdfHand | MjcfHand
+
+
+def load_hand(path: Path, geometry: str = "collision", package_dirs: dict[str, Path] | None = None) -> Hand:
+    """Load a hand model by its file type: URDF (``.urdf``) or MJCF (``.xml``, ``.mjcf``)."""
     if path.suffix.lower() == ".urdf":
         return UrdfHand(path, geometry, package_dirs)
     if path.suffix.lower() in (".xml", ".mjcf"):
-        raise input_error(path, "MJCF hand models are not supported yet; convert the hand to URDF")
-    raise input_error(path, f"unknown hand model format '{path.suffix}' (use .urdf)")
+        return MjcfHand(path, geometry)
+    raise input_error(path, f"unknown hand model format '{path.suffix}' (use .urdf, or .xml for MJCF)")
