@@ -49,3 +49,16 @@ def guarded(fn: F) -> F:
 
 def stdout(text: str) -> None:
     sys.stdout.write(text + "\n")
+
+
+def frames_bar(episode: int, episodes: int, done: int, total: int, fps: float) -> None:
+    """A progress bar per episode on a terminal (one line per finished episode elsewhere)."""
+    width = 30
+    filled = int(width * done / max(1, total))
+    line = (f"episode {episode + 1}/{episodes} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames, "
+            f"{fps:,.0f} frames/s")
+    if sys.stderr.isatty():
+        sys.stderr.write("\r" + line + ("\n" if done == total else ""))
+        sys.stderr.flush()
+    elif done == total:
+        sys.stderr.write(line + "\n")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from pdx_cli.common import guarded, say
+from pdx_cli.common import frames_bar, guarded, say
 from pipelines.dataset import BuildRequest, relabel, run_build_dataset
 from pipelines.errors import PdxError
 
@@ -69,7 +69,7 @@ def build_dataset(
                        tau_palm=tau, hand_points=hand_points, object_points=object_points, geometry=geometry,
                        package_dirs=_package_dirs(package_dir), hand_root=hand_root, inside_test=inside_test,
                        seed=seed, workers=workers, zarr_format=zarr_format)
-    outcome = run_build_dataset(req, output, force=force, progress=say)
+    outcome = run_build_dataset(req, output, force=force, progress=say, frames_progress=frames_bar)
     if outcome.up_to_date:
         say(f"{output}: up to date (same inputs and parameters); use --force to rebuild")
         return

@@ -192,6 +192,7 @@ def _worker_episode(args: tuple[np.ndarray, np.ndarray, np.ndarray]) -> FrameBlo
 
 
 def _episode_blocks(scene: Scene, q: np.ndarray, poses: np.ndarray, valid: np.ndarray) -> FrameBlock:
+    """One episode's outputs, computed chunk by chunk (in a worker process)."""
     blocks = [compute_frames(scene, q[s:s + CHUNK_FRAMES], poses[s:s + CHUNK_FRAMES], valid[s:s + CHUNK_FRAMES])
               for s in range(0, len(q), CHUNK_FRAMES)]
     return FrameBlock(*(np.concatenate([getattr(b, k) for b in blocks]) for k in
@@ -208,9 +209,16 @@ class BuildOutcome:
     derived_regions: bool = False
 
 
-def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progress: Progress | None = None
-                      ) -> BuildOutcome:
-    """Run the build-dataset step; does nothing when ``out`` is up to date (unless ``force``)."""
+FramesProgress = Callable[[int, int, int, int, float], None]
+
+
+def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progress: Progress | None = None,
+                      frames_progress: FramesProgress | None = None) -> BuildOutcome:
+    """Run the build-dataset step; does nothing when ``out`` is up to date (unless ``force``).
+
+    ``frames_progress(episode, episodes, done, frames, frames_per_s)`` is called after every chunk
+    (after every episode with ``workers > 1``); without it one line per episode goes to ``progress``.
+    """
     req.check()
     say = progress or (lambda _m: None)
     episodes_art = open_artifact(req.episodes, EPISODES)
@@ -258,28 +266,40 @@ def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progres
             for s in range(0, total, chunk):
                 dst[s:s + chunk] = a[s:s + chunk]
         bounds = [(0 if e == 0 else int(ends[e - 1]), int(ends[e])) for e in range(len(ends))]
-        jobs = ((src["joint_pos"][a:b], src["object_pose"][a:b], src["pose_valid"][a:b].astype(bool))
-                for a, b in bounds)
-        if req.workers > 1:
+
+        def write_block(start: int, block: FrameBlock) -> None:
+            stop = start + len(block.valid)
+            cloud[start:stop] = block.point_cloud
+            eta_arr[start:stop] = block.hand_eta
+            prox_arr[start:stop] = block.prox
+            valid_arr[start:stop] = block.valid
+            traj_arr[start:stop] = phase_label(block.prox, scene.regions.palm, scene.regions.sizes, req.tau_palm)
+
+        def episode_inputs(a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            return src["joint_pos"][a:b], src["object_pose"][a:b], src["pose_valid"][a:b].astype(bool)
+
+        def report(e: int, done: int, a: int, b: int) -> None:
+            fps = (a + done) / max(1e-9, time.perf_counter() - start_time)
+            if frames_progress is not None:
+                frames_progress(e, len(bounds), done, b - a, fps)
+            elif done == b - a:
+                say(f"episode {e + 1}/{len(bounds)}: {b - a} frames ({fps:,.0f} frames/s so far)")
+
+        if req.workers > 1:  # whole episodes per worker process; each holds one episode's outputs
             # spawn, not fork: torch and open3d hold thread pools that a forked child would inherit locked
-            pool = ProcessPoolExecutor(req.workers, mp_context=multiprocessing.get_context("spawn"),
-                                       initializer=_worker_init, initargs=(req, joint_names, tracked))
-            results = pool.map(_worker_episode, jobs)
-        else:
-            pool = None
-            results = (_episode_blocks(scene, *job) for job in jobs)
-        try:
-            for e, ((a, b), block) in enumerate(zip(bounds, results, strict=True)):
-                cloud[a:b] = block.point_cloud
-                eta_arr[a:b] = block.hand_eta
-                prox_arr[a:b] = block.prox
-                valid_arr[a:b] = block.valid
-                traj_arr[a:b] = phase_label(block.prox, scene.regions.palm, scene.regions.sizes, req.tau_palm)
-                rate = b / max(1e-9, time.perf_counter() - start_time)
-                say(f"episode {e + 1}/{len(bounds)}: {b - a} frames ({rate:,.0f} frames/s so far)")
-        finally:
-            if pool is not None:
-                pool.shutdown()
+            with ProcessPoolExecutor(req.workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(req, joint_names, tracked)) as pool:
+                results = pool.map(_worker_episode, (episode_inputs(a, b) for a, b in bounds))
+                for e, ((a, b), block) in enumerate(zip(bounds, results, strict=True)):
+                    write_block(a, block)
+                    report(e, b - a, a, b)
+        else:  # chunk by chunk: memory does not grow with episode length or count
+            for e, (a, b) in enumerate(bounds):
+                q, poses, pose_valid = episode_inputs(a, b)
+                for s in range(0, b - a, CHUNK_FRAMES):
+                    sl = slice(s, s + CHUNK_FRAMES)
+                    write_block(a + s, compute_frames(scene, q[sl], poses[sl], pose_valid[sl]))
+                    report(e, min(s + CHUNK_FRAMES, b - a), a, b)
         w.array("meta/episode_ends", ends.astype(np.int64))
         w.array("meta/split", episodes_art.array("meta/split")[...], values=["train", "val"])
         part = np.concatenate([scene.samples.link] + [np.full(req.object_points, -1 - o) for o in range(len(tracked))])

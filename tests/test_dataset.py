@@ -367,3 +367,14 @@ def test_sample_hand_mjcf_matches_urdf(cli, chain_outputs: Path, tmp_path: Path)
     assert r.exit_code == 0, r.output
     a, b = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
     assert abs(a.attrs["contact_fraction"] - b.attrs["contact_fraction"]) < 0.02
+
+
+def test_package_paths_need_package_dirs(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    pkg = tmp_path / "pkg.urdf"
+    pkg.write_text(HAND.read_text().replace('filename="meshes/palm.obj"', 'filename="package://samplehand/meshes/palm.obj"'))
+    _bad(cli, chain_outputs, tmp_path, ["pkg.urdf", "--package-dir samplehand=DIR"], hand=pkg)
+    out, r = _build(cli, chain_outputs, tmp_path, "--package-dir", f"samplehand={HAND.parent}", hand=pkg)
+    assert r.exit_code == 0, r.output
+    assert "episode 4/4" in r.stderr and "frames/s" in r.stderr
+    a, b = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
+    np.testing.assert_array_equal(a.array("data/prox")[...], b.array("data/prox")[...])
