@@ -8,7 +8,8 @@ all frames at once, one bounded KD-tree query per chunk, open3d occupancy) and t
 (yourdfpy FK link by link, an unbounded cKDTree, trimesh's signed distance, one frame at a time)
 run on the same frames; the script prints frames/s of each, the speed-up, and the largest
 differences (hand points; distances within the kernel's bound). With --memory it also builds
-datasets of 1x and 10x the sample's episodes in child processes and prints their peak RSS.
+datasets of 1x and 10x the sample's episodes in child processes and prints their peak RSS, and
+times the whole build-dataset step on the 10x data with --workers 1 and 2.
 """
 
 from __future__ import annotations
@@ -35,14 +36,16 @@ from pipelines.synthetic import (
     sample_hand_urdf,
 )
 
-_MEMORY_CHILD = """
-import resource, sys
+_CHILD = """
+import resource, sys, time
 from pathlib import Path
 from pipelines.dataset import BuildRequest, run_build_dataset
-d = Path(sys.argv[1])
-run_build_dataset(BuildRequest(episodes=d / "episodes.zarr", objects=((None, d / "object.zarr"),),
-                               hand=Path(sys.argv[2])), d / "dataset.zarr")
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+d, points, workers = Path(sys.argv[1]), int(sys.argv[3]), int(sys.argv[4])
+t0 = time.perf_counter()
+out = run_build_dataset(BuildRequest(episodes=d / "episodes.zarr", objects=((None, d / "object.zarr"),),
+                                     hand=Path(sys.argv[2]), hand_points=points, object_points=points,
+                                     workers=workers), d / f"dataset_{points}_{workers}.zarr")
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, out.frames / (time.perf_counter() - t0))
 """
 
 
@@ -113,9 +116,17 @@ def memory(urdf: Path) -> None:
                 for name in ("ratios", "extents_rgbd", "extents_mesh", "views/points_kept", "views/points_removed"):
                     w.array(name, np.ones(3))
                 w.attrs(kappa=1.0)
-            out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(d), str(urdf)], capture_output=True,
+            out = subprocess.run([sys.executable, "-c", _CHILD, str(d), str(urdf), "512", "1"], capture_output=True,
                                  text=True, check=True)
-            print(f"memory: {4 * factor} episodes ({factor}x the sample): peak RSS {float(out.stdout):.0f} MiB")
+            rss, _ = map(float, out.stdout.split())
+            print(f"memory: {4 * factor} episodes ({factor}x the sample): peak RSS {rss:.0f} MiB")
+            if factor == 10:
+                for workers in (1, 2):
+                    out = subprocess.run([sys.executable, "-c", _CHILD, str(d), str(urdf), "1024", str(workers)],
+                                         capture_output=True, text=True, check=True)
+                    _, fps = map(float, out.stdout.split())
+                    print(f"end to end: pdx build-dataset, {4 * factor} episodes, 1024 + 1024 points, "
+                          f"--workers {workers}: {fps:,.0f} frames/s (worker start-up and writing included)")
 
 
 def main() -> None:

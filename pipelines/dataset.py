@@ -115,7 +115,7 @@ def _match_objects(req: BuildRequest, tracked: list[str]) -> list[Path]:
     return positional
 
 
-def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str]) -> Scene:
+def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str], query_threads: int = -1) -> Scene:
     """Load the hand and the objects, draw the samples, assign regions (deterministic)."""
     hand = load_hand(req.hand, req.geometry, req.package_dirs)
     links = hand.subtree(req.hand_root) if req.hand_root else list(hand.link_names)
@@ -132,7 +132,8 @@ def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str]) -
     fields = []
     for o, (name, path) in enumerate(zip(tracked, _match_objects(req, tracked), strict=True)):
         obj = load_calibrated_object(path)
-        fields.append(ObjectField(obj.mesh_m, req.object_points, req.seed + 1 + o, req.inside_test, name))
+        fields.append(ObjectField(obj.mesh_m, req.object_points, req.seed + 1 + o, req.inside_test, name,
+                                  query_threads))
     return Scene(hand, links, samples, regions, fields, tracked, joint_names,
                  ProximityConfig(sigma_m=req.sigma_m, inside_test=req.inside_test))
 
@@ -184,7 +185,10 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(req: BuildRequest, joint_names: list[str], tracked: list[str]) -> None:
-    _WORKER["scene"] = build_scene(req, joint_names, tracked)
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker process
+    _WORKER["scene"] = build_scene(req, joint_names, tracked, query_threads=1)
 
 
 def _worker_episode(args: tuple[np.ndarray, np.ndarray, np.ndarray]) -> FrameBlock:

@@ -36,11 +36,13 @@ class ProximityConfig:
 class ObjectField:
     """A calibrated object prepared for queries: surface samples, KD-tree, occupancy test (object frame)."""
 
-    def __init__(self, mesh_m: Mesh, n_points: int, seed: int, inside_test: bool, name: str = "object") -> None:
+    def __init__(self, mesh_m: Mesh, n_points: int, seed: int, inside_test: bool, name: str = "object",
+                 query_threads: int = -1) -> None:
         tm = trimesh.Trimesh(mesh_m.vertices, mesh_m.faces, process=False)
         samples, _ = trimesh.sample.sample_surface(tm, n_points, seed=seed)
         self.samples = np.asarray(samples, np.float64)
         self.tree = cKDTree(self.samples)
+        self.query_threads = query_threads  # -1: all cores; 1 inside worker processes
         self.lo, self.hi = mesh_m.vertices.min(axis=0), mesh_m.vertices.max(axis=0)
         self.scene = None
         if inside_test:
@@ -60,7 +62,8 @@ class ObjectField:
         near = np.flatnonzero(np.einsum("ij,ij->i", gap, gap) <= bound_m * bound_m)
         d = np.full(len(points), np.inf)
         if len(near):
-            d[near], _ = self.tree.query(points[near], k=1, distance_upper_bound=bound_m, workers=-1)
+            d[near], _ = self.tree.query(points[near], k=1, distance_upper_bound=bound_m,
+                                          workers=self.query_threads)
         if self.scene is not None:
             box = np.all((points >= self.lo) & (points <= self.hi), axis=1)
             if box.any():
