@@ -1,0 +1,100 @@
+"""Per-key normalisers fitted on the training split, kept as module buffers so checkpoints carry them.
+
+``limits`` maps each feature's [min, max] onto [-1, 1]; ``gaussian`` maps mean/std onto 0/1.
+Statistics are accumulated streaming (chunk by chunk), NaN values (invalid frames) ignored.
+A feature with no spread is passed through centred (scale 1) instead of divided by zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+MODES = ("limits", "gaussian")
+_EPS = 1e-8
+
+
+class StreamingStats:
+    """Count, sum, sum of squares, min and max per feature (last axis), ignoring NaN."""
+
+    def __init__(self, features: int) -> None:
+        self.count = np.zeros(features)
+        self.total = np.zeros(features)
+        self.total_sq = np.zeros(features)
+        self.lo = np.full(features, np.inf)
+        self.hi = np.full(features, -np.inf)
+
+    def update(self, x: np.ndarray) -> None:
+        x = np.asarray(x, dtype=np.float64).reshape(-1, len(self.count))
+        ok = np.isfinite(x)
+        z = np.where(ok, x, 0.0)
+        self.count += ok.sum(axis=0)
+        self.total += z.sum(axis=0)
+        self.total_sq += (z * z).sum(axis=0)
+        self.lo = np.minimum(self.lo, np.where(ok, x, np.inf).min(axis=0))
+        self.hi = np.maximum(self.hi, np.where(ok, x, -np.inf).max(axis=0))
+
+    @property
+    def mean(self) -> np.ndarray:
+        return self.total / np.maximum(self.count, 1)
+
+    @property
+    def std(self) -> np.ndarray:
+        return np.sqrt(np.maximum(self.total_sq / np.maximum(self.count, 1) - self.mean**2, 0.0))
+
+
+class Normalizer(nn.Module):
+    """``normalize(key, x)`` / ``unnormalize(key, y)`` over the last axis of tensors, per key."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.modes: dict[str, str] = {}
+
+    def fit(self, key: str, stats: StreamingStats, mode: str) -> None:
+        if mode not in MODES:
+            raise ValueError(f"normaliser mode must be one of {MODES}, got '{mode}'")
+        if (stats.count == 0).any():
+            raise ValueError(f"'{key}': a feature has no finite value to fit")
+        if mode == "limits":
+            centre, half = (stats.hi + stats.lo) / 2, (stats.hi - stats.lo) / 2
+        else:
+            centre, half = stats.mean, stats.std
+        scale = np.where(half > _EPS, half, 1.0)
+        self.register_buffer(f"{key}_offset", torch.as_tensor(centre, dtype=torch.float32))
+        self.register_buffer(f"{key}_scale", torch.as_tensor(scale, dtype=torch.float32))
+        self.modes[key] = mode
+
+    def normalize(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        return (x - getattr(self, f"{key}_offset")) / getattr(self, f"{key}_scale")
+
+    def unnormalize(self, key: str, y: torch.Tensor) -> torch.Tensor:
+        return y * getattr(self, f"{key}_scale") + getattr(self, f"{key}_offset")
+
+    def get_extra_state(self) -> dict[str, str]:
+        return dict(self.modes)
+
+    def set_extra_state(self, state: dict[str, str]) -> None:
+        self.modes = dict(state)
+
+    def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # noqa: ANN001 - torch's signature
+        for name in [k[len(prefix):] for k in state_dict if k.startswith(prefix) and not k.endswith("_extra_state")]:
+            if name not in self._buffers:
+                self.register_buffer(name, torch.empty_like(state_dict[prefix + name]))
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
+
+def fit_normalizer(arrays: dict[str, object], modes: dict[str, str], frames: np.ndarray,
+                   chunk_frames: int = 4096) -> Normalizer:
+    """Fit a Normalizer on the frames selected by the boolean mask ``frames`` (T,), reading the arrays
+    (zarr or numpy, first axis = frame) ``chunk_frames`` at a time; features are the last axis."""
+    norm = Normalizer()
+    for key, mode in modes.items():
+        arr = arrays[key]
+        stats = StreamingStats(int(arr.shape[-1]))
+        for start in range(0, len(frames), chunk_frames):
+            sel = frames[start:start + chunk_frames]
+            if sel.any():
+                stats.update(np.asarray(arr[start:start + chunk_frames])[sel])
+        norm.fit(key, stats, mode)
+    return norm

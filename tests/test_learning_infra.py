@@ -1,0 +1,80 @@
+"""Windows over episodes and normalisers: known answers, properties, round trips."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given
+from hypothesis import strategies as st
+
+from pipelines.learning.normalizer import Normalizer, StreamingStats, fit_normalizer
+from pipelines.learning.sampler import make_windows
+
+
+def test_windows_known_answer() -> None:
+    w = make_windows(np.array([5, 7]), horizon=4, pad_before=1, pad_after=2)
+    first = w.frames[w.episode == 0]
+    np.testing.assert_array_equal(first, [[0, 0, 1, 2], [0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 4], [3, 4, 4, 4]])
+    np.testing.assert_array_equal(w.padded[w.episode == 0][0], [True, False, False, False])
+    np.testing.assert_array_equal(w.padded[w.episode == 0][-1], [False, False, True, True])
+    second = w.frames[w.episode == 1]   # episode of 2 frames: [5, 6]
+    np.testing.assert_array_equal(second, [[5, 5, 6, 6], [5, 6, 6, 6]])
+
+
+def test_windows_select_episodes() -> None:
+    w = make_windows(np.array([3, 6, 9]), horizon=2, episodes=np.array([2]))
+    np.testing.assert_array_equal(w.frames, [[6, 7], [7, 8]])
+    assert not w.padded.any()
+
+
+@given(st.lists(st.integers(0, 30), min_size=1, max_size=6), st.integers(1, 8), st.integers(0, 4), st.integers(0, 4))
+def test_windows_properties(lengths: list[int], horizon: int, before: int, after: int) -> None:
+    ends = np.cumsum(lengths)
+    w = make_windows(ends, horizon, before, after)
+    starts = np.concatenate([[0], ends[:-1]])
+    for frames, padded, e in zip(w.frames, w.padded, w.episode, strict=True):
+        assert ((frames >= starts[e]) & (frames < ends[e])).all()        # never crosses an episode
+        inner = frames[~padded]
+        assert (np.diff(inner) == 1).all()                                # real frames are consecutive
+        assert (~padded).any()
+    b, a = min(before, horizon - 1), min(after, horizon - 1)
+    expected = sum(max(0, n - horizon + b + a + 1) for n in lengths if n > 0)
+    assert len(w) == expected
+
+
+def test_limits_and_gaussian_normalisers() -> None:
+    x = np.array([[0.0, 10.0, 5.0], [2.0, 30.0, 5.0], [np.nan, 20.0, 5.0]])
+    s = StreamingStats(3)
+    s.update(x[:2])
+    s.update(x[2:])
+    norm = Normalizer()
+    norm.fit("a", s, "limits")
+    norm.fit("b", s, "gaussian")
+    t = torch.tensor([[0.0, 10.0, 5.0], [2.0, 30.0, 5.0]])
+    np.testing.assert_allclose(norm.normalize("a", t).numpy(), [[-1, -1, 0], [1, 1, 0]], atol=1e-6)
+    g = norm.normalize("b", torch.tensor([[1.0, 20.0, 5.0]])).numpy()
+    np.testing.assert_allclose(g, [[0.0, 0.0, 0.0]], atol=1e-6)
+    np.testing.assert_allclose(norm.unnormalize("a", norm.normalize("a", t)).numpy(), t.numpy(), atol=1e-5)
+    with pytest.raises(ValueError, match="mode"):
+        norm.fit("c", s, "minmax")
+
+
+def test_normaliser_travels_in_the_state_dict() -> None:
+    s = StreamingStats(2)
+    s.update(np.array([[0.0, 1.0], [4.0, 3.0]]))
+    a = Normalizer()
+    a.fit("state", s, "limits")
+    b = Normalizer()
+    b.load_state_dict(a.state_dict())
+    x = torch.tensor([[1.0, 2.0]])
+    assert torch.equal(a.normalize("state", x), b.normalize("state", x)) and b.modes == {"state": "limits"}
+
+
+def test_fit_normalizer_streams_over_selected_frames() -> None:
+    data = np.arange(20, dtype=float).reshape(10, 2)
+    frames = np.zeros(10, bool)
+    frames[[1, 8]] = True
+    norm = fit_normalizer({"x": data}, {"x": "limits"}, frames, chunk_frames=3)
+    np.testing.assert_allclose(norm.x_offset.numpy(), [9.0, 10.0])
+    np.testing.assert_allclose(norm.x_scale.numpy(), [7.0, 7.0])
