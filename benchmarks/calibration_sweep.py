@@ -20,7 +20,8 @@ import time
 import numpy as np
 
 from pipelines.calibration import CalibrationConfig, calibrate
-from pipelines.calibration.inputs import Mesh, View
+from pipelines.calibration.inputs import View
+from pipelines.geometry.mesh import Mesh
 from pipelines.synthetic import SHAPES, SensorModel, default_intrinsics, random_object_pose, render_view, shape_mesh
 
 

@@ -366,14 +366,18 @@ class ArtifactWriter:
         self.root = zarr.open_group(str(self._tmp), mode="w-", zarr_format=self._zarr_format)
         return self
 
+    def _parent(self, name: str, dtype: np.dtype) -> tuple[zarr.Group, str]:
+        """The group that holds array ``name`` (created as needed) and the array's own name."""
+        assert self.root is not None, "use ArtifactWriter as a context manager"
+        if dtype.kind not in "biuf":
+            raise TypeError(f"artifact arrays hold numbers; '{name}' has dtype {dtype}")
+        parent, _, leaf = name.rpartition("/")
+        return (self.root.require_group(parent) if parent else self.root), leaf
+
     def array(self, name: str, data: np.ndarray, chunks: tuple[int, ...] | None = None, **attrs: Any) -> None:
         """Write an array at ``name`` (``group/name`` creates the group); ``attrs`` describe it."""
-        assert self.root is not None, "use ArtifactWriter as a context manager"
         data = np.asarray(data)
-        if data.dtype.kind not in "biuf":
-            raise TypeError(f"artifact arrays hold numbers; '{name}' has dtype {data.dtype}")
-        parent, _, leaf = name.rpartition("/")
-        group = self.root.require_group(parent) if parent else self.root
+        group, leaf = self._parent(name, data.dtype)
         arr = group.create_array(leaf, data=data, chunks=chunks if chunks is not None else "auto")
         if attrs:
             arr.attrs.update(attrs)
@@ -381,11 +385,7 @@ class ArtifactWriter:
     def create(self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...],
                fill_value: Any = 0, **attrs: Any) -> zarr.Array:
         """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory)."""
-        assert self.root is not None, "use ArtifactWriter as a context manager"
-        if np.dtype(dtype).kind not in "biuf":
-            raise TypeError(f"artifact arrays hold numbers; '{name}' has dtype {dtype}")
-        parent, _, leaf = name.rpartition("/")
-        group = self.root.require_group(parent) if parent else self.root
+        group, leaf = self._parent(name, np.dtype(dtype))
         arr = group.create_array(leaf, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value)
         if attrs:
             arr.attrs.update(attrs)

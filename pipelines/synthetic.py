@@ -13,8 +13,8 @@ import cv2
 import numpy as np
 import trimesh
 
-from pipelines.calibration.inputs import Mesh
 from pipelines.geometry.camera import Intrinsics
+from pipelines.geometry.mesh import Mesh
 from pipelines.geometry.raycast import render_depth
 from pipelines.geometry.rotations import random_rotations
 

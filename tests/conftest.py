@@ -12,7 +12,7 @@ import trimesh
 from typer.testing import CliRunner
 
 from pdx_cli.main import app
-from pipelines.calibration.inputs import Mesh
+from pipelines.geometry.mesh import Mesh
 from pipelines.synthetic import SensorModel, default_intrinsics, random_object_pose, render_view, shape_mesh
 
 REPO = Path(__file__).resolve().parent.parent

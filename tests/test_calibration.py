@@ -11,7 +11,8 @@ from scipy.spatial import cKDTree
 
 from pipelines.calibration import CalibrationConfig, calibrate
 from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig, clean_view
-from pipelines.calibration.inputs import Mesh, View, load_depth
+from pipelines.calibration.inputs import View, load_depth
+from pipelines.geometry.mesh import Mesh
 from pipelines.synthetic import SensorModel, default_intrinsics, random_object_pose, render_view, shape_mesh
 
 K = default_intrinsics(320, 240, 300.0)

@@ -14,9 +14,9 @@ from conftest import REPO, SAMPLE
 from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
-from pipelines.calibration.inputs import Mesh
 from pipelines.dataset import BuildRequest, build_scene, compute_frames, run_build_dataset
 from pipelines.geometry.hand_model import UrdfHand, allocate
+from pipelines.geometry.mesh import Mesh
 from pipelines.geometry.proximity import ObjectField, hand_distances, kernel, region_means
 from pipelines.geometry.proximity_reference import reference_distances, reference_hand_points
 from pipelines.ingest.step import load_episodes

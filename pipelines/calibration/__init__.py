@@ -11,9 +11,10 @@ import numpy as np
 
 from pipelines.calibration.cleaning import SEED_CLEANING, CleanCloud, CleaningConfig, clean_view
 from pipelines.calibration.fit import FitConfig, FitResult, fit_views
-from pipelines.calibration.inputs import Mesh, View
+from pipelines.calibration.inputs import View
 from pipelines.errors import PdxError
 from pipelines.geometry.boxes import obb_extents_minimal, obb_extents_pca, sorted_ratios
+from pipelines.geometry.mesh import Mesh
 
 METHODS = ("fit", "obb", "seed")
 

@@ -30,7 +30,8 @@ import trimesh
 from scipy.ndimage import map_coordinates
 from scipy.optimize import least_squares
 
-from pipelines.calibration.inputs import Mesh, View
+from pipelines.calibration.inputs import View
+from pipelines.geometry.mesh import Mesh
 from pipelines.geometry.raycast import cast_pixels, mesh_scene
 from pipelines.geometry.rotations import (
     principal_axes,

@@ -12,17 +12,10 @@ import trimesh
 
 from pipelines.errors import input_error
 from pipelines.geometry.camera import Intrinsics
+from pipelines.geometry.mesh import Mesh
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 DEPTH_QUANTISATION = ("nearest", "floor")
-
-
-@dataclass(frozen=True)
-class Mesh:
-    """A triangle mesh in its own frame and units: vertices (V, 3) float64, faces (F, 3) int64."""
-
-    vertices: np.ndarray
-    faces: np.ndarray
 
 
 @dataclass(frozen=True)

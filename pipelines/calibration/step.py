@@ -23,9 +23,10 @@ from pipelines.artifacts import (
 from pipelines.calibration import METHODS, Calibration, CalibrationConfig, Progress, calibrate
 from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig
 from pipelines.calibration.fit import FitConfig
-from pipelines.calibration.inputs import MESH_SUFFIXES, Mesh, load_intrinsics, load_mesh, load_view
+from pipelines.calibration.inputs import MESH_SUFFIXES, load_intrinsics, load_mesh, load_view
 from pipelines.calibration.report import check_report_folder, write_report
 from pipelines.errors import PdxError, input_error
+from pipelines.geometry.mesh import Mesh
 
 EXPORT_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
 

@@ -15,8 +15,8 @@ import open3d as o3d
 import trimesh
 from scipy.spatial import cKDTree
 
-from pipelines.calibration.inputs import Mesh
 from pipelines.errors import PdxError
+from pipelines.geometry.mesh import Mesh
 
 
 @dataclass(frozen=True)

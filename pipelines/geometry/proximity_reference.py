@@ -12,7 +12,7 @@ import numpy as np
 import trimesh
 from scipy.spatial import cKDTree
 
-from pipelines.calibration.inputs import Mesh
+from pipelines.geometry.mesh import Mesh
 
 
 def reference_hand_points(urdf: Path, joint_names: list[str], q: np.ndarray, link_names: list[str],
