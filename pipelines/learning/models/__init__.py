@@ -1,0 +1,1 @@
+"""Small single-purpose torch modules of ProxiDex (seed App. B)."""

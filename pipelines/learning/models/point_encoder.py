@@ -1,0 +1,60 @@
+"""Observation encoder E_theta: interaction cloud + robot state -> z^obs (DP3-style point MLP).
+
+Each point's input is its xyz (normalised) and a one-hot part code — hand, or object k — built
+from the dataset's ``meta/point_part`` and kept as a registered buffer, so the encoder can tell
+hand from object points without relying on their positions. Per-point MLP with LayerNorm,
+max-pool over the points that are present (object points of an invalid frame are NaN and are
+left out of the pool), projection to the point feature, fused with a state MLP.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from pipelines.learning.models.vae import mlp
+
+
+def part_codes(point_part: torch.Tensor) -> torch.Tensor:
+    """One-hot part code (N, 1 + O): column 0 hand (part >= 0), column 1 + k object k (part = -1 - k)."""
+    objects = int((-point_part[point_part < 0] - 1).max().item()) + 1 if (point_part < 0).any() else 0
+    codes = torch.zeros(len(point_part), 1 + objects)
+    codes[point_part >= 0, 0] = 1.0
+    obj = point_part < 0
+    codes[obj, 1 + (-point_part[obj] - 1)] = 1.0
+    return codes
+
+
+class PointEncoder(nn.Module):
+    """(B, N, 3) cloud -> (B, feature): per-point MLP, masked max-pool, projection."""
+
+    def __init__(self, point_part: torch.Tensor, feature: int = 128, hidden: tuple[int, ...] = (64, 128, 256)) -> None:
+        super().__init__()
+        self.register_buffer("codes", part_codes(point_part))
+        self.point_mlp = mlp([3 + self.codes.shape[1], *hidden])
+        self.final = nn.Sequential(nn.LayerNorm(hidden[-1]), nn.Mish())
+        self.project = nn.Sequential(nn.Linear(hidden[-1], feature), nn.LayerNorm(feature))
+
+    def forward(self, cloud: torch.Tensor) -> torch.Tensor:
+        present = torch.isfinite(cloud).all(dim=-1)                       # (B, N)
+        x = torch.where(present[..., None], cloud, torch.zeros_like(cloud))
+        codes = self.codes.expand(cloud.shape[0], -1, -1)
+        h = self.final(self.point_mlp(torch.cat([x, codes], dim=-1)))      # (B, N, H)
+        h = h.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
+        h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))         # a frame with no point at all
+        return self.project(h)
+
+
+class ObservationEncoder(nn.Module):
+    """z^obs = fuse(point feature, state MLP); ``latent`` = output size."""
+
+    def __init__(self, point_part: torch.Tensor, state_dim: int, feature: int = 128, state_hidden: int = 64,
+                 latent: int = 128, hidden: tuple[int, ...] = (64, 128, 256)) -> None:
+        super().__init__()
+        self.points = PointEncoder(point_part, feature, hidden)
+        self.state = mlp([state_dim, state_hidden, state_hidden])
+        self.fuse = mlp([feature + state_hidden, latent, latent])
+        self.latent = latent
+
+    def forward(self, cloud: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return self.fuse(torch.cat([self.points(cloud), self.state(state)], dim=-1))

@@ -1,0 +1,105 @@
+"""Stage-1 modules: shapes, masks, losses on analytic inputs, config overrides."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import pytest
+import torch
+
+from pipelines.errors import PdxError
+from pipelines.learning.config import flatten, override, parse_sets
+from pipelines.learning.models.fdm import ForwardDynamicsModel
+from pipelines.learning.models.heads import InverseDifferentialModule, PhaseHead
+from pipelines.learning.models.point_encoder import ObservationEncoder, part_codes
+from pipelines.learning.models.vae import ProximityVAE, vae_loss
+
+PART = torch.tensor([0, 0, 1, 2, -1, -1, -2])
+
+
+def test_part_codes() -> None:
+    codes = part_codes(PART)
+    assert codes.shape == (7, 3)
+    assert codes[:4, 0].eq(1).all() and codes[4:6, 1].eq(1).all() and codes[6, 2] == 1
+
+
+def test_encoder_shapes_and_masked_pool() -> None:
+    torch.manual_seed(0)
+    enc = ObservationEncoder(PART, state_dim=5, feature=16, state_hidden=8, latent=12, hidden=(8, 16))
+    cloud = torch.randn(2, 7, 3)
+    state = torch.randn(2, 5)
+    z = enc(cloud, state)
+    assert z.shape == (2, 12) and torch.isfinite(z).all()
+    # Object points of an invalid frame are NaN: the pool ignores them, the output stays finite,
+    # and it equals the encoding with those points removed from the pool.
+    nan_cloud = cloud.clone()
+    nan_cloud[1, 4:] = float("nan")
+    z_nan = enc(nan_cloud, state)
+    assert torch.isfinite(z_nan).all() and torch.equal(z_nan[0], z[0])
+    pooled = enc.points(nan_cloud[1:2])
+    moved = nan_cloud[1:2].clone()
+    moved[0, 4:] = float("nan")
+    assert torch.allclose(pooled, enc.points(moved))
+    assert "points.codes" in enc.state_dict()
+
+
+def test_vae_loss_analytic() -> None:
+    target = torch.tensor([[1.0, 0.0]])
+    recon = torch.tensor([[0.0, 0.0]])
+    mu, log_var = torch.zeros(1, 3), torch.zeros(1, 3)
+    assert vae_loss(recon, target, mu, log_var, torch.ones(1)).item() == pytest.approx(1.0)
+    mu = torch.ones(1, 3)
+    assert vae_loss(recon, target, mu, log_var, torch.ones(1)).item() == pytest.approx(1.0 + 0.01 * 1.5)
+    assert vae_loss(recon, target, mu, log_var, torch.zeros(1)).item() == 0.0
+    vae = ProximityVAE(regions=4, latent=2, hidden=8).eval()
+    out, m, _ = vae(torch.rand(3, 4))
+    assert out.shape == (3, 4) and torch.equal(vae.decoder(m), out)  # eval: the mean, deterministic
+
+
+def test_fdm_masks_unused_actions_and_predicts_deterministically() -> None:
+    torch.manual_seed(0)
+    fdm = ForwardDynamicsModel(latent=6, action_dim=3, horizon=2, hidden=16, depth=2, action_embed=4,
+                               diffusion_steps=10)
+    for p in fdm.parameters():  # adaLN-Zero starts as identity: perturb so the test can see the conditioning
+        p.data.add_(0.1 * torch.randn_like(p))
+    z = torch.randn(4, 6)
+    a = torch.randn(4, 2, 3)
+    h1 = torch.ones(4, dtype=torch.long)
+    other = a.clone()
+    other[:, 1] += 5.0  # a_{t+1} does not matter for h = 1 ...
+    assert torch.allclose(fdm.predict(z, a, h1), fdm.predict(z, other, h1))
+    h2 = torch.full((4,), 2, dtype=torch.long)
+    assert not torch.allclose(fdm.predict(z, a, h2), fdm.predict(z, other, h2))  # ... but does for h = 2
+    assert torch.equal(fdm.predict(z, a, h2), fdm.predict(z, a, h2))
+    x0 = torch.randn(4, 6)
+    last = torch.full((4,), 9, dtype=torch.long)
+    assert fdm.noise(x0, last, torch.zeros(4, 6)).abs().max() < x0.abs().max()
+
+
+def test_heads_shapes() -> None:
+    assert InverseDifferentialModule(6, 3, hidden=8)(torch.randn(5, 6)).shape == (5, 3)
+    assert PhaseHead(6, hidden=8)(torch.randn(5, 6)).shape == (5,)
+
+
+@dataclass
+class _Inner:
+    hidden: int = 256
+    rate: float = 0.1
+
+
+@dataclass
+class _Outer:
+    fdm: _Inner = field(default_factory=_Inner)
+    flag: bool = False
+    name: str = "a"
+
+
+def test_config_overrides_and_suggestions() -> None:
+    cfg = override(_Outer(), parse_sets(["fdm.hidden=128", "flag=true", "fdm.rate=0.5", "name=b"]))
+    assert flatten(cfg) == {"fdm.hidden": 128, "fdm.rate": 0.5, "flag": True, "name": "b"}
+    with pytest.raises(PdxError, match="no config key 'fdm.hiden'; did you mean 'fdm.hidden'"):
+        override(_Outer(), {"fdm.hiden": 3})
+    with pytest.raises(PdxError, match="whole number"):
+        override(_Outer(), parse_sets(["fdm.hidden=1.5"]))
+    with pytest.raises(PdxError, match="KEY=VALUE"):
+        parse_sets(["fdm.hidden"])
