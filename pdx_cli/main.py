@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from pdx_cli import calibrate, dataset, ingest, inspect, run
+from pdx_cli import calibrate, dataset, ingest, inspect, run, train
 from pdx_cli.common import DEBUG
 from pipelines import __version__
 
@@ -44,4 +44,5 @@ app.command("build-dataset", no_args_is_help=True)(dataset.build_dataset)
 app.command("label", no_args_is_help=True)(dataset.label)
 app.command("viz", no_args_is_help=True)(dataset.viz)
 app.command("inspect", no_args_is_help=True)(inspect.inspect)
+app.add_typer(train.app, name="train")
 app.command("run", no_args_is_help=True)(run.run)

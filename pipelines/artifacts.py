@@ -59,7 +59,9 @@ DATASET = ArtifactKind(
      "meta/region_sizes"),
 )
 
-KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET)}
+STAGE1_MODEL = ArtifactKind("stage1-model", 1, ("meta/point_part", "metrics/epoch"))
+
+KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL)}
 
 
 # --------------------------------------------------------------------------- digests

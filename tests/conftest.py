@@ -65,3 +65,12 @@ def box_view(tmp_path: Path) -> dict[str, Path]:
 def unit_cube() -> Mesh:
     tm = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
     return Mesh(np.asarray(tm.vertices, float), np.asarray(tm.faces, np.int64))
+
+
+@pytest.fixture(scope="session")
+def chain_outputs(tmp_path_factory) -> Path:
+    """The sample pipeline run once per test session (calibrate, ingest, build-dataset, viz)."""
+    out = tmp_path_factory.mktemp("chain")
+    r = CliRunner().invoke(app, ["run", str(SAMPLE / "pipeline.toml"), "--out", str(out)])
+    assert r.exit_code == 0, r.output
+    return out

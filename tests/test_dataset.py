@@ -99,18 +99,6 @@ def test_hand_root_limits_samples_to_the_hand() -> None:
     assert "hand_base_link" in links and "rm75_link_3" not in links and "index_tip" in links
 
 
-@pytest.fixture(scope="module")
-def chain_outputs(tmp_path_factory) -> Path:
-    from typer.testing import CliRunner
-
-    from pdx_cli.main import app
-
-    out = tmp_path_factory.mktemp("chain")
-    r = CliRunner().invoke(app, ["run", str(SAMPLE / "pipeline.toml"), "--out", str(out)])
-    assert r.exit_code == 0, r.output
-    return out
-
-
 def test_fast_path_matches_the_reference(chain_outputs: Path) -> None:
     ep = load_episodes(chain_outputs / "episodes.zarr")
     req = BuildRequest(episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),),

@@ -42,6 +42,11 @@ def _flatten_mapping(data: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def _convert(value: Any, target: Any, key: str) -> Any:
+    if isinstance(value, str) and target in (int, float):
+        try:
+            return target(value)
+        except ValueError:
+            pass
     if isinstance(value, str) and target is not str:
         try:
             value = yaml.safe_load(value)

@@ -1,0 +1,97 @@
+"""Training data: windows of frames read from a ``dataset`` artifact through a chunk cache.
+
+Arrays are read a chunk (256 frames) at a time and kept in a per-process LRU cache, never the
+whole dataset at once unless it fits the cache. Windows come from :mod:`pipelines.learning.sampler`.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipelines.artifacts import DATASET, Artifact, open_artifact
+from pipelines.errors import PdxError
+from pipelines.learning.sampler import Windows, make_windows
+
+KEYS = ("point_cloud", "state", "action", "prox", "traj", "valid")
+
+
+class FrameStore:
+    """Random access to the per-frame arrays of a dataset artifact, chunk by chunk (LRU cache)."""
+
+    def __init__(self, artifact: Artifact, cache_bytes: int = 1 << 30) -> None:
+        self.art = artifact
+        self.arrays = {k: artifact.array(f"data/{k}") for k in KEYS}
+        self.chunk = int(self.arrays["point_cloud"].chunks[0])
+        row = sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in self.arrays.values())
+        self.max_chunks = max(2, cache_bytes // max(1, row * self.chunk))
+        self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
+
+    def _chunk(self, c: int) -> dict[str, np.ndarray]:
+        if c in self._cache:
+            self._cache.move_to_end(c)
+            return self._cache[c]
+        s = slice(c * self.chunk, (c + 1) * self.chunk)
+        block = {k: np.asarray(a[s]) for k, a in self.arrays.items()}
+        self._cache[c] = block
+        if len(self._cache) > self.max_chunks:
+            self._cache.popitem(last=False)
+        return block
+
+    def frames(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """Arrays for frame indices ``idx`` (any shape), keyed as KEYS."""
+        flat = idx.reshape(-1)
+        out = {k: np.empty((len(flat), *a.shape[1:]), dtype=a.dtype) for k, a in self.arrays.items()}
+        chunks = flat // self.chunk
+        for c in np.unique(chunks):
+            sel = chunks == c
+            block = self._chunk(int(c))
+            local = flat[sel] - c * self.chunk
+            for k in KEYS:
+                out[k][sel] = block[k][local]
+        return {k: v.reshape(*idx.shape, *v.shape[1:]) for k, v in out.items()}
+
+
+class WindowDataset(torch.utils.data.Dataset):
+    """Windows (``horizon`` frames from t) of one split; items are dicts of tensors plus masks:
+    ``valid`` (frame valid and not padding) per window frame."""
+
+    def __init__(self, path: Path | str, split: str, horizon: int, pad_after: int,
+                 cache_bytes: int = 1 << 30) -> None:
+        art = open_artifact(path, DATASET)
+        split_flags = art.array("meta/split")[...]
+        want = {"train": 0, "val": 1}[split]
+        episodes = np.flatnonzero(split_flags == want)
+        if len(episodes) == 0:
+            raise PdxError(f"{path}: no '{split}' episodes (the dataset's split has "
+                           f"{int((split_flags == 0).sum())} train, {int((split_flags == 1).sum())} val); "
+                           "ingest more episodes or change --val-fraction")
+        self.path, self.split = Path(path), split
+        self.windows: Windows = make_windows(art.array("meta/episode_ends")[...], horizon, 0, pad_after, episodes)
+        self.store = FrameStore(art, cache_bytes)
+        self.artifact = art
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        f = self.store.frames(self.windows.frames[i])
+        valid = f["valid"].astype(bool) & ~self.windows.padded[i]
+        return {
+            "point_cloud": torch.from_numpy(f["point_cloud"].astype(np.float32)),
+            "state": torch.from_numpy(f["state"].astype(np.float32)),
+            "action": torch.from_numpy(f["action"].astype(np.float32)),
+            "prox": torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32))),
+            "traj": torch.from_numpy(f["traj"].astype(np.float32)),
+            "valid": torch.from_numpy(valid),
+        }
+
+    def train_frames(self) -> np.ndarray:
+        """Boolean mask (T,) of the valid frames of this split's episodes (for fitting normalisers)."""
+        total = self.artifact.array("data/valid").shape[0]
+        mask = np.zeros(total, bool)
+        mask[np.unique(self.windows.frames[~self.windows.padded])] = True
+        return mask & self.artifact.array("data/valid")[...].astype(bool)

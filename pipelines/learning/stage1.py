@@ -1,0 +1,204 @@
+"""Stage 1: latent interaction dynamics (seed Sec. 4.2, App. B.1, Table 4).
+
+Proximity VAE (pre-trained alone, then frozen; its posterior mean is the proximity target),
+observation encoder, FDM, IDM and phase head trained jointly with
+``L = l_v L_vae + l_f L_for + l_c L_inv + l_t L_traj``.
+
+Choices where the seed is silent (docs/training.md):
+- the FDM's targets z_{t+h} come from an EMA copy of the encoder (decay ``target_ema``) under
+  stop-gradient, as AFRO does: a target taken from the trained encoder itself can collapse to a
+  constant latent that makes L_for trivially zero; the per-dimension std of z^obs is logged;
+- action dropout (p = 0.1): a sample's action sequence is replaced by zeros, so the FDM also
+  learns the action-free prior and does not rely on every command being present;
+- negative sampling (p = 0.1): a sample's actions are swapped with another sample's in the batch
+  and the FDM's prediction for them is pushed at least ``negative_margin`` (mean squared error,
+  latent units) away from the true future: the dynamics must depend on the actions.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pipelines.learning.models.fdm import ForwardDynamicsModel
+from pipelines.learning.models.heads import InverseDifferentialModule, PhaseHead
+from pipelines.learning.models.point_encoder import ObservationEncoder
+from pipelines.learning.models.vae import ProximityVAE, vae_loss
+from pipelines.learning.normalizer import Normalizer
+
+
+@dataclass
+class VAEConfig:
+    latent: int = 16
+    hidden: int = 128
+    lambda_rec: float = 1.0
+    lambda_kl: float = 0.01
+    epochs: int = 100
+
+
+@dataclass
+class EncoderConfig:
+    point_feature: int = 128
+    point_hidden: int = 256
+    state_hidden: int = 64
+    latent: int = 128
+
+
+@dataclass
+class FDMConfig:
+    hidden: int = 256
+    depth: int = 3
+    action_embed: int = 16
+    horizon: int = 2
+    diffusion_steps: int = 100
+
+
+@dataclass
+class LossConfig:
+    vae: float = 1.0
+    forward: float = 1.0
+    inverse: float = 1.0
+    traj: float = 1.0
+
+
+@dataclass
+class OptimConfig:
+    lr: float = 5e-5
+    weight_decay: float = 1e-6
+    batch_size: int = 64
+    epochs: int = 301          # all of stage 1: VAE pre-training epochs included
+    max_steps: int = 0         # 0: no limit
+    seed: int = 0
+
+
+@dataclass
+class Stage1Config:
+    vae: VAEConfig = field(default_factory=VAEConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    fdm: FDMConfig = field(default_factory=FDMConfig)
+    idm_hidden: int = 256
+    loss: LossConfig = field(default_factory=LossConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    action_dropout: float = 0.1
+    negative_sampling: float = 0.1
+    negative_margin: float = 1.0
+    target_ema: float = 0.99
+
+
+def preset(name: str) -> Stage1Config:
+    """``default`` (the seed's Table 4) or ``tiny`` (small and short, for tests and the demo)."""
+    if name == "default":
+        return Stage1Config()
+    if name == "tiny":
+        return Stage1Config(
+            vae=VAEConfig(latent=8, hidden=32, epochs=4),
+            encoder=EncoderConfig(point_feature=32, point_hidden=64, state_hidden=16, latent=32),
+            fdm=FDMConfig(hidden=64, depth=2, action_embed=8, diffusion_steps=20),
+            idm_hidden=64,
+            optim=OptimConfig(lr=1e-3, batch_size=32, epochs=12),
+        )
+    raise ValueError(f"unknown preset '{name}' (default, tiny)")
+
+
+class Stage1Model(nn.Module):
+    """All stage-1 modules and the normaliser, so one state dict holds everything."""
+
+    def __init__(self, cfg: Stage1Config, point_part: torch.Tensor, state_dim: int, action_dim: int,
+                 regions: int, normalizer: Normalizer) -> None:
+        super().__init__()
+        e = cfg.encoder
+        self.cfg = cfg
+        self.normalizer = normalizer
+        self.vae = ProximityVAE(regions, cfg.vae.latent, cfg.vae.hidden)
+        self.encoder = ObservationEncoder(point_part, state_dim, e.point_feature, e.state_hidden, e.latent,
+                                          (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden))
+        self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
+        f = cfg.fdm
+        self.fdm = ForwardDynamicsModel(e.latent, action_dim, f.horizon, f.hidden, f.depth, f.action_embed,
+                                        f.diffusion_steps)
+        self.idm = InverseDifferentialModule(e.latent, cfg.vae.latent, cfg.idm_hidden)
+        self.phase = PhaseHead(e.latent, max(16, e.latent))
+
+    def encode(self, cloud: torch.Tensor, state: torch.Tensor, target: bool = False) -> torch.Tensor:
+        """z^obs of raw (unnormalised) clouds (B, N, 3) and states (B, S)."""
+        enc = self.target_encoder if target else self.encoder
+        return enc(self.normalizer.normalize("point_cloud", cloud), self.normalizer.normalize("state", state))
+
+    @torch.no_grad()
+    def update_target(self) -> None:
+        d = self.cfg.target_ema
+        for t, s in zip(self.target_encoder.parameters(), self.encoder.parameters(), strict=True):
+            t.mul_(d).add_(s.detach(), alpha=1 - d)
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    m = mask.float()
+    return (x * m).sum() / m.sum().clamp(min=1.0)
+
+
+def vae_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
+    """VAE pre-training loss on every valid frame of the windows."""
+    prox = batch["prox"].flatten(0, 1)
+    weight = batch["valid"].flatten().float()
+    recon, mu, log_var = model.vae(prox)
+    loss = vae_loss(recon, prox, mu, log_var, weight, model.cfg.vae.lambda_rec, model.cfg.vae.lambda_kl)
+    return loss, {"vae": loss.item()}
+
+
+def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generator: torch.Generator
+                    ) -> tuple[torch.Tensor, dict[str, float]]:
+    """L_for + L_inv + L_traj (+ negative term) with the VAE frozen; windows hold frames t..t+H."""
+    cfg = model.cfg
+    H = cfg.fdm.horizon
+    cloud, state, action = batch["point_cloud"], batch["state"], batch["action"]
+    valid = batch["valid"]                                              # (B, 1 + H)
+    B = cloud.shape[0]
+    device = cloud.device
+    z_t = model.encode(cloud[:, 0], state[:, 0])
+    with torch.no_grad():
+        targets = model.encode(cloud[:, 1:].flatten(0, 1), state[:, 1:].flatten(0, 1), target=True).view(B, H, -1)
+        mu_prox, _ = model.vae.posterior(batch["prox"][:, 1:].flatten(0, 1))
+        mu_prox = mu_prox.view(B, H, -1)
+    actions = model.normalizer.normalize("action", action[:, :H])
+    drop = torch.rand(B, generator=generator, device=device) < cfg.action_dropout
+    actions = torch.where(drop[:, None, None], torch.zeros_like(actions), actions)
+
+    loss_for = torch.zeros((), device=device)
+    loss_inv = torch.zeros((), device=device)
+    previous = z_t
+    for h in range(1, H + 1):
+        mask = valid[:, 0] & valid[:, h]
+        hh = torch.full((B,), h, dtype=torch.long, device=device)
+        step = torch.randint(0, cfg.fdm.diffusion_steps, (B,), generator=generator, device=device)
+        eps = torch.randn(targets[:, h - 1].shape, generator=generator, device=device)
+        pred = model.fdm(model.fdm.noise(targets[:, h - 1], step, eps), step, z_t, actions, hh)
+        loss_for = loss_for + _masked_mean(((pred - targets[:, h - 1]) ** 2).mean(-1), mask)
+        z_prox = model.idm(pred - previous)
+        loss_inv = loss_inv + _masked_mean(((z_prox - mu_prox[:, h - 1]) ** 2).sum(-1), mask)
+        previous = pred
+    loss_for, loss_inv = loss_for / H, loss_inv / H
+
+    neg = (torch.rand(B, generator=generator, device=device) < cfg.negative_sampling) & valid[:, 0] & valid[:, 1]
+    loss_neg = torch.zeros((), device=device)
+    if neg.any() and B > 1:
+        perm = torch.randperm(B, generator=generator, device=device)
+        h1 = torch.ones(B, dtype=torch.long, device=device)
+        wrong = model.fdm.predict(z_t, actions[perm], h1)
+        err = ((wrong - targets[:, 0]) ** 2).mean(-1)
+        loss_neg = _masked_mean(F.relu(cfg.negative_margin - err), neg & (perm != torch.arange(B, device=device)))
+
+    logit = model.phase(z_t)
+    loss_traj = _masked_mean(F.binary_cross_entropy_with_logits(logit, batch["traj"][:, 0], reduction="none"),
+                             valid[:, 0])
+    w = cfg.loss
+    total = w.forward * (loss_for + loss_neg) + w.inverse * loss_inv + w.traj * loss_traj
+    with torch.no_grad():
+        acc = _masked_mean(((logit > 0).float() == batch["traj"][:, 0]).float(), valid[:, 0])
+        z_std = z_t[valid[:, 0]].std(dim=0).mean() if int(valid[:, 0].sum()) > 1 else torch.zeros(())
+    parts = {"forward": loss_for, "inverse": loss_inv, "traj": loss_traj, "negative": loss_neg, "phase_acc": acc,
+             "z_std": z_std}
+    return total, {k: v.item() for k, v in parts.items()}

@@ -1,0 +1,106 @@
+"""Stage-1 training on the sample dataset: losses fall, save/load and resume are exact, bad inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_cli_calibrate import _one_line_error
+
+from pipelines.artifacts import open_artifact
+from pipelines.learning.data import WindowDataset
+from pipelines.learning.stage1 import preset
+from pipelines.learning.train_stage1 import load_stage1, train_stage1
+
+
+def _tiny(epochs: int = 8, vae_epochs: int = 3, max_steps: int = 0) -> object:
+    cfg = preset("tiny")
+    return dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, epochs=vae_epochs),
+                               optim=dataclasses.replace(cfg.optim, epochs=epochs, max_steps=max_steps))
+
+
+@pytest.fixture(scope="module")
+def trained(chain_outputs: Path, tmp_path_factory) -> tuple[Path, list[dict[str, float]]]:
+    out = tmp_path_factory.mktemp("s1") / "stage1.zarr"
+    outcome = train_stage1(chain_outputs / "dataset.zarr", out, _tiny(epochs=20, vae_epochs=14), "cpu",
+                           checkpoint_every=1)
+    return out, outcome.metrics
+
+
+def test_losses_fall_and_latent_does_not_collapse(trained) -> None:
+    _, metrics = trained
+    vae = [m for m in metrics if m["phase"] == 0]
+    joint = [m for m in metrics if m["phase"] == 1]
+    assert vae[-1]["val_vae"] < 0.8 * vae[0]["val_vae"]
+    for key in ("val_forward", "val_inverse", "val_traj"):
+        assert joint[-1][key] < joint[0][key], key
+    assert joint[-1]["val_phase_acc"] > 0.9
+    assert min(m["val_z_std"] for m in joint) > 0.05
+
+
+def test_vae_reconstructs_far_below_the_data_variance(trained, chain_outputs: Path) -> None:
+    path, _ = trained
+    model = load_stage1(path)
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    prox = art.array("data/prox")[...]
+    prox = torch.as_tensor(prox[np.isfinite(prox).all(axis=1)])
+    with torch.no_grad():
+        recon, _, _ = model.vae(prox)
+    mse = ((recon - prox) ** 2).sum(1).mean().item()
+    variance = ((prox - prox.mean(0)) ** 2).sum(1).mean().item()
+    assert mse < 0.25 * variance
+
+
+def test_artifact_round_trip_is_bit_identical(trained, chain_outputs: Path) -> None:
+    path, metrics = trained
+    art = open_artifact(path)
+    assert art.meta.kind == "stage1-model" and art.meta.inputs[0].kind == "dataset"
+    assert art.array("metrics/val_traj").shape == (len(metrics),)
+    assert (path.parent / "stage1.zarr.metrics.csv").read_text().startswith("epoch,")
+    a, b = load_stage1(path), load_stage1(path)
+    state = torch.load(path.parent / "stage1.zarr.ckpt", weights_only=False)["model"]
+    data = WindowDataset(chain_outputs / "dataset.zarr", "val", 3, 2)
+    batch = torch.utils.data.default_collate([data[i] for i in range(8)])
+    za = a.encode(batch["point_cloud"][:, 0], batch["state"][:, 0])
+    assert torch.equal(za, b.encode(batch["point_cloud"][:, 0], batch["state"][:, 0]))
+    for name, value in a.state_dict().items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, state[name]), name
+
+
+def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
+    ds = chain_outputs / "dataset.zarr"
+    straight = train_stage1(ds, tmp_path / "a.zarr", _tiny(epochs=5, vae_epochs=2), "cpu", checkpoint_every=1)
+    steps_per_epoch = int(straight.metrics[0]["step"])
+    train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=5, vae_epochs=2, max_steps=3 * steps_per_epoch), "cpu",
+                 checkpoint_every=1)
+    resumed = train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=5, vae_epochs=2), "cpu", resume=True, force=True,
+                           checkpoint_every=1)
+    assert [m.get("val_forward") for m in resumed.metrics] == [m.get("val_forward") for m in straight.metrics]
+    a, b = load_stage1(tmp_path / "a.zarr").state_dict(), load_stage1(tmp_path / "b.zarr").state_dict()
+    for name in a:
+        if isinstance(a[name], torch.Tensor):
+            assert torch.equal(a[name], b[name]), name
+
+
+def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    out = tmp_path / "s.zarr"
+    r = cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--epochs", "4",
+            "--set", "vae.epochs=2", "-o", str(out), "--device", "cpu")
+    assert r.exit_code == 0, r.output
+    assert "samples/s" in r.stderr and out.is_dir()
+    _one_line_error(cli("train", "stage1", str(chain_outputs / "episodes.zarr"), "--preset", "tiny", "-o",
+                        str(tmp_path / "x.zarr")), "expected a 'dataset' artifact, found 'episodes'")
+    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--set", "fdm.hiden=4", "-o",
+                        str(tmp_path / "x.zarr")), "did you mean 'fdm.hidden'")
+    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "huge", "-o",
+                        str(tmp_path / "x.zarr")), "--preset")
+    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--resume",
+                        "-o", str(tmp_path / "new.zarr")), "no checkpoint")
+    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--set",
+                        "optim.lr=1e30", "--set", "vae.epochs=1", "--epochs", "3", "-o", str(tmp_path / "n.zarr")),
+                    "loss is", "at step")
+    assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "n.zarr").exists()
