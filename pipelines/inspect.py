@@ -110,7 +110,7 @@ def render_text(desc: dict[str, Any]) -> str:
     if desc["attrs"]:
         lines.append("  attributes")
         for k, v in sorted(desc["attrs"].items()):
-            lines.append(f"    {k} = {_fmt_num(v) if isinstance(v, float) else repr(v)}")
+            lines.append(f"    {k} = {_fmt_num(v) if isinstance(v, float) else _short(v)}")
     for g, attrs in sorted(desc["group_attrs"].items()):
         lines.append(f"  group {g}")
         lines += [f"    {k} = {_short(v)}" for k, v in attrs.items()]

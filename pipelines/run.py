@@ -20,7 +20,7 @@ from pipelines.errors import PdxError, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 
-STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz")
+STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz", "train-stage1")
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
                    "method", "trim", "cleaning", "fit", "export_mesh", "report"}
 
@@ -154,6 +154,31 @@ def _viz(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bo
     return StepResult("viz", folder, False, tuple(files))
 
 
+def _train_stage1(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+                  progress: Progress | None) -> StepResult:
+    from pipelines.learning.config import load_overrides, override
+    from pipelines.learning.stage1 import preset
+    from pipelines.learning.train_stage1 import train_stage1
+
+    unknown = set(table) - {"output", "dataset", "preset", "config", "set", "device"}
+    if unknown:
+        raise input_error(file, f"[train-stage1] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in ("output", "dataset"):
+        if key not in table:
+            raise input_error(file, f"[train-stage1] lacks '{key}'")
+    try:
+        cfg = preset(str(table.get("preset", "default")))
+    except ValueError as exc:
+        raise input_error(file, f"[train-stage1] {exc}") from None
+    if "config" in table:
+        cfg = override(cfg, load_overrides(base / table["config"]), source=str(base / table["config"]))
+    cfg = override(cfg, dict(table.get("set", {})), source=f"{file} [train-stage1.set]")
+    out = out_dir / table["output"]
+    outcome = train_stage1(out_dir / table["dataset"], out, cfg, str(table.get("device", "auto")), force=force,
+                           progress=progress)
+    return StepResult("train-stage1", out, outcome.up_to_date)
+
+
 def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
                  ) -> Iterator[StepResult]:
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
@@ -170,7 +195,8 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
         raise input_error(file, "no steps")
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
-    runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset, "viz": _viz}
+    runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset, "viz": _viz,
+               "train-stage1": _train_stage1}
     for step in STEP_ORDER:
         if step in spec:
             if not isinstance(spec[step], dict):

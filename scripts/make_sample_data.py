@@ -74,6 +74,11 @@ hand = "hand/hand.urdf"
 dataset = "dataset.zarr"
 episode = 1
 output = "viz"
+
+[train-stage1]
+output = "stage1.zarr"
+dataset = "dataset.zarr"
+preset = "tiny"
 """
 DEMO_START_S = 1765500000.0
 DEMO_FAULTS = (

@@ -43,6 +43,7 @@ def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
     assert "kind       calibrated-object" in result.stdout
     assert "kind       episodes" in result.stdout
     assert "kind       dataset" in result.stdout
+    assert "kind       stage1-model" in result.stdout
     assert (tmp_path / "runs" / "viz" / "episode1_proximity.png").is_file()
     art = open_artifact(tmp_path / "runs" / "object.zarr")
     assert art.verify()
