@@ -37,6 +37,8 @@ def stage1(
       pdx train stage1 runs/sample/dataset.zarr --preset tiny -o runs/sample/stage1.zarr
 
       pdx train stage1 dataset.zarr --set fdm.hidden=128 --set optim.batch_size=32 --epochs 50 -o stage1.zarr
+
+      torchrun --nproc_per_node 2 -m pdx_cli train stage1 dataset.zarr -o stage1.zarr
     """
     try:
         cfg = stage1_preset(preset)
@@ -54,6 +56,8 @@ def stage1(
                            checkpoint_every=checkpoint_every, progress=say)
     if outcome.up_to_date:
         say(f"{output}: up to date (same dataset and config); use --force to retrain")
+        return
+    if not outcome.main_process:
         return
     last = outcome.metrics[-1] if outcome.metrics else {}
     say(f"trained {len(outcome.metrics)} epochs, {outcome.samples_per_s:,.0f} samples/s; validation: "

@@ -104,3 +104,22 @@ def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> N
                         "optim.lr=1e30", "--set", "vae.epochs=1", "--epochs", "3", "-o", str(tmp_path / "n.zarr")),
                     "loss is", "at step")
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "n.zarr").exists()
+
+
+def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None:
+    import os
+    import subprocess
+    import sys
+
+    out = tmp_path / "ddp.zarr"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "pdx_cli",
+                        "train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--epochs", "3",
+                        "--set", "vae.epochs=1", "--device", "cpu", "-o", str(out)],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stderr.count("trained 3 epochs") == 1          # rank 0 alone reports and writes
+    art = open_artifact(out)
+    assert art.meta.kind == "stage1-model" and art.array("metrics/epoch").shape == (3,)
+    model = load_stage1(out)
+    assert all(torch.isfinite(p).all() for p in model.parameters())

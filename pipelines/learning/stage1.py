@@ -123,6 +123,11 @@ class Stage1Model(nn.Module):
         self.idm = InverseDifferentialModule(e.latent, cfg.vae.latent, cfg.idm_hidden)
         self.phase = PhaseHead(e.latent, max(16, e.latent))
 
+    def forward(self, batch: dict[str, torch.Tensor], vae_phase: bool, generator: torch.Generator
+                ) -> tuple[torch.Tensor, dict[str, float]]:
+        """The training loss of a batch for the current phase (a forward DistributedDataParallel can wrap)."""
+        return vae_step_loss(self, batch) if vae_phase else joint_step_loss(self, batch, generator)
+
     def encode(self, cloud: torch.Tensor, state: torch.Tensor, target: bool = False) -> torch.Tensor:
         """z^obs of raw (unnormalised) clouds (B, N, 3) and states (B, S)."""
         enc = self.target_encoder if target else self.encoder

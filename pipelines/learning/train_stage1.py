@@ -1,6 +1,9 @@
 """Training loop of stage 1: VAE pre-training, then the joint stage; checkpoints, resume, artifact.
 
-Seeded and deterministic on CPU: one torch generator drives shuffling, noise and the stochastic
+Runs unchanged under ``torchrun --nproc_per_node N``: the model is wrapped in
+DistributedDataParallel (gloo on CPU, NCCL on CUDA), each rank draws its share of the shuffled
+windows (DistributedSampler), and rank 0 alone validates and writes checkpoints, metrics and the
+artifact. Seeded and deterministic on CPU in one process: one torch generator drives shuffling, noise and the stochastic
 parts of the losses, and its state is saved in every checkpoint, so ``--resume`` continues
 bit-identically. A checkpoint is written every ``checkpoint_every`` epochs and on Ctrl-C, next
 to the output (``OUT.ckpt``); the artifact is written once training ends.
@@ -72,12 +75,45 @@ class TrainOutcome:
     up_to_date: bool
     metrics: list[dict[str, float]] = dataclasses.field(default_factory=list)
     samples_per_s: float = 0.0
+    main_process: bool = True  # False on the other ranks of a torchrun job
 
 
-def _loader(data: WindowDataset, batch: int, shuffle: bool, generator: torch.Generator
-            ) -> torch.utils.data.DataLoader:
-    return torch.utils.data.DataLoader(data, batch_size=batch, shuffle=shuffle, generator=generator,
-                                       drop_last=False, num_workers=0)
+def _loader(data: WindowDataset, batch: int, shuffle: bool, generator: torch.Generator,
+            sampler: torch.utils.data.Sampler | None = None) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader(data, batch_size=batch, shuffle=shuffle and sampler is None,
+                                       generator=generator, sampler=sampler, drop_last=False, num_workers=0)
+
+
+@dataclass(frozen=True)
+class Distributed:
+    """This process's place in a torchrun job (world 1 without torchrun)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> Distributed:
+    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, NCCL on CUDA)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed()
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    return Distributed(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+
+
+def _barrier(d: Distributed) -> None:
+    if d.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
 
 
 def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
@@ -96,6 +132,9 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
     if plan.up_to_date:
         return TrainOutcome(out, True)
     device = pick_device(device_name)
+    dist_info = init_distributed(device)
+    if device.type == "cuda" and dist_info.world > 1:
+        device = torch.device("cuda", dist_info.local_rank)
     H = cfg.fdm.horizon
     train = WindowDataset(dataset, "train", 1 + H, H)
     val = WindowDataset(dataset, "val", 1 + H, H)
@@ -106,6 +145,15 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
     regions = art.array("data/prox").shape[1]
     model = Stage1Model(cfg, point_part, state_dim, action_dim, regions, normalizer).to(device)
+    step_model: torch.nn.Module = model
+    sampler = None
+    if dist_info.world > 1:
+        from torch.nn.parallel import DistributedDataParallel
+
+        step_model = DistributedDataParallel(model, find_unused_parameters=True)
+        sampler = torch.utils.data.distributed.DistributedSampler(train, dist_info.world, dist_info.rank,
+                                                                  shuffle=True, seed=cfg.optim.seed)
+        generator.manual_seed(cfg.optim.seed + dist_info.rank)
     vae_opt = torch.optim.AdamW(model.vae.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
     joint_params = [p for n, p in model.named_parameters() if not n.startswith(("vae.", "target_encoder."))]
     joint_opt = torch.optim.AdamW(joint_params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
@@ -132,6 +180,8 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
         say(f"resumed from {ckpt} at epoch {epoch}")
 
     def save_checkpoint() -> None:
+        if not dist_info.main:
+            return
         tmp = ckpt.with_name(f".{ckpt.name}.tmp-{uuid.uuid4().hex[:8]}")
         torch.save({"model": model.state_dict(), "vae_opt": vae_opt.state_dict(), "joint_opt": joint_opt.state_dict(),
                     "vae_sched": vae_sched.state_dict(), "joint_sched": joint_sched.state_dict(),
@@ -149,14 +199,12 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
             model.vae.requires_grad_(in_vae)
             sums: dict[str, float] = {}
             count = 0
-            for batch in _loader(train, cfg.optim.batch_size, True, generator):
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            for batch in _loader(train, cfg.optim.batch_size, True, generator, sampler):
                 batch = _to(batch, device)
-                if in_vae:
-                    loss, parts = vae_step_loss(model, batch)
-                    opt, sched = vae_opt, vae_sched
-                else:
-                    loss, parts = joint_step_loss(model, batch, generator)
-                    opt, sched = joint_opt, joint_sched
+                loss, parts = step_model(batch, in_vae, generator)
+                opt, sched = (vae_opt, vae_sched) if in_vae else (joint_opt, joint_sched)
                 if not torch.isfinite(loss):
                     raise PdxError(f"loss is {loss.item()} at step {step} (epoch {epoch}); training stopped, the "
                                    f"last good checkpoint is {ckpt if ckpt.exists() else 'not written yet'}")
@@ -175,21 +223,25 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
                     break
             row = {"epoch": float(epoch), "step": float(step), "phase": 0.0 if in_vae else 1.0}
             row.update({f"train_{k}": v / max(1, count) for k, v in sums.items()})
-            row.update({f"val_{k}": v for k, v in evaluate(model, val, device, in_vae, generator).items()})
+            if dist_info.main:
+                row.update({f"val_{k}": v for k, v in evaluate(model, val, device, in_vae, generator).items()})
             metrics.append(row)
-            say(f"epoch {epoch + 1}/{cfg.optim.epochs} ({'vae' if in_vae else 'joint'}): "
-                + ", ".join(f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_"))))
+            if dist_info.main:
+                say(f"epoch {epoch + 1}/{cfg.optim.epochs} ({'vae' if in_vae else 'joint'}): "
+                    + ", ".join(f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_"))))
             epoch += 1
             if checkpoint_every and epoch % checkpoint_every == 0:
                 save_checkpoint()
     except KeyboardInterrupt:
         save_checkpoint()
         raise
-    samples_per_s = seen / max(1e-9, time.perf_counter() - started)
+    samples_per_s = seen * dist_info.world / max(1e-9, time.perf_counter() - started)
     save_checkpoint()
-    write_stage1(plan, model, cfg, metrics, state_dim, action_dim, regions, point_part)
-    _write_csv(out.parent / f"{out.name}.metrics.csv", metrics)
-    return TrainOutcome(out, False, metrics, samples_per_s)
+    if dist_info.main:
+        write_stage1(plan, model, cfg, metrics, state_dim, action_dim, regions, point_part)
+        _write_csv(out.parent / f"{out.name}.metrics.csv", metrics)
+    _barrier(dist_info)
+    return TrainOutcome(out, False, metrics, samples_per_s, dist_info.main)
 
 
 @torch.no_grad()
