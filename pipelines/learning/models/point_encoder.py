@@ -2,8 +2,8 @@
 
 Each point's input is its xyz (normalised) and a one-hot part code — hand, or object k — built
 from the dataset's ``meta/point_part`` and kept as a registered buffer, so the encoder can tell
-hand from object points without relying on their positions. Per-point MLP with LayerNorm,
-max-pool over the points that are present (object points of an invalid frame are NaN and are
+hand from object points without relying on their positions. Per-point MLP with LayerNorm and
+ReLU (as DP3), max-pool over the points that are present (object points of an invalid frame are NaN and are
 left out of the pool), projection to the point feature, fused with a state MLP.
 """
 
@@ -26,20 +26,28 @@ def part_codes(point_part: torch.Tensor) -> torch.Tensor:
 
 
 class PointEncoder(nn.Module):
-    """(B, N, 3) cloud -> (B, feature): per-point MLP, masked max-pool, projection."""
+    """(B, N, 3) cloud -> (B, feature): per-point MLP, masked max-pool, projection.
+
+    The first layer acts on [xyz, part code]; its part-code half is the same for every frame, so it
+    is computed once per call as a per-point bias (N, hidden[0]) instead of concatenating codes."""
 
     def __init__(self, point_part: torch.Tensor, feature: int = 128, hidden: tuple[int, ...] = (64, 128, 256)) -> None:
         super().__init__()
         self.register_buffer("codes", part_codes(point_part))
-        self.point_mlp = mlp([3 + self.codes.shape[1], *hidden])
-        self.final = nn.Sequential(nn.LayerNorm(hidden[-1]), nn.Mish())
+        self.xyz = nn.Linear(3, hidden[0])
+        self.code = nn.Linear(self.codes.shape[1], hidden[0], bias=False)
+        self.point_mlp = nn.Sequential(nn.LayerNorm(hidden[0]), nn.ReLU(),
+                                       *mlp(list(hidden), activation=nn.ReLU))  # DP3's per-point MLP
+        self.final = nn.Sequential(nn.LayerNorm(hidden[-1]), nn.ReLU())
         self.project = nn.Sequential(nn.Linear(hidden[-1], feature), nn.LayerNorm(feature))
 
     def forward(self, cloud: torch.Tensor) -> torch.Tensor:
         present = torch.isfinite(cloud).all(dim=-1)                       # (B, N)
-        x = torch.where(present[..., None], cloud, torch.zeros_like(cloud))
-        codes = self.codes.expand(cloud.shape[0], -1, -1)
-        h = self.final(self.point_mlp(torch.cat([x, codes], dim=-1)))      # (B, N, H)
+        complete = bool(present.all())
+        x = cloud if complete else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
+        h = self.final(self.point_mlp(self.xyz(x) + self.code(self.codes)))  # (B, N, H)
+        if complete:
+            return self.project(h.amax(dim=1))
         h = h.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
         h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))         # a frame with no point at all
         return self.project(h)

@@ -6,15 +6,15 @@ import torch
 from torch import nn
 
 
-def mlp(sizes: list[int], layer_norm: bool = True) -> nn.Sequential:
-    """Linear layers with LayerNorm and Mish between them (none after the last)."""
+def mlp(sizes: list[int], layer_norm: bool = True, activation: type[nn.Module] = nn.Mish) -> nn.Sequential:
+    """Linear layers with LayerNorm and an activation between them (none after the last)."""
     layers: list[nn.Module] = []
     for i in range(len(sizes) - 1):
         layers.append(nn.Linear(sizes[i], sizes[i + 1]))
         if i < len(sizes) - 2:
             if layer_norm:
                 layers.append(nn.LayerNorm(sizes[i + 1]))
-            layers.append(nn.Mish())
+            layers.append(activation())
     return nn.Sequential(*layers)
 
 
