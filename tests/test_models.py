@@ -103,3 +103,18 @@ def test_config_overrides_and_suggestions() -> None:
         override(_Outer(), parse_sets(["fdm.hidden=1.5"]))
     with pytest.raises(PdxError, match="KEY=VALUE"):
         parse_sets(["fdm.hidden"])
+
+
+def test_config_file_overrides(tmp_path) -> None:
+    from pipelines.learning.config import load_overrides
+
+    toml = tmp_path / "c.toml"
+    toml.write_text('name = "x"\n[fdm]\nhidden = 64\n')
+    yml = tmp_path / "c.yaml"
+    yml.write_text("fdm.rate: 0.25\nflag: true\n")
+    cfg = override(override(_Outer(), load_overrides(toml)), load_overrides(yml))
+    assert flatten(cfg) == {"fdm.hidden": 64, "fdm.rate": 0.25, "flag": True, "name": "x"}
+    bad = tmp_path / "c.json"
+    bad.write_text("{}")
+    with pytest.raises(PdxError, match="c.json: config must be"):
+        load_overrides(bad)

@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
 from pipelines.artifacts import (
     EPISODES,
@@ -21,6 +19,7 @@ from pipelines.artifacts import (
     open_artifact,
     plan_output,
 )
+from pipelines.config_files import read_mapping
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.transforms import quat_to_matrix
 from pipelines.ingest.extrinsics import load_extrinsics
@@ -251,19 +250,7 @@ def load_episodes(path: Path | str) -> EpisodesData:
 
 def load_config(path: Path) -> dict[str, Any]:
     """An ingest config file (TOML or YAML): keys as the long options, with underscores."""
-    if not path.is_file():
-        raise input_error(path, "no such config file")
-    try:
-        if path.suffix.lower() == ".toml":
-            data = tomllib.loads(path.read_text())
-        elif path.suffix.lower() in (".yaml", ".yml"):
-            data = yaml.safe_load(path.read_text()) or {}
-        else:
-            raise input_error(path, "config must be .toml, .yaml or .yml")
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        raise input_error(path, f"cannot parse config ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise input_error(path, "config must be a table/mapping of options")
+    data = read_mapping(path)
     allowed = {"state_topic", "action_topic", "object_topic", "rate", "max_pose_gap", "max_speed",
                "max_angular_speed", "rigid_tol", "min_frames", "val_fraction", "split_seed"}
     unknown = set(data) - allowed

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import tomllib
 from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
 
 import yaml
 
-from pipelines.errors import PdxError, input_error
+from pipelines.config_files import read_mapping
+from pipelines.errors import PdxError
 
 C = TypeVar("C")
 
@@ -106,17 +106,4 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 
 def load_overrides(path: Path) -> dict[str, Any]:
     """Dotted overrides from a TOML or YAML file (nested tables or dotted keys)."""
-    if not path.is_file():
-        raise input_error(path, "no such config file")
-    try:
-        if path.suffix.lower() == ".toml":
-            data = tomllib.loads(path.read_text())
-        elif path.suffix.lower() in (".yaml", ".yml"):
-            data = yaml.safe_load(path.read_text()) or {}
-        else:
-            raise input_error(path, "config must be .toml, .yaml or .yml")
-    except (tomllib.TOMLDecodeError, yaml.YAMLError) as exc:
-        raise input_error(path, f"cannot parse config ({str(exc).splitlines()[0]})") from None
-    if not isinstance(data, dict):
-        raise input_error(path, "config must be a table/mapping")
-    return _flatten_mapping(data)
+    return _flatten_mapping(read_mapping(path))
