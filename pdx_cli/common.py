@@ -62,3 +62,16 @@ def frames_bar(episode: int, episodes: int, done: int, total: int, fps: float) -
         sys.stderr.flush()
     elif done == total:
         sys.stderr.write(line + "\n")
+
+
+def steps_bar(epoch: int, epochs: int, done: int, total: int, running: dict[str, float]) -> None:
+    """A progress bar with the running losses, on a terminal only (epoch lines are printed anyway)."""
+    if not sys.stderr.isatty():
+        return
+    width = 20
+    filled = int(width * done / max(1, total))
+    losses = " ".join(f"{k} {v:.3g}" for k, v in running.items() if k not in ("phase_acc", "z_std"))
+    sys.stderr.write(f"\repoch {epoch + 1}/{epochs} [{'#' * filled}{'.' * (width - filled)}] {losses}\033[K")
+    if done >= total:
+        sys.stderr.write("\r\033[K")
+    sys.stderr.flush()

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from pdx_cli.common import guarded, say
+from pdx_cli.common import guarded, say, steps_bar
 from pipelines.errors import PdxError
 from pipelines.learning.config import load_overrides, override, parse_sets
 from pipelines.learning.stage1 import preset as stage1_preset
@@ -53,7 +53,7 @@ def stage1(
         sets["optim.max_steps"] = max_steps
     cfg = override(cfg, sets)
     outcome = train_stage1(dataset, output, cfg, device, resume=resume, force=force,
-                           checkpoint_every=checkpoint_every, progress=say)
+                           checkpoint_every=checkpoint_every, progress=say, step_progress=steps_bar)
     if outcome.up_to_date:
         say(f"{output}: up to date (same dataset and config); use --force to retrain")
         return

@@ -123,3 +123,20 @@ def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None
     assert art.meta.kind == "stage1-model" and art.array("metrics/epoch").shape == (3,)
     model = load_stage1(out)
     assert all(torch.isfinite(p).all() for p in model.parameters())
+
+
+def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    out = tmp_path / "s.zarr"
+    base = ("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--epochs", "2",
+            "--set", "vae.epochs=1", "--device", "cpu", "-o", str(out))
+    assert cli(*base).exit_code == 0
+    state = torch.load(tmp_path / "s.zarr.ckpt", weights_only=False)
+    state["model"]["vae.encoder.0.weight"] = torch.zeros(32, 99)   # as if trained on K = 99 regions
+    torch.save(state, tmp_path / "s.zarr.ckpt")
+    _one_line_error(cli(*base, "--resume", "--force"), "--resume", "does not fit this dataset's dimensions")
+    calls = []
+    from pipelines.learning.train_stage1 import train_stage1 as train
+
+    train(chain_outputs / "dataset.zarr", tmp_path / "p.zarr", _tiny(epochs=2, vae_epochs=1), "cpu",
+          step_progress=lambda *a: calls.append(a))
+    assert calls and calls[-1][2] == calls[-1][3] and "forward" in calls[-1][4]

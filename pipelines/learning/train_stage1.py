@@ -120,9 +120,16 @@ def _to(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch
     return {k: v.to(device) for k, v in batch.items()}
 
 
+StepProgress = Callable[[int, int, int, int, dict[str, float]], None]
+
+
 def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str = "auto", resume: bool = False,
-                 force: bool = False, checkpoint_every: int = 5, progress: Progress | None = None) -> TrainOutcome:
-    """Train stage 1 on a dataset artifact and write a ``stage1-model`` artifact."""
+                 force: bool = False, checkpoint_every: int = 5, progress: Progress | None = None,
+                 step_progress: StepProgress | None = None) -> TrainOutcome:
+    """Train stage 1 on a dataset artifact and write a ``stage1-model`` artifact.
+
+    ``step_progress(epoch, epochs, step_in_epoch, steps_per_epoch, running_losses)`` is called
+    after every optimiser step on rank 0 (a progress bar); ``progress`` gets one line per epoch."""
     say = progress or (lambda _m: None)
     art = open_artifact(dataset, None)
     if art.meta.kind != "dataset":
@@ -170,7 +177,11 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
         state = torch.load(ckpt, weights_only=False)
         if _run_independent(state["config"]) != _run_independent(flatten(cfg)):
             raise PdxError(f"--resume: {ckpt} was trained with another config; drop --resume or use the same one")
-        model.load_state_dict(state["model"])
+        try:
+            model.load_state_dict(state["model"])
+        except RuntimeError as exc:
+            detail = next((ln.strip() for ln in str(exc).splitlines() if "size mismatch" in ln), str(exc)[:200])
+            raise PdxError(f"--resume: {ckpt} does not fit this dataset's dimensions ({detail})") from None
         vae_opt.load_state_dict(state["vae_opt"])
         joint_opt.load_state_dict(state["joint_opt"])
         vae_sched.load_state_dict(state["vae_sched"])
@@ -201,6 +212,7 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
             count = 0
             if sampler is not None:
                 sampler.set_epoch(epoch)
+            epoch_steps = math.ceil((len(sampler) if sampler is not None else len(train)) / cfg.optim.batch_size)
             for batch in _loader(train, cfg.optim.batch_size, True, generator, sampler):
                 batch = _to(batch, device)
                 loss, parts = step_model(batch, in_vae, generator)
@@ -219,6 +231,8 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
                 count += 1
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + v
+                if step_progress is not None and dist_info.main:
+                    step_progress(epoch, cfg.optim.epochs, count, epoch_steps, {k: v / count for k, v in sums.items()})
                 if cfg.optim.max_steps and step >= cfg.optim.max_steps:
                     break
             row = {"epoch": float(epoch), "step": float(step), "phase": 0.0 if in_vae else 1.0}
