@@ -28,6 +28,8 @@ def stage1(
     device: str = typer.Option("auto", help="auto, cpu or cuda."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.ckpt."),
     checkpoint_every: int = typer.Option(5, help="Epochs between checkpoints (OUTPUT.ckpt)."),
+    tensorboard: Path | None = typer.Option(None, help="Also log the epoch losses for TensorBoard in this folder "
+                                            "(pip install tensorboard)."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ) -> None:
     """Train stage 1 (proximity VAE, observation encoder, FDM, IDM, phase head) on a dataset.
@@ -53,7 +55,8 @@ def stage1(
         sets["optim.max_steps"] = max_steps
     cfg = override(cfg, sets)
     outcome = train_stage1(dataset, output, cfg, device, resume=resume, force=force,
-                           checkpoint_every=checkpoint_every, progress=say, step_progress=steps_bar)
+                           checkpoint_every=checkpoint_every, progress=say, step_progress=steps_bar,
+                           tensorboard=tensorboard)
     if outcome.up_to_date:
         say(f"{output}: up to date (same dataset and config); use --force to retrain")
         return

@@ -140,3 +140,35 @@ def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_
     train(chain_outputs / "dataset.zarr", tmp_path / "p.zarr", _tiny(epochs=2, vae_epochs=1), "cpu",
           step_progress=lambda *a: calls.append(a))
     assert calls and calls[-1][2] == calls[-1][3] and "forward" in calls[-1][4]
+
+
+def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: Path, tmp_path: Path) -> None:
+    from pipelines.learning.stage1 import Stage1Model, joint_step_loss
+    from pipelines.learning.train_stage1 import fit_stage1_normalizer
+
+    torch.manual_seed(0)
+    data = WindowDataset(chain_outputs / "dataset.zarr", "train", 3, 2)
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    cfg = dataclasses.replace(preset("tiny"), action_dropout=0.0, negative_sampling=0.0)
+    model = Stage1Model(cfg, torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
+                        art.array("data/state").shape[1], art.array("data/action").shape[1],
+                        art.array("data/prox").shape[1], fit_stage1_normalizer(data))
+    batch = torch.utils.data.default_collate([data[i] for i in range(60, 68)])
+    opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    masked = {**batch, "valid": torch.zeros_like(batch["valid"])}   # invalid or padded frames add nothing
+    _, nothing = joint_step_loss(model, masked, g)
+    assert nothing["forward"] == nothing["inverse"] == nothing["traj"] == 0.0
+    first = None
+    for _ in range(150):
+        loss, parts = joint_step_loss(model, batch, g)
+        first = first or parts
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert parts["traj"] < 0.05 * first["traj"] and parts["phase_acc"] == 1.0
+    assert parts["inverse"] < 0.2 * first["inverse"]
+    tb = tmp_path / "tb"
+    train_stage1(chain_outputs / "dataset.zarr", tmp_path / "t.zarr", _tiny(epochs=2, vae_epochs=1), "cpu",
+                 tensorboard=tb)
+    assert any(p.name.startswith("events.out.tfevents") for p in tb.iterdir())

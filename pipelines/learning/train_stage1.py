@@ -125,11 +125,12 @@ StepProgress = Callable[[int, int, int, int, dict[str, float]], None]
 
 def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str = "auto", resume: bool = False,
                  force: bool = False, checkpoint_every: int = 5, progress: Progress | None = None,
-                 step_progress: StepProgress | None = None) -> TrainOutcome:
+                 step_progress: StepProgress | None = None, tensorboard: Path | None = None) -> TrainOutcome:
     """Train stage 1 on a dataset artifact and write a ``stage1-model`` artifact.
 
     ``step_progress(epoch, epochs, step_in_epoch, steps_per_epoch, running_losses)`` is called
-    after every optimiser step on rank 0 (a progress bar); ``progress`` gets one line per epoch."""
+    after every optimiser step on rank 0 (a progress bar); ``progress`` gets one line per epoch.
+    ``tensorboard``: a folder for TensorBoard event files (needs the ``tensorboard`` package)."""
     say = progress or (lambda _m: None)
     art = open_artifact(dataset, None)
     if art.meta.kind != "dataset":
@@ -200,6 +201,7 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
                     "config": flatten(cfg)}, tmp)
         os.replace(tmp, ckpt)
 
+    writer = _tensorboard(tensorboard) if tensorboard is not None and dist_info.main else None
     started, seen = time.perf_counter(), 0
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -240,6 +242,11 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
             if dist_info.main:
                 row.update({f"val_{k}": v for k, v in evaluate(model, val, device, in_vae, generator).items()})
             metrics.append(row)
+            if writer is not None:
+                for k, v in row.items():
+                    if k.startswith(("train_", "val_")):
+                        writer.add_scalar(k.replace("_", "/", 1), v, epoch)
+                writer.flush()
             if dist_info.main:
                 say(f"epoch {epoch + 1}/{cfg.optim.epochs} ({'vae' if in_vae else 'joint'}): "
                     + ", ".join(f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_"))))
@@ -249,6 +256,8 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
     except KeyboardInterrupt:
         save_checkpoint()
         raise
+    if writer is not None:
+        writer.close()
     samples_per_s = seen * dist_info.world / max(1e-9, time.perf_counter() - started)
     save_checkpoint()
     if dist_info.main:
@@ -256,6 +265,14 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
         _write_csv(out.parent / f"{out.name}.metrics.csv", metrics)
     _barrier(dist_info)
     return TrainOutcome(out, False, metrics, samples_per_s, dist_info.main)
+
+
+def _tensorboard(folder: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise PdxError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
+    return SummaryWriter(str(folder))
 
 
 @torch.no_grad()
