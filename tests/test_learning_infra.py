@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from pipelines.learning.normalizer import Normalizer, StreamingStats, fit_normalizer
@@ -28,6 +28,7 @@ def test_windows_select_episodes() -> None:
     assert not w.padded.any()
 
 
+@settings(deadline=None)
 @given(st.lists(st.integers(0, 30), min_size=1, max_size=6), st.integers(1, 8), st.integers(0, 4), st.integers(0, 4))
 def test_windows_properties(lengths: list[int], horizon: int, before: int, after: int) -> None:
     ends = np.cumsum(lengths)

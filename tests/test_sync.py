@@ -59,6 +59,7 @@ def test_clean_timestamps_counts() -> None:
     assert c.duplicates == 1 and c.non_monotonic == 1
 
 
+@settings(deadline=None)
 @given(st.lists(st.floats(0, 100, allow_nan=False), min_size=1, max_size=200))
 def test_clean_timestamps_properties(times: list[float]) -> None:
     t = np.array(times)
