@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from pipelines.artifacts import Artifact, InputRecord, iter_slabs
+from pipelines.artifacts import Artifact, iter_slabs
 
 
 def array_stats(arr: zarr.Array) -> dict[str, Any]:
@@ -37,11 +37,6 @@ def array_stats(arr: zarr.Array) -> dict[str, Any]:
 def _codec_names(arr: zarr.Array) -> list[str]:
     codecs = [*arr.filters, arr.serializer, *arr.compressors]
     return [repr(c) for c in codecs if c is not None]
-
-
-def lineage(inputs: tuple[InputRecord, ...]) -> list[dict[str, Any]]:
-    """The chain of inputs, recursively where they are artifacts."""
-    return [i.to_json() for i in inputs]
 
 
 def describe(artifact: Artifact) -> dict[str, Any]:
