@@ -16,6 +16,8 @@ app = typer.Typer(
         "  pdx run sample_data/pipeline.toml --out runs/sample\n\n"
         "  pdx calibrate --mesh mesh.obj --depth depth.png --mask mask.png --intrinsics K.json -o object.zarr\n\n"
         "  pdx ingest demo0.mcap demo1.mcap --extrinsics extrinsics.json -o episodes.zarr\n\n"
+        "  pdx build-dataset episodes.zarr --object object.zarr --hand hand.urdf -o dataset.zarr\n\n"
+        "  pdx train stage1 dataset.zarr --preset tiny -o stage1.zarr\n\n"
         "  pdx inspect object.zarr --json"
     ),
     no_args_is_help=True,
