@@ -22,7 +22,7 @@ from pipelines.artifacts import open_artifact
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.models.point_encoder import PointEncoder
 from pipelines.learning.stage1 import Stage1Model, joint_step_loss, preset
-from pipelines.learning.train_stage1 import fit_stage1_normalizer
+from pipelines.learning.training import fit_dataset_normalizer
 
 
 class PlainDP3Encoder(nn.Module):
@@ -61,7 +61,7 @@ def main() -> None:
     art = open_artifact(args.dataset)
     model = Stage1Model(cfg, torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
                         art.array("data/state").shape[1], art.array("data/action").shape[1],
-                        art.array("data/prox").shape[1], fit_stage1_normalizer(data))
+                        art.array("data/prox").shape[1], fit_dataset_normalizer(data.store, data.train_frames()))
     n_points = art.array("data/point_cloud").shape[1]
     loader = torch.utils.data.DataLoader(data, batch_size=cfg.optim.batch_size, shuffle=True,
                                          generator=torch.Generator().manual_seed(0))

@@ -144,7 +144,7 @@ def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_
 
 def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: Path, tmp_path: Path) -> None:
     from pipelines.learning.stage1 import Stage1Model, joint_step_loss
-    from pipelines.learning.train_stage1 import fit_stage1_normalizer
+    from pipelines.learning.training import fit_dataset_normalizer
 
     torch.manual_seed(0)
     data = WindowDataset(chain_outputs / "dataset.zarr", "train", 3, 2)
@@ -152,7 +152,7 @@ def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: P
     cfg = dataclasses.replace(preset("tiny"), action_dropout=0.0, negative_sampling=0.0)
     model = Stage1Model(cfg, torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
                         art.array("data/state").shape[1], art.array("data/action").shape[1],
-                        art.array("data/prox").shape[1], fit_stage1_normalizer(data))
+                        art.array("data/prox").shape[1], fit_dataset_normalizer(data.store, data.train_frames()))
     batch = torch.utils.data.default_collate([data[i] for i in range(60, 68)])
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     g = torch.Generator().manual_seed(0)

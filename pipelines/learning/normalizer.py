@@ -71,6 +71,16 @@ class Normalizer(nn.Module):
     def unnormalize(self, key: str, y: torch.Tensor) -> torch.Tensor:
         return y * getattr(self, f"{key}_scale") + getattr(self, f"{key}_offset")
 
+    @classmethod
+    def from_weights(cls, modes: dict[str, str], weights: dict[str, torch.Tensor], prefix: str) -> Normalizer:
+        """A normaliser rebuilt from stored state-dict tensors (``{prefix}{key}_offset`` / ``_scale``)."""
+        norm = cls()
+        norm.modes = dict(modes)
+        for key in modes:
+            norm.register_buffer(f"{key}_offset", weights[f"{prefix}{key}_offset"].clone())
+            norm.register_buffer(f"{key}_scale", weights[f"{prefix}{key}_scale"].clone())
+        return norm
+
     def get_extra_state(self) -> dict[str, str]:
         return dict(self.modes)
 

@@ -1,0 +1,201 @@
+"""What every training loop shares: devices, torchrun processes, loaders, normaliser fitting,
+checkpoint files, resume checks, NaN stops, metric logs (CSV, TensorBoard, artifact arrays).
+
+Stage 1 (:mod:`pipelines.learning.train_stage1`) and stage 2
+(:mod:`pipelines.learning.train_stage2`) are built from these pieces.
+"""
+
+from __future__ import annotations
+
+import csv
+import os
+import uuid
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipelines.errors import PdxError
+from pipelines.learning.data import FrameStore
+from pipelines.learning.normalizer import Normalizer, StreamingStats
+
+Progress = Callable[[str], None]
+StepProgress = Callable[[int, int, int, int, dict[str, float]], None]
+"""``step_progress(epoch, epochs, step_in_epoch, steps_per_epoch, running_losses)``."""
+
+
+def pick_device(name: str) -> torch.device:
+    """``auto`` -> CUDA when present, else CPU; ``cuda`` without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise PdxError("--device cuda: no CUDA device is available (use --device auto or cpu)")
+    if name not in ("cpu", "cuda"):
+        raise PdxError(f"--device must be auto, cpu or cuda, got '{name}'")
+    return torch.device(name)
+
+
+@dataclass(frozen=True)
+class Distributed:
+    """This process's place in a torchrun job (world 1 without torchrun)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(device: torch.device) -> tuple[Distributed, torch.device]:
+    """Join the torchrun process group when WORLD_SIZE > 1 (gloo on CPU, NCCL on CUDA, one GPU per
+    local rank); returns this process's place and the device it trains on."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Distributed(), device
+    import torch.distributed as dist
+
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if device.type == "cuda" else "gloo")
+    d = Distributed(dist.get_rank(), dist.get_world_size(), int(os.environ.get("LOCAL_RANK", "0")))
+    return d, torch.device("cuda", d.local_rank) if device.type == "cuda" else device
+
+
+def barrier(d: Distributed) -> None:
+    if d.world > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+
+
+def wrap_distributed(model: torch.nn.Module, data: torch.utils.data.Dataset, d: Distributed, seed: int
+                     ) -> tuple[torch.nn.Module, torch.utils.data.Sampler | None]:
+    """DistributedDataParallel and a DistributedSampler in a torchrun job; the model itself otherwise."""
+    if d.world <= 1:
+        return model, None
+    from torch.nn.parallel import DistributedDataParallel
+
+    sampler = torch.utils.data.distributed.DistributedSampler(data, d.world, d.rank, shuffle=True, seed=seed)
+    return DistributedDataParallel(model, find_unused_parameters=True), sampler
+
+
+def loader(data: torch.utils.data.Dataset, batch: int, shuffle: bool, generator: torch.Generator,
+           sampler: torch.utils.data.Sampler | None = None) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader(data, batch_size=batch, shuffle=shuffle and sampler is None,
+                                       generator=generator, sampler=sampler, drop_last=False, num_workers=0)
+
+
+def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    return {k: v.to(device) for k, v in batch.items()}
+
+
+def fit_dataset_normalizer(store: FrameStore, frames: np.ndarray, chunk: int = 256) -> Normalizer:
+    """Point clouds: gaussian per coordinate over all points; state and action: limits -> [-1, 1].
+    ``frames``: boolean mask (T,) of the frames to fit on (the valid training frames)."""
+    index = np.flatnonzero(frames)
+    stats = {"point_cloud": StreamingStats(3), "state": StreamingStats(store.arrays["state"].shape[1]),
+             "action": StreamingStats(store.arrays["action"].shape[1])}
+    for s in range(0, len(index), chunk):
+        f = store.frames(index[s:s + chunk])
+        for key, st in stats.items():
+            st.update(f[key])
+    norm = Normalizer()
+    norm.fit("point_cloud", stats["point_cloud"], "gaussian")
+    norm.fit("state", stats["state"], "limits")
+    norm.fit("action", stats["action"], "limits")
+    return norm
+
+
+def run_independent(config: dict[str, Any]) -> dict[str, Any]:
+    """The config without the keys that only say how long this run goes (a resumed run may change them)."""
+    return {k: v for k, v in config.items() if k != "optim.max_steps"}
+
+
+def save_atomic(state: dict[str, Any], path: Path) -> None:
+    """torch.save through a temporary sibling, so a crash never leaves half a checkpoint."""
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(ckpt: Path, config: dict[str, Any]) -> dict[str, Any]:
+    """The checkpoint at ``ckpt`` for ``--resume``, refused when it was trained with another config."""
+    if not ckpt.is_file():
+        raise PdxError(f"--resume: no checkpoint at {ckpt}")
+    state = torch.load(ckpt, weights_only=False)
+    theirs = run_independent(state["config"])
+    ours = run_independent(config)
+    if theirs != ours:
+        differ = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+        shown = ", ".join(f"{k} ({theirs.get(k)!r} there, {ours.get(k)!r} here)" for k in differ[:3])
+        raise PdxError(f"--resume: {ckpt} was trained with another config: {shown}; drop --resume or use the same one")
+    return state
+
+
+def load_weights(model: torch.nn.Module, weights: dict[str, Any], source: Path | str) -> None:
+    """``load_state_dict`` whose size mismatches become one line naming ``source``."""
+    try:
+        model.load_state_dict(weights)
+    except RuntimeError as exc:
+        detail = next((ln.strip() for ln in str(exc).splitlines() if "size mismatch" in ln), str(exc)[:200])
+        raise PdxError(f"{source} does not fit this dataset's dimensions ({detail})") from None
+
+
+def check_finite(loss: torch.Tensor, step: int, epoch: int, ckpt: Path) -> None:
+    """Stop on a non-finite loss, naming the step and the last good checkpoint."""
+    if not torch.isfinite(loss):
+        raise PdxError(f"loss is {loss.item()} at step {step} (epoch {epoch}); training stopped, the "
+                       f"last good checkpoint is {ckpt if ckpt.exists() else 'not written yet'}")
+
+
+def tensorboard_writer(folder: Path):
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        raise PdxError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
+    return SummaryWriter(str(folder))
+
+
+def log_epoch(writer, row: dict[str, float], epoch: int) -> None:
+    """Every ``train_*``/``val_*``/``sched_*`` value of an epoch's row as a TensorBoard scalar."""
+    if writer is None:
+        return
+    for k, v in row.items():
+        if k.startswith(("train_", "val_", "sched_")):
+            writer.add_scalar(k.replace("_", "/", 1), v, epoch)
+    writer.flush()
+
+
+def epoch_line(epoch: int, epochs: int, label: str, row: dict[str, float]) -> str:
+    return f"epoch {epoch + 1}/{epochs} ({label}): " + ", ".join(
+        f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_")))
+
+
+def write_metrics_csv(path: Path, metrics: list[dict[str, float]]) -> None:
+    keys = sorted({k for row in metrics for k in row}, key=lambda k: (k not in ("epoch", "step", "phase"), k))
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    with tmp.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(metrics)
+    os.replace(tmp, path)
+
+
+def write_weights_and_metrics(w, state_dict: dict[str, Any], metrics: list[dict[str, float]],
+                              group: str = "weights") -> None:
+    """One Zarr array per state-dict tensor (under ``group``) and one per metric (``metrics/KEY``, per epoch)."""
+    for name, tensor in state_dict.items():
+        if isinstance(tensor, torch.Tensor):
+            w.array(f"{group}/{name}", tensor.detach().cpu().numpy())
+    for k in sorted({k for row in metrics for k in row}):
+        w.array(f"metrics/{k}", np.array([row.get(k, np.nan) for row in metrics], dtype=np.float64))
+
+
+def read_weights(art, group: str = "weights") -> dict[str, torch.Tensor]:
+    """The tensors stored by :func:`write_weights_and_metrics` under ``group``."""
+    prefix = f"{group}/"
+    return {n[len(prefix):]: torch.as_tensor(np.asarray(a[...])) for n, a in art.arrays() if n.startswith(prefix)}
