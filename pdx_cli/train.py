@@ -1,4 +1,4 @@
-"""``pdx train stage1``: the latent interaction dynamics model."""
+"""``pdx train stage1`` (latent interaction dynamics) and ``pdx train stage2`` (the policy)."""
 
 from __future__ import annotations
 
@@ -7,30 +7,63 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import guarded, say, steps_bar
-from pipelines.errors import PdxError
-from pipelines.learning.config import load_overrides, override, parse_sets
+from pipelines.learning.config import parse_sets, resolve_config
 from pipelines.learning.stage1 import preset as stage1_preset
-from pipelines.learning.train_stage1 import train_stage1
+from pipelines.learning.stage2 import VARIANTS
+from pipelines.learning.stage2 import preset as stage2_preset
+from pipelines.learning.train_stage1 import TrainOutcome, train_stage1
+from pipelines.learning.train_stage2 import train_stage2
 
 app = typer.Typer(help="Train the ProxiDex models.", no_args_is_help=True)
+
+OUTPUT = typer.Option(..., "-o", "--output", help="Output artifact (.zarr).")
+CONFIG = typer.Option(None, help="Overrides from a TOML/YAML file (nested or dotted keys).")
+SET = typer.Option([], "--set", help="Override one key, e.g. --set optim.lr=3e-4 (repeatable).")
+MAX_STEPS = typer.Option(None, help="Stop after this many optimiser steps.")
+DEVICE = typer.Option("auto", help="auto, cpu or cuda.")
+RESUME = typer.Option(False, "--resume", help="Continue from OUTPUT.ckpt.")
+CHECKPOINT_EVERY = typer.Option(5, help="Epochs between checkpoints (OUTPUT.ckpt).")
+TENSORBOARD = typer.Option(None, help="Also log the epoch losses for TensorBoard in this folder "
+                           "(pip install tensorboard).")
+FORCE = typer.Option(False, "--force", help="Replace an existing output.")
+
+
+def _sets(items: list[str], epochs: int | None, max_steps: int | None, extra: dict | None = None) -> dict:
+    sets = parse_sets(items)
+    sets.update(extra or {})
+    if epochs is not None:
+        sets["optim.epochs"] = epochs
+    if max_steps is not None:
+        sets["optim.max_steps"] = max_steps
+    return sets
+
+
+def _report(outcome: TrainOutcome, output: Path) -> None:
+    if outcome.up_to_date:
+        say(f"{output}: up to date (same inputs and config); use --force to retrain")
+        return
+    if not outcome.main_process:
+        return
+    last = outcome.metrics[-1] if outcome.metrics else {}
+    say(f"trained {len(outcome.metrics)} epochs, {outcome.samples_per_s:,.0f} samples/s; validation: "
+        + ", ".join(f"{k[4:]} {v:.4g}" for k, v in last.items() if k.startswith("val_")) + f" -> {output}")
 
 
 @app.command("stage1", no_args_is_help=True)
 @guarded
 def stage1(
     dataset: Path = typer.Argument(..., help="Dataset artifact (from pdx build-dataset)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Output stage1-model artifact (.zarr)."),
+    output: Path = OUTPUT,
     preset: str = typer.Option("default", help="default (the seed's Table 4) or tiny (tests and demo)."),
-    config: Path | None = typer.Option(None, help="Overrides from a TOML/YAML file (nested or dotted keys)."),
-    set_: list[str] = typer.Option([], "--set", help="Override one key, e.g. --set fdm.hidden=128 (repeatable)."),
+    config: Path | None = CONFIG,
+    set_: list[str] = SET,
     epochs: int | None = typer.Option(None, help="Total epochs (VAE pre-training included)."),
-    max_steps: int | None = typer.Option(None, help="Stop after this many optimiser steps."),
-    device: str = typer.Option("auto", help="auto, cpu or cuda."),
-    resume: bool = typer.Option(False, "--resume", help="Continue from OUTPUT.ckpt."),
-    checkpoint_every: int = typer.Option(5, help="Epochs between checkpoints (OUTPUT.ckpt)."),
-    tensorboard: Path | None = typer.Option(None, help="Also log the epoch losses for TensorBoard in this folder "
-                                            "(pip install tensorboard)."),
-    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+    max_steps: int | None = MAX_STEPS,
+    device: str = DEVICE,
+    resume: bool = RESUME,
+    checkpoint_every: int = CHECKPOINT_EVERY,
+    tensorboard: Path | None = TENSORBOARD,
+    force: bool = FORCE,
 ) -> None:
     """Train stage 1 (proximity VAE, observation encoder, FDM, IDM, phase head) on a dataset.
 
@@ -42,26 +75,44 @@ def stage1(
 
       torchrun --nproc_per_node 2 -m pdx_cli train stage1 dataset.zarr -o stage1.zarr
     """
-    try:
-        cfg = stage1_preset(preset)
-    except ValueError as exc:
-        raise PdxError(f"--preset: {exc}") from None
-    if config is not None:
-        cfg = override(cfg, load_overrides(config), source=str(config))
-    sets = parse_sets(set_)
-    if epochs is not None:
-        sets["optim.epochs"] = epochs
-    if max_steps is not None:
-        sets["optim.max_steps"] = max_steps
-    cfg = override(cfg, sets)
-    outcome = train_stage1(dataset, output, cfg, device, resume=resume, force=force,
-                           checkpoint_every=checkpoint_every, progress=say, step_progress=steps_bar,
-                           tensorboard=tensorboard)
-    if outcome.up_to_date:
-        say(f"{output}: up to date (same dataset and config); use --force to retrain")
-        return
-    if not outcome.main_process:
-        return
-    last = outcome.metrics[-1] if outcome.metrics else {}
-    say(f"trained {len(outcome.metrics)} epochs, {outcome.samples_per_s:,.0f} samples/s; validation: "
-        + ", ".join(f"{k[4:]} {v:.4g}" for k, v in last.items() if k.startswith("val_")) + f" -> {output}")
+    cfg = resolve_config(stage1_preset, preset, config, _sets(set_, epochs, max_steps))
+    _report(train_stage1(dataset, output, cfg, device, resume=resume, force=force, checkpoint_every=checkpoint_every,
+                         progress=say, step_progress=steps_bar, tensorboard=tensorboard), output)
+
+
+@app.command("stage2", no_args_is_help=True)
+@guarded
+def stage2(
+    dataset: Path = typer.Argument(..., help="Dataset artifact (from pdx build-dataset)."),
+    output: Path = OUTPUT,
+    stage1: Path | None = typer.Option(None, "--stage1", help="Stage-1 model artifact (not needed by no-pretrain)."),
+    variant: str | None = typer.Option(None, help="Policy variant: " + ", ".join(VARIANTS) + " (default proxidex)."),
+    preset: str = typer.Option("default", help="default (the seed's Table 5) or tiny (tests and demo)."),
+    config: Path | None = CONFIG,
+    set_: list[str] = SET,
+    epochs: int | None = typer.Option(None, help="Training epochs."),
+    max_steps: int | None = MAX_STEPS,
+    device: str = DEVICE,
+    resume: bool = RESUME,
+    checkpoint_every: int = CHECKPOINT_EVERY,
+    tensorboard: Path | None = TENSORBOARD,
+    force: bool = FORCE,
+) -> None:
+    """Train the stage-2 proximity diffusion policy (or one of its baselines) on a dataset.
+
+    Examples:
+
+      pdx train stage2 runs/sample/dataset.zarr --stage1 runs/sample/stage1.zarr --preset tiny \
+        -o runs/sample/policy.zarr
+
+      pdx train stage2 dataset.zarr --stage1 stage1.zarr --variant no-prox -o no_prox.zarr
+
+      pdx train stage2 dataset.zarr --variant no-pretrain --set optim.batch_size=64 -o dp3.zarr
+
+      torchrun --nproc_per_node 2 -m pdx_cli train stage2 dataset.zarr --stage1 stage1.zarr -o policy.zarr
+    """
+    extra = {"policy.variant": variant} if variant is not None else None
+    cfg = resolve_config(stage2_preset, preset, config, _sets(set_, epochs, max_steps, extra))
+    _report(train_stage2(dataset, output, cfg, stage1, device, resume=resume, force=force,
+                         checkpoint_every=checkpoint_every, progress=say, step_progress=steps_bar,
+                         tensorboard=tensorboard), output)

@@ -61,7 +61,9 @@ DATASET = ArtifactKind(
 
 STAGE1_MODEL = ArtifactKind("stage1-model", 1, ("meta/point_part", "metrics/epoch"))
 
-KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL)}
+POLICY = ArtifactKind("policy", 1, ("meta/point_part", "metrics/epoch", "metrics/val_loss"))
+
+KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY)}
 
 
 # --------------------------------------------------------------------------- digests

@@ -91,6 +91,9 @@ def _lineage_lines(inputs: list[dict[str, Any]], depth: int) -> list[str]:
     return lines
 
 
+_LISTED_PER_GROUP = 24  # a group with more arrays (model weights) is summarised in one line
+
+
 def render_text(desc: dict[str, Any]) -> str:
     """A human-readable rendering of :func:`describe`'s result."""
     m = desc["pdx"]
@@ -101,7 +104,7 @@ def render_text(desc: dict[str, Any]) -> str:
         f"  digest     {m['digest']}",
         "  parameters",
     ]
-    lines += [f"    {k} = {v!r}" for k, v in sorted(m["params"].items())]
+    lines += [f"    {k} = {_short(v)}" for k, v in sorted(m["params"].items())]
     if desc["attrs"]:
         lines.append("  attributes")
         for k, v in sorted(desc["attrs"].items()):
@@ -112,7 +115,18 @@ def render_text(desc: dict[str, Any]) -> str:
     lines.append("  lineage")
     lines += ["  " + ln for ln in _lineage_lines(m["inputs"], 1)] or ["    (no inputs)"]
     lines.append("  arrays")
+    groups: dict[str, list[dict[str, Any]]] = {}
     for a in desc["arrays"]:
+        groups.setdefault(a["name"].split("/")[0] if "/" in a["name"] else "", []).append(a)
+    for g, members in groups.items():
+        if g and len(members) > _LISTED_PER_GROUP:
+            values = sum(int(np.prod(a["shape"])) for a in members)
+            dtypes = ", ".join(sorted({a["dtype"] for a in members}))
+            lines.append(f"    {g}/…  {len(members)} arrays, {values:,} values ({dtypes}); --json lists each")
+    for a in desc["arrays"]:
+        g = a["name"].split("/")[0] if "/" in a["name"] else ""
+        if g and len(groups[g]) > _LISTED_PER_GROUP:
+            continue
         s = a["stats"]
         stats = (
             f"min {_fmt_num(s['min'])} max {_fmt_num(s['max'])} mean {_fmt_num(s['mean'])} std {_fmt_num(s['std'])}"

@@ -10,6 +10,7 @@ from __future__ import annotations
 import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +21,7 @@ from pipelines.errors import PdxError, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 
-STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz", "train-stage1")
+STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz", "train-stage1", "train-stage2")
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
                    "method", "trim", "cleaning", "fit", "export_mesh", "report"}
 
@@ -154,29 +155,36 @@ def _viz(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bo
     return StepResult("viz", folder, False, tuple(files))
 
 
-def _train_stage1(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-                  progress: Progress | None) -> StepResult:
-    from pipelines.learning.config import load_overrides, override
-    from pipelines.learning.stage1 import preset
-    from pipelines.learning.train_stage1 import train_stage1
+def _train(step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+           progress: Progress | None) -> StepResult:
+    """``train-stage1`` and ``train-stage2``: the same keys as the CLI (``stage1`` and ``variant`` for stage 2)."""
+    from pipelines.learning.config import resolve_config
 
-    unknown = set(table) - {"output", "dataset", "preset", "config", "set", "device"}
+    stage2 = step == "train-stage2"
+    allowed = {"output", "dataset", "preset", "config", "set", "device"} | ({"stage1", "variant"} if stage2 else set())
+    unknown = set(table) - allowed
     if unknown:
-        raise input_error(file, f"[train-stage1] has unknown keys: {', '.join(sorted(unknown))}")
+        raise input_error(file, f"[{step}] has unknown keys: {', '.join(sorted(unknown))}")
     for key in ("output", "dataset"):
         if key not in table:
-            raise input_error(file, f"[train-stage1] lacks '{key}'")
-    try:
-        cfg = preset(str(table.get("preset", "default")))
-    except ValueError as exc:
-        raise input_error(file, f"[train-stage1] {exc}") from None
-    if "config" in table:
-        cfg = override(cfg, load_overrides(base / table["config"]), source=str(base / table["config"]))
-    cfg = override(cfg, dict(table.get("set", {})), source=f"{file} [train-stage1.set]")
+            raise input_error(file, f"[{step}] lacks '{key}'")
+    sets = dict(table.get("set", {}))
+    if stage2:
+        from pipelines.learning.stage2 import preset
+        from pipelines.learning.train_stage2 import train_stage2 as trainer
+        if "variant" in table:
+            sets["policy.variant"] = table["variant"]
+    else:
+        from pipelines.learning.stage1 import preset
+        from pipelines.learning.train_stage1 import train_stage1 as trainer
+    cfg = resolve_config(preset, str(table.get("preset", "default")),
+                         base / table["config"] if "config" in table else None, sets,
+                         source=f"{file} [{step}.set]", preset_source=f"{file} [{step}] preset")
     out = out_dir / table["output"]
-    outcome = train_stage1(out_dir / table["dataset"], out, cfg, str(table.get("device", "auto")), force=force,
-                           progress=progress)
-    return StepResult("train-stage1", out, outcome.up_to_date)
+    extra = {"stage1_path": out_dir / table["stage1"] if "stage1" in table else None} if stage2 else {}
+    outcome = trainer(out_dir / table["dataset"], out, cfg, device_name=str(table.get("device", "auto")), force=force,
+                      progress=progress, **extra)
+    return StepResult(step, out, outcome.up_to_date)
 
 
 def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
@@ -196,7 +204,7 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
     runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset, "viz": _viz,
-               "train-stage1": _train_stage1}
+               "train-stage1": partial(_train, "train-stage1"), "train-stage2": partial(_train, "train-stage2")}
     for step in STEP_ORDER:
         if step in spec:
             if not isinstance(spec[step], dict):

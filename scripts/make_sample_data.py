@@ -79,6 +79,12 @@ output = "viz"
 output = "stage1.zarr"
 dataset = "dataset.zarr"
 preset = "tiny"
+
+[train-stage2]
+output = "policy.zarr"
+dataset = "dataset.zarr"
+stage1 = "stage1.zarr"
+preset = "tiny"
 """
 DEMO_START_S = 1765500000.0
 DEMO_FAULTS = (

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar, get_type_hints
 
@@ -107,3 +108,15 @@ def parse_sets(items: list[str]) -> dict[str, Any]:
 def load_overrides(path: Path) -> dict[str, Any]:
     """Dotted overrides from a TOML or YAML file (nested tables or dotted keys)."""
     return _flatten_mapping(read_mapping(path))
+
+
+def resolve_config(presets: Callable[[str], C], preset: str, config_file: Path | None = None,
+                   sets: dict[str, Any] | None = None, source: str = "--set", preset_source: str = "--preset") -> C:
+    """A preset, then the overrides of ``config_file`` (TOML/YAML), then ``sets`` (dotted keys)."""
+    try:
+        cfg = presets(preset)
+    except ValueError as exc:
+        raise PdxError(f"{preset_source}: {exc}") from None
+    if config_file is not None:
+        cfg = override(cfg, load_overrides(config_file), source=str(config_file))
+    return override(cfg, dict(sets or {}), source=source)

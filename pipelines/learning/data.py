@@ -55,6 +55,29 @@ class FrameStore:
         return {k: v.reshape(*idx.shape, *v.shape[1:]) for k, v in out.items()}
 
 
+SPLITS = {"train": 0, "val": 1}
+
+
+def split_episodes(art: Artifact, split: str) -> np.ndarray:
+    """Indices of the episodes of ``split`` (train or val) in a dataset; none is an error."""
+    if split not in SPLITS:
+        raise PdxError(f"unknown split '{split}' (train, val)")
+    flags = art.array("meta/split")[...]
+    episodes = np.flatnonzero(flags == SPLITS[split])
+    if len(episodes) == 0:
+        raise PdxError(f"{art.path}: no '{split}' episodes (the dataset's split has "
+                       f"{int((flags == 0).sum())} train, {int((flags == 1).sum())} val); "
+                       "ingest more episodes or change --val-fraction")
+    return episodes
+
+
+def split_frames(art: Artifact, windows: Windows) -> np.ndarray:
+    """Boolean mask (T,) of the valid, unpadded frames the ``windows`` cover (for fitting normalisers)."""
+    mask = np.zeros(art.array("data/valid").shape[0], bool)
+    mask[np.unique(windows.frames[~windows.padded])] = True
+    return mask & art.array("data/valid")[...].astype(bool)
+
+
 class WindowDataset(torch.utils.data.Dataset):
     """Windows (``horizon`` frames from t) of one split; items are dicts of tensors plus masks:
     ``valid`` (frame valid and not padding) per window frame."""
@@ -62,13 +85,7 @@ class WindowDataset(torch.utils.data.Dataset):
     def __init__(self, path: Path | str, split: str, horizon: int, pad_after: int,
                  cache_bytes: int = 1 << 30) -> None:
         art = open_artifact(path, DATASET)
-        split_flags = art.array("meta/split")[...]
-        want = {"train": 0, "val": 1}[split]
-        episodes = np.flatnonzero(split_flags == want)
-        if len(episodes) == 0:
-            raise PdxError(f"{path}: no '{split}' episodes (the dataset's split has "
-                           f"{int((split_flags == 0).sum())} train, {int((split_flags == 1).sum())} val); "
-                           "ingest more episodes or change --val-fraction")
+        episodes = split_episodes(art, split)
         self.path, self.split = Path(path), split
         self.windows: Windows = make_windows(art.array("meta/episode_ends")[...], horizon, 0, pad_after, episodes)
         self.store = FrameStore(art, cache_bytes)
@@ -91,7 +108,4 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def train_frames(self) -> np.ndarray:
         """Boolean mask (T,) of the valid frames of this split's episodes (for fitting normalisers)."""
-        total = self.artifact.array("data/valid").shape[0]
-        mask = np.zeros(total, bool)
-        mask[np.unique(self.windows.frames[~self.windows.padded])] = True
-        return mask & self.artifact.array("data/valid")[...].astype(bool)
+        return split_frames(self.artifact, self.windows)

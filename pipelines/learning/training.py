@@ -8,6 +8,7 @@ Stage 1 (:mod:`pipelines.learning.train_stage1`) and stage 2
 from __future__ import annotations
 
 import csv
+import math
 import os
 import uuid
 from collections.abc import Callable
@@ -199,3 +200,55 @@ def read_weights(art, group: str = "weights") -> dict[str, torch.Tensor]:
     """The tensors stored by :func:`write_weights_and_metrics` under ``group``."""
     prefix = f"{group}/"
     return {n[len(prefix):]: torch.as_tensor(np.asarray(a[...])) for n, a in art.arrays() if n.startswith(prefix)}
+
+
+def warmup_cosine(step: int, warmup: int, total: int) -> float:
+    """Learning-rate factor: linear 0 -> 1 over ``warmup`` steps, then cosine 1 -> 0 at ``total``."""
+    if step < warmup:
+        return (step + 1) / max(1, warmup)
+    span = max(1, total - warmup)
+    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / span)))
+
+
+class RunningMeans:
+    """Means of the per-step loss parts over an epoch."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.count = 0
+
+    def add(self, parts: dict[str, float]) -> None:
+        self.count += 1
+        for k, v in parts.items():
+            self.sums[k] = self.sums.get(k, 0.0) + v
+
+    def means(self) -> dict[str, float]:
+        return {k: v / max(1, self.count) for k, v in self.sums.items()}
+
+
+class TopK:
+    """The ``k`` checkpoints with the lowest validation loss, as files ``epoch=E-val_loss=L.ckpt`` in ``folder``
+    (pdx's own folder next to the output; a file that drops out of the best k is deleted)."""
+
+    def __init__(self, folder: Path, k: int, kept: list[tuple[float, int, str]] | None = None) -> None:
+        self.folder, self.k = folder, k
+        self.kept: list[tuple[float, int, str]] = list(kept or [])
+
+    def offer(self, loss: float, epoch: int, state: Callable[[], dict[str, Any]]) -> bool:
+        """Save ``state()`` when ``loss`` is among the best k so far; True when it was saved."""
+        if self.k <= 0 or not math.isfinite(loss):
+            return False
+        if len(self.kept) >= self.k and loss >= self.kept[-1][0]:
+            return False
+        self.folder.mkdir(parents=True, exist_ok=True)
+        name = f"epoch={epoch:04d}-val_loss={loss:.6f}.ckpt"
+        save_atomic(state(), self.folder / name)
+        self.kept = sorted([*self.kept, (loss, epoch, name)])
+        while len(self.kept) > self.k:
+            _, _, dropped = self.kept.pop()
+            (self.folder / dropped).unlink(missing_ok=True)
+        return True
+
+    @property
+    def best(self) -> tuple[float, int, str] | None:
+        return self.kept[0] if self.kept else None

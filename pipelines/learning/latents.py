@@ -1,0 +1,50 @@
+"""Per-frame stage-1 latents of a dataset, computed once with the frozen stage-1 model.
+
+Stage 2 trains on windows of these instead of re-encoding every cloud every step (the encoder is
+frozen and deterministic, so the result is the same). Clouds are read a chunk at a time; the
+table holds about (D + P + 1) floats per frame.
+
+- ``z_obs`` (T, D): encoder latent of each frame;
+- ``z_vae`` (T, P): VAE posterior mean of the frame's measured region proximity (training target);
+- ``z_idm`` (T, P): IDM estimate from the latent difference to the episode's previous frame (the
+  first frame of an episode uses a zero difference) — the inference path;
+- ``z_prox`` (T, P): ``z_vae`` where the frame is valid, ``z_idm`` where the object was not tracked
+  (no measured proximity exists there);
+- ``valid`` (T,).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from pipelines.learning.data import FrameStore
+from pipelines.learning.sampler import episode_bounds
+from pipelines.learning.stage1 import Stage1Model
+
+
+@torch.no_grad()
+def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarray, device: torch.device,
+                  chunk: int = 256) -> dict[str, torch.Tensor]:
+    """The latent table of every frame (tensors on ``device``)."""
+    total = int(episode_ends[-1]) if len(episode_ends) else 0
+    z_obs, z_vae, valid = [], [], []
+    stage1 = stage1.eval()
+    for s in range(0, total, chunk):
+        f = store.frames(np.arange(s, min(total, s + chunk)))
+        cloud = torch.from_numpy(f["point_cloud"].astype(np.float32)).to(device)
+        state = torch.from_numpy(f["state"].astype(np.float32)).to(device)
+        prox = torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32))).to(device)
+        z_obs.append(stage1.encode(cloud, state))
+        z_vae.append(stage1.vae.posterior(prox)[0])
+        valid.append(torch.from_numpy(f["valid"].astype(bool)).to(device))
+    z = torch.cat(z_obs)
+    before = z.clone()
+    before[1:] = z[:-1]
+    for start, _end in episode_bounds(episode_ends):
+        if start < total:
+            before[start] = z[start]
+    z_idm = stage1.idm(z - before)
+    vae = torch.cat(z_vae)
+    ok = torch.cat(valid)
+    return {"z_obs": z, "z_vae": vae, "z_idm": z_idm, "z_prox": torch.where(ok[:, None], vae, z_idm), "valid": ok}

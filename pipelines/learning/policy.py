@@ -1,0 +1,97 @@
+"""The inference API of a trained policy: observation history in, T_a actions in robot units out.
+
+``PolicyRunner.predict(history)`` is stateless: ``history`` holds the last T_o frames (``point_cloud``
+(T_o, N, 3) in metres, robot base frame, NaN rows for untracked object points, and ``state`` (T_o, S)
+in radians), optionally one frame more at the front, used only for the first IDM difference (without
+it the first difference is zero). ``predict_detailed`` also returns p^int, the gate and the share of
+cross-attention on observation vs proximity tokens. Conditioning is computed once per call; the 10
+denoising steps reuse it. Each runner owns its noise generator (no global state).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pipelines.errors import PdxError
+from pipelines.learning.stage2 import Stage2Policy
+from pipelines.learning.train_stage2 import load_policy
+
+
+@dataclass
+class PolicyOutput:
+    actions: np.ndarray                 # (T_a, A) robot units
+    sequence: np.ndarray                # (T, A) the whole denoised sequence, robot units
+    p_int: np.ndarray | None            # (T_o,) interaction probability per observation frame
+    gate: np.ndarray | None             # (T_o,) g(p^int)
+    attention_obs: float | None         # share of cross-attention on observation tokens (transformer)
+    attention_prox: float | None        # share on proximity tokens
+
+
+class PolicyRunner:
+    """A loaded policy ready for batch-1 inference on ``device``."""
+
+    def __init__(self, policy: Stage2Policy, device: str | torch.device = "cpu", seed: int = 0) -> None:
+        self.policy = policy.to(device).eval()
+        self.device = torch.device(device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    @classmethod
+    def load(cls, path: Path | str, device: str = "cpu", seed: int = 0, use_ema: bool = True) -> PolicyRunner:
+        return cls(load_policy(path, device, use_ema), device, seed)
+
+    @property
+    def obs_horizon(self) -> int:
+        return self.policy.cfg.policy.obs_horizon
+
+    def _check(self, history: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+        for key in ("point_cloud", "state"):
+            if key not in history:
+                raise PdxError(f"observation history lacks '{key}'")
+        cloud = torch.as_tensor(np.asarray(history["point_cloud"], dtype=np.float32), device=self.device)
+        state = torch.as_tensor(np.asarray(history["state"], dtype=np.float32), device=self.device)
+        n = self.obs_horizon
+        if len(cloud) not in (n, n + 1) or len(state) != len(cloud):
+            raise PdxError(f"observation history must hold {n} (or {n + 1}) frames of point_cloud and state, got "
+                           f"{len(cloud)} and {len(state)}")
+        return cloud, state
+
+    @torch.inference_mode()
+    def latent_conditions(self, cloud: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """z^obs (1, T_o, D) and the IDM's z^prox (1, T_o, P) (None without proximity) of raw frames."""
+        z = self.policy.encode(cloud, state)
+        n = self.obs_horizon
+        before = torch.cat([z[:1], z[:-1]]) if len(z) == n else z[:-1]
+        z = z[-n:]
+        z_prox = self.policy.proximity_from_idm(z, before) if self.policy.variant.proximity else None
+        return z[None], (z_prox[None] if z_prox is not None else None)
+
+    @torch.inference_mode()
+    def act(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, attention: bool = False) -> PolicyOutput:
+        """Actions from latent conditions (1, T_o, D) / (1, T_o, P): the step Algorithm 1 takes."""
+        c = self.policy.condition(z_obs, z_prox)
+        x, weights = self.policy.sample(c, self.generator, 1, want_weights=attention)
+        n = self.obs_horizon
+        share_obs = share_prox = None
+        if weights is not None:
+            mass = weights[0].sum(dim=0)                       # (M,) summed over action steps
+            total = float(mass.sum())
+            share_obs = float(mass[:n].sum()) / total
+            share_prox = float(mass[n:].sum()) / total if mass.shape[0] > n else 0.0
+        seq = self.policy.normalizer.unnormalize("action", x)[0]
+        return PolicyOutput(
+            actions=self.policy.executed(x)[0].cpu().numpy(), sequence=seq.cpu().numpy(),
+            p_int=c.p_int[0].cpu().numpy() if c.p_int is not None else None,
+            gate=c.gate[0].cpu().numpy() if c.gate is not None else None,
+            attention_obs=share_obs, attention_prox=share_prox)
+
+    def predict_detailed(self, history: dict[str, np.ndarray], attention: bool = False) -> PolicyOutput:
+        cloud, state = self._check(history)
+        return self.act(*self.latent_conditions(cloud, state), attention=attention)
+
+    def predict(self, history: dict[str, np.ndarray]) -> np.ndarray:
+        """The T_a actions (T_a, A) to execute next, in robot units."""
+        return self.predict_detailed(history).actions

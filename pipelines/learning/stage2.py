@@ -1,0 +1,268 @@
+"""Stage 2: the trajectory-adaptive proximity diffusion policy and its variants (seed Sec. 4.3, App. B.2, Table 5).
+
+The frozen stage-1 model supplies z^obs (encoder), z^prox (VAE posterior mean when training, IDM
+estimate at inference) and the interaction logit c (phase head). The policy denoises a T-step
+action sequence conditioned on the T_o observation latents and the gated proximity latents
+``g(p^int) z^prox`` with ``g(p) = 1 - alpha + alpha p`` and
+``L_stage2 = L_diff + lambda_gate L_gate``.
+
+Choices where the seed is silent (docs/training.md): the gate acts on each observation frame's
+proximity token with that frame's p^int; the policy owns a copy of the stage-1 phase head,
+initialised from it and trained through the gate (``gate.train_phase_head``), because with a
+frozen head L_gate would have no parameter to act on; the policy predicts epsilon (the seed's
+loss) and samples with deterministic DDIM.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from pipelines.errors import PdxError
+from pipelines.learning.diffusion import NoiseSchedule
+from pipelines.learning.models.point_encoder import ObservationEncoder
+from pipelines.learning.models.transformer_denoiser import TransformerDenoiser
+from pipelines.learning.models.unet_denoiser import UnetDenoiser
+from pipelines.learning.normalizer import Normalizer
+from pipelines.learning.stage1 import EncoderConfig, OptimConfig, Stage1Model
+
+
+@dataclass(frozen=True)
+class Variant:
+    """What a variant changes: backbone, causal proximity mask, gate, proximity tokens, stage-1 pre-training."""
+
+    backbone: str
+    causal: bool
+    gate: bool
+    proximity: bool
+    pretrained: bool
+    summary: str
+
+
+VARIANTS: dict[str, Variant] = {
+    "proxidex": Variant("transformer", True, True, True, True,
+                        "asymmetric causal transformer with the phase gate (ProxiDex)"),
+    "transformer": Variant("transformer", False, False, True, True,
+                           "standard transformer: no causal proximity mask, no gate (ProxiDex-2)"),
+    "unet": Variant("unet", False, True, True, True, "1-D temporal U-Net with FiLM conditioning (ProxiDex-1)"),
+    "no-prox": Variant("transformer", True, False, False, True, "proximity tokens removed (w/o Prox)"),
+    "no-pretrain": Variant("unet", False, False, False, False,
+                           "no stage 1: encoder trained end to end with a U-Net policy (DP3-style)"),
+}
+
+
+def variant(name: str) -> Variant:
+    if name not in VARIANTS:
+        raise PdxError(f"unknown variant '{name}' (known: {', '.join(VARIANTS)})")
+    return VARIANTS[name]
+
+
+@dataclass
+class PolicyConfig:
+    variant: str = "proxidex"
+    horizon: int = 16           # T
+    obs_horizon: int = 4        # T_o
+    action_horizon: int = 8     # T_a
+    train_steps: int = 100      # K
+    inference_steps: int = 10
+    layers: int = 8
+    heads: int = 8
+    embed: int = 256
+    dropout: float = 0.1        # attention dropout (diffusion_policy uses 0.3 at 256 wide)
+    unet_base: int = 256        # U-Net channels base, 2 base, 4 base (diffusion_policy's 256, 512, 1024)
+    unet_kernel: int = 5
+    unet_groups: int = 8
+
+
+@dataclass
+class GateConfig:
+    warmup_steps: int = 2000    # p^int = 0.5 before this step
+    tau_start: float = 2.0
+    tau_end: float = 0.7
+    tau_steps: int = 50000      # linear anneal after the warm-up
+    alpha_steps: int = 20000    # alpha 0 -> 1, linear, after the warm-up
+    weight: float = 1e-3        # lambda_gate
+    eps: float = 1e-6
+    train_phase_head: bool = True
+
+
+@dataclass
+class PolicyOptimConfig(OptimConfig):
+    lr: float = 1e-4
+    weight_decay: float = 1e-6
+    batch_size: int = 128
+    epochs: int = 301
+    lr_warmup_steps: int = 500  # linear warm-up, then cosine decay (diffusion_policy)
+    ema_power: float = 0.75
+    top_k: int = 3              # checkpoints kept by validation loss
+
+
+@dataclass
+class Stage2Config:
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)   # only the no-pretrain variant trains one
+    optim: PolicyOptimConfig = field(default_factory=PolicyOptimConfig)
+
+
+def preset(name: str) -> Stage2Config:
+    """``default`` (the seed's Table 5) or ``tiny`` (small and short, for tests and the demo)."""
+    if name == "default":
+        return Stage2Config()
+    if name == "tiny":
+        return Stage2Config(
+            policy=PolicyConfig(layers=2, heads=4, embed=64, unet_base=32),
+            gate=GateConfig(warmup_steps=100, tau_steps=1000, alpha_steps=500),
+            encoder=EncoderConfig(point_feature=32, point_hidden=64, state_hidden=16, latent=32),
+            optim=PolicyOptimConfig(lr=1e-3, batch_size=32, epochs=100, lr_warmup_steps=20),
+        )
+    raise ValueError(f"unknown preset '{name}' (default, tiny)")
+
+
+def gate_schedule(step: int, g: GateConfig) -> tuple[float, float, bool]:
+    """(alpha, tau, warm) at global optimiser step ``step``: warm-up (p^int = 0.5, alpha 0), then alpha
+    rises linearly to 1 over ``alpha_steps`` and tau falls linearly to ``tau_end`` over ``tau_steps``."""
+    if step < g.warmup_steps:
+        return 0.0, g.tau_start, True
+    s = step - g.warmup_steps
+    alpha = min(1.0, s / max(1, g.alpha_steps))
+    tau = g.tau_start + (g.tau_end - g.tau_start) * min(1.0, s / max(1, g.tau_steps))
+    return alpha, tau, False
+
+
+def gate_entropy_loss(p: torch.Tensor, eps: float) -> torch.Tensor:
+    """L_gate = E[p log(p + eps) + (1 - p) log(1 - p + eps)] (negative binary entropy; minimising it
+    keeps p^int away from 0 and 1)."""
+    return (p * torch.log(p + eps) + (1 - p) * torch.log(1 - p + eps)).mean()
+
+
+@dataclass
+class Conditioning:
+    """What the denoiser is conditioned on for one policy step, and the gate that produced it."""
+
+    cond: object                       # the backbone's prepared memory / global vector
+    p_int: torch.Tensor | None         # (B, T_o)
+    gate: torch.Tensor | None          # (B, T_o)
+
+
+class Stage2Policy(nn.Module):
+    """The policy of one variant with everything inference needs (frozen stage 1, normaliser, gate state)."""
+
+    def __init__(self, cfg: Stage2Config, action_dim: int, normalizer: Normalizer, stage1: Stage1Model | None = None,
+                 point_part: torch.Tensor | None = None, state_dim: int = 0) -> None:
+        super().__init__()
+        self.cfg, self.variant = cfg, variant(cfg.policy.variant)
+        p = cfg.policy
+        if not 1 <= p.action_horizon <= p.horizon - p.obs_horizon + 1:
+            raise PdxError(f"policy.action_horizon must lie in 1..{p.horizon - p.obs_horizon + 1} "
+                           f"(horizon {p.horizon}, obs_horizon {p.obs_horizon})")
+        self.normalizer = normalizer
+        if self.variant.pretrained:
+            if stage1 is None:
+                raise PdxError(f"variant '{p.variant}' needs a stage-1 model (--stage1)")
+            self.stage1 = stage1.requires_grad_(False).eval()
+            obs_dim = stage1.cfg.encoder.latent
+            prox_dim = stage1.cfg.vae.latent if self.variant.proximity else 0
+            self.phase = copy.deepcopy(stage1.phase).requires_grad_(cfg.gate.train_phase_head and self.variant.gate)
+        else:
+            e = cfg.encoder
+            self.stage1 = None
+            self.encoder = ObservationEncoder(point_part, state_dim, e.point_feature, e.state_hidden, e.latent,
+                                              (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden))
+            obs_dim, prox_dim = e.latent, 0
+        self.noise = NoiseSchedule(p.train_steps, p.inference_steps)
+        if self.variant.backbone == "transformer":
+            self.denoiser: nn.Module = TransformerDenoiser(action_dim, obs_dim, prox_dim, p.horizon, p.obs_horizon,
+                                                           p.layers, p.heads, p.embed, p.dropout, self.variant.causal)
+        else:
+            self.denoiser = UnetDenoiser(action_dim, obs_dim, prox_dim, p.obs_horizon, p.unet_base, 3, p.unet_kernel,
+                                         p.unet_groups)
+        self.action_dim = action_dim
+        # alpha, tau, warm (1/0) of the gate schedule at the last training step: used at inference
+        self.register_buffer("gate_state", torch.tensor([0.0, cfg.gate.tau_start, 1.0]))
+
+    def train(self, mode: bool = True) -> Stage2Policy:
+        super().train(mode)
+        if self.stage1 is not None:
+            self.stage1.eval()      # frozen: never in training mode
+        return self
+
+    def set_schedule(self, step: int) -> tuple[float, float, bool]:
+        alpha, tau, warm = gate_schedule(step, self.cfg.gate)
+        self.gate_state.copy_(torch.tensor([alpha, tau, float(warm)]))
+        return alpha, tau, warm
+
+    # ------------------------------------------------------------------ observation side
+
+    def encode(self, cloud: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        """z^obs of raw clouds (..., N, 3) and states (..., S): frozen stage-1 encoder, or the policy's own."""
+        lead = cloud.shape[:-2]
+        c, s = cloud.reshape(-1, *cloud.shape[-2:]), state.reshape(-1, state.shape[-1])
+        if self.stage1 is not None:
+            z = self.stage1.encode(c, s)
+        else:
+            z = self.encoder(self.normalizer.normalize("point_cloud", c), self.normalizer.normalize("state", s))
+        return z.view(*lead, -1)
+
+    def proximity_from_idm(self, z: torch.Tensor, z_before: torch.Tensor) -> torch.Tensor:
+        """The inference path: z^prox estimated by the stage-1 IDM from the latent difference."""
+        return self.stage1.idm(z - z_before)
+
+    def proximity_from_vae(self, prox: torch.Tensor) -> torch.Tensor:
+        """The training path: the frozen VAE's posterior mean of the measured region proximity."""
+        return self.stage1.vae.posterior(prox)[0]
+
+    def condition(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None) -> Conditioning:
+        """Gate the proximity tokens and build the backbone's condition. z_obs (B, T_o, D), z_prox (B, T_o, P)."""
+        p_int = gate = None
+        if self.variant.proximity and self.variant.gate:
+            alpha, tau, warm = self.gate_state.unbind()
+            logit = self.phase(z_obs)
+            p_int = torch.full_like(logit, 0.5) if bool(warm > 0.5) else torch.sigmoid(logit / tau)
+            gate = 1 - alpha + alpha * p_int
+            z_prox = gate[..., None] * z_prox
+        return Conditioning(self.denoiser.prepare(z_obs, z_prox if self.variant.proximity else None), p_int, gate)
+
+    # ------------------------------------------------------------------ diffusion
+
+    def loss(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, action: torch.Tensor,
+             generator: torch.Generator | None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """L_diff + lambda_gate L_gate for raw actions (B, T, A)."""
+        x0 = self.normalizer.normalize("action", action)
+        B = len(x0)
+        k = torch.randint(0, self.noise.train_steps, (B,), generator=generator, device=x0.device)
+        eps = torch.randn(x0.shape, generator=generator, device=x0.device)
+        c = self.condition(z_obs, z_prox)
+        pred, _ = self.denoiser(self.noise.add_noise(x0, eps, k), k, c.cond)
+        diff = F.mse_loss(pred, eps)
+        gate_loss = gate_entropy_loss(c.p_int, self.cfg.gate.eps) if c.p_int is not None else torch.zeros_like(diff)
+        parts = {"diffusion": diff, "gate_loss": gate_loss}
+        if c.p_int is not None:
+            parts["p_int"] = c.p_int.mean()
+        return diff + self.cfg.gate.weight * gate_loss, parts
+
+    def sample(self, c: Conditioning, generator: torch.Generator | None = None, batch: int = 1,
+               want_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """DDIM: normalised action sequences (B, T, A) for a prepared condition; with ``want_weights``
+        the last denoising step's cross-attention weights (B, T, M) (transformer backbones)."""
+        p = self.cfg.policy
+        device = self.gate_state.device
+        x = torch.randn((batch, p.horizon, self.action_dim), generator=generator, device=device)
+        weights = None
+        for i, k in enumerate(self.noise.timesteps.tolist()):
+            last = i == len(self.noise.timesteps) - 1
+            eps, w = self.denoiser(x, torch.full((batch,), k, device=device, dtype=torch.long), c.cond,
+                                   want_weights and last)
+            weights = w if w is not None else weights
+            x = self.noise.ddim_step(x, eps, i)
+        return x, weights
+
+    def executed(self, x: torch.Tensor) -> torch.Tensor:
+        """The T_a executed actions (B, T_a, A) in robot units: steps T_o - 1 .. T_o - 2 + T_a of a sequence."""
+        p = self.cfg.policy
+        start = p.obs_horizon - 1
+        return self.normalizer.unnormalize("action", x[:, start:start + p.action_horizon])

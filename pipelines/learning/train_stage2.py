@@ -1,0 +1,339 @@
+"""Training loop of stage 2 (the policy): EMA, top-k checkpoints, gate schedules, resume, artifact.
+
+Pre-trained variants train on windows of the frozen stage-1 latents (:mod:`pipelines.learning.latents`);
+the ``no-pretrain`` variant reads the T_o clouds of each window and trains its encoder too. Under
+``torchrun`` the model is wrapped in DistributedDataParallel and rank 0 validates and writes, as
+in stage 1. Validation uses the EMA weights: ``val_loss`` is the denoising loss (fixed noise) and
+``val_action_mse`` the mean squared error, in normalised units ([-1, 1] per joint), of the T_a
+executed actions DDIM samples against the expert's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pipelines.artifacts import (
+    DATASET,
+    POLICY,
+    STAGE1_MODEL,
+    Artifact,
+    ArtifactWriter,
+    artifact_input,
+    open_artifact,
+    plan_output,
+)
+from pipelines.errors import PdxError
+from pipelines.learning.config import flatten, override
+from pipelines.learning.data import FrameStore, split_episodes, split_frames
+from pipelines.learning.ema import EMA
+from pipelines.learning.latents import frame_latents
+from pipelines.learning.normalizer import Normalizer
+from pipelines.learning.sampler import make_windows
+from pipelines.learning.stage1 import Stage1Config, Stage1Model
+from pipelines.learning.stage2 import Stage2Config, Stage2Policy, variant
+from pipelines.learning.train_stage1 import TrainOutcome, dataset_names, load_stage1
+from pipelines.learning.training import (
+    Progress,
+    RunningMeans,
+    StepProgress,
+    TopK,
+    barrier,
+    check_finite,
+    epoch_line,
+    fit_dataset_normalizer,
+    init_distributed,
+    load_checkpoint,
+    load_weights,
+    loader,
+    log_epoch,
+    pick_device,
+    read_weights,
+    save_atomic,
+    tensorboard_writer,
+    to_device,
+    warmup_cosine,
+    wrap_distributed,
+    write_metrics_csv,
+    write_weights_and_metrics,
+)
+
+
+class PolicyWindows(torch.utils.data.Dataset):
+    """Windows of T frames of one split, T_o - 1 frames padded before an episode and T_a - 1 after
+    (diffusion_policy's convention). Items: ``frames`` (T,) global frame indices and ``action`` (T, A);
+    with ``clouds`` also ``point_cloud`` (T_o, N, 3) and ``state`` (T_o, S) of the observation frames."""
+
+    def __init__(self, art: Artifact, split: str, horizon: int, obs_horizon: int, action_horizon: int,
+                 clouds: bool) -> None:
+        self.windows = make_windows(art.array("meta/episode_ends")[...], horizon, obs_horizon - 1,
+                                    action_horizon - 1, split_episodes(art, split))
+        self.actions = np.asarray(art.array("data/action")[...], dtype=np.float32)   # (T, A): small
+        self.obs_horizon = obs_horizon
+        self.store = FrameStore(art) if clouds else None
+        self.artifact = art
+
+    def __len__(self) -> int:
+        return len(self.windows)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        frames = self.windows.frames[i]
+        item = {"frames": torch.from_numpy(frames), "action": torch.from_numpy(self.actions[frames])}
+        if self.store is not None:
+            f = self.store.frames(frames[:self.obs_horizon])
+            item["point_cloud"] = torch.from_numpy(f["point_cloud"].astype(np.float32))
+            item["state"] = torch.from_numpy(f["state"].astype(np.float32))
+        return item
+
+
+def window_conditions(policy: Stage2Policy, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None
+                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """z^obs (B, T_o, D) and z^prox (B, T_o, P) (None without proximity) of a batch of windows."""
+    obs = batch["frames"][:, :policy.cfg.policy.obs_horizon]
+    if latents is None:
+        return policy.encode(batch["point_cloud"], batch["state"]), None
+    z_prox = latents["z_prox"][obs] if policy.variant.proximity else None
+    return latents["z_obs"][obs], z_prox
+
+
+class _Step(torch.nn.Module):
+    """The training loss as a module's forward, so DistributedDataParallel can wrap it."""
+
+    def __init__(self, policy: Stage2Policy) -> None:
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None,
+                generator: torch.Generator) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        z_obs, z_prox = window_conditions(self.policy, batch, latents)
+        return self.policy.loss(z_obs, z_prox, batch["action"], generator)
+
+
+def check_stage1_fits(stage1: Artifact, dataset: Artifact) -> None:
+    """A stage-1 model must have been trained on data of this dataset's dimensions, regions and names."""
+    meta = dataset.root["meta"].attrs
+    ours = {"state_dim": dataset.array("data/state").shape[1], "action_dim": dataset.array("data/action").shape[1],
+            "regions": dataset.array("data/prox").shape[1]}
+    for key, value in ours.items():
+        if int(stage1.attrs[key]) != int(value):
+            raise PdxError(f"{stage1.path}: stage-1 model was trained with {key} {stage1.attrs[key]}, "
+                           f"{dataset.path} has {value}")
+    theirs_part = stage1.array("meta/point_part")[...]
+    ours_part = dataset.array("meta/point_part")[...]
+    if theirs_part.shape != ours_part.shape or not np.array_equal(theirs_part, ours_part):
+        raise PdxError(f"{stage1.path}: stage-1 model was trained on clouds of {len(theirs_part)} points with "
+                       f"another hand/object layout than {dataset.path} ({len(ours_part)} points)")
+    s1_meta = stage1.root["meta"].attrs
+    for key in ("region_names", "joint_names", "action_names"):
+        if key in s1_meta and key in meta and list(s1_meta[key]) != list(meta[key]):
+            diff = next(f"{a!r} vs {b!r}" for a, b in zip(s1_meta[key], meta[key], strict=False) if a != b) \
+                if len(s1_meta[key]) == len(meta[key]) else f"{len(s1_meta[key])} vs {len(meta[key])}"
+            raise PdxError(f"{stage1.path}: stage-1 {key} differ from {dataset.path}'s ({diff})")
+
+
+def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path | None = None,
+                 device_name: str = "auto", resume: bool = False, force: bool = False, checkpoint_every: int = 5,
+                 progress: Progress | None = None, step_progress: StepProgress | None = None,
+                 tensorboard: Path | None = None) -> TrainOutcome:
+    """Train the stage-2 policy of ``cfg.policy.variant`` on a dataset and write a ``policy`` artifact."""
+    say = progress or (lambda _m: None)
+    var = variant(cfg.policy.variant)
+    art = open_artifact(dataset, DATASET)
+    inputs = [artifact_input("dataset", art)]
+    s1_art = None
+    if var.pretrained:
+        if stage1_path is None:
+            raise PdxError(f"variant '{cfg.policy.variant}' needs a stage-1 model: --stage1 S1.zarr "
+                           "(or --variant no-pretrain)")
+        s1_art = open_artifact(stage1_path, STAGE1_MODEL)
+        check_stage1_fits(s1_art, art)
+        inputs.append(artifact_input("stage1", s1_art))
+    plan = plan_output(out, POLICY, {"config": flatten(cfg)}, inputs, force)
+    if plan.up_to_date:
+        return TrainOutcome(out, True)
+    device = pick_device(device_name)
+    dist_info, device = init_distributed(device)
+    p = cfg.policy
+    train = PolicyWindows(art, "train", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained)
+    val = PolicyWindows(art, "val", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained)
+    torch.manual_seed(cfg.optim.seed)
+    generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
+    store = train.store or FrameStore(art)
+    normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows))
+    point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
+    state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
+    stage1 = load_stage1(stage1_path, str(device)) if s1_art is not None else None
+    policy = Stage2Policy(cfg, action_dim, normalizer, stage1, point_part, state_dim).to(device)
+    latents = None
+    if stage1 is not None:
+        say("computing the stage-1 latents of every frame")
+        latents = frame_latents(stage1, store, art.array("meta/episode_ends")[...], device)
+    step_model, sampler = wrap_distributed(_Step(policy), train, dist_info, cfg.optim.seed)
+    ema = EMA(policy, cfg.optim.ema_power)
+    params = [q for q in policy.parameters() if q.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, betas=(0.95, 0.999))
+    steps_per_epoch = math.ceil(len(sampler if sampler is not None else train) / cfg.optim.batch_size)
+    total = cfg.optim.epochs * steps_per_epoch
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, cfg.optim.lr_warmup_steps, total))
+    ckpt = out.parent / f"{out.name}.ckpt"
+    top = TopK(out.parent / f"{out.name}.topk", cfg.optim.top_k)
+    epoch, step, metrics = 0, 0, []
+    if resume:
+        state = torch.load(ckpt, weights_only=False) if ckpt.is_file() else None
+        if state is not None and state.get("variant") != cfg.policy.variant:
+            raise PdxError(f"--resume: {ckpt} is a checkpoint of variant '{state.get('variant')}', "
+                           f"not '{cfg.policy.variant}'")
+        state = load_checkpoint(ckpt, flatten(cfg))
+        load_weights(policy, state["model"], f"--resume: {ckpt}")
+        ema.load_state_dict(state["ema"])
+        opt.load_state_dict(state["opt"])
+        sched.load_state_dict(state["sched"])
+        generator.set_state(state["generator"])
+        epoch, step, metrics = state["epoch"], state["step"], state["metrics"]
+        top = TopK(top.folder, top.k, [tuple(t) for t in state["top_k"]])
+        say(f"resumed from {ckpt} at epoch {epoch}")
+
+    def checkpoint_state() -> dict[str, Any]:
+        return {"model": policy.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
+                "sched": sched.state_dict(), "generator": generator.get_state(), "epoch": epoch, "step": step,
+                "metrics": metrics, "config": flatten(cfg), "variant": cfg.policy.variant, "top_k": top.kept}
+
+    def save_checkpoint() -> None:
+        if dist_info.main:
+            save_atomic(checkpoint_state(), ckpt)
+
+    writer = tensorboard_writer(tensorboard) if tensorboard is not None and dist_info.main else None
+    started, seen = time.perf_counter(), 0
+    out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        while epoch < cfg.optim.epochs and not (cfg.optim.max_steps and step >= cfg.optim.max_steps):
+            policy.train()
+            means = RunningMeans()
+            if sampler is not None:
+                sampler.set_epoch(epoch)
+            for batch in loader(train, cfg.optim.batch_size, True, generator, sampler):
+                batch = to_device(batch, device)
+                policy.set_schedule(step)
+                loss, parts = step_model(batch, latents, generator)
+                check_finite(loss, step, epoch, ckpt)
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                sched.step()
+                ema.update(policy)
+                step += 1
+                seen += len(batch["action"])
+                means.add({k: float(v.detach()) for k, v in parts.items()})
+                if step_progress is not None and dist_info.main:
+                    step_progress(epoch, cfg.optim.epochs, means.count, steps_per_epoch, means.means())
+                if cfg.optim.max_steps and step >= cfg.optim.max_steps:
+                    break
+            alpha, tau, warm = policy.set_schedule(step)
+            ema.model.gate_state.copy_(policy.gate_state)
+            row = {"epoch": float(epoch), "step": float(step), "sched_alpha": alpha, "sched_tau": tau,
+                   "sched_warmup": float(warm), "sched_lr": sched.get_last_lr()[0]}
+            row.update({f"train_{k}": v for k, v in means.means().items()})
+            if dist_info.main:
+                row.update({f"val_{k}": v for k, v in evaluate(ema.model, val, latents, device).items()})
+                say(epoch_line(epoch, cfg.optim.epochs, cfg.policy.variant, row))
+            metrics.append(row)
+            log_epoch(writer, row, epoch)
+            epoch += 1
+            if dist_info.main:
+                top.offer(row["val_loss"], epoch - 1, checkpoint_state)
+            if checkpoint_every and epoch % checkpoint_every == 0:
+                save_checkpoint()
+    except KeyboardInterrupt:
+        save_checkpoint()
+        raise
+    if writer is not None:
+        writer.close()
+    samples_per_s = seen * dist_info.world / max(1e-9, time.perf_counter() - started)
+    save_checkpoint()
+    if dist_info.main:
+        write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art)
+        write_metrics_csv(out.parent / f"{out.name}.metrics.csv", metrics)
+    barrier(dist_info)
+    return TrainOutcome(out, False, metrics, samples_per_s, dist_info.main)
+
+
+@torch.no_grad()
+def evaluate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch.Tensor] | None,
+             device: torch.device, sampled: int = 256) -> dict[str, float]:
+    """Validation denoising loss (fixed noise) and the executed-action MSE of DDIM samples (first ``sampled``
+    windows), both with ``policy`` (the EMA weights) in eval mode."""
+    policy.eval()
+    g = torch.Generator(device=device).manual_seed(12345)
+    loss_sum, n, mse_sum, m = 0.0, 0, 0.0, 0
+    p = policy.cfg.policy
+    for batch in loader(data, 256, False, torch.Generator().manual_seed(0)):
+        batch = to_device(batch, device)
+        z_obs, z_prox = window_conditions(policy, batch, latents)
+        _, parts = policy.loss(z_obs, z_prox, batch["action"], g)
+        B = len(batch["action"])
+        loss_sum += float(parts["diffusion"]) * B
+        n += B
+        if m < sampled:
+            x, _ = policy.sample(policy.condition(z_obs, z_prox), g, B)
+            start = p.obs_horizon - 1
+            target = policy.normalizer.normalize("action", batch["action"])[:, start:start + p.action_horizon]
+            mse_sum += float(((x[:, start:start + p.action_horizon] - target) ** 2).mean()) * B
+            m += B
+    return {"loss": loss_sum / max(1, n), "action_mse": mse_sum / max(1, m)}
+
+
+def write_policy(plan, policy: Stage2Policy, ema: EMA, cfg: Stage2Config, metrics: list[dict[str, float]],
+                 step: int, top: TopK, dataset: Artifact, stage1: Artifact | None) -> None:
+    """Weights and EMA weights (one Zarr array per tensor), config, variant, gate schedule, metrics."""
+    alpha, tau, warm = (float(v) for v in policy.gate_state.tolist())
+    best = top.best
+    var = policy.variant
+    with ArtifactWriter(plan) as w:
+        write_weights_and_metrics(w, policy.state_dict(), metrics)
+        for name, tensor in ema.model.state_dict().items():
+            if isinstance(tensor, torch.Tensor):
+                w.array(f"ema/{name}", tensor.detach().cpu().numpy())
+        w.array("meta/point_part", dataset.array("meta/point_part")[...].astype(np.int32))
+        s1_modes = policy.stage1.normalizer.modes if policy.stage1 is not None else {}
+        w.group_attrs("meta", normalizer_modes=policy.normalizer.modes, stage1_normalizer_modes=s1_modes,
+                      **dataset_names(dataset))
+        last = metrics[-1] if metrics else {}
+        w.attrs(config=flatten(cfg), variant=cfg.policy.variant, variant_flags=dataclasses.asdict(var),
+                stage1_config=flatten(policy.stage1.cfg) if policy.stage1 is not None else None,
+                state_dim=int(dataset.array("data/state").shape[1]),
+                action_dim=int(dataset.array("data/action").shape[1]),
+                regions=int(dataset.array("data/prox").shape[1]),
+                schedule={"step": step, "alpha": alpha, "tau": tau, "warmup": bool(warm > 0.5)},
+                top_k=[{"val_loss": v, "epoch": e, "file": f} for v, e, f in top.kept],
+                best_epoch=best[1] if best else None, epochs=len(metrics),
+                **{k: float(v) for k, v in last.items() if k.startswith("val_")})
+
+
+def load_policy(path: Path | str, device: str = "cpu", use_ema: bool = True) -> Stage2Policy:
+    """Rebuild a trained policy from its artifact (kind and version checked), EMA weights by default; eval mode."""
+    art = open_artifact(path, POLICY)
+    cfg = override(Stage2Config(), dict(art.attrs["config"]), source=str(path))
+    weights = read_weights(art, "ema" if use_ema else "weights")
+    modes = dict(art.root["meta"].attrs["normalizer_modes"])
+    norm = Normalizer.from_weights(modes, weights, "normalizer.")
+    point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
+    state_dim, action_dim = int(art.attrs["state_dim"]), int(art.attrs["action_dim"])
+    stage1 = None
+    if art.attrs.get("stage1_config") is not None:
+        s1_cfg = override(Stage1Config(), dict(art.attrs["stage1_config"]), source=str(path))
+        s1_modes = dict(art.root["meta"].attrs["stage1_normalizer_modes"])
+        s1_norm = Normalizer.from_weights(s1_modes, weights, "stage1.normalizer.")
+        stage1 = Stage1Model(s1_cfg, point_part, state_dim, action_dim, int(art.attrs["regions"]), s1_norm)
+    policy = Stage2Policy(cfg, action_dim, norm, stage1, point_part, state_dim)
+    state: dict[str, Any] = dict(weights)
+    state["normalizer._extra_state"] = modes
+    if stage1 is not None:
+        state["stage1.normalizer._extra_state"] = s1_modes
+    load_weights(policy, state, path)
+    return policy.to(device).eval()
