@@ -62,7 +62,7 @@ class PolicyRunner:
     @torch.inference_mode()
     def latent_conditions(self, cloud: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """z^obs (1, T_o, D) and the IDM's z^prox (1, T_o, P) (None without proximity) of raw frames."""
-        z = self.policy.encode(cloud, state)
+        z = self.policy.encode(cloud.to(self.device, torch.float32), state.to(self.device, torch.float32))
         n = self.obs_horizon
         before = torch.cat([z[:1], z[:-1]]) if len(z) == n else z[:-1]
         z = z[-n:]
@@ -81,7 +81,7 @@ class PolicyRunner:
             total = float(mass.sum())
             share_obs = float(mass[:n].sum()) / total
             share_prox = float(mass[n:].sum()) / total if mass.shape[0] > n else 0.0
-        seq = self.policy.normalizer.unnormalize("action", x)[0]
+        seq = self.policy.to_robot(x)[0]
         return PolicyOutput(
             actions=self.policy.executed(x)[0].cpu().numpy(), sequence=seq.cpu().numpy(),
             p_int=c.p_int[0].cpu().numpy() if c.p_int is not None else None,

@@ -184,6 +184,8 @@ class Stage2Policy(nn.Module):
         self.action_dim = action_dim
         # alpha, tau, warm (1/0) of the gate schedule at the last training step: used at inference
         self.register_buffer("gate_state", torch.tensor([0.0, cfg.gate.tau_start, 1.0]))
+        # action features that never changed in the training data: commanded at their constant value
+        self.register_buffer("action_fixed", torch.zeros(action_dim, dtype=torch.bool))
 
     def train(self, mode: bool = True) -> Stage2Policy:
         super().train(mode)
@@ -261,8 +263,13 @@ class Stage2Policy(nn.Module):
             x = self.noise.ddim_step(x, eps, i)
         return x, weights
 
+    def to_robot(self, x: torch.Tensor) -> torch.Tensor:
+        """Normalised actions (..., A) -> robot units; features fixed in the training data keep their value."""
+        a = self.normalizer.unnormalize("action", x)
+        return torch.where(self.action_fixed, self.normalizer.action_offset, a)
+
     def executed(self, x: torch.Tensor) -> torch.Tensor:
         """The T_a executed actions (B, T_a, A) in robot units: steps T_o - 1 .. T_o - 2 + T_a of a sequence."""
         p = self.cfg.policy
         start = p.obs_horizon - 1
-        return self.normalizer.unnormalize("action", x[:, start:start + p.action_horizon])
+        return self.to_robot(x[:, start:start + p.action_horizon])

@@ -157,6 +157,8 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     plan = plan_output(out, POLICY, {"config": flatten(cfg)}, inputs, force)
     if plan.up_to_date:
         return TrainOutcome(out, True)
+    ckpt = out.parent / f"{out.name}.ckpt"
+    state = _resume_state(ckpt, cfg) if resume else None
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     p = cfg.policy
@@ -170,9 +172,10 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
     stage1 = load_stage1(stage1_path, str(device)) if s1_art is not None else None
     policy = Stage2Policy(cfg, action_dim, normalizer, stage1, point_part, state_dim).to(device)
+    moved = train.actions[np.unique(train.windows.frames)]
+    policy.action_fixed.copy_(torch.as_tensor(np.ptp(moved, axis=0) <= 1e-9))
     latents = None
     if stage1 is not None:
-        say("computing the stage-1 latents of every frame")
         latents = frame_latents(stage1, store, art.array("meta/episode_ends")[...], device)
     step_model, sampler = wrap_distributed(_Step(policy), train, dist_info, cfg.optim.seed)
     ema = EMA(policy, cfg.optim.ema_power)
@@ -181,27 +184,23 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     steps_per_epoch = math.ceil(len(sampler if sampler is not None else train) / cfg.optim.batch_size)
     total = cfg.optim.epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, cfg.optim.lr_warmup_steps, total))
-    ckpt = out.parent / f"{out.name}.ckpt"
     top = TopK(out.parent / f"{out.name}.topk", cfg.optim.top_k)
     epoch, step, metrics = 0, 0, []
-    if resume:
-        state = torch.load(ckpt, weights_only=False) if ckpt.is_file() else None
-        if state is not None and state.get("variant") != cfg.policy.variant:
-            raise PdxError(f"--resume: {ckpt} is a checkpoint of variant '{state.get('variant')}', "
-                           f"not '{cfg.policy.variant}'")
-        state = load_checkpoint(ckpt, flatten(cfg))
+    if state is not None:
         load_weights(policy, state["model"], f"--resume: {ckpt}")
         ema.load_state_dict(state["ema"])
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
         generator.set_state(state["generator"])
+        torch.set_rng_state(state["torch_rng"])      # attention dropout draws from the global generator
         epoch, step, metrics = state["epoch"], state["step"], state["metrics"]
         top = TopK(top.folder, top.k, [tuple(t) for t in state["top_k"]])
         say(f"resumed from {ckpt} at epoch {epoch}")
 
     def checkpoint_state() -> dict[str, Any]:
         return {"model": policy.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
-                "sched": sched.state_dict(), "generator": generator.get_state(), "epoch": epoch, "step": step,
+                "sched": sched.state_dict(), "generator": generator.get_state(),
+                "torch_rng": torch.get_rng_state(), "epoch": epoch, "step": step,
                 "metrics": metrics, "config": flatten(cfg), "variant": cfg.policy.variant, "top_k": top.kept}
 
     def save_checkpoint() -> None:
@@ -261,6 +260,15 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
         write_metrics_csv(out.parent / f"{out.name}.metrics.csv", metrics)
     barrier(dist_info)
     return TrainOutcome(out, False, metrics, samples_per_s, dist_info.main)
+
+
+def _resume_state(ckpt: Path, cfg: Stage2Config) -> dict[str, Any]:
+    """The checkpoint to resume from, refused when it belongs to another variant or config."""
+    if ckpt.is_file():
+        variant_there = torch.load(ckpt, weights_only=False).get("variant")
+        if variant_there != cfg.policy.variant:
+            raise PdxError(f"--resume: {ckpt} is a checkpoint of variant '{variant_there}', not '{cfg.policy.variant}'")
+    return load_checkpoint(ckpt, flatten(cfg))
 
 
 @torch.no_grad()

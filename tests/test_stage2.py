@@ -1,0 +1,281 @@
+"""Stage 2: causal proximity mask, gate schedules, EMA, DDIM, variants, round trips, inference API, bad inputs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_cli_calibrate import _one_line_error
+
+from pipelines.artifacts import open_artifact
+from pipelines.learning.data import FrameStore
+from pipelines.learning.diffusion import NoiseSchedule
+from pipelines.learning.ema import EMA, ema_decay
+from pipelines.learning.latents import frame_latents
+from pipelines.learning.models.transformer_denoiser import TransformerDenoiser, memory_mask
+from pipelines.learning.models.unet_denoiser import UnetDenoiser
+from pipelines.learning.policy import PolicyRunner
+from pipelines.learning.stage2 import VARIANTS, GateConfig, gate_entropy_loss, gate_schedule, preset
+from pipelines.learning.train_stage1 import load_stage1
+from pipelines.learning.train_stage2 import load_policy, train_stage2
+
+
+def _tiny(variant: str = "proxidex", epochs: int = 1, max_steps: int = 0, **gate) -> object:
+    cfg = preset("tiny")
+    return dataclasses.replace(
+        cfg, policy=dataclasses.replace(cfg.policy, variant=variant),
+        gate=dataclasses.replace(cfg.gate, **gate),
+        optim=dataclasses.replace(cfg.optim, epochs=epochs, max_steps=max_steps, batch_size=16))
+
+
+# ---------------------------------------------------------------------------- mask and backbones
+
+
+def test_memory_mask_layout() -> None:
+    m = memory_mask(6, 3, proximity=True, causal=True)
+    assert m.shape == (6, 6) and m[:, :3].all()                      # observation tokens: always visible
+    assert m[:, 3:].tolist() == [[True, False, False], [True, True, False]] + [[True, True, True]] * 4
+    assert memory_mask(6, 3, proximity=True, causal=False).all()
+    assert memory_mask(6, 3, proximity=False, causal=True).shape == (6, 3)
+
+
+@pytest.mark.parametrize("causal", [True, False])
+def test_later_proximity_token_cannot_change_earlier_actions(causal: bool) -> None:
+    torch.manual_seed(0)
+    T, To, A = 8, 4, 5
+    net = TransformerDenoiser(A, 6, 3, T, To, layers=2, heads=2, dim=16, dropout=0.0, causal=causal).eval()
+    assert isinstance(net.memory_allowed, torch.Tensor) and "memory_allowed" in dict(net.named_buffers())
+    z_obs, z_prox, x = torch.randn(1, To, 6), torch.randn(1, To, 3), torch.randn(1, T, A)
+    k = torch.tensor([40])
+    base, _ = net(x, k, net.prepare(z_obs, z_prox))
+    changed = z_prox.clone()
+    changed[:, 2] += 5.0                                              # the proximity token of frame 2
+    moved, _ = net(x, k, net.prepare(z_obs, changed))
+    delta = (moved - base).abs().amax(dim=-1)[0]
+    if causal:
+        assert torch.all(delta[:2] == 0) and torch.all(delta[2:] > 1e-4)
+    else:
+        assert torch.all(delta > 1e-4)                               # the standard transformer sees everything
+
+
+def test_attention_weights_respect_the_mask_and_sum_to_one() -> None:
+    net = TransformerDenoiser(5, 6, 3, 8, 4, layers=2, heads=2, dim=16, dropout=0.0, causal=True).eval()
+    _, w = net(torch.randn(2, 8, 5), torch.tensor([3, 50]), net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)),
+               want_weights=True)
+    assert w.shape == (2, 8, 8) and torch.allclose(w.sum(-1), torch.ones(2, 8))
+    assert torch.all(w[:, 0, 5:] == 0) and torch.all(w[:, 1, 6:] == 0)
+
+
+def test_unet_shapes_and_conditioning() -> None:
+    net = UnetDenoiser(5, 6, 3, 4, base=16, groups=4).eval()
+    x, k = torch.randn(2, 16, 5), torch.tensor([1, 70])
+    a, none = net(x, k, net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)))
+    b, _ = net(x, k, net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)))
+    assert a.shape == (2, 16, 5) and none is None and not torch.allclose(a, b)
+
+
+# ---------------------------------------------------------------------------- schedules, EMA, diffusion
+
+
+def test_gate_schedule_values_at_chosen_steps() -> None:
+    g = GateConfig()                                                  # the seed's 2,000 / 50,000 / 20,000
+    assert gate_schedule(0, g) == (0.0, 2.0, True)
+    assert gate_schedule(1999, g) == (0.0, 2.0, True)
+    assert gate_schedule(2000, g) == (0.0, 2.0, False)
+    alpha, tau, warm = gate_schedule(12000, g)
+    assert not warm and alpha == pytest.approx(0.5) and tau == pytest.approx(2.0 - 1.3 * 0.2)
+    assert gate_schedule(22000, g)[0] == 1.0 and gate_schedule(22000, g)[1] == pytest.approx(1.48)
+    assert gate_schedule(52000, g)[1] == pytest.approx(0.7) and gate_schedule(10**6, g)[:2] == (1.0, pytest.approx(0.7))
+    half = gate_entropy_loss(torch.tensor([0.5]), 1e-6)
+    assert half.item() == pytest.approx(-math.log(2), abs=1e-5)       # the maximum entropy: lowest L_gate
+    assert gate_entropy_loss(torch.tensor([1e-9]), 1e-6).item() > half.item()
+
+
+def test_ema_decay_follows_diffusion_policy_schedule() -> None:
+    assert ema_decay(0) == 0.0
+    assert ema_decay(1) == pytest.approx(1 - 2**-0.75)
+    assert ema_decay(10**9) == 0.9999
+    net = torch.nn.Linear(2, 2)
+    ema = EMA(net)
+    ema.update(net)                                                   # decay 0: a copy
+    assert torch.equal(ema.model.weight, net.weight)
+    with torch.no_grad():
+        net.weight.add_(1.0)
+    ema.update(net)
+    assert torch.allclose(ema.model.weight, net.weight - ema_decay(1))
+
+
+def test_ddim_with_an_oracle_noise_estimate_returns_the_clean_sequence() -> None:
+    ns = NoiseSchedule(100, 10)
+    assert ns.timesteps.tolist() == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+    assert torch.all(ns.alpha_bar[1:] < ns.alpha_bar[:-1]) and ns.alpha_bar[0] > 0.99
+    x0 = torch.rand(3, 16, 4) * 1.6 - 0.8
+    x = torch.randn(3, 16, 4)
+    for i, k in enumerate(ns.timesteps.tolist()):
+        ab = ns.alpha_bar[k]
+        eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
+        x = ns.ddim_step(x, eps, i)
+    assert torch.allclose(x, x0, atol=1e-5)
+
+
+def test_transformer_denoiser_recovers_known_sequences() -> None:
+    torch.manual_seed(0)
+    B, T, A, To = 8, 16, 4, 4
+    z = torch.randn(B, To, 8)
+    t = torch.linspace(-1, 1, T)[None, :, None]
+    x0 = torch.tanh(torch.randn(B, 1, A) * 0.5 + t * torch.randn(B, 1, A) * 0.5)
+    net = TransformerDenoiser(A, 8, 0, T, To, layers=2, heads=4, dim=64, dropout=0.0, causal=True)
+    ns = NoiseSchedule(100, 10)
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-3)
+    for _ in range(500):
+        k = torch.randint(0, 100, (B,))
+        e = torch.randn_like(x0)
+        pred, _ = net(ns.add_noise(x0, e, k), k, net.prepare(z, None))
+        loss = ((pred - e) ** 2).mean()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    net.eval()
+    with torch.no_grad():
+        x = torch.randn(B, T, A, generator=torch.Generator().manual_seed(1))
+        for i, k in enumerate(ns.timesteps.tolist()):
+            x = ns.ddim_step(x, net(x, torch.full((B,), k), net.prepare(z, None))[0], i)
+    spread = ((x0 - x0.mean(0)) ** 2).mean().item()
+    assert ((x - x0) ** 2).mean().item() < 0.25 * spread
+
+
+# ---------------------------------------------------------------------------- training on the sample dataset
+
+
+@pytest.fixture(scope="module")
+def trained_variants(chain_outputs: Path, tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("s2")
+    out = {}
+    for name in VARIANTS:
+        path = root / f"{name}.zarr"
+        stage1 = None if name == "no-pretrain" else chain_outputs / "stage1.zarr"
+        outcome = train_stage2(chain_outputs / "dataset.zarr", path, _tiny(name, epochs=2, max_steps=4), stage1,
+                               "cpu", checkpoint_every=1)
+        assert outcome.metrics and math.isfinite(outcome.metrics[-1]["val_loss"])
+        out[name] = path
+    return out
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_each_variant_trains_and_loads_back_bit_identically(trained_variants, name: str) -> None:
+    path = trained_variants[name]
+    art = open_artifact(path)
+    assert art.meta.kind == "policy" and art.attrs["variant"] == name
+    assert art.attrs["variant_flags"]["backbone"] == VARIANTS[name].backbone
+    roles = [i.role for i in art.meta.inputs]
+    assert roles == (["dataset"] if name == "no-pretrain" else ["dataset", "stage1"])
+    ckpt = torch.load(path.parent / f"{name}.zarr.ckpt", weights_only=False)
+    assert ckpt["variant"] == name
+    for use_ema, stored in ((False, ckpt["model"]), (True, ckpt["ema"]["model"])):
+        policy = load_policy(path, use_ema=use_ema)
+        for key, value in policy.state_dict().items():
+            if isinstance(value, torch.Tensor):
+                assert torch.equal(value, stored[key]), key
+    policy = load_policy(path)
+    assert (policy.stage1 is None) == (name == "no-pretrain")
+    assert policy.gate_state.tolist()[0] == art.attrs["schedule"]["alpha"]
+
+
+def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
+    ds, s1 = chain_outputs / "dataset.zarr", chain_outputs / "stage1.zarr"
+    cfg = _tiny(epochs=3, warmup_steps=5, alpha_steps=10, tau_steps=20)
+    straight = train_stage2(ds, tmp_path / "a.zarr", cfg, s1, "cpu", checkpoint_every=1)
+    per_epoch = int(straight.metrics[0]["step"])
+    short = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, max_steps=per_epoch))
+    train_stage2(ds, tmp_path / "b.zarr", short, s1, "cpu", checkpoint_every=1)
+    resumed = train_stage2(ds, tmp_path / "b.zarr", cfg, s1, "cpu", resume=True, force=True, checkpoint_every=1)
+    assert [m["val_loss"] for m in resumed.metrics] == [m["val_loss"] for m in straight.metrics]
+    assert [m["sched_alpha"] for m in straight.metrics] == sorted(m["sched_alpha"] for m in straight.metrics)
+    a, b = load_policy(tmp_path / "a.zarr").state_dict(), load_policy(tmp_path / "b.zarr").state_dict()
+    for key in a:
+        if isinstance(a[key], torch.Tensor):
+            assert torch.equal(a[key], b[key]), key
+    kept = sorted((tmp_path / "a.zarr.topk").iterdir())
+    assert 1 <= len(kept) <= 3 and all(p.name.startswith("epoch=") for p in kept)
+    losses = sorted(m["val_loss"] for m in straight.metrics)[:len(kept)]
+    assert sorted(float(p.stem.split("val_loss=")[1]) for p in kept) == pytest.approx(losses, abs=1e-6)
+
+
+def test_training_uses_vae_targets_and_inference_uses_the_idm(chain_outputs: Path) -> None:
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    stage1 = load_stage1(chain_outputs / "stage1.zarr")
+    ends = art.array("meta/episode_ends")[...]
+    lat = frame_latents(stage1, FrameStore(art), ends, torch.device("cpu"))
+    valid = art.array("data/valid")[...].astype(bool)
+    assert (~valid).any() and valid.any()
+    assert torch.equal(lat["z_prox"][valid], lat["z_vae"][valid])
+    assert torch.equal(lat["z_prox"][~valid], lat["z_idm"][~valid])
+    with torch.no_grad():
+        prox = torch.as_tensor(art.array("data/prox")[10:11], dtype=torch.float32)
+        assert torch.allclose(lat["z_vae"][10], stage1.vae.posterior(prox)[0][0], atol=1e-6)
+        assert torch.allclose(lat["z_idm"][10], stage1.idm(lat["z_obs"][10] - lat["z_obs"][9]), atol=1e-5)
+        assert torch.allclose(lat["z_idm"][int(ends[0])], stage1.idm(torch.zeros_like(lat["z_obs"][0])), atol=1e-5)
+
+    runner = PolicyRunner.load(chain_outputs / "policy.zarr")
+    cloud = torch.as_tensor(art.array("data/point_cloud")[20:25], dtype=torch.float32)
+    state = torch.as_tensor(art.array("data/state")[20:25], dtype=torch.float32)
+    z_obs, z_prox = runner.latent_conditions(cloud, state)
+    with torch.no_grad():
+        z = runner.policy.stage1.encode(cloud, state)
+        assert torch.allclose(z_obs[0], z[1:], atol=1e-5)
+        assert torch.allclose(z_prox[0], runner.policy.stage1.idm(z[1:] - z[:-1]), atol=1e-5)
+
+
+def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> None:
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    actions = art.array("data/action")[...]
+    lo, hi = actions.min(0), actions.max(0)
+    a = PolicyRunner.load(chain_outputs / "policy.zarr", seed=3)
+    b = PolicyRunner.load(chain_outputs / "policy.zarr", seed=3)
+    for start in (0, 150, 400):
+        history = {"point_cloud": art.array("data/point_cloud")[start:start + 4],
+                   "state": art.array("data/state")[start:start + 4]}
+        out = a.predict_detailed(history, attention=True)
+        assert out.actions.shape == (8, actions.shape[1])
+        assert np.all(out.actions >= lo - 1e-4) and np.all(out.actions <= hi + 1e-4)
+        assert out.p_int.shape == (4,) and np.all((out.p_int > 0) & (out.p_int < 1))
+        assert np.allclose(out.gate, 1 - 1.0 + 1.0 * out.p_int)       # alpha = 1 at the end of the tiny schedule
+        assert out.attention_obs + out.attention_prox == pytest.approx(1.0)
+        assert np.array_equal(out.actions, b.predict_detailed(history, attention=True).actions)  # same seed
+        fast, explained = PolicyRunner(a.policy, seed=7), PolicyRunner(a.policy, seed=7)
+        assert np.allclose(fast.predict(history), explained.predict_detailed(history, attention=True).actions,
+                           atol=1e-4)                                 # fused attention = explicit softmax
+    metrics = open_artifact(chain_outputs / "policy.zarr").attrs
+    assert metrics["val_action_mse"] < 0.5 and metrics["val_loss"] < 0.2
+
+
+def test_stage2_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    ds, s1 = str(chain_outputs / "dataset.zarr"), str(chain_outputs / "stage1.zarr")
+    out = tmp_path / "p.zarr"
+    base = ("train", "stage2", ds, "--stage1", s1, "--preset", "tiny", "--device", "cpu")
+    r = cli(*base, "--epochs", "1", "--max-steps", "2", "-o", str(out))
+    assert r.exit_code == 0, r.output
+    assert "samples/s" in r.stderr and "val_loss" not in r.stderr.split("validation:")[1][:0]
+    assert cli(*base, "--epochs", "1", "--max-steps", "2", "-o", str(out)).stderr.count("up to date") == 1
+    bad = str(tmp_path / "x.zarr")
+    _one_line_error(cli(*base, "--variant", "dp4", "-o", bad), "unknown variant 'dp4'", "no-pretrain")
+    _one_line_error(cli("train", "stage2", ds, "--preset", "tiny", "-o", bad), "needs a stage-1 model")
+    _one_line_error(cli(*base, "--variant", "unet", "--epochs", "1", "--resume", "--force", "-o", str(out)),
+                    "checkpoint of variant 'proxidex', not 'unet'")
+    _one_line_error(cli("train", "stage2", ds, "--stage1", ds, "-o", bad), "stage1-model")
+    _one_line_error(cli(*base, "--set", "optim.lr=1e30", "--epochs", "3", "-o", str(tmp_path / "n.zarr")),
+                    "loss is", "at step")
+    other = tmp_path / "other_s1.zarr"
+    shutil.copytree(s1, other)
+    meta = json.loads((other / "zarr.json").read_text())
+    meta["attributes"]["regions"] = 8
+    (other / "zarr.json").write_text(json.dumps(meta))
+    _one_line_error(cli("train", "stage2", ds, "--stage1", str(other), "-o", bad),
+                    "trained with regions 8", "has 12")
+    assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "n.zarr").exists()
