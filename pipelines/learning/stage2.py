@@ -218,14 +218,18 @@ class Stage2Policy(nn.Module):
         """The training path: the frozen VAE's posterior mean of the measured region proximity."""
         return self.stage1.vae.posterior(prox)[0]
 
+    def interaction_gate(self, z_obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """p^int and g(p^int) of latents (..., D) under the current gate schedule state."""
+        alpha, tau, warm = self.gate_state.unbind()
+        logit = self.phase(z_obs)
+        p_int = torch.full_like(logit, 0.5) if bool(warm > 0.5) else torch.sigmoid(logit / tau)
+        return p_int, 1 - alpha + alpha * p_int
+
     def condition(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None) -> Conditioning:
         """Gate the proximity tokens and build the backbone's condition. z_obs (B, T_o, D), z_prox (B, T_o, P)."""
         p_int = gate = None
         if self.variant.proximity and self.variant.gate:
-            alpha, tau, warm = self.gate_state.unbind()
-            logit = self.phase(z_obs)
-            p_int = torch.full_like(logit, 0.5) if bool(warm > 0.5) else torch.sigmoid(logit / tau)
-            gate = 1 - alpha + alpha * p_int
+            p_int, gate = self.interaction_gate(z_obs)
             z_prox = gate[..., None] * z_prox
         return Conditioning(self.denoiser.prepare(z_obs, z_prox if self.variant.proximity else None), p_int, gate)
 

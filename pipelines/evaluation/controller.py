@@ -1,0 +1,136 @@
+"""The dynamics-consistency guided controller of seed Sec. 4.4 / App. B.3, Algorithm 1.
+
+Called once per control frame with the frame's interaction cloud and robot state, it returns the
+action to execute now. Per frame t:
+
+1. ``z^obs_t = E(P_t, S_t)``; if an FDM prediction ``ẑ_t = FDM(z^in_{t-1}, a_{t-1})`` exists,
+   ``e^dyn_t = ||z^obs_t - ẑ_t||_2``; Normal mode when ``e^dyn_t <= tau_dyn``, else Dream mode.
+2. ``z^in_t`` = ``z^obs_t`` (Normal) or ``ẑ_t`` (Dream).
+3. ``ẑ^prox_t = IDM(z^in_t - z^in_{t-1})``; the last T_o values of ``z^in`` and ``ẑ^prox`` are kept.
+4. When no planned action is left, the policy (phase head -> p^int -> gate -> 10 DDIM steps)
+   plans T_a actions from the histories (receding horizon); the next planned action is returned.
+5. ``ẑ_{t+1} = FDM(z^in_t, a_t)`` with the action actually executed (the returned one, or what the
+   caller reports with ``executed=`` on the next call).
+
+Dream mode can be switched off (``dream=False``: the observation is always used, e^dyn is still
+measured — the seed's "w/o closed-loop" ablation). A policy without stage 1 (``no-pretrain``) has
+no FDM: it always runs in Normal mode and e^dyn is NaN. All state lives in the instance (two
+controllers run side by side); ``reset()`` starts a new episode.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from pipelines.learning.policy import PolicyRunner
+from pipelines.learning.stage2 import Stage2Policy
+
+NORMAL, DREAM = "normal", "dream"
+
+
+@dataclass
+class ControllerStep:
+    """What one control frame did (times in seconds)."""
+
+    action: np.ndarray                  # (A,) robot units
+    mode: str                           # "normal" or "dream"
+    e_dyn: float                        # NaN when no prediction existed (first frame, no FDM)
+    p_int: float                        # p^int of this frame's z^in (NaN for variants without the gate)
+    gate: float
+    planned: bool                       # True when the policy planned a new chunk this frame
+    attention_obs: float | None = None
+    attention_prox: float | None = None
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+class DreamController:
+    """Algorithm 1 around a trained policy; ``step(cloud, state)`` once per control frame."""
+
+    def __init__(self, policy: Stage2Policy, tau_dyn: float, dream: bool = True, device: str = "cpu",
+                 seed: int = 0, attention: bool = False) -> None:
+        self.runner = PolicyRunner(policy, device, seed)
+        self.policy = self.runner.policy
+        self.device = self.runner.device
+        self.tau_dyn, self.dream, self.attention = float(tau_dyn), dream, attention
+        self.stage1 = self.policy.stage1
+        self.has_fdm = self.stage1 is not None
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the episode: histories, plan, prediction, mode."""
+        self.mode = NORMAL
+        self._z_in: list[torch.Tensor] = []
+        self._z_prox: list[torch.Tensor] = []
+        self._plan: list[np.ndarray] = []
+        self._predicted: torch.Tensor | None = None
+        self._last_action: np.ndarray | None = None
+        self._last_z_in: torch.Tensor | None = None
+        self._att: tuple[float | None, float | None] = (None, None)
+
+    def _history(self, items: list[torch.Tensor]) -> torch.Tensor:
+        n = self.runner.obs_horizon
+        padded = [items[0]] * (n - len(items)) + items[-n:]
+        return torch.stack(padded)[None]
+
+    @torch.inference_mode()
+    def _fdm(self, z_in: torch.Tensor, action: np.ndarray) -> torch.Tensor:
+        fdm = self.stage1.fdm
+        a = self.stage1.normalizer.normalize("action", torch.as_tensor(action, dtype=torch.float32,
+                                                                       device=self.device))
+        actions = torch.zeros(1, fdm.horizon, a.shape[-1], device=self.device)
+        actions[0, 0] = a
+        return fdm.predict(z_in[None], actions, torch.ones(1, dtype=torch.long, device=self.device))[0]
+
+    @torch.inference_mode()
+    def step(self, cloud: np.ndarray, state: np.ndarray, executed: np.ndarray | None = None) -> ControllerStep:
+        """One control frame: ``cloud`` (N, 3) metres in the robot base frame (NaN rows: untracked object
+        points), ``state`` (S,) radians; ``executed``: the action actually executed since the last call
+        (default: the one returned then). Returns the action to execute now."""
+        t = {}
+        t0 = time.perf_counter()
+        if executed is not None:
+            self._last_action = np.asarray(executed, dtype=np.float32)
+        if self.has_fdm and self._last_z_in is not None and self._last_action is not None:
+            t1 = time.perf_counter()
+            self._predicted = self._fdm(self._last_z_in, self._last_action)
+            t["fdm"] = time.perf_counter() - t1
+        t1 = time.perf_counter()
+        c = torch.as_tensor(np.asarray(cloud, dtype=np.float32), device=self.device)[None]
+        s = torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device)[None]
+        z_obs = self.policy.encode(c, s)[0]
+        t["encoder"] = time.perf_counter() - t1
+        e_dyn = float("nan")
+        if self._predicted is not None:
+            e_dyn = float(torch.linalg.vector_norm(z_obs - self._predicted))
+            self.mode = DREAM if (self.dream and e_dyn > self.tau_dyn) else NORMAL
+        z_in = self._predicted if self.mode == DREAM else z_obs
+        if self.policy.variant.proximity:
+            t1 = time.perf_counter()
+            before = self._last_z_in if self._last_z_in is not None else z_in
+            self._z_prox.append(self.policy.proximity_from_idm(z_in, before))
+            t["idm"] = time.perf_counter() - t1
+        self._z_in.append(z_in)
+        n = self.runner.obs_horizon
+        self._z_in, self._z_prox = self._z_in[-n:], self._z_prox[-n:]
+        planned = not self._plan
+        if planned:
+            t1 = time.perf_counter()
+            out = self.runner.act(self._history(self._z_in),
+                                  self._history(self._z_prox) if self._z_prox else None, self.attention)
+            t["policy"] = time.perf_counter() - t1
+            self._plan = list(out.actions)
+            self._att = (out.attention_obs, out.attention_prox)
+        p_int = gate = float("nan")
+        if self.policy.variant.gate:
+            t1 = time.perf_counter()
+            p, g = self.policy.interaction_gate(z_in)
+            p_int, gate = float(p), float(g)
+            t["phase"] = time.perf_counter() - t1
+        action = self._plan.pop(0)
+        self._last_action, self._last_z_in = action, z_in
+        t["step"] = time.perf_counter() - t0
+        return ControllerStep(action, self.mode, e_dyn, p_int, gate, planned, *self._att, timings=t)
