@@ -28,9 +28,14 @@ def run(
 
       pdx run sample_data/pipeline.toml --out runs/sample --force
     """
+    report = None
     for result in run_pipeline(pipeline, out, force=force, progress=say):
-        if result.files:
+        if result.step == "viz":
             say(f"[{result.step}] wrote " + ", ".join(str(f) for f in result.files))
             continue
         say(f"[{result.step}] {'up to date' if result.up_to_date else 'written'}: {result.path}")
         stdout(render_text(describe(open_artifact(result.path))))
+        if result.step == "eval":
+            report = result.files[0]
+    if report is not None:
+        say(f"evaluation report: {report}")

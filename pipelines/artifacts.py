@@ -63,7 +63,10 @@ STAGE1_MODEL = ArtifactKind("stage1-model", 1, ("meta/point_part", "metrics/epoc
 
 POLICY = ArtifactKind("policy", 1, ("meta/point_part", "metrics/epoch", "metrics/val_loss"))
 
-KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY)}
+EVALUATION = ArtifactKind("evaluation", 1, ("frames/e_dyn", "frames/mode", "chunks/error_first", "occlusion/deviation"))
+
+KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY,
+                                                      EVALUATION)}
 
 
 # --------------------------------------------------------------------------- digests

@@ -21,7 +21,7 @@ from pipelines.errors import PdxError, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 
-STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz", "train-stage1", "train-stage2")
+STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz", "train-stage1", "train-stage2", "eval")
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
                    "method", "trim", "cleaning", "fit", "export_mesh", "report"}
 
@@ -187,6 +187,34 @@ def _train(step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Pa
     return StepResult(step, out, outcome.up_to_date)
 
 
+_EVAL_KEYS = {"output", "policy", "dataset", "report", "split", "occlusion", "occlusion_mode", "tau_dyn", "arm_joints",
+              "seed"}
+
+
+def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+          progress: Progress | None) -> StepResult:
+    from pipelines.evaluation.offline import EvalConfig, evaluate
+
+    unknown = set(table) - _EVAL_KEYS
+    if unknown:
+        raise input_error(file, f"[eval] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in ("output", "policy", "dataset"):
+        if key not in table:
+            raise input_error(file, f"[eval] lacks '{key}'")
+    d = EvalConfig()
+    cfg = EvalConfig(split=str(table.get("split", d.split)),
+                     occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
+                     occlusion_mode=str(table.get("occlusion_mode", d.occlusion_mode)),
+                     tau_dyn=float(table["tau_dyn"]) if "tau_dyn" in table else None,
+                     arm_joints=int(table["arm_joints"]) if "arm_joints" in table else None,
+                     seed=int(table.get("seed", 0)))
+    out = out_dir / table["output"]
+    report = out_dir / table.get("report", out.name.removesuffix(".zarr") + "_report")
+    outcome = evaluate(out_dir / table["policy"], out_dir / table["dataset"], out, cfg, force=force,
+                       progress=progress, report=report)
+    return StepResult("eval", out, outcome.up_to_date, (report / "report.md",))
+
+
 def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
                  ) -> Iterator[StepResult]:
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
@@ -204,7 +232,8 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
     runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset, "viz": _viz,
-               "train-stage1": partial(_train, "train-stage1"), "train-stage2": partial(_train, "train-stage2")}
+               "train-stage1": partial(_train, "train-stage1"), "train-stage2": partial(_train, "train-stage2"),
+               "eval": _eval}
     for step in STEP_ORDER:
         if step in spec:
             if not isinstance(spec[step], dict):

@@ -85,6 +85,14 @@ output = "policy.zarr"
 dataset = "dataset.zarr"
 stage1 = "stage1.zarr"
 preset = "tiny"
+
+# The sample episodes are 7.5 s long with contact at about 2.7 s: occlusions of 1, 2 and 3 s
+# (the seed's 2, 4, 6 s scaled to the episode length).
+[eval]
+output = "eval.zarr"
+policy = "policy.zarr"
+dataset = "dataset.zarr"
+occlusion = [1.0, 2.0, 3.0]
 """
 DEMO_START_S = 1765500000.0
 DEMO_FAULTS = (

@@ -3,14 +3,22 @@
 Called once per control frame with the frame's interaction cloud and robot state, it returns the
 action to execute now. Per frame t:
 
-1. ``z^obs_t = E(P_t, S_t)``; if an FDM prediction ``ẑ_t = FDM(z^in_{t-1}, a_{t-1})`` exists,
-   ``e^dyn_t = ||z^obs_t - ẑ_t||_2``; Normal mode when ``e^dyn_t <= tau_dyn``, else Dream mode.
-2. ``z^in_t`` = ``z^obs_t`` (Normal) or ``ẑ_t`` (Dream).
+1. ``z^obs_t = E(P_t, S_t)``; ``e^dyn_t = ||z^obs_t - FDM(z^obs_{t-1}, a_{t-1})||_2`` (the equation of
+   Sec. 4.4); Normal mode when ``e^dyn_t <= tau_dyn``, else Dream mode.
+2. ``z^in_t`` = ``z^obs_t`` (Normal) or ``ẑ_t = FDM(z^in_{t-1}, a_{t-1})`` (Dream: the latent rolled
+   forward autoregressively, as Algorithm 1 does).
 3. ``ẑ^prox_t = IDM(z^in_t - z^in_{t-1})``; the last T_o values of ``z^in`` and ``ẑ^prox`` are kept.
 4. When no planned action is left, the policy (phase head -> p^int -> gate -> 10 DDIM steps)
    plans T_a actions from the histories (receding horizon); the next planned action is returned.
-5. ``ẑ_{t+1} = FDM(z^in_t, a_t)`` with the action actually executed (the returned one, or what the
-   caller reports with ``executed=`` on the next call).
+5. Both predictions use the action actually executed (the returned one, or what the caller reports
+   with ``executed=`` on the next call).
+
+*Choice:* Algorithm 1 measures e^dyn against the rolled-forward ẑ (from z^in), the equation of
+Sec. 4.4 against a one-step prediction from the last observation. With the former, once in Dream
+mode the prediction drifts away from every later observation and the controller can never return
+to Normal; with the latter the check asks "are consecutive observations consistent with the
+dynamics?", which fails during an occlusion and holds again once it ends. This controller checks
+with the equation and dreams with Algorithm 1's chain (one batched FDM call when they differ).
 
 Dream mode can be switched off (``dream=False``: the observation is always used, e^dyn is still
 measured — the seed's "w/o closed-loop" ablation). A policy without stage 1 (``no-pretrain``) has
@@ -41,7 +49,7 @@ class ControllerStep:
     e_dyn: float                        # NaN when no prediction existed (first frame, no FDM)
     p_int: float                        # p^int of this frame's z^in (NaN for variants without the gate)
     gate: float
-    planned: bool                       # True when the policy planned a new chunk this frame
+    plan: np.ndarray | None             # (T_a, A) the chunk planned this frame, None when none was planned
     attention_obs: float | None = None
     attention_prox: float | None = None
     timings: dict[str, float] = field(default_factory=dict)
@@ -69,6 +77,7 @@ class DreamController:
         self._predicted: torch.Tensor | None = None
         self._last_action: np.ndarray | None = None
         self._last_z_in: torch.Tensor | None = None
+        self._last_z_obs: torch.Tensor | None = None
         self._att: tuple[float | None, float | None] = (None, None)
 
     def _history(self, items: list[torch.Tensor]) -> torch.Tensor:
@@ -77,13 +86,14 @@ class DreamController:
         return torch.stack(padded)[None]
 
     @torch.inference_mode()
-    def _fdm(self, z_in: torch.Tensor, action: np.ndarray) -> torch.Tensor:
+    def _fdm(self, z: torch.Tensor, action: np.ndarray) -> torch.Tensor:
+        """One-step FDM predictions (B, D) from latents (B, D) under the same executed action."""
         fdm = self.stage1.fdm
         a = self.stage1.normalizer.normalize("action", torch.as_tensor(action, dtype=torch.float32,
                                                                        device=self.device))
-        actions = torch.zeros(1, fdm.horizon, a.shape[-1], device=self.device)
-        actions[0, 0] = a
-        return fdm.predict(z_in[None], actions, torch.ones(1, dtype=torch.long, device=self.device))[0]
+        actions = torch.zeros(len(z), fdm.horizon, a.shape[-1], device=self.device)
+        actions[:, 0] = a
+        return fdm.predict(z, actions, torch.ones(len(z), dtype=torch.long, device=self.device))
 
     @torch.inference_mode()
     def step(self, cloud: np.ndarray, state: np.ndarray, executed: np.ndarray | None = None) -> ControllerStep:
@@ -94,9 +104,14 @@ class DreamController:
         t0 = time.perf_counter()
         if executed is not None:
             self._last_action = np.asarray(executed, dtype=np.float32)
+        check = None
         if self.has_fdm and self._last_z_in is not None and self._last_action is not None:
             t1 = time.perf_counter()
-            self._predicted = self._fdm(self._last_z_in, self._last_action)
+            if self.mode == DREAM:
+                check, self._predicted = self._fdm(torch.stack([self._last_z_obs, self._last_z_in]),
+                                                   self._last_action).unbind()
+            else:
+                check = self._predicted = self._fdm(self._last_z_obs[None], self._last_action)[0]
             t["fdm"] = time.perf_counter() - t1
         t1 = time.perf_counter()
         c = torch.as_tensor(np.asarray(cloud, dtype=np.float32), device=self.device)[None]
@@ -104,8 +119,8 @@ class DreamController:
         z_obs = self.policy.encode(c, s)[0]
         t["encoder"] = time.perf_counter() - t1
         e_dyn = float("nan")
-        if self._predicted is not None:
-            e_dyn = float(torch.linalg.vector_norm(z_obs - self._predicted))
+        if check is not None:
+            e_dyn = float(torch.linalg.vector_norm(z_obs - check))
             self.mode = DREAM if (self.dream and e_dyn > self.tau_dyn) else NORMAL
         z_in = self._predicted if self.mode == DREAM else z_obs
         if self.policy.variant.proximity:
@@ -116,12 +131,13 @@ class DreamController:
         self._z_in.append(z_in)
         n = self.runner.obs_horizon
         self._z_in, self._z_prox = self._z_in[-n:], self._z_prox[-n:]
-        planned = not self._plan
-        if planned:
+        plan = None
+        if not self._plan:
             t1 = time.perf_counter()
             out = self.runner.act(self._history(self._z_in),
                                   self._history(self._z_prox) if self._z_prox else None, self.attention)
             t["policy"] = time.perf_counter() - t1
+            plan = out.actions
             self._plan = list(out.actions)
             self._att = (out.attention_obs, out.attention_prox)
         p_int = gate = float("nan")
@@ -131,6 +147,6 @@ class DreamController:
             p_int, gate = float(p), float(g)
             t["phase"] = time.perf_counter() - t1
         action = self._plan.pop(0)
-        self._last_action, self._last_z_in = action, z_in
+        self._last_action, self._last_z_in, self._last_z_obs = action, z_in, z_obs
         t["step"] = time.perf_counter() - t0
-        return ControllerStep(action, self.mode, e_dyn, p_int, gate, planned, *self._att, timings=t)
+        return ControllerStep(action, self.mode, e_dyn, p_int, gate, plan, *self._att, timings=t)

@@ -85,7 +85,7 @@ class Stage1Config:
     optim: OptimConfig = field(default_factory=OptimConfig)
     action_dropout: float = 0.1
     negative_sampling: float = 0.1
-    negative_margin: float = 1.0
+    negative_margin: float = 0.01
     target_ema: float = 0.99
 
 
@@ -100,6 +100,7 @@ def preset(name: str) -> Stage1Config:
             fdm=FDMConfig(hidden=64, depth=2, action_embed=8, diffusion_steps=20),
             idm_hidden=64,
             optim=OptimConfig(lr=1e-3, batch_size=32, epochs=12),
+            target_ema=0.9,
         )
     raise ValueError(f"unknown preset '{name}' (default, tiny)")
 

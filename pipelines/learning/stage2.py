@@ -87,7 +87,7 @@ class GateConfig:
     alpha_steps: int = 20000    # alpha 0 -> 1, linear, after the warm-up
     weight: float = 1e-3        # lambda_gate
     eps: float = 1e-6
-    train_phase_head: bool = True
+    train_phase_head: bool = False   # True: fine-tune the phase head through the gate (may drift from o^traj)
 
 
 @dataclass

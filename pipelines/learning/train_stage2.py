@@ -115,26 +115,26 @@ class _Step(torch.nn.Module):
         return self.policy.loss(z_obs, z_prox, batch["action"], generator)
 
 
-def check_stage1_fits(stage1: Artifact, dataset: Artifact) -> None:
-    """A stage-1 model must have been trained on data of this dataset's dimensions, regions and names."""
+def check_stage1_fits(stage1: Artifact, dataset: Artifact, what: str = "stage-1 model") -> None:
+    """A model (``what``) must have been trained on data of this dataset's dimensions, regions and names."""
     meta = dataset.root["meta"].attrs
     ours = {"state_dim": dataset.array("data/state").shape[1], "action_dim": dataset.array("data/action").shape[1],
             "regions": dataset.array("data/prox").shape[1]}
     for key, value in ours.items():
         if int(stage1.attrs[key]) != int(value):
-            raise PdxError(f"{stage1.path}: stage-1 model was trained with {key} {stage1.attrs[key]}, "
+            raise PdxError(f"{stage1.path}: {what} was trained with {key} {stage1.attrs[key]}, "
                            f"{dataset.path} has {value}")
     theirs_part = stage1.array("meta/point_part")[...]
     ours_part = dataset.array("meta/point_part")[...]
     if theirs_part.shape != ours_part.shape or not np.array_equal(theirs_part, ours_part):
-        raise PdxError(f"{stage1.path}: stage-1 model was trained on clouds of {len(theirs_part)} points with "
+        raise PdxError(f"{stage1.path}: {what} was trained on clouds of {len(theirs_part)} points with "
                        f"another hand/object layout than {dataset.path} ({len(ours_part)} points)")
     s1_meta = stage1.root["meta"].attrs
     for key in ("region_names", "joint_names", "action_names"):
         if key in s1_meta and key in meta and list(s1_meta[key]) != list(meta[key]):
             diff = next(f"{a!r} vs {b!r}" for a, b in zip(s1_meta[key], meta[key], strict=False) if a != b) \
                 if len(s1_meta[key]) == len(meta[key]) else f"{len(s1_meta[key])} vs {len(meta[key])}"
-            raise PdxError(f"{stage1.path}: stage-1 {key} differ from {dataset.path}'s ({diff})")
+            raise PdxError(f"{stage1.path}: {what} {key} differ from {dataset.path}'s ({diff})")
 
 
 def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path | None = None,

@@ -3,9 +3,11 @@
 Input: the noised future latent z~_{t+h} at diffusion step l, conditioned on z_t^obs and the
 actions a_{t:t+h-1} (each embedded to ``action_embed``; steps beyond h are zero and masked by a
 horizon embedding). Conditioning enters every block by adaLN-Zero (shift, scale and gate from the
-condition). The network predicts x0 (the clean latent) directly, so inference is one deterministic
-step: x = 0 (the noise mean) at the last diffusion step l = K - 1 — the conditional mean of the
-future latent given z_t and the actions. ``predict`` is that path.
+condition). The network predicts x0 (the clean latent) directly as z_t plus a predicted change (the
+output layer starts at zero, so an untrained FDM predicts "no change"). Inference is one
+deterministic step at the last diffusion step l = K - 1 (pure noise under the squared-cosine
+schedule), averaged over 8 fixed noise draws: the conditional mean of the future latent given z_t
+and the actions. ``predict`` is that path.
 """
 
 from __future__ import annotations
@@ -14,6 +16,8 @@ import math
 
 import torch
 from torch import nn
+
+from pipelines.learning.diffusion import cosine_betas
 
 
 def timestep_embedding(t: torch.Tensor, dim: int) -> torch.Tensor:
@@ -52,8 +56,11 @@ class ForwardDynamicsModel(nn.Module):
         self.blocks = nn.ModuleList(AdaLNBlock(hidden) for _ in range(depth))
         self.out_norm = nn.LayerNorm(hidden, elementwise_affine=False)
         self.out = nn.Linear(hidden, latent)
-        betas = torch.linspace(1e-4, 0.02, diffusion_steps)
-        self.register_buffer("alpha_bar", torch.cumprod(1.0 - betas, dim=0))
+        nn.init.zeros_(self.out.weight)     # starts as "no change": z_{t+h} = z_t
+        nn.init.zeros_(self.out.bias)
+        # squared-cosine schedule: at the last step the input is (almost) pure noise, so the one-step
+        # prediction from the noise mean at that step is in the training distribution
+        self.register_buffer("alpha_bar", torch.cumprod(1.0 - cosine_betas(diffusion_steps), dim=0).float())
 
     def forward(self, noisy: torch.Tensor, step: torch.Tensor, z_t: torch.Tensor, actions: torch.Tensor,
                 h: torch.Tensor) -> torch.Tensor:
@@ -65,14 +72,20 @@ class ForwardDynamicsModel(nn.Module):
         x = self.inp(noisy)
         for block in self.blocks:
             x = block(x, c)
-        return self.out(self.out_norm(x))
+        return z_t + self.out(self.out_norm(x))
 
     def noise(self, x0: torch.Tensor, step: torch.Tensor, eps: torch.Tensor) -> torch.Tensor:
         """q(x_l | x0): sqrt(abar_l) x0 + sqrt(1 - abar_l) eps."""
         ab = self.alpha_bar[step][:, None]
         return ab.sqrt() * x0 + (1 - ab).sqrt() * eps
 
-    def predict(self, z_t: torch.Tensor, actions: torch.Tensor, h: torch.Tensor) -> torch.Tensor:
-        """Deterministic one-step prediction of z_{t+h} (the inference path of Algorithm 1)."""
-        last = torch.full((len(z_t),), self.steps - 1, dtype=torch.long, device=z_t.device)
-        return self(torch.zeros_like(z_t), last, z_t, actions, h)
+    def predict(self, z_t: torch.Tensor, actions: torch.Tensor, h: torch.Tensor, draws: int = 8) -> torch.Tensor:
+        """Deterministic one-step prediction of z_{t+h} (the inference path of Algorithm 1): the mean of the
+        x0 predictions at the last diffusion step from ``draws`` fixed noise draws (seed 0) — an estimate of
+        the conditional mean that stays in the training distribution (a zero input would not)."""
+        B = len(z_t)
+        g = torch.Generator(device=z_t.device).manual_seed(0)
+        noise = torch.randn((draws * B, z_t.shape[-1]), generator=g, device=z_t.device)
+        last = torch.full((draws * B,), self.steps - 1, dtype=torch.long, device=z_t.device)
+        out = self(noise, last, z_t.repeat(draws, 1), actions.repeat(draws, 1, 1), h.repeat(draws))
+        return out.view(draws, B, -1).mean(dim=0)

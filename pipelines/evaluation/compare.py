@@ -1,0 +1,109 @@
+"""``pdx eval --compare``: several policy artifacts evaluated on the same episodes, one seed-style table.
+
+Each policy is evaluated into ``TABLE_DIR/<name>.zarr`` (reused when up to date); rows group the
+artifacts by variant (mean ± std where several share one, e.g. seeds); written as
+``table.md``, ``table.csv`` and ``table.png`` (bar chart of the chunk action error).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from pipelines.artifacts import POLICY, open_artifact  # noqa: E402
+from pipelines.errors import PdxError  # noqa: E402
+from pipelines.evaluation.offline import EvalConfig, Progress, evaluate  # noqa: E402
+from pipelines.viz import _atomic  # noqa: E402
+
+COLUMNS = ("action_mse", "action_mse_first", "action_mse_arm", "action_mse_hand", "phase_accuracy",
+           "idm_latent_mse", "occlusion_deviation_dream", "occlusion_deviation_no_dream", "controller_hz")
+
+
+def row_values(attrs: dict[str, Any]) -> dict[str, float]:
+    """The table's figures of one evaluation (occlusion: mean deviation during the windows)."""
+    occ = attrs.get("occlusion") or []
+
+    def occ_mean(dream: bool) -> float:
+        v = [r["deviation_during"] for r in occ if r["dream"] == dream and r["deviation_during"] is not None]
+        return float(np.mean(v)) if v else float("nan")
+
+    out = {k: float(attrs[k]) if attrs.get(k) is not None else float("nan") for k in COLUMNS[:6]}
+    out["occlusion_deviation_dream"] = occ_mean(True)
+    out["occlusion_deviation_no_dream"] = occ_mean(False)
+    out["controller_hz"] = float(attrs["controller_hz"])
+    return out
+
+
+def dataset_of(policies: list[Path]) -> Path:
+    """The dataset all ``policies`` were trained on (their lineage must agree)."""
+    paths = set()
+    for p in policies:
+        inputs = open_artifact(p, POLICY).meta.inputs
+        paths |= {i.path for i in inputs if i.role == "dataset"}
+    if len(paths) != 1:
+        raise PdxError(f"--compare: the policies were trained on {len(paths)} datasets; name one with --dataset")
+    return Path(paths.pop())
+
+
+def compare(policies: list[Path], dataset: Path | None, out_dir: Path, cfg: EvalConfig, force: bool = False,
+            progress: Progress | None = None) -> tuple[list[dict[str, Any]], list[Path]]:
+    """Evaluate every policy and write the table; returns the rows and the files written."""
+    if not policies:
+        raise PdxError("--compare: name at least one policy artifact")
+    dataset = dataset or dataset_of(policies)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per_variant: dict[str, list[dict[str, float]]] = {}
+    names = [p.name.removesuffix(".zarr") for p in policies]
+    if len(set(names)) != len(names):
+        raise PdxError("--compare: two policy artifacts share a name; their evaluations would overwrite each other")
+    for policy, name in zip(policies, names, strict=True):
+        if progress:
+            progress(f"evaluating {policy}")
+        outcome = evaluate(policy, dataset, out_dir / f"{name}.zarr", cfg, force=force, progress=progress)
+        per_variant.setdefault(str(outcome.headline["variant"]), []).append(row_values(outcome.headline))
+    rows = []
+    for variant, values in per_variant.items():
+        row: dict[str, Any] = {"variant": variant, "artifacts": len(values)}
+        for k in COLUMNS:
+            v = np.array([x[k] for x in values], np.float64)
+            row[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+            row[f"{k}_std"] = float(np.nanstd(v)) if np.isfinite(v).sum() > 1 else 0.0
+        rows.append(row)
+    files = [_write_tables(rows, out_dir), _bar_chart(rows, out_dir / "table.png")]
+    return rows, files
+
+
+def _write_tables(rows: list[dict[str, Any]], out_dir: Path) -> Path:
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w.writeheader()
+    w.writerows(rows)
+    _atomic(out_dir / "table.csv", lambda p: p.write_text(buf.getvalue()))
+
+    def cell(r: dict[str, Any], k: str) -> str:
+        return f"{r[k]:.4g}" + (f" ± {r[k + '_std']:.2g}" if r["artifacts"] > 1 else "")
+
+    lines = ["| variant | n | " + " | ".join(COLUMNS) + " |", "| --- | --- |" + " --- |" * len(COLUMNS)]
+    lines += [f"| {r['variant']} | {r['artifacts']} | " + " | ".join(cell(r, k) for k in COLUMNS) + " |" for r in rows]
+    return _atomic(out_dir / "table.md", lambda p: p.write_text("\n".join(lines) + "\n"))
+
+
+def _bar_chart(rows: list[dict[str, Any]], path: Path) -> Path:
+    def draw(p: Path) -> None:
+        fig, ax = plt.subplots(figsize=(1.5 + 1.2 * len(rows), 3.2), layout="constrained")
+        x = np.arange(len(rows))
+        ax.bar(x, [r["action_mse"] for r in rows], yerr=[r["action_mse_std"] for r in rows], capsize=3)
+        ax.set_xticks(x, [r["variant"] for r in rows], rotation=20, fontsize=8)
+        ax.set(ylabel="action MSE (chunk, robot units²)", title="policy variants on the same episodes")
+        fig.savefig(p, dpi=110, format="png")
+        plt.close(fig)
+
+    return _atomic(path, draw)
