@@ -63,13 +63,15 @@ class DreamController:
         self.runner = PolicyRunner(policy, device, seed)
         self.policy = self.runner.policy
         self.device = self.runner.device
-        self.tau_dyn, self.dream, self.attention = float(tau_dyn), dream, attention
+        self.tau_dyn, self.dream, self.attention, self.seed = float(tau_dyn), dream, attention, seed
         self.stage1 = self.policy.stage1
         self.has_fdm = self.stage1 is not None
         self.reset()
 
     def reset(self) -> None:
-        """Forget the episode: histories, plan, prediction, mode."""
+        """Start a new episode: histories, plan, prediction and mode forgotten, the noise generator reseeded
+        (the same observations give the same actions in every episode)."""
+        self.runner.generator.manual_seed(self.seed)
         self.mode = NORMAL
         self._z_in: list[torch.Tensor] = []
         self._z_prox: list[torch.Tensor] = []

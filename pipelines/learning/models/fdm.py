@@ -85,7 +85,8 @@ class ForwardDynamicsModel(nn.Module):
         the conditional mean that stays in the training distribution (a zero input would not)."""
         B = len(z_t)
         g = torch.Generator(device=z_t.device).manual_seed(0)
-        noise = torch.randn((draws * B, z_t.shape[-1]), generator=g, device=z_t.device)
+        noise = torch.randn((draws, 1, z_t.shape[-1]), generator=g, device=z_t.device)  # the same for every item
+        noise = noise.expand(draws, B, -1).reshape(draws * B, -1)
         last = torch.full((draws * B,), self.steps - 1, dtype=torch.long, device=z_t.device)
         out = self(noise, last, z_t.repeat(draws, 1), actions.repeat(draws, 1, 1), h.repeat(draws))
         return out.view(draws, B, -1).mean(dim=0)

@@ -1,0 +1,165 @@
+"""Evaluation: the Algorithm-1 controller, metrics on hand-computed cases, the report, --compare, bad inputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from test_cli_calibrate import _one_line_error
+
+from pipelines.artifacts import open_artifact
+from pipelines.evaluation.compare import compare, row_values
+from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
+from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, split_mse
+from pipelines.evaluation.offline import EvalConfig, evaluate, occlude
+from pipelines.learning.train_stage2 import load_policy
+
+
+def test_metrics_on_hand_computed_cases() -> None:
+    pred = np.array([[1.0, 2.0, 3.0], [1.0, 2.0, 5.0]])
+    true = np.array([[0.0, 2.0, 3.0], [1.0, 0.0, 3.0]])
+    m = split_mse(pred, true, arm=1)
+    assert m["all"] == pytest.approx((1 + 4 + 4) / 6) and m["arm"] == pytest.approx(0.5)
+    assert m["hand"] == pytest.approx(8 / 4)
+    s = binary_scores(np.array([1, 1, 0, 0, 1], bool), np.array([1, 0, 0, 1, 1], bool))
+    assert s["accuracy"] == pytest.approx(0.6) and s["f1"] == pytest.approx(2 * 2 / (2 * 2 + 1 + 1))
+    assert onset(np.array([0, 0, 1, 1])) == 2 and onset(np.zeros(3)) is None
+    assert first_exceed(np.array([np.nan, 0.1, 0.3, 0.5]), 0.2) == 2 and first_exceed(np.zeros(3), 1) is None
+    assert arm_joint_count(["joint_1", "joint_7", "thumb_yaw", "index_joint"]) == 2
+    assert arm_joint_count(["shoulder", "elbow"]) == 2
+
+
+def test_occlusion_freezes_or_removes_object_points() -> None:
+    clouds = np.arange(5 * 4 * 3, dtype=np.float64).reshape(5, 4, 3)
+    part = np.array([0, 1, -1, -1])
+    valid = np.ones(5, bool)
+    frozen, ok = occlude(clouds, valid, part, 2, 4, "freeze")
+    assert np.array_equal(frozen[2:4, 2:], np.stack([clouds[1, 2:]] * 2))
+    assert np.array_equal(frozen[:, :2], clouds[:, :2])
+    assert ok.all() and np.array_equal(frozen[4], clouds[4])
+    removed, ok = occlude(clouds, valid, part, 2, 4, "remove")
+    assert np.isnan(removed[2:4, 2:]).all() and not ok[2:4].any() and ok[[0, 1, 4]].all()
+
+
+@pytest.fixture(scope="module")
+def policy(chain_outputs: Path):
+    return load_policy(chain_outputs / "policy.zarr")
+
+
+@pytest.fixture(scope="module")
+def frames(chain_outputs: Path) -> dict[str, np.ndarray]:
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    return {k: art.array(f"data/{k}")[100:140] for k in ("point_cloud", "state", "action")}
+
+
+def test_controller_switches_exactly_at_tau_and_dreams_with_fdm_latents(policy, frames) -> None:
+    clouds, states, actions = frames["point_cloud"], frames["state"], frames["action"]
+    probe = DreamController(policy, float("inf"), dream=False)
+    e = np.array([probe.step(clouds[t], states[t], executed=actions[t - 1] if t else None).e_dyn for t in range(12)])
+    assert np.isnan(e[0]) and np.isfinite(e[1:]).all()
+    tau = float(np.median(e[1:]))
+    ctrl = DreamController(policy, tau)
+    for t in range(12):
+        s = ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+        assert s.e_dyn == pytest.approx(e[t], rel=1e-5, abs=1e-6) or (np.isnan(e[t]) and np.isnan(s.e_dyn))
+        expected = NORMAL if t == 0 or e[t] <= tau else DREAM
+        assert s.mode == expected, (t, e[t], tau)
+    # scripted: a frozen object while the hand moves is inconsistent with the dynamics -> Dream
+    ctrl = DreamController(policy, 0.0)
+    ctrl.step(clouds[0], states[0])
+    z_before = ctrl._last_z_in.clone()
+    s = ctrl.step(clouds[5], states[5], executed=actions[0])
+    assert s.mode == DREAM
+    with torch.inference_mode():
+        expected_z = ctrl._fdm(z_before[None], actions[0])[0]
+    assert torch.allclose(ctrl._last_z_in, expected_z, atol=1e-6)     # z^in is the FDM latent, not E(P)
+
+
+def test_two_controllers_do_not_interfere(policy, frames) -> None:
+    clouds, states = frames["point_cloud"], frames["state"]
+    a, b, c = DreamController(policy, 0.5, seed=1), DreamController(policy, 0.5, seed=1), \
+        DreamController(policy, 0.5, seed=1)
+    solo = [c.step(clouds[t], states[t]).action for t in range(10)]
+    mixed = []
+    for t in range(10):
+        mixed.append(a.step(clouds[t], states[t]).action)
+        b.step(clouds[9 - t], states[9 - t])                          # another episode in between
+    assert all(np.array_equal(x, y) for x, y in zip(solo, mixed, strict=True))
+    a.reset()
+    first = a.step(clouds[0], states[0])
+    assert first.plan is not None and np.array_equal(first.action, solo[0])   # reset: same start again
+
+
+@pytest.fixture(scope="module")
+def evaluated(chain_outputs: Path, tmp_path_factory) -> tuple[Path, dict]:
+    root = tmp_path_factory.mktemp("eval")
+    out = root / "eval.zarr"
+    outcome = evaluate(chain_outputs / "policy.zarr", chain_outputs / "dataset.zarr", out,
+                       EvalConfig(occlusion_s=[1.0, 2.0]), report=root / "report")
+    return out, outcome.headline
+
+
+def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
+    out, h = evaluated
+    art = open_artifact(out)
+    assert art.meta.kind == "evaluation" and [i.role for i in art.meta.inputs] == ["policy", "dataset"]
+    for key in ("controller_hz", "action_mse", "phase_accuracy", "tau_dyn"):
+        assert isinstance(art.attrs[key], float) and np.isfinite(art.attrs[key]), key
+    assert art.attrs["phase_accuracy"] > 0.8 and art.attrs["episodes"] == 1
+    assert art.attrs["tau_dyn"] == max(art.attrs["tau_dyn_percentile"], art.attrs["tau_dyn_1cm"])
+    assert art.array("occlusion/deviation").shape[:2] == (2, 2)
+    assert len(art.attrs["occlusion"]) == 4
+    errors = art.array("chunks/error_chunk")[...]
+    assert art.attrs["action_mse"] == pytest.approx(
+        float(np.average(errors, weights=None)), rel=0.3)              # chunks of equal length but the last
+    report = out.parent / "report"
+    text = (report / "report.md").read_text()
+    assert "Occlusion robustness" in text and f"{h['controller_hz']:.4g} Hz" in text
+    for name in ("e_dyn.png", "occlusion.png", "p_int_attention.png"):
+        png = report / name
+        assert png.stat().st_size > 10_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", name
+        assert f"]({name})" in text
+
+
+def test_compare_table_equals_single_evaluations(evaluated, chain_outputs: Path, tmp_path: Path) -> None:
+    out, h = evaluated
+    twin = tmp_path / "twin.zarr"
+    shutil.copytree(chain_outputs / "policy.zarr", twin)
+    rows, files = compare([chain_outputs / "policy.zarr", twin], None, tmp_path / "table",
+                          EvalConfig(occlusion_s=[1.0, 2.0]))
+    assert len(rows) == 1 and rows[0]["artifacts"] == 2 and rows[0]["variant"] == "proxidex"
+    single = row_values(dict(open_artifact(out).attrs))
+    for key in ("action_mse", "phase_accuracy", "occlusion_deviation_dream", "idm_latent_mse"):
+        assert rows[0][key] == pytest.approx(single[key], rel=1e-6), key
+        assert rows[0][f"{key}_std"] == pytest.approx(0.0, abs=1e-9)
+    assert "± " in (tmp_path / "table" / "table.md").read_text()
+    assert (tmp_path / "table" / "table.csv").read_text().startswith("variant,artifacts,")
+    assert (tmp_path / "table" / "table.png").stat().st_size > 5_000
+
+
+def test_eval_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    pol, ds = str(chain_outputs / "policy.zarr"), str(chain_outputs / "dataset.zarr")
+    out = tmp_path / "e.zarr"
+    r = cli("eval", pol, ds, "-o", str(out), "--occlusion", "1")
+    assert r.exit_code == 0, r.output
+    assert "controller" in r.stderr and (tmp_path / "e_report" / "report.md").is_file()
+    info = json.loads(cli("inspect", str(out), "--json").stdout)
+    assert {"controller_hz", "action_mse", "phase_accuracy", "tau_dyn"} <= set(info["attrs"])
+    bad = str(tmp_path / "x.zarr")
+    _one_line_error(cli("eval", pol, ds, "-o", bad, "--occlusion", "60"), "occlusion window of 60 s",
+                    "longer than episode")
+    _one_line_error(cli("eval", ds, ds, "-o", bad), "expected a 'policy' artifact")
+    _one_line_error(cli("eval", pol, str(chain_outputs / "stage1.zarr"), "-o", bad), "dataset")
+    _one_line_error(cli("eval", pol, ds, "-o", bad, "--split", "test"), "unknown split 'test'")
+    _one_line_error(cli("eval", pol, "-o", bad), "expected POLICY DATASET")
+    other = tmp_path / "other_policy.zarr"
+    shutil.copytree(pol, other)
+    meta = json.loads((other / "zarr.json").read_text())
+    meta["attributes"]["action_dim"] = 7
+    (other / "zarr.json").write_text(json.dumps(meta))
+    _one_line_error(cli("eval", str(other), ds, "-o", bad), "policy was trained with action_dim 7", "has 13")
+    assert not Path(bad).exists()
