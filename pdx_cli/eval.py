@@ -27,6 +27,8 @@ def eval_command(
     arm_joints: int | None = typer.Option(None, help="Leading action features of the arm (default: from names)."),
     report: Path | None = typer.Option(None, help="Report folder (default: OUTPUT without .zarr + _report)."),
     seed: int = typer.Option(0, help="Noise seed of the policy's sampler."),
+    dream: bool = typer.Option(True, "--dream/--no-dream", help="--no-dream: never switch to Dream mode "
+                               "(the seed's w/o closed-loop ablation)."),
     force: bool = typer.Option(False, "--force", help="Replace existing outputs."),
 ) -> None:
     """Evaluate a policy on held-out episodes with the dynamics-consistency guided controller.
@@ -40,7 +42,7 @@ def eval_command(
       pdx inspect runs/sample/eval.zarr --json
     """
     cfg = EvalConfig(split=split, occlusion_s=list(occlusion), occlusion_mode=occlusion_mode, tau_dyn=tau_dyn,
-                     arm_joints=arm_joints, seed=seed)
+                     arm_joints=arm_joints, seed=seed, dream=dream)
     if compare_:
         rows, files = compare(list(targets), dataset, output, cfg, force=force, progress=say)
         say(f"compared {sum(r['artifacts'] for r in rows)} policies in {len(rows)} variants -> {files[0]}")

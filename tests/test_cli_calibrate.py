@@ -235,16 +235,17 @@ def test_inspect_errors(cli, tmp_path: Path) -> None:
     _one_line_error(cli("inspect", str(tmp_path / "plain")), "not a Zarr group")
 
 
-def test_run_pipeline_and_its_errors(cli, tmp_path: Path) -> None:
-    out = tmp_path / "runs"
-    r = cli("run", str(SAMPLE / "pipeline.toml"), "--out", str(out))
-    assert r.exit_code == 0, r.output
-    assert "calibrated-object" in r.stdout and "lineage" in r.stdout
+def test_run_pipeline_and_its_errors(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    out = chain_outputs                      # the session's run of the sample pipeline
     assert (out / "object.zarr").is_dir() and (out / "object_metric.obj").is_file()
     report = cv2.imread(str(out / "calibration_report" / "view0.png"))
     assert report is not None and report.shape == (480, 640, 3)
     again = cli("run", str(SAMPLE / "pipeline.toml"), "--out", str(out))
-    assert again.exit_code == 0 and "up to date" in again.stderr
+    assert again.exit_code == 0, again.output
+    assert "calibrated-object" in again.stdout and "lineage" in again.stdout
+    steps = [ln for ln in again.stderr.splitlines() if ln.startswith("[") and "viz" not in ln]
+    assert len(steps) == 6 and all("up to date" in ln for ln in steps), steps
+    assert again.stderr.strip().endswith("eval_report/report.md")
     bad = tmp_path / "bad.toml"
     bad.write_text("[calibrate]\nmesh = 'm.obj'\nsurprise = 1\n")
     _one_line_error(cli("run", str(bad), "--out", str(out)), "bad.toml", "surprise")

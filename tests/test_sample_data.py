@@ -44,6 +44,9 @@ def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
     assert "kind       episodes" in result.stdout
     assert "kind       dataset" in result.stdout
     assert "kind       stage1-model" in result.stdout
+    assert "kind       policy" in result.stdout and "kind       evaluation" in result.stdout
+    assert result.stderr.strip().endswith("eval_report/report.md")
+    assert (tmp_path / "runs" / "eval_report" / "report.md").is_file()
     assert (tmp_path / "runs" / "viz" / "episode1_proximity.png").is_file()
     art = open_artifact(tmp_path / "runs" / "object.zarr")
     assert art.verify()

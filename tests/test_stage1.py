@@ -35,10 +35,29 @@ def test_losses_fall_and_latent_does_not_collapse(trained) -> None:
     vae = [m for m in metrics if m["phase"] == 0]
     joint = [m for m in metrics if m["phase"] == 1]
     assert vae[-1]["val_vae"] < 0.8 * vae[0]["val_vae"]
-    for key in ("val_forward", "val_inverse", "val_traj"):
+    for key in ("val_inverse", "val_traj"):
         assert joint[-1][key] < joint[0][key], key
+    # the FDM starts as "no change" (residual output at zero), so its loss does not fall from a high
+    # start; its inference path is checked against the spread of the latents instead (below)
     assert joint[-1]["val_phase_acc"] > 0.9
     assert min(m["val_z_std"] for m in joint) > 0.05
+
+
+def test_fdm_prediction_is_closer_than_the_latent_spread(trained, chain_outputs: Path) -> None:
+    path, _ = trained
+    model = load_stage1(path)
+    data = WindowDataset(chain_outputs / "dataset.zarr", "val", 3, 2)
+    batch = torch.utils.data.default_collate([data[i] for i in range(0, len(data), 4)])
+    with torch.no_grad():
+        z0 = model.encode(batch["point_cloud"][:, 0], batch["state"][:, 0])
+        z1 = model.encode(batch["point_cloud"][:, 1], batch["state"][:, 1], target=True)
+        actions = model.normalizer.normalize("action", batch["action"][:, :2])
+        pred = model.fdm.predict(z0, actions, torch.ones(len(z0), dtype=torch.long))
+    error = (pred - z1).norm(dim=-1).mean()
+    spread = (z1 - z1.mean(0)).norm(dim=-1).mean()
+    assert error < 0.5 * spread
+    again = model.fdm.predict(z0[:3], actions[:3], torch.ones(3, dtype=torch.long))
+    assert torch.allclose(again, pred[:3], atol=1e-5)                 # deterministic, batch-independent
 
 
 def test_vae_reconstructs_far_below_the_data_variance(trained, chain_outputs: Path) -> None:

@@ -1,7 +1,8 @@
 """``pdx eval --compare``: several policy artifacts evaluated on the same episodes, one seed-style table.
 
 Each policy is evaluated into ``TABLE_DIR/<name>.zarr`` (reused when up to date); rows group the
-artifacts by variant (mean ± std where several share one, e.g. seeds); written as
+artifacts by label — the variant plus the ablations it was trained or evaluated with
+(``evaluation_label``) — with mean ± std where several share one (e.g. seeds); written as
 ``table.md``, ``table.csv`` and ``table.png`` (bar chart of the chunk action error).
 """
 
@@ -68,7 +69,7 @@ def compare(policies: list[Path], dataset: Path | None, out_dir: Path, cfg: Eval
         if progress:
             progress(f"evaluating {policy}")
         outcome = evaluate(policy, dataset, out_dir / f"{name}.zarr", cfg, force=force, progress=progress)
-        per_variant.setdefault(str(outcome.headline["variant"]), []).append(row_values(outcome.headline))
+        per_variant.setdefault(str(outcome.headline["label"]), []).append(row_values(outcome.headline))
     rows = []
     for variant, values in per_variant.items():
         row: dict[str, Any] = {"variant": variant, "artifacts": len(values)}

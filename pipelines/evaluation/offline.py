@@ -54,6 +54,7 @@ class EvalConfig:
     tau_shift_m: float = 0.01           # ... and from the latent change of a 1 cm object shift (the seed's rule)
     tau_dyn: float | None = None        # fixed threshold instead of the calibration
     arm_joints: int | None = None       # leading action features of the arm (default: from the action names)
+    dream: bool = True                  # False: the main runs never dream (the seed's "w/o closed-loop")
     seed: int = 0
 
 
@@ -121,6 +122,20 @@ def check_policy_fits(policy_art: Artifact, policy: Stage2Policy, dataset: Artif
         raise PdxError(f"{dataset.path}: action '{name}' spans [{actions[:, bad[0]].min():.3g}, "
                        f"{actions[:, bad[0]].max():.3g}] but the policy's normaliser was fitted on "
                        f"[{lo[bad[0]]:.3g}, {hi[bad[0]]:.3g}] (other units or another robot?)")
+
+
+def evaluation_label(policy_art: Artifact, cfg: EvalConfig) -> str:
+    """The row a policy belongs to in an ablation table: its variant, plus the stage-1 losses it was
+    trained without (w/o FDM: ``loss.forward = 0``; w/o IDM: ``loss.inverse = 0``) and w/o closed-loop."""
+    label = str(policy_art.attrs["variant"])
+    s1 = policy_art.attrs.get("stage1_config") or {}
+    if s1.get("loss.forward", 1.0) == 0:
+        label += " w/o FDM"
+    if s1.get("loss.inverse", 1.0) == 0:
+        label += " w/o IDM"
+    if not cfg.dream:
+        label += " w/o closed-loop"
+    return label
 
 
 @dataclass
@@ -202,7 +217,8 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
     if not policy.variant.pretrained:
         tau = float("inf")      # no FDM: Normal mode only
     # --- clean runs (Dream on), action errors, phase, e_dyn
-    ctrl = DreamController(policy, tau, dream=True, seed=cfg.seed, attention=policy.variant.backbone == "transformer")
+    ctrl = DreamController(policy, tau, dream=cfg.dream, seed=cfg.seed,
+                           attention=policy.variant.backbone == "transformer")
     clean: dict[int, EpisodeRun] = {}
     first_pred, first_true, chunk_pred, chunk_true = [], [], [], []
     for e, f in data.items():
@@ -263,7 +279,7 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
                     continue
                 stop = min(len(traj), start + n)
                 cl, _ = occlude(f["point_cloud"], f["valid"].astype(bool), point_part, start, stop, cfg.occlusion_mode)
-                ref = _run(c_ref, f["point_cloud"], f["state"], f["action"]) if dream is False else clean[e]
+                ref = clean[e] if dream == cfg.dream else _run(c_ref, f["point_cloud"], f["state"], f["action"])
                 occ = _run(c, cl, f["state"], f["action"])
                 dev = np.linalg.norm(occ.actions - ref.actions, axis=1)
                 deviation[di, mi, ei, :len(dev)] = dev
@@ -284,7 +300,8 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
     all_e = np.concatenate([r.e_dyn for r in clean.values()])
     all_dream = np.concatenate([r.dream for r in clean.values()])
     headline = {
-        "variant": pol_art.attrs["variant"], "split": cfg.split, "episodes": len(data), "frames": int(len(frames)),
+        "variant": pol_art.attrs["variant"], "label": evaluation_label(pol_art, cfg), "split": cfg.split,
+        "episodes": len(data), "frames": int(len(frames)),
         "rate_hz": rate, "arm_joints": arm,
         "action_mse": whole["all"], "action_mse_arm": whole["arm"], "action_mse_hand": whole["hand"],
         "action_mse_first": first["all"], "action_mse_first_arm": first["arm"], "action_mse_first_hand": first["hand"],

@@ -99,6 +99,7 @@ class PolicyOptimConfig(OptimConfig):
     lr_warmup_steps: int = 500  # linear warm-up, then cosine decay (diffusion_policy)
     ema_power: float = 0.75
     top_k: int = 3              # checkpoints kept by validation loss
+    episode_fraction: float = 1.0  # share of the training episodes used (data-scalability sweeps)
 
 
 @dataclass

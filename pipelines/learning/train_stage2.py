@@ -71,9 +71,16 @@ class PolicyWindows(torch.utils.data.Dataset):
     with ``clouds`` also ``point_cloud`` (T_o, N, 3) and ``state`` (T_o, S) of the observation frames."""
 
     def __init__(self, art: Artifact, split: str, horizon: int, obs_horizon: int, action_horizon: int,
-                 clouds: bool) -> None:
+                 clouds: bool, fraction: float = 1.0, seed: int = 0) -> None:
+        episodes = split_episodes(art, split)
+        if not 0 < fraction <= 1:
+            raise PdxError(f"optim.episode_fraction must lie in (0, 1], got {fraction}")
+        if fraction < 1:    # the first ceil(f n) episodes of a seeded shuffle: nested as f grows
+            keep = np.random.default_rng(seed).permutation(len(episodes))[:math.ceil(fraction * len(episodes))]
+            episodes = np.sort(episodes[keep])
+        self.episodes = episodes
         self.windows = make_windows(art.array("meta/episode_ends")[...], horizon, obs_horizon - 1,
-                                    action_horizon - 1, split_episodes(art, split))
+                                    action_horizon - 1, episodes)
         self.actions = np.asarray(art.array("data/action")[...], dtype=np.float32)   # (T, A): small
         self.obs_horizon = obs_horizon
         self.store = FrameStore(art) if clouds else None
@@ -162,7 +169,8 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     p = cfg.policy
-    train = PolicyWindows(art, "train", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained)
+    train = PolicyWindows(art, "train", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained,
+                          cfg.optim.episode_fraction, cfg.optim.seed)
     val = PolicyWindows(art, "val", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained)
     torch.manual_seed(cfg.optim.seed)
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
@@ -256,7 +264,7 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     samples_per_s = seen * dist_info.world / max(1e-9, time.perf_counter() - started)
     save_checkpoint()
     if dist_info.main:
-        write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art)
+        write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art, len(train.episodes))
         write_metrics_csv(out.parent / f"{out.name}.metrics.csv", metrics)
     barrier(dist_info)
     return TrainOutcome(out, False, metrics, samples_per_s, dist_info.main)
@@ -297,7 +305,7 @@ def evaluate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch
 
 
 def write_policy(plan, policy: Stage2Policy, ema: EMA, cfg: Stage2Config, metrics: list[dict[str, float]],
-                 step: int, top: TopK, dataset: Artifact, stage1: Artifact | None) -> None:
+                 step: int, top: TopK, dataset: Artifact, stage1: Artifact | None, train_episodes: int) -> None:
     """Weights and EMA weights (one Zarr array per tensor), config, variant, gate schedule, metrics."""
     alpha, tau, warm = (float(v) for v in policy.gate_state.tolist())
     best = top.best
@@ -319,7 +327,7 @@ def write_policy(plan, policy: Stage2Policy, ema: EMA, cfg: Stage2Config, metric
                 regions=int(dataset.array("data/prox").shape[1]),
                 schedule={"step": step, "alpha": alpha, "tau": tau, "warmup": bool(warm > 0.5)},
                 top_k=[{"val_loss": v, "epoch": e, "file": f} for v, e, f in top.kept],
-                best_epoch=best[1] if best else None, epochs=len(metrics),
+                best_epoch=best[1] if best else None, epochs=len(metrics), train_episodes=train_episodes,
                 **{k: float(v) for k, v in last.items() if k.startswith("val_")})
 
 
