@@ -83,6 +83,28 @@ def policy_step(name: str, stage1: Stage1Model, norm, point_part, S: int, A: int
           f"{1 / t_full:.1f} Hz (target >= 30 Hz)")
 
 
+def controller_step(stage1: Stage1Model, norm, point_part, S: int, A: int, art, frames: int) -> None:
+    """The whole Algorithm-1 step (encoder, FDM check, IDM, phase head, policy planning) at batch 1."""
+    from pipelines.evaluation.controller import DreamController
+
+    cfg = stage2_preset("default")
+    policy = Stage2Policy(cfg, A, norm, stage1, point_part, S).eval()
+    policy.set_schedule(10**6)
+    ctrl = DreamController(policy, tau_dyn=1e9)
+    clouds = art.array("data/point_cloud")[100:100 + frames]
+    states, actions = art.array("data/state")[100:100 + frames], art.array("data/action")[100:100 + frames]
+    planning, every = [], []
+    for t in range(frames):
+        s = ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+        if t >= 8:
+            every.append(s.timings["step"])
+            if s.plan is not None:
+                planning.append(s.timings["step"])
+    step, frame = float(np.median(planning)), float(np.mean(every))
+    print(f"[controller] whole Algorithm-1 step on a planning frame: {step * 1e3:.1f} ms = {1 / step:.1f} Hz; "
+          f"average control frame (plans every T_a = 8): {frame * 1e3:.1f} ms = {1 / frame:.0f} Hz")
+
+
 def training_speed(name: str, stage1: Stage1Model, norm, point_part, S: int, A: int, art, store, steps: int) -> None:
     """Optimiser steps per second at the default batch (128) on the dataset's training windows."""
     cfg = stage2_preset("default")
@@ -125,6 +147,7 @@ def main() -> None:
     print(f"threads {torch.get_num_threads()}, cloud {len(point_part)} points, state {S}, actions {A}, regions {K}")
     for name in ("proxidex", "transformer", "unet"):
         policy_step(name, stage1, norm, point_part, S, A, art, args.repeats)
+    controller_step(stage1, norm, point_part, S, A, art, 8 + 8 * max(3, args.repeats // 5))
     t_plain = _plain_decoder_step(max(5, args.repeats // 5), 10)
     print(f"plain nn.TransformerDecoder (8 x 256, 8 heads), 10 steps at batch 1: {t_plain * 1e3:.1f} ms "
           f"({t_plain * 1e2:.2f} ms/step)")

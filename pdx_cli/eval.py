@@ -55,6 +55,9 @@ def eval_command(
         say(f"{output}: up to date (same policy, dataset and settings); use --force to re-evaluate")
         return
     h = outcome.headline
-    say(f"action MSE {h['action_mse']:.4g} (arm {h['action_mse_arm']:.4g}, hand {h['action_mse_hand']:.4g}), "
-        f"phase accuracy {h['phase_accuracy']}, tau_dyn {h['tau_dyn']:.4g}, controller {h['controller_hz']:.1f} Hz "
+    def fmt(key: str) -> str:
+        return "n/a" if h.get(key) is None else f"{h[key]:.4g}"
+
+    say(f"action MSE {fmt('action_mse')} (arm {fmt('action_mse_arm')}, hand {fmt('action_mse_hand')}), "
+        f"phase accuracy {fmt('phase_accuracy')}, tau_dyn {fmt('tau_dyn')}, controller {fmt('controller_hz')} Hz "
         f"-> {output}; report {folder / 'report.md'}")

@@ -39,7 +39,7 @@ def row_values(attrs: dict[str, Any]) -> dict[str, float]:
     out = {k: float(attrs[k]) if attrs.get(k) is not None else float("nan") for k in COLUMNS[:6]}
     out["occlusion_deviation_dream"] = occ_mean(True)
     out["occlusion_deviation_no_dream"] = occ_mean(False)
-    out["controller_hz"] = float(attrs["controller_hz"])
+    out["controller_hz"] = float(attrs["controller_hz"]) if attrs.get("controller_hz") is not None else float("nan")
     return out
 
 

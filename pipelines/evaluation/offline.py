@@ -124,6 +124,17 @@ def check_policy_fits(policy_art: Artifact, policy: Stage2Policy, dataset: Artif
                        f"[{lo[bad[0]]:.3g}, {hi[bad[0]]:.3g}] (other units or another robot?)")
 
 
+def _finite_or_none(value: Any) -> Any:
+    """NaN and infinities (a figure that does not apply, e.g. tau_dyn without an FDM) become None (JSON null)."""
+    if isinstance(value, dict):
+        return {k: _finite_or_none(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite_or_none(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return float(value) if np.isfinite(value) else None
+    return value
+
+
 def evaluation_label(policy_art: Artifact, cfg: EvalConfig) -> str:
     """The row a policy belongs to in an ablation table: its variant, plus the stage-1 losses it was
     trained without (w/o FDM: ``loss.forward = 0``; w/o IDM: ``loss.inverse = 0``) and w/o closed-loop."""
@@ -248,18 +259,18 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
             prox = np.nan_to_num(art.array("data/prox")[...][frames][ok.numpy()])
             idm = {"latent_mse": float(((z_idm - z_vae) ** 2).sum(-1).mean()),
                    "prox_mae": float(np.abs(recon - prox).mean())}
-            if policy.variant.gate:
-                p_all = policy.interaction_gate(lat["z_obs"][frames])[0].numpy()
-                traj = art.array("data/traj")[...][frames].astype(bool)
-                phase = binary_scores(p_all > 0.5, traj)
-                offset = 0
-                for e in data:
-                    s, t = bounds[e]
-                    n = t - s
-                    a, b = onset(traj[offset:offset + n]), onset(p_all[offset:offset + n] > 0.5)
-                    if a is not None and b is not None:
-                        lags.append((b - a) / rate)
-                    offset += n
+            # the phase head's own decision (logit > 0), whatever the gate schedule's temperature
+            p_all = torch.sigmoid(policy.phase(lat["z_obs"][frames])).numpy()
+            traj = art.array("data/traj")[...][frames].astype(bool)
+            phase = binary_scores(p_all > 0.5, traj)
+            offset = 0
+            for e in data:
+                s, t = bounds[e]
+                n = t - s
+                a, b = onset(traj[offset:offset + n]), onset(p_all[offset:offset + n] > 0.5)
+                if a is not None and b is not None:
+                    lags.append((b - a) / rate)
+                offset += n
     # --- occlusion robustness
     durations = list(cfg.occlusion_s)
     L_max = max(len(f["action"]) for f in data.values())
@@ -315,8 +326,7 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
         "controller_hz": 1.0 / med["planning_step"], "controller_frame_hz": 1.0 / med["step"],
         "runtime_ms": {k: v * 1e3 for k, v in med.items()},
     }
-    headline = {k: (None if isinstance(v, float) and not np.isfinite(v) and k != "tau_dyn" else v)
-                for k, v in headline.items()}
+    headline = _finite_or_none(headline)
     with ArtifactWriter(plan) as w:
         w.array("frames/e_dyn", all_e.astype(np.float32))
         w.array("frames/mode", all_dream.astype(np.int8))

@@ -45,7 +45,7 @@ def write_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
     p_int = art.array("frames/p_int")[...][sel]
     att = art.array("frames/attention_prox")[...][sel]
     t = np.arange(len(e_dyn)) / rate
-    tau = float(a["tau_dyn"])
+    tau = float(a["tau_dyn"]) if a["tau_dyn"] is not None else float("inf")
     files = []
 
     def edyn_png(path: Path) -> None:
@@ -120,7 +120,7 @@ def write_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
         f"- tau_dyn {_fmt(a['tau_dyn'])} (percentile rule {_fmt(a['tau_dyn_percentile'])}, 1 cm rule "
         f"{_fmt(a['tau_dyn_1cm'])})",
         f"- e_dyn on clean data: p50 {_fmt(a['e_dyn_p50'])}, p90 {_fmt(a['e_dyn_p90'])}, p99 {_fmt(a['e_dyn_p99'])}, "
-        f"max {_fmt(a['e_dyn_max'])}; Dream mode on {100 * a['dream_fraction_clean']:.1f} % of clean frames",
+        f"max {_fmt(a['e_dyn_max'])}; Dream mode on {100 * (a['dream_fraction_clean'] or 0):.1f} % of clean frames",
         "", "![e_dyn](e_dyn.png)", "",
         "## Occlusion robustness (from contact onset)", "",
         "| occlusion (s) | Dream | deviation during | deviation after | exceeds threshold after (s) |",
