@@ -11,8 +11,9 @@ from pipelines.learning.config import parse_sets, resolve_config
 from pipelines.learning.stage1 import preset as stage1_preset
 from pipelines.learning.stage2 import VARIANTS
 from pipelines.learning.stage2 import preset as stage2_preset
-from pipelines.learning.train_stage1 import TrainOutcome, train_stage1
+from pipelines.learning.train_stage1 import train_stage1
 from pipelines.learning.train_stage2 import train_stage2
+from pipelines.learning.training import TrainOutcome
 
 app = typer.Typer(help="Train the ProxiDex models.", no_args_is_help=True)
 

@@ -11,10 +11,8 @@ to the output (``OUT.ckpt``); the artifact is written once training ends.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,9 +28,10 @@ from pipelines.learning.stage1 import Stage1Config, Stage1Model, joint_step_loss
 from pipelines.learning.training import (
     Progress,
     StepProgress,
-    barrier,
+    TrainOutcome,
     check_finite,
     epoch_line,
+    finish_run,
     fit_dataset_normalizer,
     init_distributed,
     load_checkpoint,
@@ -45,18 +44,8 @@ from pipelines.learning.training import (
     tensorboard_writer,
     to_device,
     wrap_distributed,
-    write_metrics_csv,
     write_weights_and_metrics,
 )
-
-
-@dataclass
-class TrainOutcome:
-    path: Path
-    up_to_date: bool
-    metrics: list[dict[str, float]] = dataclasses.field(default_factory=list)
-    samples_per_s: float = 0.0
-    main_process: bool = True  # False on the other ranks of a torchrun job
 
 
 def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str = "auto", resume: bool = False,
@@ -163,15 +152,9 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
     except KeyboardInterrupt:
         save_checkpoint()
         raise
-    if writer is not None:
-        writer.close()
-    samples_per_s = seen * dist_info.world / max(1e-9, time.perf_counter() - started)
-    save_checkpoint()
-    if dist_info.main:
-        write_stage1(plan, model, cfg, metrics, state_dim, action_dim, regions, point_part, art)
-        write_metrics_csv(out.parent / f"{out.name}.metrics.csv", metrics)
-    barrier(dist_info)
-    return TrainOutcome(out, False, metrics, samples_per_s, dist_info.main)
+    return finish_run(out, metrics, writer, seen / max(1e-9, time.perf_counter() - started), dist_info,
+                      save_checkpoint,
+                      lambda: write_stage1(plan, model, cfg, metrics, state_dim, action_dim, regions, point_part, art))
 
 
 @torch.no_grad()

@@ -38,15 +38,16 @@ from pipelines.learning.normalizer import Normalizer
 from pipelines.learning.sampler import make_windows
 from pipelines.learning.stage1 import Stage1Config, Stage1Model
 from pipelines.learning.stage2 import Stage2Config, Stage2Policy, variant
-from pipelines.learning.train_stage1 import TrainOutcome, dataset_names, load_stage1
+from pipelines.learning.train_stage1 import dataset_names, load_stage1
 from pipelines.learning.training import (
     Progress,
     RunningMeans,
     StepProgress,
     TopK,
-    barrier,
+    TrainOutcome,
     check_finite,
     epoch_line,
+    finish_run,
     fit_dataset_normalizer,
     init_distributed,
     load_checkpoint,
@@ -60,7 +61,6 @@ from pipelines.learning.training import (
     to_device,
     warmup_cosine,
     wrap_distributed,
-    write_metrics_csv,
     write_weights_and_metrics,
 )
 
@@ -259,15 +259,10 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     except KeyboardInterrupt:
         save_checkpoint()
         raise
-    if writer is not None:
-        writer.close()
-    samples_per_s = seen * dist_info.world / max(1e-9, time.perf_counter() - started)
-    save_checkpoint()
-    if dist_info.main:
-        write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art, len(train.episodes))
-        write_metrics_csv(out.parent / f"{out.name}.metrics.csv", metrics)
-    barrier(dist_info)
-    return TrainOutcome(out, False, metrics, samples_per_s, dist_info.main)
+    n_train = len(train.episodes)
+    return finish_run(out, metrics, writer, seen / max(1e-9, time.perf_counter() - started), dist_info,
+                      save_checkpoint,
+                      lambda: write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art, n_train))
 
 
 def _resume_state(ckpt: Path, cfg: Stage2Config) -> dict[str, Any]:

@@ -12,7 +12,7 @@ import math
 import os
 import uuid
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,29 @@ from pipelines.learning.normalizer import Normalizer, StreamingStats
 Progress = Callable[[str], None]
 StepProgress = Callable[[int, int, int, int, dict[str, float]], None]
 """``step_progress(epoch, epochs, step_in_epoch, steps_per_epoch, running_losses)``."""
+
+
+@dataclass
+class TrainOutcome:
+    path: Path
+    up_to_date: bool
+    metrics: list[dict[str, float]] = field(default_factory=list)
+    samples_per_s: float = 0.0
+    main_process: bool = True  # False on the other ranks of a torchrun job
+
+
+def finish_run(out: Path, metrics: list[dict[str, float]], writer, samples_per_s: float, d: Distributed,
+               save_checkpoint: Callable[[], None], write_artifact: Callable[[], None]) -> TrainOutcome:
+    """End of a training run: close the TensorBoard writer, write the last checkpoint, and on rank 0 the
+    artifact and ``OUT.metrics.csv``; all ranks meet before returning. ``samples_per_s``: this rank's."""
+    if writer is not None:
+        writer.close()
+    save_checkpoint()
+    if d.main:
+        write_artifact()
+        write_metrics_csv(out.parent / f"{out.name}.metrics.csv", metrics)
+    barrier(d)
+    return TrainOutcome(out, False, metrics, samples_per_s * d.world, d.main)
 
 
 def pick_device(name: str) -> torch.device:
