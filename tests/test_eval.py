@@ -163,3 +163,15 @@ def test_eval_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> No
     (other / "zarr.json").write_text(json.dumps(meta))
     _one_line_error(cli("eval", str(other), ds, "-o", bad), "policy was trained with action_dim 7", "has 13")
     assert not Path(bad).exists()
+
+
+def test_eval_refuses_actions_in_other_units(cli, chain_outputs: Path, tmp_path: Path) -> None:
+    import zarr
+
+    degrees = tmp_path / "dataset_degrees.zarr"
+    shutil.copytree(chain_outputs / "dataset.zarr", degrees)
+    actions = zarr.open_array(str(degrees / "data" / "action"), mode="r+")
+    actions[...] = np.degrees(actions[...])
+    _one_line_error(cli("eval", str(chain_outputs / "policy.zarr"), str(degrees), "-o", str(tmp_path / "x.zarr"),
+                        "--occlusion", "1"), "action 'joint_", "other units")
+    assert not (tmp_path / "x.zarr").exists()
