@@ -277,11 +277,13 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
     deviation = np.full((len(durations), 2, len(data), L_max), np.nan, np.float32)
     occ_rows = []
     e_dyn_occ, dream_occ = {}, {}
+    references = {cfg.dream: clean}     # the clean run of each Dream setting, computed once
+    other = DreamController(policy, tau, dream=not cfg.dream, seed=cfg.seed)
+    references[not cfg.dream] = {e: _run(other, f["point_cloud"], f["state"], f["action"]) for e, f in data.items()}
     for di, d in enumerate(durations):
         n = round(d * rate)
         for mi, dream in enumerate((False, True)):
             c = DreamController(policy, tau, dream=dream, seed=cfg.seed)
-            c_ref = DreamController(policy, tau, dream=dream, seed=cfg.seed)
             inside, after, horizon = [], [], []
             for ei, (e, f) in enumerate(data.items()):
                 traj = f["traj"].astype(bool)
@@ -290,7 +292,7 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
                     continue
                 stop = min(len(traj), start + n)
                 cl, _ = occlude(f["point_cloud"], f["valid"].astype(bool), point_part, start, stop, cfg.occlusion_mode)
-                ref = clean[e] if dream == cfg.dream else _run(c_ref, f["point_cloud"], f["state"], f["action"])
+                ref = references[dream][e]
                 occ = _run(c, cl, f["state"], f["action"])
                 dev = np.linalg.norm(occ.actions - ref.actions, axis=1)
                 deviation[di, mi, ei, :len(dev)] = dev

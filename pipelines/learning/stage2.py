@@ -7,10 +7,10 @@ action sequence conditioned on the T_o observation latents and the gated proximi
 ``L_stage2 = L_diff + lambda_gate L_gate``.
 
 Choices where the seed is silent (docs/training.md): the gate acts on each observation frame's
-proximity token with that frame's p^int; the policy owns a copy of the stage-1 phase head,
-initialised from it and trained through the gate (``gate.train_phase_head``), because with a
-frozen head L_gate would have no parameter to act on; the policy predicts epsilon (the seed's
-loss) and samples with deterministic DDIM.
+proximity token with that frame's p^int; the policy owns a copy of the stage-1 phase head, frozen
+by default (trained through the gate it drifts away from o^traj; ``gate.train_phase_head`` opts
+in, and only then does L_gate act on a parameter); the policy predicts epsilon (the seed's loss)
+and samples with deterministic DDIM.
 """
 
 from __future__ import annotations

@@ -165,7 +165,7 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     if plan.up_to_date:
         return TrainOutcome(out, True)
     ckpt = out.parent / f"{out.name}.ckpt"
-    state = _resume_state(ckpt, cfg) if resume else None
+    state = load_checkpoint(ckpt, flatten(cfg), {"variant": cfg.policy.variant}) if resume else None
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     p = cfg.policy
@@ -263,15 +263,6 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     return finish_run(out, metrics, writer, seen / max(1e-9, time.perf_counter() - started), dist_info,
                       save_checkpoint,
                       lambda: write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art, n_train))
-
-
-def _resume_state(ckpt: Path, cfg: Stage2Config) -> dict[str, Any]:
-    """The checkpoint to resume from, refused when it belongs to another variant or config."""
-    if ckpt.is_file():
-        variant_there = torch.load(ckpt, weights_only=False).get("variant")
-        if variant_there != cfg.policy.variant:
-            raise PdxError(f"--resume: {ckpt} is a checkpoint of variant '{variant_there}', not '{cfg.policy.variant}'")
-    return load_checkpoint(ckpt, flatten(cfg))
 
 
 @torch.no_grad()

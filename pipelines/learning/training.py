@@ -146,11 +146,15 @@ def save_atomic(state: dict[str, Any], path: Path) -> None:
     os.replace(tmp, path)
 
 
-def load_checkpoint(ckpt: Path, config: dict[str, Any]) -> dict[str, Any]:
-    """The checkpoint at ``ckpt`` for ``--resume``, refused when it was trained with another config."""
+def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] | None = None) -> dict[str, Any]:
+    """The checkpoint at ``ckpt`` for ``--resume``, refused when one of its ``expect`` entries (e.g. the
+    variant) differs or when it was trained with another config."""
     if not ckpt.is_file():
         raise PdxError(f"--resume: no checkpoint at {ckpt}")
     state = torch.load(ckpt, weights_only=False)
+    for key, want in (expect or {}).items():
+        if state.get(key) != want:
+            raise PdxError(f"--resume: {ckpt} is a checkpoint of {key} '{state.get(key)}', not '{want}'")
     theirs = run_independent(state["config"])
     ours = run_independent(config)
     if theirs != ours:
