@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from pdx_cli import calibrate, dataset, eval, ingest, inspect, run, train
+from pdx_cli import calibrate, dataset, eval, ingest, inspect, run, sim, train
 from pdx_cli.common import DEBUG
 from pipelines import __version__
 
@@ -20,6 +20,7 @@ app = typer.Typer(
         "  pdx train stage1 dataset.zarr --preset tiny -o stage1.zarr\n\n"
         "  pdx train stage2 dataset.zarr --stage1 stage1.zarr --preset tiny -o policy.zarr\n\n"
         "  pdx eval policy.zarr dataset.zarr -o eval.zarr\n\n"
+        "  pdx sim record relocate -n 30 -o relocate.zarr\n\n"
         "  pdx inspect object.zarr --json"
     ),
     no_args_is_help=True,
@@ -49,5 +50,6 @@ app.command("label", no_args_is_help=True)(dataset.label)
 app.command("viz", no_args_is_help=True)(dataset.viz)
 app.command("inspect", no_args_is_help=True)(inspect.inspect)
 app.add_typer(train.app, name="train")
+app.add_typer(sim.app, name="sim")
 app.command("eval", no_args_is_help=True)(eval.eval_command)
 app.command("run", no_args_is_help=True)(run.run)

@@ -65,8 +65,11 @@ POLICY = ArtifactKind("policy", 1, ("meta/point_part", "metrics/epoch", "metrics
 
 EVALUATION = ArtifactKind("evaluation", 1, ("frames/e_dyn", "frames/mode", "chunks/error_first", "occlusion/deviation"))
 
+SIM_EVALUATION = ArtifactKind("sim-evaluation", 1, ("episodes/success", "episodes/goal_steps", "episodes/env_seed",
+                                                    "occlusion/success"))
+
 KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY,
-                                                      EVALUATION)}
+                                                      EVALUATION, SIM_EVALUATION)}
 
 
 # --------------------------------------------------------------------------- digests

@@ -172,6 +172,28 @@ def write_calibration(w: ArtifactWriter, calib: Calibration, view_names: list[st
     w.attrs(**attrs)
 
 
+KNOWN_GEOMETRY = "known-geometry"
+
+
+def write_known_geometry(w: ArtifactWriter, vertices: np.ndarray, faces: np.ndarray) -> None:
+    """Fill a ``calibrated-object`` artifact from a mesh already in metres (a simulator's own geometry):
+    κ = 1, method ``known-geometry``, no views."""
+    extents = np.sort(vertices.max(axis=0) - vertices.min(axis=0))
+    w.array("vertices", vertices.astype(np.float64), units="m", frame="object")
+    w.array("faces", faces.astype(np.int32))
+    w.array("ratios", np.ones(3))
+    w.array("extents_rgbd", extents, units="m")
+    w.array("extents_mesh", extents, units="mesh")
+    w.array("views/kappa", np.zeros(0))
+    w.array("views/points_kept", np.zeros((0, 3), np.float32), units="m", frame="camera")
+    w.array("views/points_kept_view", np.zeros(0, np.uint16))
+    w.array("views/points_removed", np.zeros((0, 3), np.float32), units="m", frame="camera")
+    w.array("views/points_removed_view", np.zeros(0, np.uint16))
+    w.array("views/points_removed_reason", np.zeros(0, np.uint8))
+    w.group_attrs("views", names=[], removal_reasons=list(REMOVAL_REASONS), masked_pixels=[])
+    w.attrs(kappa=1.0, method=KNOWN_GEOMETRY)
+
+
 @dataclass(frozen=True)
 class CalibratedObject:
     """A metric object mesh read from a ``calibrated-object`` artifact."""

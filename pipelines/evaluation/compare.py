@@ -1,5 +1,7 @@
 """``pdx eval --compare``: several policy artifacts evaluated on the same episodes, one seed-style table.
 
+Offline (``compare``) or closed loop in a simulated task (``compare_sim``: success rates).
+
 Each policy is evaluated into ``TABLE_DIR/<name>.zarr`` (reused when up to date); rows group the
 artifacts by label — the variant plus the ablations it was trained or evaluated with
 (``evaluation_label``) — with mean ± std where several share one (e.g. seeds); written as
@@ -70,19 +72,76 @@ def compare(policies: list[Path], dataset: Path | None, out_dir: Path, cfg: Eval
             progress(f"evaluating {policy}")
         outcome = evaluate(policy, dataset, out_dir / f"{name}.zarr", cfg, force=force, progress=progress)
         per_variant.setdefault(str(outcome.headline["label"]), []).append(row_values(outcome.headline))
+    rows = _rows(per_variant, COLUMNS)
+    files = [_write_tables(rows, out_dir, COLUMNS),
+             _bar_chart(rows, out_dir / "table.png", "action_mse", "action MSE (chunk, robot units²)",
+                        "policy variants on the same episodes")]
+    return rows, files
+
+
+def _rows(per_variant: dict[str, list[dict[str, float]]], columns: tuple[str, ...]) -> list[dict[str, Any]]:
+    """Mean and std of each column over the artifacts of each label."""
     rows = []
     for variant, values in per_variant.items():
         row: dict[str, Any] = {"variant": variant, "artifacts": len(values)}
-        for k in COLUMNS:
+        for k in columns:
             v = np.array([x[k] for x in values], np.float64)
             row[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
             row[f"{k}_std"] = float(np.nanstd(v)) if np.isfinite(v).sum() > 1 else 0.0
         rows.append(row)
-    files = [_write_tables(rows, out_dir), _bar_chart(rows, out_dir / "table.png")]
+    return rows
+
+
+SIM_COLUMNS = ("success", "success_other_rule", "occlusion_success_dream", "occlusion_success_no_dream",
+               "dream_fraction", "controller_step_ms")
+
+
+def sim_row_values(attrs: dict[str, Any]) -> dict[str, float]:
+    """The closed-loop table's figures of one sim evaluation (success in %, std over its seeds)."""
+    occ = attrs.get("occlusion") or []
+
+    def occ_mean(dream: bool) -> float:
+        v = [r["success"] for r in occ if r["dream"] == dream]
+        return 100.0 * float(np.mean(v)) if v else float("nan")
+
+    other = next(k for k in attrs if k.startswith("success_mean_"))
+    return {"success": 100.0 * attrs["success_mean"], "success_seed_std": 100.0 * attrs["success_std"],
+            "success_other_rule": 100.0 * attrs[other], "occlusion_success_dream": occ_mean(True),
+            "occlusion_success_no_dream": occ_mean(False), "dream_fraction": attrs["dream_fraction"],
+            "controller_step_ms": attrs["controller_step_ms_median"]}
+
+
+def compare_sim(policies: list[Path], out_dir: Path, cfg: Any, force: bool = False,
+                progress: Progress | None = None) -> tuple[list[dict[str, Any]], list[Path]]:
+    """Closed-loop evaluation of every policy in ``cfg.task`` and one table: success mean ± std over the
+    seeds (one policy per label) or over the policies sharing a label; frame strips per policy."""
+    from pipelines.sim.closed_loop import evaluate_sim
+
+    if not policies:
+        raise PdxError("--compare: name at least one policy artifact")
+    names = [p.name.removesuffix(".zarr") for p in policies]
+    if len(set(names)) != len(names):
+        raise PdxError("--compare: two policy artifacts share a name; their evaluations would overwrite each other")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    per_variant: dict[str, list[dict[str, float]]] = {}
+    for policy, name in zip(policies, names, strict=True):
+        if progress:
+            progress(f"evaluating {policy} in {cfg.task}")
+        outcome = evaluate_sim(policy, out_dir / f"{name}.zarr", cfg, force=force, progress=progress,
+                               strips_dir=out_dir / f"{name}_frames" if cfg.frames > 0 else None)
+        per_variant.setdefault(str(outcome.headline["label"]), []).append(sim_row_values(outcome.headline))
+    rows = _rows(per_variant, SIM_COLUMNS)
+    for r, values in zip(rows, per_variant.values(), strict=True):
+        if r["artifacts"] == 1:   # one policy: the spread is over its evaluation seeds
+            r["success_std"] = values[0]["success_seed_std"]
+    files = [_write_tables(rows, out_dir, SIM_COLUMNS, always_std=("success",)),
+             _bar_chart(rows, out_dir / "table.png", "success", f"success (%), {cfg.task}",
+                        f"closed loop, {cfg.episodes} episodes × {len(cfg.seeds)} seeds")]
     return rows, files
 
 
-def _write_tables(rows: list[dict[str, Any]], out_dir: Path) -> Path:
+def _write_tables(rows: list[dict[str, Any]], out_dir: Path, columns: tuple[str, ...],
+                  always_std: tuple[str, ...] = ()) -> Path:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()
@@ -90,20 +149,20 @@ def _write_tables(rows: list[dict[str, Any]], out_dir: Path) -> Path:
     _atomic(out_dir / "table.csv", lambda p: p.write_text(buf.getvalue()))
 
     def cell(r: dict[str, Any], k: str) -> str:
-        return f"{r[k]:.4g}" + (f" ± {r[k + '_std']:.2g}" if r["artifacts"] > 1 else "")
+        return f"{r[k]:.4g}" + (f" ± {r[k + '_std']:.2g}" if r["artifacts"] > 1 or k in always_std else "")
 
-    lines = ["| variant | n | " + " | ".join(COLUMNS) + " |", "| --- | --- |" + " --- |" * len(COLUMNS)]
-    lines += [f"| {r['variant']} | {r['artifacts']} | " + " | ".join(cell(r, k) for k in COLUMNS) + " |" for r in rows]
+    lines = ["| variant | n | " + " | ".join(columns) + " |", "| --- | --- |" + " --- |" * len(columns)]
+    lines += [f"| {r['variant']} | {r['artifacts']} | " + " | ".join(cell(r, k) for k in columns) + " |" for r in rows]
     return _atomic(out_dir / "table.md", lambda p: p.write_text("\n".join(lines) + "\n"))
 
 
-def _bar_chart(rows: list[dict[str, Any]], path: Path) -> Path:
+def _bar_chart(rows: list[dict[str, Any]], path: Path, key: str, ylabel: str, title: str) -> Path:
     def draw(p: Path) -> None:
         fig, ax = plt.subplots(figsize=(1.5 + 1.2 * len(rows), 3.2), layout="constrained")
         x = np.arange(len(rows))
-        ax.bar(x, [r["action_mse"] for r in rows], yerr=[r["action_mse_std"] for r in rows], capsize=3)
+        ax.bar(x, [r[key] for r in rows], yerr=[r[f"{key}_std"] for r in rows], capsize=3)
         ax.set_xticks(x, [r["variant"] for r in rows], rotation=20, fontsize=8)
-        ax.set(ylabel="action MSE (chunk, robot units²)", title="policy variants on the same episodes")
+        ax.set(ylabel=ylabel, title=title)
         fig.savefig(p, dpi=110, format="png")
         plt.close(fig)
 

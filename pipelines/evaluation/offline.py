@@ -173,6 +173,31 @@ def _tau_from_shift(policy: Stage2Policy, clouds: np.ndarray, states: np.ndarray
         return torch.linalg.vector_norm(policy.encode(m, s) - policy.encode(c, s), dim=-1).numpy()
 
 
+def calibrate_tau_dyn(policy: Stage2Policy, data: dict[int, dict[str, np.ndarray]], point_part: np.ndarray,
+                      cfg: EvalConfig, say: Progress) -> tuple[float, float, float]:
+    """(tau_dyn, its percentile rule, its 1 cm rule) from episodes' frames (``point_cloud``, ``state``,
+    ``action``, ``valid``): max of the ``cfg.tau_percentile`` percentile of clean e^dyn (Dream off)
+    and the median latent change of a ``cfg.tau_shift_m`` object shift; ``cfg.tau_dyn`` when set;
+    infinite for a policy without FDM (Normal mode only)."""
+    rng = np.random.default_rng(cfg.seed)
+    probe = DreamController(policy, float("inf"), dream=False, seed=cfg.seed)
+    clean_e, shift_e = [], []
+    for e, f in data.items():
+        say(f"calibrating tau_dyn on episode {e}")
+        clean_e.append(_run(probe, f["point_cloud"], f["state"], f["action"]).e_dyn)
+        shift_e.append(_tau_from_shift(policy, f["point_cloud"], f["state"], f["valid"].astype(bool), point_part,
+                                       cfg.tau_shift_m, rng))
+    e_clean = np.concatenate(clean_e)
+    finite = e_clean[np.isfinite(e_clean)]
+    tau_pct = float(np.percentile(finite, cfg.tau_percentile)) if len(finite) else float("inf")
+    shifts = np.concatenate(shift_e)
+    tau_1cm = float(np.median(shifts)) if len(shifts) else float("nan")
+    tau = cfg.tau_dyn if cfg.tau_dyn is not None else float(np.nanmax([tau_pct, tau_1cm]))
+    if not policy.variant.pretrained:
+        tau = float("inf")
+    return tau, tau_pct, tau_1cm
+
+
 def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, force: bool = False,
              progress: Progress | None = None, report: Path | None = None) -> EvalOutcome:
     """Evaluate ``policy_path`` on ``dataset_path``'s ``cfg.split`` episodes; writes an ``evaluation`` artifact
@@ -210,23 +235,7 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
         if too_long:
             raise PdxError(f"{dataset_path}: occlusion window of {too_long[0]:g} s ({round(too_long[0] * rate)} "
                            f"frames) is longer than episode {int(e)} ({t - s} frames at {rate:.1f} Hz)")
-    # --- tau_dyn calibration: clean e^dyn (dream off) and the 1 cm rule
-    rng = np.random.default_rng(cfg.seed)
-    probe = DreamController(policy, float("inf"), dream=False, seed=cfg.seed)
-    clean_e, shift_e = [], []
-    for e, f in data.items():
-        say(f"calibrating tau_dyn on episode {e}")
-        clean_e.append(_run(probe, f["point_cloud"], f["state"], f["action"]).e_dyn)
-        shift_e.append(_tau_from_shift(policy, f["point_cloud"], f["state"], f["valid"].astype(bool), point_part,
-                                       cfg.tau_shift_m, rng))
-    e_clean = np.concatenate(clean_e)
-    finite = e_clean[np.isfinite(e_clean)]
-    tau_pct = float(np.percentile(finite, cfg.tau_percentile)) if len(finite) else float("inf")
-    shifts = np.concatenate(shift_e)
-    tau_1cm = float(np.median(shifts)) if len(shifts) else float("nan")
-    tau = cfg.tau_dyn if cfg.tau_dyn is not None else float(np.nanmax([tau_pct, tau_1cm]))
-    if not policy.variant.pretrained:
-        tau = float("inf")      # no FDM: Normal mode only
+    tau, tau_pct, tau_1cm = calibrate_tau_dyn(policy, data, point_part, cfg, say)
     # --- clean runs (Dream on), action errors, phase, e_dyn
     ctrl = DreamController(policy, tau, dream=cfg.dream, seed=cfg.seed,
                            attention=policy.variant.backbone == "transformer")

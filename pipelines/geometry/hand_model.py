@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytorch_kinematics as pk
@@ -261,37 +262,15 @@ class MjcfHand:
         self.meshes = self._geoms(geometry)
 
     def _geoms(self, geometry: str) -> dict[str, trimesh.Trimesh]:
-        mj, m = self._mj, self.model
-        G = mj.mjtGeom
+        m = self.model
         parts: dict[str, list[trimesh.Trimesh]] = {}
         for g in range(m.ngeom):
             collides = bool(m.geom_contype[g] or m.geom_conaffinity[g])
             if (geometry == "collision") != collides or m.geom_bodyid[g] == 0:
                 continue
-            kind, size = int(m.geom_type[g]), m.geom_size[g]
-            if kind == int(G.mjGEOM_MESH):
-                k = m.geom_dataid[g]
-                v = m.mesh_vert[m.mesh_vertadr[k]:m.mesh_vertadr[k] + m.mesh_vertnum[k]]
-                f = m.mesh_face[m.mesh_faceadr[k]:m.mesh_faceadr[k] + m.mesh_facenum[k]]
-                tm = trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False)
-            elif kind == int(G.mjGEOM_BOX):
-                tm = trimesh.creation.box(extents=2 * size)
-            elif kind == int(G.mjGEOM_SPHERE):
-                tm = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
-            elif kind == int(G.mjGEOM_CAPSULE):
-                tm = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=(12, 12))
-            elif kind == int(G.mjGEOM_CYLINDER):
-                tm = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
-            elif kind == int(G.mjGEOM_ELLIPSOID):
-                tm = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
-                tm.apply_scale(size)
-            else:  # planes, height fields: not part of a hand
-                continue
-            T = np.eye(4)
-            T[:3, :3] = trimesh.transformations.quaternion_matrix(m.geom_quat[g])[:3, :3]
-            T[:3, 3] = m.geom_pos[g]
-            tm.apply_transform(T)
-            parts.setdefault(self.link_names[m.geom_bodyid[g] - 1], []).append(tm)
+            tm = geom_mesh(self._mj, m, g)
+            if tm is not None:
+                parts.setdefault(self.link_names[m.geom_bodyid[g] - 1], []).append(tm)
         return {k: trimesh.util.concatenate(v) for k, v in parts.items()}
 
     def subtree(self, root: str) -> list[str]:
@@ -322,6 +301,35 @@ class MjcfHand:
             out[f, :, :3, :3] = data.xmat[ids].reshape(-1, 3, 3)
             out[f, :, :3, 3] = data.xpos[ids]
         return out
+
+
+def geom_mesh(mujoco: Any, model: Any, g: int) -> trimesh.Trimesh | None:
+    """MuJoCo geom ``g`` as a triangle mesh in its body's frame, metres (None for planes, height fields)."""
+    G = mujoco.mjtGeom
+    kind, size = int(model.geom_type[g]), model.geom_size[g]
+    if kind == int(G.mjGEOM_MESH):
+        k = model.geom_dataid[g]
+        v = model.mesh_vert[model.mesh_vertadr[k]:model.mesh_vertadr[k] + model.mesh_vertnum[k]]
+        f = model.mesh_face[model.mesh_faceadr[k]:model.mesh_faceadr[k] + model.mesh_facenum[k]]
+        tm = trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False)
+    elif kind == int(G.mjGEOM_BOX):
+        tm = trimesh.creation.box(extents=2 * size)
+    elif kind == int(G.mjGEOM_SPHERE):
+        tm = trimesh.creation.icosphere(subdivisions=2, radius=size[0])
+    elif kind == int(G.mjGEOM_CAPSULE):
+        tm = trimesh.creation.capsule(height=2 * size[1], radius=size[0], count=(12, 12))
+    elif kind == int(G.mjGEOM_CYLINDER):
+        tm = trimesh.creation.cylinder(radius=size[0], height=2 * size[1], sections=24)
+    elif kind == int(G.mjGEOM_ELLIPSOID):
+        tm = trimesh.creation.icosphere(subdivisions=2, radius=1.0)
+        tm.apply_scale(size)
+    else:
+        return None
+    T = np.eye(4)
+    T[:3, :3] = trimesh.transformations.quaternion_matrix(model.geom_quat[g])[:3, :3]
+    T[:3, 3] = model.geom_pos[g]
+    tm.apply_transform(T)
+    return tm
 
 
 Hand = UrdfHand | MjcfHand

@@ -124,6 +124,7 @@ def derived_regions(point_link: np.ndarray, link_names: list[str], parent: dict[
     if lca is None or lca not in sampled:
         raise PdxError(f"cannot derive hand regions: the common ancestor of the hand links ({lca}) has no geometry "
                        "to be the palm; give --regions FILE or --hand-root")
-    names = [PALM] + [x for x in sampled if x != lca]
-    index = np.array([0 if link_names[i] == lca else names.index(link_names[i]) for i in point_link], np.int64)
+    others = [x for x in sampled if x != lca]
+    names = [PALM] + [x if x != PALM else f"{PALM}_link" for x in others]  # a link named palm below the root
+    index = np.array([0 if link_names[i] == lca else 1 + others.index(link_names[i]) for i in point_link], np.int64)
     return Regions(index=index, names=names)

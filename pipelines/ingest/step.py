@@ -193,7 +193,7 @@ def ingest_recording(path: Path, req: IngestRequest, T_base_cam: np.ndarray | No
     )
 
 
-def _split(n_old: list[int], n_new: int, fraction: float, seed: int) -> list[int]:
+def split_flags(n_old: list[int], n_new: int, fraction: float, seed: int) -> list[int]:
     """Validation flags: old episodes keep theirs; new ones are drawn (seeded) towards ``fraction``,
     keeping at least one episode on each side when there are two or more episodes."""
     flags = list(n_old)
@@ -293,10 +293,11 @@ def run_ingest(req: IngestRequest, out: Path, force: bool = False, progress: Pro
         _report(ep, say)
         episodes.append(ep)
     _check_names(episodes, previous, req)
-    flags = _split([int(x) for x in previous.split] if previous else [], len(episodes), req.val_fraction,
+    flags = split_flags([int(x) for x in previous.split] if previous else [], len(episodes), req.val_fraction,
                    req.split_seed)
+    frame = "base (camera poses mapped by extrinsics)" if T_base_cam is not None else "base (as recorded)"
     with ArtifactWriter(plan) as w:
-        _write(w, episodes, previous, flags, req, T_base_cam is not None)
+        write_episodes(w, episodes, flags, req.object_names, frame, previous)
     return IngestOutcome(out, False, episodes, len(flags))
 
 
@@ -323,8 +324,10 @@ def _report(ep: Episode, say: Progress) -> None:
         f"{dup} duplicate and {nonmono} out-of-order timestamps; {objs}")
 
 
-def _write(w: ArtifactWriter, episodes: list[Episode], previous: EpisodesData | None, flags: list[int],
-           req: IngestRequest, extrinsics: bool) -> None:
+def write_episodes(w: ArtifactWriter, episodes: list[Episode], flags: list[int], object_names: list[str],
+                   poses_frame: str, previous: EpisodesData | None = None) -> None:
+    """Fill an ``episodes`` artifact (layout: docs/artifacts.md): ``previous`` episodes first (--append), then
+    ``episodes``; ``flags`` the split of all of them; ``poses_frame`` says how poses reached the base frame."""
     def cat(attr: str) -> np.ndarray:
         parts = [getattr(previous, attr)] if previous else []
         return np.concatenate(parts + [getattr(e, attr) for e in episodes])
@@ -349,8 +352,8 @@ def _write(w: ArtifactWriter, episodes: list[Episode], previous: EpisodesData | 
     records = (previous.episodes if previous else []) + [
         {"source": e.source, "digest": e.digest, **e.summary} for e in episodes]
     w.group_attrs("meta", joint_names=ref.joint_names, action_names=ref.action_names,
-                  object_names=req.object_names if not previous else previous.object_names, episodes=records)
-    frame = "base (camera poses mapped by extrinsics)" if extrinsics else "base (as recorded)"
+                  object_names=object_names if not previous else previous.object_names, episodes=records)
+    frame = poses_frame
     if previous and previous.poses_frame != frame:
         frame = f"mixed: earlier episodes {previous.poses_frame}, appended {frame}"
     all_objects = [o for r in records for o in r["objects"].values()]

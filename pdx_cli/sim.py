@@ -1,0 +1,44 @@
+"""``pdx sim``: the MuJoCo closed-loop benchmark (expert demonstrations; policies are run by ``pdx eval --sim``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from pdx_cli.common import guarded, say
+
+app = typer.Typer(help="Simulated tasks (MuJoCo Adroit; needs pip install 'pdx[sim]').", no_args_is_help=True)
+
+
+@app.command("record", no_args_is_help=True)
+@guarded
+def record(
+    task: str = typer.Argument(..., help="Task: relocate or door."),
+    episodes: int = typer.Option(30, "-n", "--episodes", help="Successful expert episodes to record."),
+    output: Path = typer.Option(..., "-o", "--output", help="Output episodes artifact (.zarr)."),
+    assets: Path | None = typer.Option(None, help="Folder for the exported hand model and object artifacts "
+                                       "(default: TASK-assets beside the output)."),
+    seed: int = typer.Option(0, help="First environment seed; seeds are tried in order."),
+    val_fraction: float = typer.Option(0.2, help="Share of episodes held out for validation."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+) -> None:
+    """Record scripted-expert demonstrations as an episodes artifact, like pdx ingest does for a real robot.
+
+    Examples:
+
+      pdx sim record relocate -n 30 -o runs/sim/relocate.zarr
+
+      pdx sim record door -n 30 --seed 100 -o runs/sim/door.zarr --assets runs/sim/door-assets
+    """
+    from pipelines.sim.record import RecordRequest, build_dataset_hint, run_record
+    from pipelines.sim.tasks import task_spec
+
+    folder = assets if assets is not None else output.parent / f"{task}-assets"
+    req = RecordRequest(task=task, episodes=episodes, seed=seed, val_fraction=val_fraction)
+    outcome = run_record(req, output, folder, force=force, progress=say)
+    if outcome.up_to_date:
+        say(f"{output}: up to date (same task and parameters); use --force to record again")
+    else:
+        say(f"{outcome.kept} episodes recorded ({outcome.kept}/{outcome.tries} expert tries solved) -> {output}")
+    say("next: " + build_dataset_hint(output, outcome.assets, task_spec(task).tau_palm))

@@ -1,0 +1,304 @@
+"""``pdx eval POLICY --sim TASK``: the policy in the loop of the simulator, success rates.
+
+Per control step (100 Hz) the interaction cloud is rebuilt from simulator state with the same
+code and the same samples as ``pdx build-dataset`` (``dataset.compute_frames`` on a scene rebuilt
+from the policy's dataset: its hand model, object artifacts and parameters, checked against the
+dataset's stored hand samples), passed to the Algorithm-1 controller, and its action (joint
+targets) is executed through the robot's servo.
+
+Protocol (docs/sim.md): ``episodes`` rollouts per seed, each seed its own block of environment
+seeds (``EVAL_SEED_BASE + 1000·seed + k``, disjoint from recorded seeds) and its own sampler noise
+seed; success by the ``steps`` rule (goal achieved on more than ``TaskSpec.success_steps`` steps,
+mj_envs / VRL3) or the ``end`` rule (achieved after the last step, the DP3 runner) — both stored,
+the chosen one is the headline. Occlusion in the loop (first seed's episodes): from the first
+frame the rollout's own phase label says contact, the object points freeze at their last pose
+for the window, Dream mode on and off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipelines.artifacts import (
+    DATASET,
+    POLICY,
+    SIM_EVALUATION,
+    Artifact,
+    ArtifactWriter,
+    artifact_input,
+    open_artifact,
+    plan_output,
+)
+from pipelines.dataset import BuildRequest, Scene, build_scene, compute_frames, phase_label
+from pipelines.errors import PdxError, input_error
+from pipelines.evaluation.controller import DREAM, DreamController
+from pipelines.evaluation.offline import EvalConfig, calibrate_tau_dyn, evaluation_label
+from pipelines.learning.data import FrameStore, split_episodes
+from pipelines.learning.sampler import episode_bounds
+from pipelines.learning.stage2 import Stage2Policy
+from pipelines.learning.train_stage2 import check_stage1_fits, load_policy
+from pipelines.sim.record import Rollout
+from pipelines.sim.robot import SimRobot
+from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, task_spec
+
+Progress = Callable[[str], None]
+EVAL_SEED_BASE = 100_000
+
+
+@dataclass
+class SimEvalConfig:
+    task: str
+    episodes: int = 20
+    seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
+    success: str = "steps"
+    occlusion_s: list[float] = field(default_factory=lambda: [0.25, 0.5, 0.75])
+    occlusion_episodes: int | None = None     # default: all of the first seed's episodes
+    dream: bool = True
+    tau_dyn: float | None = None
+    frames: int = 2                           # rollouts drawn as frame strips (needs rendering); 0: none
+
+    def check(self) -> TaskSpec:
+        spec = task_spec(self.task)
+        if self.episodes < 1 or not self.seeds:
+            raise PdxError("--episodes must be 1 or more and --seeds must name at least one seed")
+        if self.success not in SUCCESS_RULES:
+            raise PdxError(f"--success must be one of {', '.join(SUCCESS_RULES)}, got '{self.success}'")
+        long = [d for d in self.occlusion_s if not 0 < d < spec.episode_steps * 0.01]
+        if long:
+            raise PdxError(f"--occlusion {long[0]:g} s: must be positive and shorter than the {spec.name} episode "
+                           f"({spec.episode_steps * 0.01:g} s)")
+        return spec
+
+
+def env_seed(seed: int, k: int) -> int:
+    """Environment seed of evaluation episode ``k`` of seed block ``seed``."""
+    return EVAL_SEED_BASE + 1000 * seed + k
+
+
+def dataset_path_of(policy_art: Artifact) -> Path:
+    paths = [Path(i.path) for i in policy_art.meta.inputs if i.role == "dataset"]
+    if not paths:
+        raise input_error(policy_art.path, "policy has no dataset in its lineage")
+    return paths[0]
+
+
+def scene_from_dataset(dataset: Artifact, task: str) -> Scene:
+    """The build-dataset scene of ``dataset`` (same hand model, objects, samples, regions), checked against
+    the dataset's stored hand samples; the dataset must have been recorded in ``task``."""
+    sources = [str(e.get("source", "")) for e in dataset.root["meta"].attrs["episodes"]]
+    if not all(s.startswith(f"sim:{task}:") for s in sources):
+        other = next(s for s in sources if not s.startswith(f"sim:{task}:"))
+        raise input_error(dataset.path, f"the policy's dataset was not recorded in task {task} (episode source "
+                                        f"'{other}')")
+    roles = {i.role: Path(i.path) for i in dataset.meta.inputs}
+    for role in ["hand"] + [r for r in roles if r.startswith("object[")]:
+        if not roles[role].exists():
+            raise input_error(roles[role], f"the dataset's {role} input is missing (run from the folder "
+                                           "build-dataset ran in)")
+    p = dataset.meta.params
+    objects = tuple((r[len("object["):-1], path) for r, path in roles.items() if r.startswith("object["))
+    req = BuildRequest(episodes=roles["episodes"], objects=objects, hand=roles["hand"], regions=roles.get("regions"),
+                       sigma_m=p["sigma_m"], tau_palm=p["tau_palm"], hand_points=p["hand_points"],
+                       object_points=p["object_points"], geometry=p["geometry"], hand_root=p["hand_root"],
+                       inside_test=p["inside_test"], seed=p["seed"])
+    meta = dataset.root["meta"].attrs
+    scene = build_scene(req, list(meta["joint_names"]), list(meta["object_names"]))
+    stored = dataset.array("meta/hand_points_link")[...]
+    if stored.shape != scene.samples.points.shape or not np.allclose(stored, scene.samples.points, atol=1e-6):
+        raise input_error(roles["hand"], "hand samples differ from the ones the dataset was built with "
+                                         "(the hand model changed since)")
+    return scene
+
+
+@dataclass
+class SimEpisode:
+    rollout: Rollout
+    dream: np.ndarray          # (T,) bool
+    e_dyn: np.ndarray          # (T,)
+    onset: int | None          # first frame labelled contact
+    step_s: np.ndarray         # (T,) controller time per step
+    images: list[np.ndarray] = field(default_factory=list)
+
+
+def sim_rollout(robot: SimRobot, scene: Scene, controller: DreamController, seed: int, tau_palm: float,
+                occlusion_frames: int = 0, render_every: int = 0) -> SimEpisode:
+    """One closed-loop episode from ``robot.reset(seed)``; with ``occlusion_frames`` the object points freeze
+    for that many frames from contact onset."""
+    obs = robot.reset(seed)
+    controller.reset()
+    n_hand = len(scene.samples.points)
+    n_obj = len(scene.fields)
+    T = robot.spec.episode_steps
+    q, a, poses = [], [], []
+    ok, dream, e_dyn, step_s = np.zeros(T, bool), np.zeros(T, bool), np.full(T, np.nan), np.zeros(T)
+    onset, frozen, images = None, None, []
+    for t in range(T):
+        block = compute_frames(scene, obs.joint_pos[None], obs.object_pose[None], np.ones((1, n_obj), bool))
+        cloud = block.point_cloud[0]
+        if onset is None and phase_label(block.prox, scene.regions.palm, scene.regions.sizes, tau_palm)[0]:
+            onset = t
+            frozen = cloud[n_hand:].copy() if occlusion_frames else None
+        if frozen is not None and t < onset + occlusion_frames:
+            cloud[n_hand:] = frozen
+        step = controller.step(cloud, obs.joint_pos)
+        q.append(obs.joint_pos)
+        poses.append(obs.object_pose)
+        a.append(step.action)
+        ok[t] = robot.step(step.action)
+        dream[t], e_dyn[t], step_s[t] = step.mode == DREAM, step.e_dyn, step.timings["step"]
+        if render_every and t % render_every == 0:
+            images.append(robot.env.render())
+        obs = robot.observe()
+    return SimEpisode(Rollout(np.array(q), np.array(a), np.array(poses), ok), dream, e_dyn, onset, step_s, images)
+
+
+def _check_robot(policy_art: Artifact, dataset: Artifact, robot: SimRobot) -> None:
+    meta = dataset.root["meta"].attrs
+    for what, names in (("joint", list(meta["joint_names"])), ("action", list(meta["action_names"]))):
+        if names != robot.joint_names:
+            extra = sorted(set(names) - set(robot.joint_names))
+            missing = sorted(set(robot.joint_names) - set(names))
+            raise input_error(policy_art.path, f"policy was trained on other {what}s than task {robot.spec.name} "
+                                               f"has (policy only: {extra or 'none'}; task only: {missing or 'none'}"
+                                               f"{'; same names, other order' if not extra and not missing else ''})")
+
+
+@dataclass
+class SimEvalOutcome:
+    path: Path
+    up_to_date: bool
+    headline: dict[str, Any] = dataclasses.field(default_factory=dict)
+    strips: list[Path] = dataclasses.field(default_factory=list)
+
+
+def _tau(policy: Stage2Policy, dataset: Artifact, cfg: SimEvalConfig, say: Progress) -> tuple[float, float, float]:
+    """tau_dyn calibrated on the dataset's validation episodes, as ``pdx eval`` does offline."""
+    store = FrameStore(dataset)
+    bounds = episode_bounds(dataset.array("meta/episode_ends")[...])
+    data = {int(e): store.frames(np.arange(*bounds[int(e)])) for e in split_episodes(dataset, "val")}
+    ecfg = EvalConfig(tau_dyn=cfg.tau_dyn, dream=cfg.dream)
+    return calibrate_tau_dyn(policy, data, dataset.array("meta/point_part")[...], ecfg, say)
+
+
+def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path: Path | None = None,
+                 force: bool = False, progress: Progress | None = None,
+                 strips_dir: Path | None = None) -> SimEvalOutcome:
+    """Closed-loop evaluation of ``policy_path`` in ``cfg.task``; writes a ``sim-evaluation`` artifact."""
+    say = progress or (lambda _m: None)
+    spec = cfg.check()
+    pol_art = open_artifact(policy_path, POLICY)
+    dpath = dataset_path or dataset_path_of(pol_art)
+    if not dpath.exists():
+        raise input_error(dpath, "the policy's dataset is not there; pass --dataset PATH")
+    dataset = open_artifact(dpath, DATASET)
+    check_stage1_fits(pol_art, dataset, "policy")
+    params = {"config": dataclasses.asdict(cfg)}
+    plan = plan_output(out, SIM_EVALUATION, params, [artifact_input("policy", pol_art),
+                                                      artifact_input("dataset", dataset)], force)
+    if plan.up_to_date:
+        return SimEvalOutcome(out, True, dict(open_artifact(out).attrs))
+    scene = scene_from_dataset(dataset, spec.name)
+    robot = SimRobot(spec, render=cfg.frames > 0 and strips_dir is not None)
+    try:
+        _check_robot(pol_art, dataset, robot)
+        policy = load_policy(policy_path)
+        tau, tau_pct, tau_1cm = _tau(policy, dataset, cfg, say)
+        tau_palm = float(dataset.meta.params["tau_palm"])
+        start = time.perf_counter()
+        S, E = len(cfg.seeds), cfg.episodes
+        success = np.zeros((S, E), bool)
+        success_other = np.zeros((S, E), bool)
+        goal_steps = np.zeros((S, E), np.int32)
+        seeds = np.zeros((S, E), np.int64)
+        dream_frac = np.zeros((S, E), np.float32)
+        step_times, strips_imgs = [], []
+        other_rule = next(r for r in SUCCESS_RULES if r != cfg.success)
+        for si, s in enumerate(cfg.seeds):
+            ctrl = DreamController(policy, tau, dream=cfg.dream, seed=s)
+            for k in range(E):
+                seeds[si, k] = env_seed(s, k)
+                draw = strips_dir is not None and si == 0 and k < cfg.frames
+                ep = sim_rollout(robot, scene, ctrl, int(seeds[si, k]), tau_palm, render_every=25 if draw else 0)
+                success[si, k] = ep.rollout.success(cfg.success, spec)
+                success_other[si, k] = ep.rollout.success(other_rule, spec)
+                goal_steps[si, k] = int(ep.rollout.achieved.sum())
+                dream_frac[si, k] = float(ep.dream.mean())
+                step_times.append(ep.step_s)
+                if draw:
+                    strips_imgs.append((int(seeds[si, k]), bool(success[si, k]), ep.images))
+            say(f"seed {s}: {success[si].mean():.0%} success over {E} episodes")
+        wall = time.perf_counter() - start
+        # --- occlusion in the loop, first seed's episodes
+        n_occ = E if cfg.occlusion_episodes is None else min(E, cfg.occlusion_episodes)
+        occ = np.zeros((len(cfg.occlusion_s), 2, n_occ), bool)
+        occ_rows = []
+        for di, d in enumerate(cfg.occlusion_s):
+            frames = round(d / robot.dt)
+            for mi, dream in enumerate((False, True)):
+                ctrl = DreamController(policy, tau, dream=dream, seed=cfg.seeds[0])
+                for k in range(n_occ):
+                    ep = sim_rollout(robot, scene, ctrl, env_seed(cfg.seeds[0], k), tau_palm, occlusion_frames=frames)
+                    occ[di, mi, k] = ep.rollout.success(cfg.success, spec)
+                occ_rows.append({"duration_s": d, "dream": dream, "success": float(occ[di, mi].mean())})
+            say(f"occlusion {d:g} s: success {occ[di, 0].mean():.0%} (Dream off) / {occ[di, 1].mean():.0%} (on)")
+    finally:
+        robot.close()
+    per_seed = success.mean(axis=1)
+    steps = np.concatenate(step_times)
+    headline = {
+        "task": spec.name, "variant": pol_art.attrs["variant"],
+        "label": evaluation_label(pol_art, EvalConfig(dream=cfg.dream)),
+        "success_rule": cfg.success, "episodes": E, "seeds": list(cfg.seeds),
+        "success_mean": float(per_seed.mean()), "success_std": float(per_seed.std()),
+        "success_per_seed": [float(x) for x in per_seed],
+        f"success_mean_{other_rule}": float(success_other.mean(axis=1).mean()),
+        "goal_steps_mean": float(goal_steps.mean()), "dream_fraction": float(dream_frac.mean()),
+        "tau_dyn": tau if np.isfinite(tau) else None, "tau_dyn_percentile": tau_pct if np.isfinite(tau_pct) else None,
+        "tau_dyn_1cm": tau_1cm if np.isfinite(tau_1cm) else None,
+        "occlusion": occ_rows, "wall_s": wall, "wall_s_per_episode": wall / (S * E),
+        "controller_step_ms_median": float(np.median(steps) * 1e3),
+    }
+    with ArtifactWriter(plan) as w:
+        w.array("episodes/success", success)
+        w.array(f"episodes/success_{other_rule}", success_other)
+        w.array("episodes/goal_steps", goal_steps)
+        w.array("episodes/env_seed", seeds)
+        w.array("episodes/dream_fraction", dream_frac)
+        w.array("occlusion/success", occ)
+        w.array("occlusion/durations_s", np.asarray(cfg.occlusion_s, np.float64), units="s")
+        w.attrs(**headline)
+    strips = _write_strips(strips_imgs, strips_dir, spec.name) if strips_dir is not None and strips_imgs else []
+    return SimEvalOutcome(out, False, headline, strips)
+
+
+def _write_strips(rollouts: list[tuple[int, bool, list[np.ndarray]]], folder: Path, task: str) -> list[Path]:
+    """One PNG per rollout: its rendered frames side by side (every 0.25 s)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from pipelines.viz import _atomic
+
+    folder.mkdir(parents=True, exist_ok=True)
+    paths = []
+    for seed, ok, images in rollouts:
+        def draw(p: Path, images: list[np.ndarray] = images, seed: int = seed, ok: bool = ok) -> None:
+            fig, axes = plt.subplots(1, len(images), figsize=(1.3 * len(images), 1.6), layout="constrained")
+            for i, (ax, img) in enumerate(zip(np.atleast_1d(axes), images, strict=True)):
+                ax.imshow(img)
+                ax.set_axis_off()
+                ax.set_title(f"{i * 0.25:.2f} s", fontsize=6)
+            fig.suptitle(f"{task}, env seed {seed}: {'success' if ok else 'failure'}", fontsize=7)
+            fig.savefig(p, dpi=120, format="png")
+            plt.close(fig)
+
+        paths.append(_atomic(folder / f"rollout_{seed}.png", draw))
+    return paths

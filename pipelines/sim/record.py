@@ -1,0 +1,157 @@
+"""``pdx sim record``: expert demonstrations in the simulator -> an ``episodes`` artifact + exported assets.
+
+Each episode runs the task's scripted expert from ``env.reset(seed)`` for the task's full length and
+records, per control step (100 Hz), the joint positions before the step, the joint targets sent
+(the action) and the tracked bodies' poses — what ``pdx ingest`` makes of a real recording. Only
+episodes the expert solves are kept (a failed demonstration is not a demonstration); seeds are
+tried in order from ``seed`` until ``episodes`` succeed, and a task whose expert succeeds on fewer
+than half of its tries is refused.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipelines.artifacts import EPISODES, ArtifactWriter, file_input, plan_output
+from pipelines.errors import PdxError
+from pipelines.ingest.step import Episode, split_flags, write_episodes
+from pipelines.sim.experts import EXPERTS
+from pipelines.sim.export import SAMPLE_ROOT, export_assets
+from pipelines.sim.robot import SimRobot
+from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
+
+Progress = Callable[[str], None]
+POSES_FRAME = "base (simulator world)"
+
+
+@dataclass(frozen=True)
+class RecordRequest:
+    task: str
+    episodes: int = 30
+    seed: int = 0
+    val_fraction: float = 0.2
+    split_seed: int = 0
+
+    def check(self) -> TaskSpec:
+        spec = task_spec(self.task)
+        if self.task not in EXPERTS:
+            raise PdxError(f"task '{self.task}' has no scripted expert (experts: {', '.join(sorted(EXPERTS))})")
+        if self.episodes < 1:
+            raise PdxError(f"-n must be 1 or more, got {self.episodes}")
+        if not 0 <= self.val_fraction < 1:
+            raise PdxError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
+        return spec
+
+    def params(self) -> dict[str, Any]:
+        mujoco, _ = simulator()
+        import gymnasium_robotics
+
+        return {"task": self.task, "episodes": self.episodes, "seed": self.seed, "val_fraction": self.val_fraction,
+                "split_seed": self.split_seed, "mujoco": mujoco.__version__,
+                "gymnasium_robotics": gymnasium_robotics.__version__}
+
+
+@dataclass
+class Rollout:
+    """One simulated episode: per-step arrays and how often the goal was achieved."""
+
+    joint_pos: np.ndarray      # (T, J)
+    action: np.ndarray         # (T, A)
+    object_pose: np.ndarray    # (T, O, 4, 4)
+    achieved: np.ndarray       # (T,) bool, goal achieved after that step
+
+    def success(self, rule: str, spec: TaskSpec) -> bool:
+        """``steps``: goal achieved on more than ``spec.success_steps`` steps (mj_envs / VRL3);
+        ``end``: achieved after the last step (the DP3 runner)."""
+        if rule not in SUCCESS_RULES:
+            raise PdxError(f"--success must be one of {', '.join(SUCCESS_RULES)}, got '{rule}'")
+        return bool(self.achieved[-1]) if rule == "end" else int(self.achieved.sum()) > spec.success_steps
+
+
+def expert_rollout(robot: SimRobot, expert: Any, seed: int) -> Rollout:
+    """Run the expert for one full episode from ``reset(seed)``."""
+    obs = robot.reset(seed)
+    expert.reset(robot)
+    q, a, poses, ok = [], [], [], []
+    for _ in range(robot.spec.episode_steps):
+        target = expert.act(robot)
+        q.append(obs.joint_pos)
+        poses.append(obs.object_pose)
+        a.append(target)
+        ok.append(robot.step(target))
+        obs = robot.observe()
+    return Rollout(np.array(q), np.array(a), np.array(poses), np.array(ok))
+
+
+def _episode(spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list[str]) -> Episode:
+    T = len(r.joint_pos)
+    h = hashlib.sha256()
+    for arr in (r.joint_pos, r.action, r.object_pose):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    summary = {"frames": T, "rate_hz": 1.0 / dt, "duration_s": (T - 1) * dt, "duplicates": {}, "non_monotonic": {},
+               "seed": seed, "goal_steps": int(r.achieved.sum()),
+               "objects": {n: {"samples": T, "outliers": 0, "non_rigid": 0, "repaired": 0, "invalid_frames": 0}
+                           for n in spec.objects}}
+    return Episode(source=f"sim:{spec.name}:seed={seed}", digest="sha256:" + h.hexdigest(),
+                   timestamp=np.arange(T) * dt, joint_pos=r.joint_pos, action=r.action, object_pose=r.object_pose,
+                   pose_valid=np.ones((T, len(spec.objects)), bool), joint_names=list(joint_names),
+                   action_names=list(joint_names), summary=summary)
+
+
+@dataclass(frozen=True)
+class RecordOutcome:
+    path: Path
+    up_to_date: bool
+    assets: dict[str, Path] = field(default_factory=dict)
+    tries: int = 0
+    kept: int = 0
+
+
+def run_record(req: RecordRequest, out: Path, assets: Path, force: bool = False,
+               progress: Progress | None = None) -> RecordOutcome:
+    """Record ``req.episodes`` successful expert episodes into ``out``; export hand and objects into ``assets``."""
+    spec = req.check()
+    say = progress or (lambda _m: None)
+    robot = SimRobot(spec)
+    try:
+        inputs = [file_input("task-model", Path(robot.sim.fullpath))]
+        plan = plan_output(out, EPISODES, req.params(), inputs, force)
+        paths = export_assets(robot, assets, force)
+        if plan.up_to_date:
+            return RecordOutcome(out, True, paths)
+        expert = EXPERTS[spec.name]()
+        kept: list[Episode] = []
+        seed = req.seed
+        while len(kept) < req.episodes:
+            r = expert_rollout(robot, expert, seed)
+            if r.success("steps", spec):
+                kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names))
+                say(f"seed {seed}: solved ({int(r.achieved.sum())} goal steps) — {len(kept)}/{req.episodes}")
+            else:
+                say(f"seed {seed}: the expert failed; not recorded")
+            seed += 1
+            tries = seed - req.seed
+            if tries >= 4 and len(kept) < tries / 2:
+                raise PdxError(f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes; "
+                               "not recording (see docs/sim.md)")
+        tries = seed - req.seed
+        flags = split_flags([], len(kept), req.val_fraction, req.split_seed)
+        with ArtifactWriter(plan) as w:
+            write_episodes(w, kept, flags, list(spec.objects), POSES_FRAME)
+            w.attrs(task=spec.name, expert_tries=tries, expert_success=len(kept) / tries)
+        return RecordOutcome(out, False, paths, tries, len(kept))
+    finally:
+        robot.close()
+
+
+def build_dataset_hint(out: Path, paths: dict[str, Path], tau: float) -> str:
+    """The ``pdx build-dataset`` command that turns the recording into a dataset."""
+    objects = " ".join(f"--object {name}={p}" for name, p in paths.items() if name != "hand")
+    return (f"pdx build-dataset {out} {objects} --hand {paths['hand']} --hand-root {SAMPLE_ROOT} --tau {tau:g} "
+            f"-o {out.with_name(out.stem + '-dataset.zarr')}")

@@ -1,0 +1,112 @@
+"""The simulated robot: an Adroit environment behind pdx's joint servo.
+
+``step(targets)`` takes joint position targets (rad or m, one per actuated joint, in
+``joint_names`` order): the arm joints go through the gravity-compensated PD servo
+(``servo.servo_ctrl``), the wrist and finger actuators are position servos already and get the
+target as their control. Everything reaches the simulator through ``env.step`` (normalised
+controls). ``observe()`` returns the joint positions and the tracked objects' poses (world = robot
+base frame, metres).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipelines.errors import PdxError
+from pipelines.sim.servo import position_ik, servo_ctrl
+from pipelines.sim.tasks import TaskSpec, make_env, simulator
+
+
+@dataclass(frozen=True)
+class Observation:
+    joint_pos: np.ndarray     # (J,) rad or m
+    object_pose: np.ndarray   # (O, 4, 4) T_base_obj, metres
+
+
+class SimRobot:
+    """One environment of a task, its joint servo and an IK helper for the experts."""
+
+    def __init__(self, spec: TaskSpec, render: bool = False) -> None:
+        self.mujoco, _ = simulator()
+        self.spec = spec
+        self.env = make_env(spec, render)
+        self.sim = self.env.unwrapped
+        m = self.model
+        mj = self.mujoco
+        name = lambda kind, i: mj.mj_id2name(m, kind, i)  # noqa: E731
+        joints = [int(m.actuator_trnid[a, 0]) for a in range(m.nu)]
+        self.joint_names = [name(mj.mjtObj.mjOBJ_JOINT, j) for j in joints]
+        self.qadr = np.array([m.jnt_qposadr[j] for j in joints])
+        self.dofadr = np.array([m.jnt_dofadr[j] for j in joints])
+        self.lo, self.hi = m.jnt_range[joints].T.copy()
+        self.arm = np.array([self.joint_names.index(j) for j in spec.arm_gains])
+        self.kp = np.array([g[0] for g in spec.arm_gains.values()])
+        self.kd = np.array([g[1] for g in spec.arm_gains.values()])
+        self.object_ids = []
+        for body in spec.objects:
+            b = mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, body)
+            if b < 0:
+                raise PdxError(f"task {spec.name}: the simulator model has no body '{body}'")
+            self.object_ids.append(b)
+        self.scratch = mj.MjData(m)
+        self.steps = 0
+
+    @property
+    def model(self) -> Any:
+        return self.sim.model
+
+    @property
+    def data(self) -> Any:
+        return self.sim.data
+
+    @property
+    def dt(self) -> float:
+        """Control period, seconds (one env step)."""
+        return float(self.sim.dt)
+
+    def reset(self, seed: int) -> Observation:
+        """A new episode from the environment's seeded initial state distribution."""
+        self.env.reset(seed=int(seed))
+        self.steps = 0
+        return self.observe()
+
+    def observe(self) -> Observation:
+        d = self.data
+        poses = np.zeros((len(self.object_ids), 4, 4))
+        poses[:, 3, 3] = 1.0
+        poses[:, :3, :3] = d.xmat[self.object_ids].reshape(-1, 3, 3)
+        poses[:, :3, 3] = d.xpos[self.object_ids]
+        return Observation(d.qpos[self.qadr].copy(), poses)
+
+    def step(self, targets: np.ndarray) -> bool:
+        """Drive towards joint ``targets`` (J,) for one control period; True when the task's goal is achieved."""
+        targets = np.asarray(targets, dtype=np.float64)
+        if targets.shape != (len(self.joint_names),) or not np.all(np.isfinite(targets)):
+            raise PdxError(f"task {self.spec.name}: action must be {len(self.joint_names)} finite joint targets, "
+                           f"got shape {targets.shape}")
+        m, d = self.model, self.data
+        ctrl = targets.copy()
+        arm_act = self.arm
+        ctrl[arm_act] = servo_ctrl(targets[arm_act], d.qpos[self.qadr[arm_act]], d.qvel[self.dofadr[arm_act]],
+                                   d.qfrc_bias[self.dofadr[arm_act]], m.actuator_gainprm[arm_act, 0],
+                                   m.actuator_biasprm[arm_act, 1], self.kp, self.kd)
+        lo, hi = m.actuator_ctrlrange.T
+        action = np.clip((ctrl - (lo + hi) / 2) / ((hi - lo) / 2), -1.0, 1.0)
+        _, _, _, _, info = self.env.step(action)
+        self.steps += 1
+        return bool(info["success"])
+
+    def site_id(self, site: str) -> int:
+        return int(self.mujoco.mj_name2id(self.model, self.mujoco.mjtObj.mjOBJ_SITE, site))
+
+    def reach(self, site: int, target: np.ndarray) -> np.ndarray:
+        """Arm joint targets (n_arm,) that bring ``site`` to ``target`` (3,) metres (position IK)."""
+        idx = self.arm
+        return position_ik(self.mujoco, self.model, self.scratch, self.data.qpos.copy(), site, target,
+                           self.qadr[idx], self.dofadr[idx], self.lo[idx], self.hi[idx])
+
+    def close(self) -> None:
+        self.env.close()

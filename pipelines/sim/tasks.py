@@ -1,0 +1,99 @@
+"""The simulated tasks: which Adroit environment, which bodies are tracked objects, how success is scored."""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+from dataclasses import dataclass
+from types import ModuleType
+from typing import Any
+
+from pipelines.errors import PdxError
+
+INSTALL_HINT = "pip install 'pdx[sim]' (mujoco, gymnasium-robotics)"
+SUCCESS_RULES = ("steps", "end")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """One task. ``arm_gains``: servo (Kp, Kd) per arm joint (N·m/rad or N/m, per rad/s or m/s)."""
+
+    name: str
+    env_id: str
+    objects: tuple[str, ...]                     # MuJoCo bodies tracked as objects, in episodes' order
+    arm_gains: dict[str, tuple[float, float]]    # joints driven by the gravity-compensated PD servo
+    success_steps: int = 25                      # "steps" rule: goal achieved on more than this many steps
+    episode_steps: int = 200                     # env steps (100 Hz)
+    tau_palm: float = 0.05                       # phase threshold suggested for build-dataset (docs/sim.md)
+
+
+# Servo gains: translations Kp 800 / Kd 80; rotations Kp 800 / Kd 10; the last forearm rotation Kp 200
+# (stiffer gains there oscillate with the hand's inertia; see docs/sim.md).
+_SLIDE, _HINGE, _ROLL = (800.0, 80.0), (800.0, 10.0), (200.0, 10.0)
+
+TASKS: dict[str, TaskSpec] = {
+    "relocate": TaskSpec(
+        "relocate", "AdroitHandRelocate-v1", ("Object",),
+        {"ARTx": _SLIDE, "ARTy": _SLIDE, "ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL}),
+}
+
+
+def task_spec(name: str) -> TaskSpec:
+    """The task called ``name``; a PdxError listing the tasks otherwise."""
+    if name not in TASKS:
+        raise PdxError(f"unknown task '{name}' (tasks: {', '.join(sorted(TASKS))})")
+    return TASKS[name]
+
+
+def simulator() -> tuple[ModuleType, ModuleType]:
+    """(mujoco, gymnasium) with the Adroit environments registered; a PdxError saying how to install."""
+    try:
+        import gymnasium
+        import mujoco
+
+        with contextlib.redirect_stderr(io.StringIO()):  # a notice about the Dense-v1 rewards, not ours to show
+            import gymnasium_robotics
+    except ImportError as exc:
+        raise PdxError(f"the simulator is not installed ({exc.name} is missing): {INSTALL_HINT}") from None
+    gymnasium.register_envs(gymnasium_robotics)
+    return mujoco, gymnasium
+
+
+RENDER_PX = 128
+
+
+def rendering_error(exc: Exception) -> PdxError:
+    """The one-line error for a GL back-end that does not work here, naming the MUJOCO_GL tried."""
+    message = str(exc).splitlines()[0] if str(exc) else "no message"
+    return PdxError(f"rendering is unavailable with MUJOCO_GL={os.environ.get('MUJOCO_GL', '(unset)')} "
+                    f"({type(exc).__name__}: {message}); try MUJOCO_GL=egl or osmesa, or --frames 0")
+
+
+def gl_backend_problem() -> str | None:
+    """Why ``import mujoco`` fails here (it starts the GL back-end named by MUJOCO_GL at import, and
+    pytorch-kinematics imports it), or None: not installed is no problem, a broken back-end is."""
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:
+        return None
+    except Exception as exc:  # an unknown or unusable MUJOCO_GL: RuntimeError, AttributeError, ...
+        return str(rendering_error(exc)).replace(", or --frames 0", ", or unset it")
+    return None
+
+
+def make_env(spec: TaskSpec, render: bool = False) -> Any:
+    """A fresh gymnasium environment of the task (offscreen low-resolution RGB rendering when ``render``;
+    MUJOCO_GL defaults to egl)."""
+    _, gymnasium = simulator()
+    kwargs: dict[str, Any] = {"max_episode_steps": spec.episode_steps}
+    if not render:
+        return gymnasium.make(spec.env_id, **kwargs)
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        env = gymnasium.make(spec.env_id, render_mode="rgb_array", width=RENDER_PX, height=RENDER_PX, **kwargs)
+        env.reset(seed=0)
+        env.render()
+    except Exception as exc:  # the GL back-ends raise many types
+        raise rendering_error(exc) from None
+    return env

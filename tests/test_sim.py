@@ -1,0 +1,169 @@
+"""pdx sim: the servo and IK, the Relocate expert, recording through the real-data path, the closed loop."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+pytest.importorskip("mujoco")
+pytest.importorskip("gymnasium_robotics")
+
+from pdx_cli.main import app  # noqa: E402
+from pipelines.artifacts import SIM_EVALUATION, open_artifact  # noqa: E402
+from pipelines.dataset import BuildRequest, compute_frames, run_build_dataset  # noqa: E402
+from pipelines.errors import PdxError  # noqa: E402
+from pipelines.ingest.step import load_episodes  # noqa: E402
+from pipelines.sim.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
+from pipelines.sim.export import SAMPLE_ROOT  # noqa: E402
+from pipelines.sim.record import RecordRequest, run_record  # noqa: E402
+from pipelines.sim.robot import SimRobot  # noqa: E402
+from pipelines.sim.servo import servo_ctrl  # noqa: E402
+from pipelines.sim.tasks import task_spec  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+@pytest.fixture(scope="session")
+def sim_chain(tmp_path_factory) -> dict[str, Path]:
+    """Two recorded Relocate episodes, their dataset and a briefly trained tiny policy."""
+    out = tmp_path_factory.mktemp("sim")
+    episodes, assets = out / "relocate.zarr", out / "assets"
+    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5), episodes, assets)
+    dataset = out / "dataset.zarr"
+    run_build_dataset(BuildRequest(episodes=episodes, objects=(("Object", rec.assets["Object"]),),
+                                   hand=rec.assets["hand"], hand_root=SAMPLE_ROOT, tau_palm=0.05,
+                                   hand_points=128, object_points=64), dataset)
+    runner = CliRunner()
+    for args in (["train", "stage1", str(dataset), "--preset", "tiny", "--epochs", "1", "--max-steps", "3", "-o",
+                  str(out / "stage1.zarr")],
+                 ["train", "stage2", str(dataset), "--stage1", str(out / "stage1.zarr"), "--preset", "tiny",
+                  "--epochs", "1", "--max-steps", "3", "-o", str(out / "policy.zarr")]):
+        r = runner.invoke(app, args)
+        assert r.exit_code == 0, r.output
+    return {"episodes": episodes, "dataset": dataset, "policy": out / "policy.zarr", "out": out, **rec.assets}
+
+
+def test_servo_ctrl_inverts_the_actuator_law() -> None:
+    rng = np.random.default_rng(0)
+    q_des, q, qd, bias_f = rng.normal(size=(4, 6))
+    gain, bias = np.full(6, 500.0), np.full(6, -200.0)
+    kp, kd = np.full(6, 800.0), np.full(6, 80.0)
+    ctrl = servo_ctrl(q_des, q, qd, bias_f, gain, bias, kp, kd)
+    applied = gain * ctrl + bias * q
+    np.testing.assert_allclose(applied, (200.0 + kp) * (q_des - q) - kd * qd + bias_f)
+
+
+def test_ik_reaches_a_reachable_point() -> None:
+    robot = SimRobot(task_spec("relocate"))
+    try:
+        robot.reset(0)
+        site = robot.site_id("S_grasp")
+        target = robot.data.site_xpos[site] + np.array([0.05, 0.04, -0.03])
+        q = robot.reach(site, target)
+        robot.scratch.qpos[:] = robot.data.qpos
+        robot.scratch.qpos[robot.qadr[robot.arm]] = q
+        robot.mujoco.mj_kinematics(robot.model, robot.scratch)
+        assert np.linalg.norm(robot.scratch.site_xpos[site] - target) < 1e-3
+    finally:
+        robot.close()
+
+
+def test_recording_is_what_ingest_would_write(sim_chain: dict[str, Path]) -> None:
+    ep = load_episodes(sim_chain["episodes"])
+    assert ep.joint_names == ep.action_names and ep.joint_names[:6] == ["ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz"]
+    assert ep.object_names == ["Object"] and ep.pose_valid.all()
+    assert list(ep.episode_ends) == [200, 400] and sorted(ep.split) == [0, 1]
+    np.testing.assert_allclose(np.diff(ep.timestamp[:200]), 0.01)
+    ball = ep.object_pose[:, 0, :3, 3]
+    assert abs(ball[0, 2] - 0.035) < 2e-3                    # resting on the table
+    assert ball[150:200, 2].min() > 0.1                     # carried up towards the target
+    art = open_artifact(sim_chain["episodes"])
+    assert art.attrs["expert_success"] == 1.0 and art.attrs["task"] == "relocate"
+    obj = open_artifact(sim_chain["Object"])
+    assert obj.attrs["method"] == "known-geometry" and obj.attrs["kappa"] == 1.0
+    radius = np.linalg.norm(obj.array("vertices")[...], axis=1)
+    np.testing.assert_allclose(radius, 0.035, rtol=1e-6)     # the ball's sphere geom, metres
+
+
+def test_replayed_episode_rebuilds_the_dataset_cloud(sim_chain: dict[str, Path]) -> None:
+    """The simulator is deterministic and the loop's cloud is build-dataset's: replaying the recorded
+    actions from the recorded seed reproduces the stored joint positions and clouds."""
+    dataset = open_artifact(sim_chain["dataset"])
+    scene = scene_from_dataset(dataset, "relocate")
+    ep = load_episodes(sim_chain["episodes"])
+    robot = SimRobot(task_spec("relocate"))
+    try:
+        obs = robot.reset(int(ep.episodes[0]["seed"]))
+        for t in (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10):
+            np.testing.assert_allclose(obs.joint_pos, ep.joint_pos[t], atol=1e-9)
+            block = compute_frames(scene, obs.joint_pos[None], obs.object_pose[None], np.ones((1, 1), bool))
+            np.testing.assert_allclose(block.point_cloud[0], dataset.array("data/point_cloud")[t], atol=1e-6)
+            robot.step(ep.action[t])
+            obs = robot.observe()
+    finally:
+        robot.close()
+
+
+def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:
+    cfg = SimEvalConfig(task="relocate", episodes=2, seeds=[0, 1], occlusion_s=[0.25], occlusion_episodes=1,
+                        frames=0)
+    out = sim_chain["out"] / "eval.zarr"
+    outcome = evaluate_sim(sim_chain["policy"], out, cfg)
+    art = open_artifact(out, SIM_EVALUATION)
+    assert art.array("episodes/success").shape == (2, 2) and art.array("occlusion/success").shape == (1, 2, 1)
+    seeds = art.array("episodes/env_seed")[...]
+    assert len(np.unique(seeds)) == 4 and seeds.min() >= 100_000        # never a recorded seed
+    h = outcome.headline
+    assert h["success_rule"] == "steps" and 0.0 <= h["success_mean"] <= 1.0 and "success_mean_end" in h
+    assert [r["dream"] for r in h["occlusion"]] == [False, True]
+    assert evaluate_sim(sim_chain["policy"], out, cfg).up_to_date
+
+
+def test_expert_success_is_measured_by_both_rules() -> None:
+    from pipelines.sim.record import Rollout
+
+    spec = task_spec("relocate")
+    achieved = np.zeros(200, bool)
+    achieved[150:190] = True                                  # held 40 steps, then dropped
+    r = Rollout(np.zeros((200, 1)), np.zeros((200, 1)), np.zeros((200, 1, 4, 4)), achieved)
+    assert r.success("steps", spec) and not r.success("end", spec)
+    with pytest.raises(PdxError, match="--success must be one of steps, end"):
+        r.success("sometimes", spec)
+
+
+def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch) -> None:
+    r = cli("sim", "record", "juggle", "-n", "1", "-o", str(tmp_path / "x.zarr"))
+    assert r.exit_code == 2 and "unknown task 'juggle' (tasks: relocate)" in r.stderr
+    assert not (tmp_path / "x.zarr").exists()
+    r = cli("eval", str(sim_chain["policy"]), "--sim", "juggle", "-o", str(tmp_path / "e.zarr"))
+    assert r.exit_code == 2 and "unknown task 'juggle'" in r.stderr
+    r = cli("eval", str(sim_chain["policy"]), "--sim", "relocate", "--occlusion", "3", "-o", str(tmp_path / "e.zarr"))
+    assert r.exit_code == 2 and "shorter than the relocate episode (2 s)" in r.stderr
+    assert not (tmp_path / "e.zarr").exists()
+    # a policy trained on another robot's joints
+    dataset = open_artifact(sim_chain["dataset"])
+    other = SimpleNamespace(joint_names=["j1", "j2"], spec=SimpleNamespace(name="relocate"))
+    with pytest.raises(PdxError, match=r"other joints than task relocate has \(policy only: \['ARRx'"):
+        _check_robot(open_artifact(sim_chain["policy"]), dataset, other)
+    # the simulator extra missing
+    monkeypatch.setitem(sys.modules, "gymnasium_robotics", None)
+    r = cli("sim", "record", "relocate", "-n", "1", "-o", str(tmp_path / "y.zarr"))
+    assert r.exit_code == 2 and "pip install 'pdx[sim]'" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_rendering_unavailable_names_the_gl_backend(sim_chain: dict[str, Path], tmp_path: Path) -> None:
+    env = {**os.environ, "MUJOCO_GL": "nonesuch"}
+    pdx = Path(sys.executable).parent / "pdx"
+    r = subprocess.run([str(pdx), "eval", str(sim_chain["policy"]), "--sim", "relocate", "--episodes", "1",
+                        "--seeds", "0", "--frames", "1", "-o", str(tmp_path / "e.zarr")],
+                       capture_output=True, text=True, env=env, timeout=300, cwd=REPO)
+    assert r.returncode == 2, r.stderr
+    assert "MUJOCO_GL=nonesuch" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "e.zarr").exists()
