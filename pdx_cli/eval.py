@@ -39,6 +39,7 @@ def eval_command(
     occlusion_episodes: int | None = typer.Option(None, help="With --sim: rollouts per occlusion setting "
                                                   "(default: --episodes)."),
     frames: int = typer.Option(2, help="With --sim: rollouts drawn as frame strips in the report folder (0: none)."),
+    threads: int = typer.Option(1, help="With --sim: torch threads for the batch-1 policy steps."),
     force: bool = typer.Option(False, "--force", help="Replace existing outputs."),
 ) -> None:
     """Evaluate a policy on held-out episodes with the dynamics-consistency guided controller.
@@ -57,7 +58,7 @@ def eval_command(
     """
     if sim is not None:
         _sim(targets, output, compare_, dataset, sim, episodes, seeds, success, occlusion, occlusion_episodes, dream,
-             tau_dyn, frames, report, force)
+             tau_dyn, frames, threads, report, force)
         return
     cfg = EvalConfig(split=split, occlusion_s=list(occlusion or [2.0, 4.0, 6.0]), occlusion_mode=occlusion_mode,
                      tau_dyn=tau_dyn, arm_joints=arm_joints, seed=seed, dream=dream)
@@ -83,11 +84,11 @@ def eval_command(
 
 def _sim(targets: list[Path], output: Path, compare_: bool, dataset: Path | None, task: str, episodes: int,
          seeds: list[int], success: str, occlusion: list[float] | None, occlusion_episodes: int | None, dream: bool,
-         tau_dyn: float | None, frames: int, report: Path | None, force: bool) -> None:
+         tau_dyn: float | None, frames: int, threads: int, report: Path | None, force: bool) -> None:
     from pipelines.sim.closed_loop import SimEvalConfig, evaluate_sim
 
     cfg = SimEvalConfig(task=task, episodes=episodes, seeds=list(seeds), success=success, dream=dream,
-                        tau_dyn=tau_dyn, occlusion_episodes=occlusion_episodes, frames=frames,
+                        tau_dyn=tau_dyn, occlusion_episodes=occlusion_episodes, frames=frames, threads=threads,
                         **({"occlusion_s": list(occlusion)} if occlusion else {}))
     if compare_:
         from pipelines.evaluation.compare import compare_sim

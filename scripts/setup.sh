@@ -2,7 +2,7 @@
 # Set up pdx on a fresh Debian machine (Python >= 3.11, no GPU): system library, virtual
 # environment in .venv, the CPU build of torch, then pdx itself.
 #   bash scripts/setup.sh          # pdx
-#   bash scripts/setup.sh --dev    # pdx + test tools (pytest, ruff, hypothesis) + MuJoCo for MJCF hands
+#   bash scripts/setup.sh --dev    # pdx + test tools (pytest, ruff, hypothesis) + the simulator extra (MuJoCo, Adroit)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -37,6 +37,16 @@ if [[ ! -x .venv/bin/python ]]; then
       echo "setup: Python's venv module is missing: run 'sudo apt-get install -y python3-venv', then again" >&2
       exit 1
     fi
+  fi
+fi
+
+# --dev installs the simulator extra; its frame strips render offscreen through EGL (Mesa).
+if [[ -n "$extras" ]] && ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
+  if [[ "$(id -u)" == 0 ]] && command -v apt-get >/dev/null; then
+    echo "setup: installing libegl1 libgl1-mesa-dri (offscreen rendering for pdx eval --sim)" >&2
+    apt-get update -qq && apt-get install -y -qq libegl1 libgl1-mesa-dri >/dev/null
+  else
+    echo "setup: note: without libEGL (sudo apt-get install -y libegl1 libgl1-mesa-dri) pdx eval --sim needs --frames 0" >&2
   fi
 fi
 

@@ -167,3 +167,20 @@ def test_rendering_unavailable_names_the_gl_backend(sim_chain: dict[str, Path], 
     assert r.returncode == 2, r.stderr
     assert "MUJOCO_GL=nonesuch" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "e.zarr").exists()
+
+
+def test_compare_table_and_frame_strips(sim_chain: dict[str, Path], tmp_path: Path) -> None:
+    import shutil
+
+    from pipelines.evaluation.compare import compare_sim
+
+    twin = tmp_path / "twin.zarr"
+    shutil.copytree(sim_chain["policy"], twin)
+    cfg = SimEvalConfig(task="relocate", episodes=1, seeds=[0, 1], occlusion_s=[0.25], frames=1)
+    rows, files = compare_sim([sim_chain["policy"], twin], tmp_path / "table", cfg)
+    assert len(rows) == 1 and rows[0]["artifacts"] == 2 and rows[0]["variant"] == "proxidex"
+    table = (tmp_path / "table" / "table.md").read_text()
+    assert "| proxidex | 2 |" in table and "success" in table.splitlines()[0]
+    assert files[1].suffix == ".png" and files[1].stat().st_size > 1000
+    strip = tmp_path / "table" / "twin_frames" / "rollout_100000.png"
+    assert strip.stat().st_size > 1000                          # 8 rendered frames of the first rollout

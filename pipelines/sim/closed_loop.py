@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from pipelines.artifacts import (
     DATASET,
@@ -63,9 +64,12 @@ class SimEvalConfig:
     dream: bool = True
     tau_dyn: float | None = None
     frames: int = 2                           # rollouts drawn as frame strips (needs rendering); 0: none
+    threads: int = 1                          # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
+        if self.threads < 1:
+            raise PdxError(f"--threads must be 1 or more, got {self.threads}")
         if self.episodes < 1 or not self.seeds:
             raise PdxError("--episodes must be 1 or more and --seeds must name at least one seed")
         if self.success not in SUCCESS_RULES:
@@ -206,6 +210,8 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
         return SimEvalOutcome(out, True, dict(open_artifact(out).attrs))
     scene = scene_from_dataset(dataset, spec.name)
     robot = SimRobot(spec, render=cfg.frames > 0 and strips_dir is not None)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(cfg.threads)
     try:
         _check_robot(pol_art, dataset, robot)
         policy = load_policy(policy_path)
@@ -250,6 +256,7 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
             say(f"occlusion {d:g} s: success {occ[di, 0].mean():.0%} (Dream off) / {occ[di, 1].mean():.0%} (on)")
     finally:
         robot.close()
+        torch.set_num_threads(threads)
     per_seed = success.mean(axis=1)
     steps = np.concatenate(step_times)
     headline = {
