@@ -10,6 +10,7 @@ from pdx_cli.common import guarded, say
 from pipelines.errors import PdxError
 from pipelines.evaluation.compare import compare
 from pipelines.evaluation.offline import EvalConfig, evaluate
+from pipelines.sim.tasks import TASKS
 
 
 @guarded
@@ -30,7 +31,7 @@ def eval_command(
     seed: int = typer.Option(0, help="Noise seed of the policy's sampler."),
     dream: bool = typer.Option(True, "--dream/--no-dream", help="--no-dream: never switch to Dream mode "
                                "(the seed's w/o closed-loop ablation)."),
-    sim: str | None = typer.Option(None, "--sim", help="Closed loop in this simulated task (relocate, door) "
+    sim: str | None = typer.Option(None, "--sim", help=f"Closed loop in this simulated task ({', '.join(TASKS)}) "
                                    "instead of offline on a dataset."),
     episodes: int = typer.Option(20, help="With --sim: rollouts per seed."),
     seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="With --sim: evaluation seeds (repeatable)."),

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import guarded, say
+from pipelines.sim.experts import EXPERTS
 
 app = typer.Typer(help="Simulated tasks (MuJoCo Adroit; needs pip install 'pdx[sim]').", no_args_is_help=True)
 
@@ -14,7 +15,7 @@ app = typer.Typer(help="Simulated tasks (MuJoCo Adroit; needs pip install 'pdx[s
 @app.command("record", no_args_is_help=True)
 @guarded
 def record(
-    task: str = typer.Argument(..., help="Task: relocate or door."),
+    task: str = typer.Argument(..., help=f"Task with a scripted expert ({', '.join(sorted(EXPERTS))})."),
     episodes: int = typer.Option(30, "-n", "--episodes", help="Successful expert episodes to record."),
     output: Path = typer.Option(..., "-o", "--output", help="Output episodes artifact (.zarr)."),
     assets: Path | None = typer.Option(None, help="Folder for the exported hand model and object artifacts "

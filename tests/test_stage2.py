@@ -14,6 +14,7 @@ import torch
 from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
+from pipelines.errors import PdxError
 from pipelines.learning.data import FrameStore
 from pipelines.learning.diffusion import NoiseSchedule
 from pipelines.learning.ema import EMA, ema_decay
@@ -253,6 +254,30 @@ def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> N
                            atol=1e-4)                                 # fused attention = explicit softmax
     metrics = open_artifact(chain_outputs / "policy.zarr").attrs
     assert metrics["val_action_mse"] < 0.5 and metrics["val_loss"] < 0.2
+
+
+def test_state_conditioned_policy_sees_the_state(chain_outputs: Path, tmp_path: Path) -> None:
+    cfg = _tiny(epochs=1, max_steps=3)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, state_condition=True))
+    path = tmp_path / "state.zarr"
+    train_stage2(chain_outputs / "dataset.zarr", path, cfg, chain_outputs / "stage1.zarr", "cpu")
+    runner = PolicyRunner.load(path)
+    policy = runner.policy
+    latent = policy.stage1.cfg.encoder.latent
+    state_dim = int(open_artifact(path).attrs["state_dim"])
+    assert policy.denoiser.obs_in.in_features == latent + state_dim
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    cloud = torch.as_tensor(art.array("data/point_cloud")[20:24], dtype=torch.float32)
+    state = torch.as_tensor(art.array("data/state")[20:24], dtype=torch.float32)
+    z_obs, z_prox = runner.latent_conditions(cloud, state)
+    same, other = (PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=s[None]).sequence
+                   for s in (state, state + 0.3))
+    assert not np.allclose(same, other)                  # the latents are equal: only the state differs
+    with pytest.raises(PdxError, match="state_condition"):
+        runner.act(z_obs, z_prox)
+    history = {"point_cloud": cloud.numpy(), "state": state.numpy()}
+    assert np.allclose(PolicyRunner(policy, seed=1).predict(history),
+                       PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=state[None]).actions)
 
 
 def test_stage2_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:

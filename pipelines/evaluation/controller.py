@@ -75,6 +75,7 @@ class DreamController:
         self.mode = NORMAL
         self._z_in: list[torch.Tensor] = []
         self._z_prox: list[torch.Tensor] = []
+        self._states: list[torch.Tensor] = []
         self._plan: list[np.ndarray] = []
         self._predicted: torch.Tensor | None = None
         self._last_action: np.ndarray | None = None
@@ -131,13 +132,15 @@ class DreamController:
             self._z_prox.append(self.policy.proximity_from_idm(z_in, before))
             t["idm"] = time.perf_counter() - t1
         self._z_in.append(z_in)
+        self._states.append(s[0])
         n = self.runner.obs_horizon
-        self._z_in, self._z_prox = self._z_in[-n:], self._z_prox[-n:]
+        self._z_in, self._z_prox, self._states = self._z_in[-n:], self._z_prox[-n:], self._states[-n:]
         plan = None
         if not self._plan:
             t1 = time.perf_counter()
             out = self.runner.act(self._history(self._z_in),
-                                  self._history(self._z_prox) if self._z_prox else None, self.attention)
+                                  self._history(self._z_prox) if self._z_prox else None, self.attention,
+                                  self._history(self._states))
             t["policy"] = time.perf_counter() - t1
             plan = out.actions
             self._plan = list(out.actions)

@@ -10,7 +10,8 @@ table holds about (D + P + 1) floats per frame.
   first frame of an episode uses a zero difference) — the inference path;
 - ``z_prox`` (T, P): ``z_vae`` where the frame is valid, ``z_idm`` where the object was not tracked
   (no measured proximity exists there);
-- ``valid`` (T,).
+- ``valid`` (T,);
+- ``state`` (T, S): the frame's robot state, raw (for policies conditioned on it).
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarr
                   chunk: int = 256) -> dict[str, torch.Tensor]:
     """The latent table of every frame (tensors on ``device``)."""
     total = int(episode_ends[-1]) if len(episode_ends) else 0
-    z_obs, z_vae, valid = [], [], []
+    z_obs, z_vae, valid, states = [], [], [], []
     stage1 = stage1.eval()
     for s in range(0, total, chunk):
         f = store.frames(np.arange(s, min(total, s + chunk)))
@@ -36,6 +37,7 @@ def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarr
         state = torch.from_numpy(f["state"].astype(np.float32)).to(device)
         prox = torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32))).to(device)
         z_obs.append(stage1.encode(cloud, state))
+        states.append(state)
         z_vae.append(stage1.vae.posterior(prox)[0])
         valid.append(torch.from_numpy(f["valid"].astype(bool)).to(device))
     z = torch.cat(z_obs)
@@ -47,4 +49,5 @@ def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarr
     z_idm = stage1.idm(z - before)
     vae = torch.cat(z_vae)
     ok = torch.cat(valid)
-    return {"z_obs": z, "z_vae": vae, "z_idm": z_idm, "z_prox": torch.where(ok[:, None], vae, z_idm), "valid": ok}
+    return {"z_obs": z, "z_vae": vae, "z_idm": z_idm, "z_prox": torch.where(ok[:, None], vae, z_idm), "valid": ok,
+            "state": torch.cat(states)}

@@ -70,9 +70,11 @@ class PolicyRunner:
         return z[None], (z_prox[None] if z_prox is not None else None)
 
     @torch.inference_mode()
-    def act(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, attention: bool = False) -> PolicyOutput:
-        """Actions from latent conditions (1, T_o, D) / (1, T_o, P): the step Algorithm 1 takes."""
-        c = self.policy.condition(z_obs, z_prox)
+    def act(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, attention: bool = False,
+            state: torch.Tensor | None = None) -> PolicyOutput:
+        """Actions from latent conditions (1, T_o, D) / (1, T_o, P) and the states (1, T_o, S) (used by
+        policies conditioned on the state): the step Algorithm 1 takes."""
+        c = self.policy.condition(z_obs, z_prox, state)
         x, weights = self.policy.sample(c, self.generator, 1, want_weights=attention)
         n = self.obs_horizon
         share_obs = share_prox = None
@@ -90,7 +92,8 @@ class PolicyRunner:
 
     def predict_detailed(self, history: dict[str, np.ndarray], attention: bool = False) -> PolicyOutput:
         cloud, state = self._check(history)
-        return self.act(*self.latent_conditions(cloud, state), attention=attention)
+        return self.act(*self.latent_conditions(cloud, state), attention=attention,
+                        state=state[-self.obs_horizon:][None])
 
     def predict(self, history: dict[str, np.ndarray]) -> np.ndarray:
         """The T_a actions (T_a, A) to execute next, in robot units."""

@@ -76,6 +76,7 @@ class PolicyConfig:
     unet_base: int = 256        # U-Net channels base, 2 base, 4 base (diffusion_policy's 256, 512, 1024)
     unet_kernel: int = 5
     unet_groups: int = 8
+    state_condition: bool = False   # also condition the denoiser on the normalised robot state (docs/training.md)
 
 
 @dataclass
@@ -175,6 +176,8 @@ class Stage2Policy(nn.Module):
             self.encoder = ObservationEncoder(point_part, state_dim, e.point_feature, e.state_hidden, e.latent,
                                               (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden))
             obs_dim, prox_dim = e.latent, 0
+        if p.state_condition:
+            obs_dim += state_dim
         self.noise = NoiseSchedule(p.train_steps, p.inference_steps)
         if self.variant.backbone == "transformer":
             self.denoiser: nn.Module = TransformerDenoiser(action_dim, obs_dim, prox_dim, p.horizon, p.obs_horizon,
@@ -226,24 +229,32 @@ class Stage2Policy(nn.Module):
         p_int = torch.full_like(logit, 0.5) if bool(warm > 0.5) else torch.sigmoid(logit / tau)
         return p_int, 1 - alpha + alpha * p_int
 
-    def condition(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None) -> Conditioning:
-        """Gate the proximity tokens and build the backbone's condition. z_obs (B, T_o, D), z_prox (B, T_o, P)."""
+    def condition(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, state: torch.Tensor | None = None
+                  ) -> Conditioning:
+        """Gate the proximity tokens and build the backbone's condition. z_obs (B, T_o, D), z_prox (B, T_o, P);
+        ``state`` (B, T_o, S) radians, raw: needed (and only used) with ``policy.state_condition``."""
         p_int = gate = None
         if self.variant.proximity and self.variant.gate:
             p_int, gate = self.interaction_gate(z_obs)
             z_prox = gate[..., None] * z_prox
-        return Conditioning(self.denoiser.prepare(z_obs, z_prox if self.variant.proximity else None), p_int, gate)
+        obs = z_obs
+        if self.cfg.policy.state_condition:
+            if state is None:
+                raise PdxError("this policy is conditioned on the robot state (policy.state_condition): pass the state")
+            obs = torch.cat([z_obs, self.normalizer.normalize("state", state)], dim=-1)
+        return Conditioning(self.denoiser.prepare(obs, z_prox if self.variant.proximity else None), p_int, gate)
 
     # ------------------------------------------------------------------ diffusion
 
     def loss(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, action: torch.Tensor,
-             generator: torch.Generator | None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """L_diff + lambda_gate L_gate for raw actions (B, T, A)."""
+             generator: torch.Generator | None, state: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """L_diff + lambda_gate L_gate for raw actions (B, T, A); ``state`` as in ``condition``."""
         x0 = self.normalizer.normalize("action", action)
         B = len(x0)
         k = torch.randint(0, self.noise.train_steps, (B,), generator=generator, device=x0.device)
         eps = torch.randn(x0.shape, generator=generator, device=x0.device)
-        c = self.condition(z_obs, z_prox)
+        c = self.condition(z_obs, z_prox, state)
         pred, _ = self.denoiser(self.noise.add_noise(x0, eps, k), k, c.cond)
         diff = F.mse_loss(pred, eps)
         gate_loss = gate_entropy_loss(c.p_int, self.cfg.gate.eps) if c.p_int is not None else torch.zeros_like(diff)

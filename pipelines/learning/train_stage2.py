@@ -100,13 +100,14 @@ class PolicyWindows(torch.utils.data.Dataset):
 
 
 def window_conditions(policy: Stage2Policy, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None
-                      ) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """z^obs (B, T_o, D) and z^prox (B, T_o, P) (None without proximity) of a batch of windows."""
+                      ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+    """z^obs (B, T_o, D), z^prox (B, T_o, P) (None without proximity) and the raw states (B, T_o, S) of a
+    batch of windows."""
     obs = batch["frames"][:, :policy.cfg.policy.obs_horizon]
     if latents is None:
-        return policy.encode(batch["point_cloud"], batch["state"]), None
+        return policy.encode(batch["point_cloud"], batch["state"]), None, batch["state"]
     z_prox = latents["z_prox"][obs] if policy.variant.proximity else None
-    return latents["z_obs"][obs], z_prox
+    return latents["z_obs"][obs], z_prox, latents["state"][obs]
 
 
 class _Step(torch.nn.Module):
@@ -118,8 +119,8 @@ class _Step(torch.nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None,
                 generator: torch.Generator) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        z_obs, z_prox = window_conditions(self.policy, batch, latents)
-        return self.policy.loss(z_obs, z_prox, batch["action"], generator)
+        z_obs, z_prox, state = window_conditions(self.policy, batch, latents)
+        return self.policy.loss(z_obs, z_prox, batch["action"], generator, state)
 
 
 def check_stage1_fits(stage1: Artifact, dataset: Artifact, what: str = "stage-1 model") -> None:
@@ -276,13 +277,13 @@ def evaluate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch
     p = policy.cfg.policy
     for batch in loader(data, 256, False, torch.Generator().manual_seed(0)):
         batch = to_device(batch, device)
-        z_obs, z_prox = window_conditions(policy, batch, latents)
-        _, parts = policy.loss(z_obs, z_prox, batch["action"], g)
+        z_obs, z_prox, state = window_conditions(policy, batch, latents)
+        _, parts = policy.loss(z_obs, z_prox, batch["action"], g, state)
         B = len(batch["action"])
         loss_sum += float(parts["diffusion"]) * B
         n += B
         if m < sampled:
-            x, _ = policy.sample(policy.condition(z_obs, z_prox), g, B)
+            x, _ = policy.sample(policy.condition(z_obs, z_prox, state), g, B)
             start = p.obs_horizon - 1
             target = policy.normalizer.normalize("action", batch["action"])[:, start:start + p.action_horizon]
             mse_sum += float(((x[:, start:start + p.action_horizon] - target) ** 2).mean()) * B
