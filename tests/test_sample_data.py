@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
+import numpy as np
 from conftest import REPO, SAMPLE
 
 from pipelines.artifacts import file_digest, open_artifact
@@ -20,6 +22,10 @@ def test_generator_reproduces_the_committed_files(tmp_path: Path) -> None:
     committed = sorted(p.relative_to(SAMPLE) for p in SAMPLE.rglob("*") if p.is_file())
     assert written == committed
     for rel in written:
+        if rel.name == "rgb.png":   # display only: a pixel on a shared triangle edge may shade from either face
+            ours, theirs = (cv2.imread(str(root / rel)).astype(int) for root in (tmp_path, SAMPLE))
+            assert ours.shape == theirs.shape and (np.abs(ours - theirs).max(-1) > 0).sum() <= 10, rel
+            continue
         assert file_digest(tmp_path / rel) == file_digest(SAMPLE / rel), rel
 
 
