@@ -2,7 +2,7 @@
 
 Stage 2 trains on windows of these instead of re-encoding every cloud every step (the encoder is
 frozen and deterministic, so the result is the same). Clouds are read a chunk at a time; the
-table holds about (D + P + 1) floats per frame.
+table holds about (D + P + S + 1) floats per frame.
 
 - ``z_obs`` (T, D): encoder latent of each frame;
 - ``z_vae`` (T, P): VAE posterior mean of the frame's measured region proximity (training target);
