@@ -21,8 +21,9 @@ from pipelines.dataset import BuildRequest, compute_frames, run_build_dataset  #
 from pipelines.errors import PdxError  # noqa: E402
 from pipelines.ingest.step import load_episodes  # noqa: E402
 from pipelines.sim.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
+from pipelines.sim.experts import DoorExpert  # noqa: E402
 from pipelines.sim.export import SAMPLE_ROOT  # noqa: E402
-from pipelines.sim.record import RecordRequest, run_record  # noqa: E402
+from pipelines.sim.record import RecordRequest, expert_rollout, run_record  # noqa: E402
 from pipelines.sim.robot import SimRobot  # noqa: E402
 from pipelines.sim.servo import servo_ctrl  # noqa: E402
 from pipelines.sim.tasks import task_spec  # noqa: E402
@@ -126,6 +127,38 @@ def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:
     assert evaluate_sim(sim_chain["policy"], out, cfg).up_to_date
 
 
+def test_door_frame_round_trip_and_known_points() -> None:
+    expert = DoorExpert()
+    expert.hinge = np.array([0.3, 0.28, 0.3])
+    np.testing.assert_allclose(expert.door_point(0.0, 0.5, 0.0, 0.1), [-0.2, 0.28, 0.4])   # the closed edge
+    np.testing.assert_allclose(expert.door_point(np.pi / 2, 0.5, 0.0, 0.0), [0.3, -0.22, 0.3], atol=1e-12)
+    p = np.array([0.1, -0.05, 0.45])
+    for angle in (0.0, 0.7, 1.5):
+        np.testing.assert_allclose(expert.door_point(angle, *expert.in_door_frame(angle, p)), p, atol=1e-12)
+
+
+def test_door_expert_opens_the_door_and_records_both_bodies(tmp_path: Path) -> None:
+    """One Door episode end to end: the expert solves it (both rules), the door and its latch are
+    recorded as tracked objects with their meshes, and the hand file is the 4-joint forearm's."""
+    spec = task_spec("door")
+    robot = SimRobot(spec)
+    try:
+        roll = expert_rollout(robot, DoorExpert(), 0)
+    finally:
+        robot.close()
+    assert roll.success("steps", spec) and roll.success("end", spec)
+    episodes, assets = tmp_path / "door.zarr", tmp_path / "assets"
+    rec = run_record(RecordRequest("door", episodes=1, val_fraction=0.0), episodes, assets)
+    ep = load_episodes(episodes)
+    assert ep.object_names == ["door", "latch"] and ep.joint_names[:4] == ["ARTz", "ARRx", "ARRy", "ARRz"]
+    np.testing.assert_allclose(ep.joint_pos, roll.joint_pos)           # the same episode as the benchmark's
+    hinge_turn = np.arccos(np.clip(ep.object_pose[-1, 0, 0, 0], -1, 1))  # door body's rotation about z
+    assert hinge_turn > 1.35
+    extent = np.ptp(open_artifact(rec.assets["door"]).array("vertices")[...], axis=0)
+    assert extent[2] == pytest.approx(0.5, abs=1e-6)                    # the panel is 0.5 m tall
+    assert 'name="ARTz"' in rec.assets["hand"].read_text()
+
+
 def test_expert_success_is_measured_by_both_rules() -> None:
     from pipelines.sim.record import Rollout
 
@@ -140,7 +173,7 @@ def test_expert_success_is_measured_by_both_rules() -> None:
 
 def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch) -> None:
     r = cli("sim", "record", "juggle", "-n", "1", "-o", str(tmp_path / "x.zarr"))
-    assert r.exit_code == 2 and "unknown task 'juggle' (tasks: relocate)" in r.stderr
+    assert r.exit_code == 2 and "unknown task 'juggle' (tasks: door, relocate)" in r.stderr
     assert not (tmp_path / "x.zarr").exists()
     r = cli("eval", str(sim_chain["policy"]), "--sim", "juggle", "-o", str(tmp_path / "e.zarr"))
     assert r.exit_code == 2 and "unknown task 'juggle'" in r.stderr

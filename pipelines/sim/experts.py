@@ -20,6 +20,18 @@ def smoothstep(s: float) -> float:
     return s * s * (3.0 - 2.0 * s)
 
 
+def rot_z(angle: float) -> np.ndarray:
+    """Rotation (3, 3) about the world z axis by ``angle`` rad."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def rot_y(angle: float) -> np.ndarray:
+    """Rotation (3, 3) about the world y axis by ``angle`` rad."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
 def hand_targets(names: list[str], close: float, thumb_rotation: float = 0.8) -> dict[str, float]:
     """Finger joint targets (rad) of a power grasp closed by ``close`` ∈ [0, 1]; the thumb opposed."""
     g: dict[str, float] = {}
@@ -66,4 +78,90 @@ class RelocateExpert:
         return q
 
 
-EXPERTS = {"relocate": RelocateExpert}
+class DoorExpert:
+    """Door: grip the lever, turn it with the forearm roll until the latch is free, pull along the
+    door's arc, then let go (fingers open, hand lifted 30 cm off the lever), go round the door's free
+    edge and push it open from behind.
+
+    The forearm's yaw (``ARRy``, ±0.75 rad) cannot follow the lever past about 1.05 rad, so the pull
+    stops at 0.8 rad and the rest is a push with the back of the hand; without the lift the hand drags
+    the lever as it leaves and the door swings back (11/30 instead of 30/30). After the release every target
+    is set in the door's own frame from the hinge angle measured at that step, so the path round the
+    edge moves with the door however it swings. Door frame: ``u`` metres along the panel from the
+    hinge towards the free edge, ``n`` metres off its plane (negative: the robot's side, where the
+    lever is), ``z`` metres above the hinge's anchor."""
+
+    REACH_STEPS, GRIP_STEPS, TURN_STEPS, PULL_UNTIL = 30, 45, 65, 150   # phase ends, control steps
+    APPROACH_M = np.array([0.0, -0.06, 0.03])   # start of the reach, relative to the grip point
+    GRIP_OFFSET_M = np.array([0.0, -0.02, 0.02])  # grip point relative to the lever's site
+    LATCH_TURN = 1.6        # rad; the latch frees past about 1.2
+    PULL_LEAD = 0.3         # rad the pull target leads the measured hinge angle
+    RELEASE_AT = 0.8        # rad of the hinge where the fingers open
+    EDGE_U_M, BEHIND_N_M, PUSH_U_M = 0.62, 0.16, 0.45  # past the edge (0.5 m), behind the panel, push point
+    AROUND_STEPS = (8, 10, 10)  # release point → past the edge → behind it → onto the push point
+    LIFT_M = 0.3            # the release point is raised by this much, metres
+    PUSH_LEAD, PUSH_STEPS, HINGE_MAX = 0.2, 10, 1.6
+
+    def reset(self, robot: SimRobot) -> None:
+        mj, m, d = robot.mujoco, robot.model, robot.data
+        self.site = robot.site_id("S_grasp")
+        self.grip = d.site_xpos[robot.sim.handle_site_id] + self.GRIP_OFFSET_M
+        hinge = mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, "door_hinge")
+        latch = mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, "latch")
+        self.hinge_adr = int(m.jnt_qposadr[hinge])
+        self.hinge = d.xanchor[hinge].copy()
+        self.latch_axis = d.xanchor[latch].copy()
+        self.ik_joints = tuple(j for j in robot.spec.arm_gains if j != "ARRz")  # the roll turns the lever
+        self.roll = robot.joint_names.index("ARRz")
+        self.turned = self.latch_axis + rot_y(self.LATCH_TURN) @ (self.grip - self.latch_axis)
+        self.release: tuple[int, np.ndarray] | None = None
+        self.t = 0
+
+    def door_point(self, angle: float, u: float, n: float, z: float) -> np.ndarray:
+        """World position (3,) of door-frame point (u, n, z) m with the hinge at ``angle`` rad."""
+        return self.hinge + rot_z(angle) @ np.array([-u, n, 0.0]) + np.array([0.0, 0.0, z])
+
+    def in_door_frame(self, angle: float, p: np.ndarray) -> np.ndarray:
+        """Door-frame (u, n, z) m of world point ``p`` (3,) with the hinge at ``angle`` rad."""
+        v = rot_z(-angle) @ (p - self.hinge)
+        return np.array([-v[0], v[1], v[2]])
+
+    def _after_release(self, angle: float) -> np.ndarray:
+        start, p = self.release
+        k, p = self.t - start, p + np.array([0.0, 0.0, self.LIFT_M])
+        edge = np.array([self.EDGE_U_M, p[1], p[2]])
+        behind = np.array([self.EDGE_U_M, self.BEHIND_N_M, p[2]])
+        push = np.array([self.PUSH_U_M, self.BEHIND_N_M, p[2]])
+        for a, b, n in zip((p, edge, behind), (edge, behind, push), self.AROUND_STEPS, strict=True):
+            if k < n:
+                return self.door_point(angle, *(a + smoothstep(k / n) * (b - a)))
+            k -= n
+        onto = push - np.array([0.0, self.BEHIND_N_M, 0.0]) * smoothstep(k / self.PUSH_STEPS)
+        return self.door_point(min(angle + self.PUSH_LEAD, self.HINGE_MAX), *onto)
+
+    def act(self, robot: SimRobot) -> np.ndarray:
+        t, angle = self.t, float(robot.data.qpos[self.hinge_adr])
+        close, roll = 1.0, self.LATCH_TURN
+        if self.release is None and t >= self.TURN_STEPS and (angle >= self.RELEASE_AT or t >= self.PULL_UNTIL):
+            self.release = (t, self.in_door_frame(angle, robot.data.site_xpos[self.site].copy()))
+        if t < self.REACH_STEPS:
+            goal, close, roll = self.grip + self.APPROACH_M * (1 - smoothstep(t / self.REACH_STEPS)), 0.0, 0.0
+        elif t < self.GRIP_STEPS:
+            goal, close, roll = self.grip, (t - self.REACH_STEPS) / (self.GRIP_STEPS - self.REACH_STEPS), 0.0
+        elif t < self.TURN_STEPS:
+            roll = self.LATCH_TURN * smoothstep((t - self.GRIP_STEPS) / (self.TURN_STEPS - self.GRIP_STEPS))
+            goal = self.latch_axis + rot_y(roll) @ (self.grip - self.latch_axis)
+        elif self.release is None:
+            goal = self.hinge + rot_z(angle + self.PULL_LEAD) @ (self.turned - self.hinge)
+        else:
+            goal, close = self._after_release(angle), 0.0
+        self.t += 1
+        q = np.zeros(len(robot.joint_names))
+        q[[robot.joint_names.index(j) for j in self.ik_joints]] = robot.reach(self.site, goal, self.ik_joints)
+        q[self.roll] = roll
+        for name, value in hand_targets(robot.joint_names, close).items():
+            q[robot.joint_names.index(name)] = value
+        return q
+
+
+EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert}

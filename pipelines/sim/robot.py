@@ -102,9 +102,10 @@ class SimRobot:
     def site_id(self, site: str) -> int:
         return int(self.mujoco.mj_name2id(self.model, self.mujoco.mjtObj.mjOBJ_SITE, site))
 
-    def reach(self, site: int, target: np.ndarray) -> np.ndarray:
-        """Arm joint targets (n_arm,) that bring ``site`` to ``target`` (3,) metres (position IK)."""
-        idx = self.arm
+    def reach(self, site: int, target: np.ndarray, joints: tuple[str, ...] | None = None) -> np.ndarray:
+        """Joint targets that bring ``site`` to ``target`` (3,) metres (position IK): one per arm joint
+        (n_arm,), or one per name in ``joints`` (the others stay where they are)."""
+        idx = self.arm if joints is None else np.array([self.joint_names.index(j) for j in joints])
         return position_ik(self.mujoco, self.model, self.scratch, self.data.qpos.copy(), site, target,
                            self.qadr[idx], self.dofadr[idx], self.lo[idx], self.hi[idx])
 

@@ -36,6 +36,9 @@ TASKS: dict[str, TaskSpec] = {
     "relocate": TaskSpec(
         "relocate", "AdroitHandRelocate-v1", ("Object",),
         {"ARTx": _SLIDE, "ARTy": _SLIDE, "ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL}),
+    "door": TaskSpec(
+        "door", "AdroitHandDoor-v1", ("door", "latch"),
+        {"ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL}, tau_palm=0.01),
 }
 
 
