@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from pipelines.geometry.rotations import rotvec_to_matrix
 from pipelines.sim.robot import SimRobot
 
 FINGERS = ("FF", "MF", "RF", "LF")
@@ -22,14 +23,12 @@ def smoothstep(s: float) -> float:
 
 def rot_z(angle: float) -> np.ndarray:
     """Rotation (3, 3) about the world z axis by ``angle`` rad."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return rotvec_to_matrix(np.array([0.0, 0.0, angle]))
 
 
 def rot_y(angle: float) -> np.ndarray:
     """Rotation (3, 3) about the world y axis by ``angle`` rad."""
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return rotvec_to_matrix(np.array([0.0, angle, 0.0]))
 
 
 def hand_targets(names: list[str], close: float, thumb_rotation: float = 0.8) -> dict[str, float]:
