@@ -111,6 +111,7 @@ class DoorExpert:
         self.hinge = d.xanchor[hinge].copy()
         self.latch_axis = d.xanchor[latch].copy()
         self.ik_joints = tuple(j for j in robot.spec.arm_gains if j != "ARRz")  # the roll turns the lever
+        self.ik_index = [robot.joint_names.index(j) for j in self.ik_joints]
         self.roll = robot.joint_names.index("ARRz")
         self.turned = self.latch_axis + rot_y(self.LATCH_TURN) @ (self.grip - self.latch_axis)
         self.release: tuple[int, np.ndarray] | None = None
@@ -156,7 +157,7 @@ class DoorExpert:
             goal, close = self._after_release(angle), 0.0
         self.t += 1
         q = np.zeros(len(robot.joint_names))
-        q[[robot.joint_names.index(j) for j in self.ik_joints]] = robot.reach(self.site, goal, self.ik_joints)
+        q[self.ik_index] = robot.reach(self.site, goal, self.ik_joints)
         q[self.roll] = roll
         for name, value in hand_targets(robot.joint_names, close).items():
             q[robot.joint_names.index(name)] = value
