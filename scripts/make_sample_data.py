@@ -11,7 +11,8 @@
 - hand/: the sample robot as URDF and as MJCF (a gantry carrying a five-finger hand, mimic or
   coupled joints, a palm mesh with a scale and primitive fingers);
 - pipeline.toml for ``pdx run``.
-Running it again rewrites identical files.
+Running it again rewrites the same files (byte for byte on one machine; across CPUs the last bits of
+some floats may differ, so the test compares decoded values with a tolerance).
 """
 
 from __future__ import annotations
