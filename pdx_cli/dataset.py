@@ -53,6 +53,8 @@ def build_dataset(
     seed: int = typer.Option(_D.seed, help="Seed of the surface samples."),
     workers: int = typer.Option(_D.workers, help="Episodes processed in parallel (same output)."),
     zarr_format: int = typer.Option(_D.zarr_format, help="3, or 2 for readers on zarr 2."),
+    goal: list[str] = typer.Option([], "--goal", help="A tracked object that is a goal marker (e.g. a target "
+                                   "pose): its points enter the cloud, not the proximity. Repeatable."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ) -> None:
     """Build interaction clouds, region proximity and phase labels for every frame.
@@ -68,7 +70,7 @@ def build_dataset(
     req = BuildRequest(episodes=episodes, objects=_objects(object_), hand=hand, regions=regions, sigma_m=sigma,
                        tau_palm=tau, hand_points=hand_points, object_points=object_points, geometry=geometry,
                        package_dirs=_package_dirs(package_dir), hand_root=hand_root, inside_test=inside_test,
-                       seed=seed, workers=workers, zarr_format=zarr_format)
+                       seed=seed, workers=workers, zarr_format=zarr_format, goals=tuple(goal))
     outcome = run_build_dataset(req, output, force=force, progress=say, frames_progress=frames_bar)
     if outcome.up_to_date:
         say(f"{output}: up to date (same inputs and parameters); use --force to rebuild")

@@ -26,6 +26,8 @@ def eval_command(
                                                  "onset (repeatable; default 2 4 6, with --sim 0.25 0.5 0.75)."),
     occlusion_mode: str = typer.Option("freeze", help="freeze (object points keep their last pose) or remove."),
     tau_dyn: float | None = typer.Option(None, help="Fixed dynamics threshold instead of the calibration."),
+    tau_rule: str = typer.Option("ee-1cm", help="How tau_dyn is calibrated: ee-1cm (the seed's: the latent change "
+                                 "of a 1 cm end-effector deviation) or percentile-object (docs/evaluation.md)."),
     arm_joints: int | None = typer.Option(None, help="Leading action features of the arm (default: from names)."),
     report: Path | None = typer.Option(None, help="Report folder (default: OUTPUT without .zarr + _report)."),
     seed: int = typer.Option(0, help="Noise seed of the policy's sampler."),
@@ -59,10 +61,10 @@ def eval_command(
     """
     if sim is not None:
         _sim(targets, output, compare_, dataset, sim, episodes, seeds, success, occlusion, occlusion_episodes, dream,
-             tau_dyn, frames, threads, report, force)
+             tau_dyn, tau_rule, frames, threads, report, force)
         return
     cfg = EvalConfig(split=split, occlusion_s=list(occlusion or [2.0, 4.0, 6.0]), occlusion_mode=occlusion_mode,
-                     tau_dyn=tau_dyn, arm_joints=arm_joints, seed=seed, dream=dream)
+                     tau_dyn=tau_dyn, tau_rule=tau_rule, arm_joints=arm_joints, seed=seed, dream=dream)
     if compare_:
         rows, files = compare(list(targets), dataset, output, cfg, force=force, progress=say)
         say(f"compared {sum(r['artifacts'] for r in rows)} policies in {len(rows)} variants -> {files[0]}")
@@ -78,18 +80,21 @@ def eval_command(
     def fmt(key: str) -> str:
         return "n/a" if h.get(key) is None else f"{h[key]:.4g}"
 
-    say(f"action MSE {fmt('action_mse')} (arm {fmt('action_mse_arm')}, hand {fmt('action_mse_hand')}), "
+    say(f"action MSE {fmt('action_mse')} (repeat-last-action baseline {fmt('action_mse_hold')}; arm "
+        f"{fmt('action_mse_arm')}, hand {fmt('action_mse_hand')}), fdm_copy_ratio {fmt('fdm_copy_ratio')}, "
+        f"idm_inference_mse {fmt('idm_inference_mse')}, latent probe {fmt('latent_probe_rms_m')} m, "
         f"phase accuracy {fmt('phase_accuracy')}, tau_dyn {fmt('tau_dyn')}, controller {fmt('controller_hz')} Hz "
         f"-> {output}; report {folder / 'report.md'}")
 
 
 def _sim(targets: list[Path], output: Path, compare_: bool, dataset: Path | None, task: str, episodes: int,
          seeds: list[int], success: str, occlusion: list[float] | None, occlusion_episodes: int | None, dream: bool,
-         tau_dyn: float | None, frames: int, threads: int, report: Path | None, force: bool) -> None:
+         tau_dyn: float | None, tau_rule: str, frames: int, threads: int, report: Path | None, force: bool) -> None:
     from pipelines.sim.closed_loop import SimEvalConfig, evaluate_sim
 
     cfg = SimEvalConfig(task=task, episodes=episodes, seeds=list(seeds), success=success, dream=dream,
-                        tau_dyn=tau_dyn, occlusion_episodes=occlusion_episodes, frames=frames, threads=threads,
+                        tau_dyn=tau_dyn, tau_rule=tau_rule, occlusion_episodes=occlusion_episodes, frames=frames,
+                        threads=threads,
                         **({"occlusion_s": list(occlusion)} if occlusion else {}))
     if compare_:
         from pipelines.evaluation.compare import compare_sim

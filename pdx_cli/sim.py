@@ -42,4 +42,5 @@ def record(
         say(f"{output}: up to date (same task and parameters); use --force to record again")
     else:
         say(f"{outcome.kept} episodes recorded ({outcome.kept}/{outcome.tries} expert tries solved) -> {output}")
-    say("next: " + build_dataset_hint(output, outcome.assets, task_spec(task).tau_palm))
+    spec = task_spec(task)
+    say("next: " + build_dataset_hint(output, outcome.assets, spec.tau_palm, spec.goals))

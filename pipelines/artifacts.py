@@ -59,9 +59,9 @@ DATASET = ArtifactKind(
      "meta/region_sizes"),
 )
 
-STAGE1_MODEL = ArtifactKind("stage1-model", 1, ("meta/point_part", "metrics/epoch"))
+STAGE1_MODEL = ArtifactKind("stage1-model", 2, ("meta/point_part", "metrics/epoch"))
 
-POLICY = ArtifactKind("policy", 1, ("meta/point_part", "metrics/epoch", "metrics/val_loss"))
+POLICY = ArtifactKind("policy", 2, ("meta/point_part", "metrics/epoch", "metrics/val_loss"))
 
 EVALUATION = ArtifactKind("evaluation", 1, ("frames/e_dyn", "frames/mode", "chunks/error_first", "occlusion/deviation"))
 

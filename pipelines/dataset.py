@@ -22,6 +22,7 @@ import numpy as np
 from pipelines.artifacts import (
     DATASET,
     EPISODES,
+    Artifact,
     ArtifactWriter,
     artifact_input,
     file_input,
@@ -57,13 +58,14 @@ class BuildRequest:
     seed: int = 0
     workers: int = 1
     zarr_format: int = 3
+    goals: tuple[str, ...] = ()     # tracked objects that are goal markers: in the cloud, not in proximity
 
     def params(self) -> dict[str, Any]:
         return {
             "sigma_m": self.sigma_m, "tau_palm": self.tau_palm, "hand_points": self.hand_points,
             "object_points": self.object_points, "geometry": self.geometry, "hand_root": self.hand_root,
             "inside_test": self.inside_test, "seed": self.seed, "zarr_format": self.zarr_format,
-            "cutoff_sigmas": ProximityConfig().cutoff_sigmas,
+            "cutoff_sigmas": ProximityConfig().cutoff_sigmas, "goals": list(self.goals),
         }
 
     def check(self) -> None:
@@ -93,6 +95,7 @@ class Scene:
     object_names: list[str]
     joint_names: list[str]
     prox: ProximityConfig
+    contact_objects: np.ndarray     # indices of the tracked objects that proximity measures (not the goals)
 
 
 def _match_objects(req: BuildRequest, tracked: list[str]) -> list[Path]:
@@ -129,13 +132,19 @@ def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str], q
         regions = regions_from_file(req.regions, samples.link, links, rest_points, req.seed)
     else:
         regions = derived_regions(samples.link, links, hand.parent)
+    unknown = sorted(set(req.goals) - set(tracked))
+    if unknown:
+        raise PdxError(f"--goal: {', '.join(unknown)} not tracked in {req.episodes} (tracked: {', '.join(tracked)})")
+    if set(req.goals) == set(tracked):
+        raise PdxError("--goal: every tracked object is a goal; proximity needs at least one object")
     fields = []
     for o, (name, path) in enumerate(zip(tracked, _match_objects(req, tracked), strict=True)):
         obj = load_calibrated_object(path)
         fields.append(ObjectField(obj.mesh_m, req.object_points, req.seed + 1 + o, req.inside_test, name,
                                   query_threads))
+    contact = np.array([o for o, n in enumerate(tracked) if n not in req.goals], dtype=np.int64)
     return Scene(hand, links, samples, regions, fields, tracked, joint_names,
-                 ProximityConfig(sigma_m=req.sigma_m, inside_test=req.inside_test))
+                 ProximityConfig(sigma_m=req.sigma_m, inside_test=req.inside_test), contact)
 
 
 @dataclass
@@ -160,10 +169,14 @@ def hand_points_base(scene: Scene, joint_pos: np.ndarray) -> np.ndarray:
 
 
 def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_valid: np.ndarray) -> FrameBlock:
-    """Interaction cloud, eta and region proximity for frames (F) of joint values and object poses."""
+    """Interaction cloud, eta and region proximity for frames (F) of joint values and object poses.
+
+    Every tracked object's samples enter the cloud; proximity measures only the contact objects
+    (a goal marker is seen, never touched)."""
     hand = hand_points_base(scene, joint_pos)
     valid = pose_valid.all(axis=1)
-    d = hand_distances(hand, poses, pose_valid, scene.fields, scene.prox.bound_m)
+    c = scene.contact_objects
+    d = hand_distances(hand, poses[:, c], pose_valid[:, c], [scene.fields[o] for o in c], scene.prox.bound_m)
     eta = kernel(d, scene.prox.sigma_m)
     gamma = region_means(eta, scene.regions.index, len(scene.regions.names))
     objects = []
@@ -172,6 +185,47 @@ def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_
         objects.append(np.matmul(f.samples, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3])
     cloud = np.concatenate([hand, *objects], axis=1)
     return FrameBlock(cloud.astype(np.float32), eta.astype(np.float32), gamma.astype(np.float32), valid)
+
+
+def scene_of_dataset(dataset: Artifact) -> Scene:
+    """The build-dataset scene of a ``dataset`` artifact (same hand model, objects, samples, regions), rebuilt
+    from its lineage and checked against the stored hand samples; a PdxError naming a missing input."""
+    roles = {i.role: Path(i.path) for i in dataset.meta.inputs}
+    for role in ["hand"] + [r for r in roles if r.startswith("object[")]:
+        if not roles[role].exists():
+            raise input_error(roles[role], f"the dataset's {role} input is missing (run from the folder "
+                                           "build-dataset ran in)")
+    p = dataset.meta.params
+    objects = tuple((r[len("object["):-1], path) for r, path in roles.items() if r.startswith("object["))
+    req = BuildRequest(episodes=roles["episodes"], objects=objects, hand=roles["hand"], regions=roles.get("regions"),
+                       sigma_m=p["sigma_m"], tau_palm=p["tau_palm"], hand_points=p["hand_points"],
+                       object_points=p["object_points"], geometry=p["geometry"], hand_root=p["hand_root"],
+                       inside_test=p["inside_test"], seed=p["seed"], goals=tuple(p.get("goals", ())))
+    meta = dataset.root["meta"].attrs
+    scene = build_scene(req, list(meta["joint_names"]), list(meta["object_names"]))
+    stored = dataset.array("meta/hand_points_link")[...]
+    if stored.shape != scene.samples.points.shape or not np.allclose(stored, scene.samples.points, atol=1e-6):
+        raise input_error(roles["hand"], "hand samples differ from the ones the dataset was built with "
+                                         "(the hand model changed since)")
+    return scene
+
+
+def end_effector_shift(scene: Scene, joint_pos: np.ndarray, shift_m: float, rng: np.random.Generator,
+                       eps: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+    """Joint values (F, J) that move the palm's centroid by ``shift_m`` metres in a random direction (the
+    least-norm joint change through the kinematics' numerical Jacobian) and the moved hand samples
+    (F, N_h, 3), base frame: an end-effector deviation as the cloud and the joint state would show it."""
+    F, J = joint_pos.shape
+    palm = np.isin(scene.regions.index, scene.regions.palm)
+    nudged = joint_pos[:, None, :] + eps * np.eye(J)[None]
+    both = hand_points_base(scene, np.concatenate([joint_pos, nudged.reshape(F * J, J)]))
+    centre = both[:F, palm].mean(1)
+    jac = (both[F:, palm].mean(1).reshape(F, J, 3) - centre[:, None]) / eps        # (F, J, 3)
+    d = rng.normal(size=(F, 3))
+    d *= shift_m / np.linalg.norm(d, axis=1, keepdims=True)
+    dq = np.einsum("fji,fi->fj", np.linalg.pinv(np.swapaxes(jac, 1, 2)), d)
+    moved = joint_pos + dq
+    return moved, hand_points_base(scene, moved)
 
 
 def phase_label(prox: np.ndarray, regions_palm: np.ndarray, sizes: np.ndarray, tau: float) -> np.ndarray:
@@ -313,6 +367,7 @@ def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progres
         w.array("meta/hand_points_link", scene.samples.points.astype(np.float32), units="m", frame="link")
         w.group_attrs("meta", region_names=scene.regions.names, joint_names=joint_names,
                       action_names=list(meta["action_names"]), link_names=scene.links, object_names=tracked,
+                      goal_names=list(req.goals),
                       episodes=[{"source": e.get("source"), "digest": e.get("digest")} for e in meta["episodes"]])
         valid_all = valid_arr[...]
         traj_all = traj_arr[...]

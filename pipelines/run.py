@@ -111,7 +111,7 @@ def _ingest(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force:
 
 
 _BUILD_KEYS = {"output", "episodes", "objects", "hand", "regions", "sigma", "tau", "hand_points", "object_points",
-               "geometry", "hand_root", "inside_test", "seed", "workers", "zarr_format"}
+               "geometry", "hand_root", "inside_test", "seed", "workers", "zarr_format", "goals"}
 
 
 def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
@@ -135,6 +135,7 @@ def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path,
         geometry=str(table.get("geometry", d.geometry)), hand_root=table.get("hand_root"),
         inside_test=bool(table.get("inside_test", True)), seed=int(table.get("seed", 0)),
         workers=int(table.get("workers", 1)), zarr_format=int(table.get("zarr_format", 3)),
+        goals=tuple(str(g) for g in table.get("goals", [])),
     )
     out = out_dir / table["output"]
     outcome = run_build_dataset(req, out, force=force, progress=progress)
@@ -187,8 +188,8 @@ def _train(step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Pa
     return StepResult(step, out, outcome.up_to_date)
 
 
-_EVAL_KEYS = {"output", "policy", "dataset", "report", "split", "occlusion", "occlusion_mode", "tau_dyn", "arm_joints",
-              "seed"}
+_EVAL_KEYS = {"output", "policy", "dataset", "report", "split", "occlusion", "occlusion_mode", "tau_dyn", "tau_rule",
+              "arm_joints", "seed"}
 
 
 def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
@@ -206,6 +207,7 @@ def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: b
                      occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
                      occlusion_mode=str(table.get("occlusion_mode", d.occlusion_mode)),
                      tau_dyn=float(table["tau_dyn"]) if "tau_dyn" in table else None,
+                     tau_rule=str(table.get("tau_rule", d.tau_rule)),
                      arm_joints=int(table["arm_joints"]) if "arm_joints" in table else None,
                      seed=int(table.get("seed", 0)))
     out = out_dir / table["output"]

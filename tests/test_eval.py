@@ -12,8 +12,10 @@ import torch
 from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
+from pipelines.dataset import end_effector_shift, hand_points_base, scene_of_dataset
 from pipelines.evaluation.compare import compare, row_values
 from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
+from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs
 from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, split_mse
 from pipelines.evaluation.offline import EvalConfig, evaluate, occlude
 from pipelines.learning.train_stage2 import load_policy
@@ -43,6 +45,50 @@ def test_occlusion_freezes_or_removes_object_points() -> None:
     assert ok.all() and np.array_equal(frozen[4], clouds[4])
     removed, ok = occlude(clouds, valid, part, 2, 4, "remove")
     assert np.isnan(removed[2:4, 2:]).all() and not ok[2:4].any() and ok[[0, 1, 4]].all()
+
+
+def test_end_effector_shift_moves_the_palm_one_centimetre(chain_outputs: Path) -> None:
+    scene = scene_of_dataset(open_artifact(chain_outputs / "dataset.zarr"))
+    q = open_artifact(chain_outputs / "dataset.zarr").array("data/state")[0:200:20].astype(np.float64)
+    moved_q, hand = end_effector_shift(scene, q, 0.01, np.random.default_rng(0))
+    palm = np.isin(scene.regions.index, scene.regions.palm)
+    before = hand_points_base(scene, q)
+    np.testing.assert_allclose(hand, hand_points_base(scene, moved_q))     # the cloud follows the kinematics
+    np.testing.assert_allclose(np.linalg.norm(hand[:, palm].mean(1) - before[:, palm].mean(1), axis=1), 0.01,
+                               rtol=0.02)
+    assert not np.allclose(moved_q, q)
+
+
+def test_ridge_probe_and_copy_baseline_on_known_cases() -> None:
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(400, 5))
+    y = x[:, :3] * 0.1 + 0.02                              # exactly linear: the probe recovers it
+    rms, base = ridge_probe_rms(x[:300], y[:300], x[300:], y[300:])
+    assert rms < 1e-3 < base
+    frames = np.arange(10)
+    assert list(successor_pairs(frames, [(0, 5), (5, 10)], np.ones(10, bool), 1)) == [0, 1, 2, 3, 5, 6, 7, 8]
+    valid = np.ones(10, bool)
+    valid[2] = False
+    assert list(successor_pairs(frames, [(0, 10)], valid, 2)) == [3, 4, 5, 6, 7]
+
+
+def test_fdm_copy_ratio_of_a_perfect_and_a_copying_model(policy) -> None:
+    stage1 = policy.stage1
+    z = torch.randn(50, stage1.cfg.encoder.latent)
+    actions = np.zeros((50, stage1.fdm.action.in_features), np.float32)
+    starts = np.arange(40)
+    with torch.no_grad():
+        fdm_e, copy_e = fdm_copy_ratio(stage1, z, actions, starts, 1)
+        # a latent sequence that follows the FDM exactly: the FDM's error is 0, copying's is not
+        chain = [z[0]]
+        a = torch.zeros(1, stage1.fdm.horizon, actions.shape[1])
+        a[:, 0] = stage1.normalizer.normalize("action", torch.zeros(actions.shape[1]))
+        for _ in range(49):
+            chain.append(stage1.fdm.predict(chain[-1][None], a, torch.ones(1, dtype=torch.long))[0])
+        follow = torch.stack(chain)
+        exact, copied = fdm_copy_ratio(stage1, follow, actions, starts, 3)
+    assert fdm_e > 0 and copy_e > 0
+    assert exact < 1e-8 < copied
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +156,7 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
     for key in ("controller_hz", "action_mse", "phase_accuracy", "tau_dyn"):
         assert isinstance(art.attrs[key], float) and np.isfinite(art.attrs[key]), key
     assert art.attrs["phase_accuracy"] > 0.8 and art.attrs["episodes"] == 1
-    assert art.attrs["tau_dyn"] == max(art.attrs["tau_dyn_percentile"], art.attrs["tau_dyn_1cm"])
+    assert art.attrs["tau_dyn_rule"] == "ee-1cm" and art.attrs["tau_dyn"] == art.attrs["tau_dyn_ee_1cm"] > 0
     assert art.array("occlusion/deviation").shape[:2] == (2, 2)
     assert len(art.attrs["occlusion"]) == 4
     errors = art.array("chunks/error_chunk")[...]

@@ -38,9 +38,10 @@ def sim_chain(tmp_path_factory) -> dict[str, Path]:
     episodes, assets = out / "relocate.zarr", out / "assets"
     rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5), episodes, assets)
     dataset = out / "dataset.zarr"
-    run_build_dataset(BuildRequest(episodes=episodes, objects=(("Object", rec.assets["Object"]),),
+    run_build_dataset(BuildRequest(episodes=episodes, objects=(("Object", rec.assets["Object"]),
+                                                               ("target", rec.assets["target"])),
                                    hand=rec.assets["hand"], hand_root=SAMPLE_ROOT, tau_palm=0.05,
-                                   hand_points=128, object_points=64), dataset)
+                                   hand_points=128, object_points=64, goals=("target",)), dataset)
     runner = CliRunner()
     for args in (["train", "stage1", str(dataset), "--preset", "tiny", "--epochs", "1", "--max-steps", "3", "-o",
                   str(out / "stage1.zarr")],
@@ -79,7 +80,7 @@ def test_ik_reaches_a_reachable_point() -> None:
 def test_recording_is_what_ingest_would_write(sim_chain: dict[str, Path]) -> None:
     ep = load_episodes(sim_chain["episodes"])
     assert ep.joint_names == ep.action_names and ep.joint_names[:6] == ["ARTx", "ARTy", "ARTz", "ARRx", "ARRy", "ARRz"]
-    assert ep.object_names == ["Object"] and ep.pose_valid.all()
+    assert ep.object_names == ["Object", "target"] and ep.pose_valid.all()
     assert list(ep.episode_ends) == [200, 400] and sorted(ep.split) == [0, 1]
     np.testing.assert_allclose(np.diff(ep.timestamp[:200]), 0.01)
     ball = ep.object_pose[:, 0, :3, 3]
@@ -91,7 +92,31 @@ def test_recording_is_what_ingest_would_write(sim_chain: dict[str, Path]) -> Non
     assert obj.attrs["method"] == "known-geometry" and obj.attrs["kappa"] == 1.0
     radius = np.linalg.norm(obj.array("vertices")[...], axis=1)
     np.testing.assert_allclose(radius, 0.035, rtol=1e-6)     # the ball's sphere geom, metres
+    goal = ep.object_pose[:, 1, :3, 3]
+    assert np.ptp(goal[:200], axis=0).max() < 1e-12           # the target stands still in an episode
+    assert not np.allclose(goal[0], goal[200])                # and moves between episodes (reset draws it)
+    assert 0.15 <= goal[0, 2] <= 0.35
+    target = open_artifact(sim_chain["target"])
+    np.testing.assert_allclose(np.linalg.norm(target.array("vertices")[...], axis=1), 0.07, rtol=1e-6)
 
+
+def test_goal_points_enter_the_cloud_not_the_proximity(sim_chain: dict[str, Path]) -> None:
+    dataset = open_artifact(sim_chain["dataset"])
+    assert list(dataset.root["meta"].attrs["goal_names"]) == ["target"]
+    part = dataset.array("meta/point_part")[...]
+    assert (part == -2).sum() == 64                              # the goal's samples, own part code
+    scene = scene_from_dataset(dataset, "relocate")
+    ep = load_episodes(sim_chain["episodes"])
+    q, poses = ep.joint_pos[:1], ep.object_pose[:1].copy()
+    base = compute_frames(scene, q, poses, np.ones((1, 2), bool))
+    cloud = dataset.array("data/point_cloud")[0]
+    np.testing.assert_allclose(cloud[part == -2].mean(0), ep.object_pose[0, 1, :3, 3], atol=0.01)
+    # the goal moved onto the hand: its points move, the proximity does not change
+    palm = base.point_cloud[0, :128].mean(0)
+    poses[0, 1, :3, 3] = palm
+    moved = compute_frames(scene, q, poses, np.ones((1, 2), bool))
+    assert np.abs(moved.point_cloud[0, part == -2] - base.point_cloud[0, part == -2]).max() > 0.05
+    np.testing.assert_array_equal(moved.prox, base.prox)
 
 def test_replayed_episode_rebuilds_the_dataset_cloud(sim_chain: dict[str, Path]) -> None:
     """The simulator is deterministic and the loop's cloud is build-dataset's: replaying the recorded
@@ -104,7 +129,7 @@ def test_replayed_episode_rebuilds_the_dataset_cloud(sim_chain: dict[str, Path])
         obs = robot.reset(int(ep.episodes[0]["seed"]))
         for t in (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10):
             np.testing.assert_allclose(obs.joint_pos, ep.joint_pos[t], atol=1e-9)
-            block = compute_frames(scene, obs.joint_pos[None], obs.object_pose[None], np.ones((1, 1), bool))
+            block = compute_frames(scene, obs.joint_pos[None], obs.object_pose[None], np.ones((1, 2), bool))
             np.testing.assert_allclose(block.point_cloud[0], dataset.array("data/point_cloud")[t], atol=1e-6)
             robot.step(ep.action[t])
             obs = robot.observe()

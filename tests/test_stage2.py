@@ -15,6 +15,8 @@ from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
 from pipelines.errors import PdxError
+from pipelines.evaluation.controller import DreamController
+from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
 from pipelines.learning.data import FrameStore
 from pipelines.learning.diffusion import NoiseSchedule
 from pipelines.learning.ema import EMA, ema_decay
@@ -24,7 +26,7 @@ from pipelines.learning.models.unet_denoiser import UnetDenoiser
 from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage2 import VARIANTS, GateConfig, gate_entropy_loss, gate_schedule, preset
 from pipelines.learning.train_stage1 import load_stage1
-from pipelines.learning.train_stage2 import load_policy, train_stage2
+from pipelines.learning.train_stage2 import load_policy, train_stage2, window_conditions
 
 
 def _tiny(variant: str = "proxidex", epochs: int = 1, max_steps: int = 0, **gate) -> object:
@@ -65,6 +67,30 @@ def test_later_proximity_token_cannot_change_earlier_actions(causal: bool) -> No
         assert torch.all(delta > 1e-4)                               # the standard transformer sees everything
 
 
+@pytest.mark.parametrize("causal", [True, False])
+def test_the_causal_mask_changes_an_executed_action(causal: bool) -> None:
+    """With proximity tokens along the action horizon (token j = frame j, j < T), the executed steps
+    s = T_o - 1 .. T_o + T_a - 2 see different proximity tokens, so the mask acts on what runs: a
+    predicted token of frame T_o + 1 leaves the first executed action (step T_o - 1) unchanged under
+    the mask and changes it without."""
+    torch.manual_seed(0)
+    T, To, A = 16, 4, 5
+    net = TransformerDenoiser(A, 6, 3, T, To, layers=2, heads=2, dim=16, dropout=0.0, causal=causal,
+                              prox_tokens=T).eval()
+    z_obs, z_prox, x = torch.randn(1, To, 6), torch.randn(1, T, 3), torch.randn(1, T, A)
+    k = torch.tensor([40])
+    base, _ = net(x, k, net.prepare(z_obs, z_prox))
+    changed = z_prox.clone()
+    changed[:, To + 1] += 5.0
+    moved, _ = net(x, k, net.prepare(z_obs, changed))
+    delta = (moved - base).abs().amax(dim=-1)[0]
+    executed_first, executed_later = delta[To - 1], delta[To + 1:To + 7]
+    if causal:
+        assert executed_first == 0 and torch.all(executed_later > 1e-4)
+    else:
+        assert executed_first > 1e-4
+
+
 def test_attention_weights_respect_the_mask_and_sum_to_one() -> None:
     net = TransformerDenoiser(5, 6, 3, 8, 4, layers=2, heads=2, dim=16, dropout=0.0, causal=True).eval()
     _, w = net(torch.randn(2, 8, 5), torch.tensor([3, 50]), net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)),
@@ -74,10 +100,10 @@ def test_attention_weights_respect_the_mask_and_sum_to_one() -> None:
 
 
 def test_unet_shapes_and_conditioning() -> None:
-    net = UnetDenoiser(5, 6, 3, 4, base=16, groups=4).eval()
+    net = UnetDenoiser(5, 6, 3, 4, 16, base=16, groups=4).eval()
     x, k = torch.randn(2, 16, 5), torch.tensor([1, 70])
-    a, none = net(x, k, net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)))
-    b, _ = net(x, k, net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)))
+    a, none = net(x, k, net.prepare(torch.randn(2, 4, 6), torch.randn(2, 16, 3)))
+    b, _ = net(x, k, net.prepare(torch.randn(2, 4, 6), torch.randn(2, 16, 3)))
     assert a.shape == (2, 16, 5) and none is None and not torch.allclose(a, b)
 
 
@@ -208,7 +234,7 @@ def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
     assert sorted(float(p.stem.split("val_loss=")[1]) for p in kept) == pytest.approx(losses, abs=1e-6)
 
 
-def test_training_uses_vae_targets_and_inference_uses_the_idm(chain_outputs: Path) -> None:
+def test_training_and_inference_take_the_same_proximity_path(chain_outputs: Path) -> None:
     art = open_artifact(chain_outputs / "dataset.zarr")
     stage1 = load_stage1(chain_outputs / "stage1.zarr")
     ends = art.array("meta/episode_ends")[...]
@@ -220,8 +246,9 @@ def test_training_uses_vae_targets_and_inference_uses_the_idm(chain_outputs: Pat
     with torch.no_grad():
         prox = torch.as_tensor(art.array("data/prox")[10:11], dtype=torch.float32)
         assert torch.allclose(lat["z_vae"][10], stage1.vae.posterior(prox)[0][0], atol=1e-6)
-        assert torch.allclose(lat["z_idm"][10], stage1.idm(lat["z_obs"][10] - lat["z_obs"][9]), atol=1e-5)
-        assert torch.allclose(lat["z_idm"][int(ends[0])], stage1.idm(torch.zeros_like(lat["z_obs"][0])), atol=1e-5)
+        assert torch.allclose(lat["z_idm"][10], stage1.idm(lat["z_obs"][10], lat["z_obs"][9]), atol=1e-5)
+        first = int(ends[0])      # an episode's first frame: zero difference
+        assert torch.allclose(lat["z_idm"][first], stage1.idm(lat["z_obs"][first], lat["z_obs"][first]), atol=1e-5)
 
     runner = PolicyRunner.load(chain_outputs / "policy.zarr")
     cloud = torch.as_tensor(art.array("data/point_cloud")[20:25], dtype=torch.float32)
@@ -230,7 +257,16 @@ def test_training_uses_vae_targets_and_inference_uses_the_idm(chain_outputs: Pat
     with torch.no_grad():
         z = runner.policy.stage1.encode(cloud, state)
         assert torch.allclose(z_obs[0], z[1:], atol=1e-5)
-        assert torch.allclose(z_prox[0], runner.policy.stage1.idm(z[1:] - z[:-1]), atol=1e-5)
+        assert torch.allclose(z_prox[0], runner.policy.stage1.idm(z[1:], z[:-1]), atol=1e-5)
+    # stage 2 trains on the IDM estimate (policy.proximity_source = "idm"), the controller's computation
+    policy = runner.policy
+    assert policy.cfg.policy.proximity_source == "idm"
+    frames = torch.arange(30, 30 + policy.cfg.policy.horizon)[None]
+    _, z_train, _ = window_conditions(policy, {"frames": frames}, lat)
+    assert torch.equal(z_train[0], lat["z_idm"][30:30 + policy.cfg.policy.obs_horizon])
+    policy.cfg.policy.proximity_source = "vae"
+    _, z_seed, _ = window_conditions(policy, {"frames": frames}, lat)
+    assert torch.equal(z_seed[0], lat["z_prox"][30:30 + policy.cfg.policy.obs_horizon])
 
 
 def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> None:
@@ -278,6 +314,50 @@ def test_state_conditioned_policy_sees_the_state(chain_outputs: Path, tmp_path: 
     history = {"point_cloud": cloud.numpy(), "state": state.numpy()}
     assert np.allclose(PolicyRunner(policy, seed=1).predict(history),
                        PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=state[None]).actions)
+
+
+def test_cloud_geometry_is_centroids_relative_to_the_hand() -> None:
+    part = torch.tensor([0, 0, 1, -1, -1, -2])
+    cloud = torch.tensor([[[0.0, 0, 0], [2, 0, 0], [1, 3, 0], [5, 5, 5], [7, 5, 5], [1, 1, -1]]])
+    g = cloud_geometry(cloud, part)
+    assert g.shape == (1, geometry_dim(part)) == (1, 9)
+    torch.testing.assert_close(g[0], torch.tensor([1.0, 1, 0, 5, 4, 5, 0, 0, -1]))
+    cloud[0, 3:5] = float("nan")       # an untracked object: its features are NaN, the others stay
+    g = cloud_geometry(cloud, part)[0]
+    assert torch.isnan(g[3:6]).all() and torch.isfinite(g[:3]).all() and torch.isfinite(g[6:]).all()
+
+
+def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_outputs: Path, tmp_path: Path) -> None:
+    cfg = _tiny(epochs=1, max_steps=3)
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, geometry_condition=True))
+    path = tmp_path / "geometry.zarr"
+    train_stage2(chain_outputs / "dataset.zarr", path, cfg, chain_outputs / "stage1.zarr", "cpu")
+    runner = PolicyRunner.load(path)
+    policy = runner.policy
+    part = policy.stage1.point_part
+    assert policy.denoiser.obs_in.in_features == policy.stage1.cfg.encoder.latent + geometry_dim(part)
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    cloud = torch.as_tensor(art.array("data/point_cloud")[20:24], dtype=torch.float32)
+    state = torch.as_tensor(art.array("data/state")[20:24], dtype=torch.float32)
+    z_obs, z_prox = runner.latent_conditions(cloud, state)
+    geometry = policy.observation_geometry(cloud)
+    same, other = (PolicyRunner(policy, seed=1).act(z_obs, z_prox, geometry=g[None]).sequence
+                   for g in (geometry, geometry + 0.05))
+    assert not np.allclose(same, other)                  # the latents are equal: only the geometry differs
+    with pytest.raises(PdxError, match="geometry_condition"):
+        runner.act(z_obs, z_prox)
+    history = {"point_cloud": cloud.numpy(), "state": state.numpy()}
+    assert np.allclose(PolicyRunner(policy, seed=1).predict(history),
+                       PolicyRunner(policy, seed=1).act(z_obs, z_prox, geometry=geometry[None]).actions)
+    # the controller (Algorithm 1) plans from the same geometry: its first plan, from padded histories
+    plan = DreamController(policy, float("inf"), dream=False, seed=1).step(cloud[0].numpy(), state[0].numpy()).plan
+    with torch.no_grad():
+        z0 = policy.encode(cloud[:1], state[:1])
+        pad = lambda x: x.expand(4, *x.shape[1:])[None]  # noqa: E731
+        z_prox = policy.with_future_proximity(pad(policy.proximity_from_idm(z0, z0)), z0)
+        assert z_prox.shape[1] == policy.cfg.policy.horizon      # T_o observed + T - T_o predicted tokens
+        ref = PolicyRunner(policy, seed=1).act(pad(z0), z_prox, geometry=pad(geometry[:1])).actions
+    np.testing.assert_allclose(plan, ref, atol=1e-5)
 
 
 def test_stage2_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:

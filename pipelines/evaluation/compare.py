@@ -26,8 +26,9 @@ from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.offline import EvalConfig, Progress, evaluate  # noqa: E402
 from pipelines.viz import _atomic  # noqa: E402
 
-COLUMNS = ("action_mse", "action_mse_first", "action_mse_arm", "action_mse_hand", "phase_accuracy",
-           "idm_latent_mse", "occlusion_deviation_dream", "occlusion_deviation_no_dream", "controller_hz")
+COLUMNS = ("action_mse", "action_mse_hold", "action_mse_first", "action_mse_arm", "action_mse_hand", "phase_accuracy",
+           "idm_latent_mse", "fdm_copy_ratio", "latent_probe_rms_m", "occlusion_deviation_dream",
+           "occlusion_deviation_no_dream", "controller_hz")
 
 
 def row_values(attrs: dict[str, Any]) -> dict[str, float]:
@@ -38,7 +39,7 @@ def row_values(attrs: dict[str, Any]) -> dict[str, float]:
         v = [r["deviation_during"] for r in occ if r["dream"] == dream and r["deviation_during"] is not None]
         return float(np.mean(v)) if v else float("nan")
 
-    out = {k: float(attrs[k]) if attrs.get(k) is not None else float("nan") for k in COLUMNS[:6]}
+    out = {k: float(attrs[k]) if attrs.get(k) is not None else float("nan") for k in COLUMNS[:9]}
     out["occlusion_deviation_dream"] = occ_mean(True)
     out["occlusion_deviation_no_dream"] = occ_mean(False)
     out["controller_hz"] = float(attrs["controller_hz"]) if attrs.get("controller_hz") is not None else float("nan")

@@ -76,6 +76,7 @@ class DreamController:
         self._z_in: list[torch.Tensor] = []
         self._z_prox: list[torch.Tensor] = []
         self._states: list[torch.Tensor] = []
+        self._geometry: list[torch.Tensor] = []
         self._plan: list[np.ndarray] = []
         self._predicted: torch.Tensor | None = None
         self._last_action: np.ndarray | None = None
@@ -133,14 +134,20 @@ class DreamController:
             t["idm"] = time.perf_counter() - t1
         self._z_in.append(z_in)
         self._states.append(s[0])
+        geometry = self.policy.observation_geometry(c[0])
+        if geometry is not None:
+            self._geometry.append(geometry)
         n = self.runner.obs_horizon
         self._z_in, self._z_prox, self._states = self._z_in[-n:], self._z_prox[-n:], self._states[-n:]
+        self._geometry = self._geometry[-n:]
         plan = None
         if not self._plan:
             t1 = time.perf_counter()
-            out = self.runner.act(self._history(self._z_in),
-                                  self._history(self._z_prox) if self._z_prox else None, self.attention,
-                                  self._history(self._states))
+            z_prox = self.policy.with_future_proximity(self._history(self._z_prox), z_in[None]) \
+                if self._z_prox else None
+            out = self.runner.act(self._history(self._z_in), z_prox, self.attention,
+                                  self._history(self._states),
+                                  self._history(self._geometry) if self._geometry else None)
             t["policy"] = time.perf_counter() - t1
             plan = out.actions
             self._plan = list(out.actions)

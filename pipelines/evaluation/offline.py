@@ -30,8 +30,16 @@ from pipelines.artifacts import (
     open_artifact,
     plan_output,
 )
+from pipelines.dataset import Scene, end_effector_shift, scene_of_dataset
 from pipelines.errors import PdxError
 from pipelines.evaluation.controller import DREAM, DreamController
+from pipelines.evaluation.diagnostics import (
+    fdm_copy_ratio,
+    idm_dream_latents,
+    palm_offsets,
+    ridge_probe_rms,
+    successor_pairs,
+)
 from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, percentiles, split_mse
 from pipelines.learning.data import FrameStore, split_episodes
 from pipelines.learning.latents import frame_latents
@@ -50,11 +58,13 @@ class EvalConfig:
     occlusion_mode: str = "freeze"      # freeze: object points keep their last seen pose; remove: NaN, invalid
     recovery_s: float = 1.0             # window after an occlusion in which recovery is measured
     deviation_threshold: float = 0.05   # action deviation (robot units, L2 over joints) that counts as "off"
-    tau_percentile: float = 99.0        # tau_dyn from clean e^dyn ...
-    tau_shift_m: float = 0.01           # ... and from the latent change of a 1 cm object shift (the seed's rule)
+    tau_rule: str = "ee-1cm"            # how tau_dyn is calibrated (TAU_RULES; docs/evaluation.md)
+    tau_percentile: float = 99.0        # percentile of clean e^dyn (rule "percentile-object")
+    tau_shift_m: float = 0.01           # the deviation the 1 cm rules apply, metres
     tau_dyn: float | None = None        # fixed threshold instead of the calibration
     arm_joints: int | None = None       # leading action features of the arm (default: from the action names)
     dream: bool = True                  # False: the main runs never dream (the seed's "w/o closed-loop")
+    dream_horizon_s: float = 0.25       # the FDM's rolled-forward error is also judged over this horizon
     seed: int = 0
 
 
@@ -124,6 +134,13 @@ def check_policy_fits(policy_art: Artifact, policy: Stage2Policy, dataset: Artif
                        f"[{lo[bad[0]]:.3g}, {hi[bad[0]]:.3g}] (other units or another robot?)")
 
 
+def _mean(values: list[float]) -> float:
+    """The mean of the finite values; NaN (a figure that does not apply) when there are none, without a warning."""
+    v = np.asarray(values, np.float64)
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if len(v) else float("nan")
+
+
 def _finite_or_none(value: Any) -> Any:
     """NaN and infinities (a figure that does not apply, e.g. tau_dyn without an FDM) become None (JSON null)."""
     if isinstance(value, dict):
@@ -176,29 +193,110 @@ def _tau_from_shift(policy: Stage2Policy, clouds: np.ndarray, states: np.ndarray
         return torch.linalg.vector_norm(policy.encode(m, s) - policy.encode(c, s), dim=-1).numpy()
 
 
+TAU_RULES = ("ee-1cm", "percentile-object")
+EE_FRAMES = 64      # frames per episode the end-effector rule perturbs (evenly spaced)
+
+
+def _tau_from_ee_shift(policy: Stage2Policy, scene: Scene, clouds: np.ndarray, states: np.ndarray,
+                       valid: np.ndarray, shift: float, rng: np.random.Generator) -> np.ndarray:
+    """||E(P', q') - E(P, q)|| for the hand moved ``shift`` metres through the kinematics (q' the joints,
+    P' the cloud with the hand samples at q'): the latent size of an end-effector deviation."""
+    idx = np.flatnonzero(valid)
+    idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), EE_FRAMES)).astype(int)] if len(idx) else idx
+    if len(idx) == 0:
+        return np.zeros(0)
+    q, hand = end_effector_shift(scene, states[idx].astype(np.float64), shift, rng)
+    moved = clouds[idx].copy()
+    moved[:, :hand.shape[1]] = hand
+    with torch.inference_mode():
+        before = policy.encode(torch.as_tensor(clouds[idx], dtype=torch.float32),
+                               torch.as_tensor(states[idx], dtype=torch.float32))
+        after = policy.encode(torch.as_tensor(moved, dtype=torch.float32), torch.as_tensor(q, dtype=torch.float32))
+        return torch.linalg.vector_norm(after - before, dim=-1).numpy()
+
+
+@dataclass(frozen=True)
+class TauCalibration:
+    """tau_dyn and the figures each rule gives (NaN where not computed)."""
+
+    tau: float
+    rule: str                   # the rule that set tau ("fixed" for --tau-dyn, "none" without an FDM)
+    percentile: float           # the tau_percentile percentile of clean e^dyn
+    object_1cm: float           # median latent change of a 1 cm object shift
+    ee_1cm: float               # median latent change of a 1 cm end-effector deviation (the seed's rule)
+
+
 def calibrate_tau_dyn(policy: Stage2Policy, data: dict[int, dict[str, np.ndarray]], point_part: np.ndarray,
-                      cfg: EvalConfig, say: Progress) -> tuple[float, float, float]:
-    """(tau_dyn, its percentile rule, its 1 cm rule) from episodes' frames (``point_cloud``, ``state``,
-    ``action``, ``valid``): max of the ``cfg.tau_percentile`` percentile of clean e^dyn (Dream off)
-    and the median latent change of a ``cfg.tau_shift_m`` object shift; ``cfg.tau_dyn`` when set;
-    infinite for a policy without FDM (Normal mode only)."""
+                      cfg: EvalConfig, say: Progress, scene: Scene | None = None) -> TauCalibration:
+    """tau_dyn from episodes' frames (``point_cloud``, ``state``, ``action``, ``valid``) by ``cfg.tau_rule``:
+
+    - ``ee-1cm`` (the seed's): the latent discrepancy of a ``cfg.tau_shift_m`` end-effector deviation,
+      the hand moved through the kinematics of ``scene`` (the dataset's hand model), median over frames;
+    - ``percentile-object``: max of the ``cfg.tau_percentile`` percentile of clean e^dyn (Dream off) and
+      the median latent change of a ``cfg.tau_shift_m`` object shift.
+
+    ``cfg.tau_dyn`` when set; infinite for a policy without FDM (Normal mode only)."""
+    if cfg.tau_rule not in TAU_RULES:
+        raise PdxError(f"tau rule must be one of {', '.join(TAU_RULES)}, got '{cfg.tau_rule}'")
+    if not policy.variant.pretrained:
+        return TauCalibration(float("inf"), "none", float("nan"), float("nan"), float("nan"))
     rng = np.random.default_rng(cfg.seed)
     probe = DreamController(policy, float("inf"), dream=False, seed=cfg.seed)
-    clean_e, shift_e = [], []
+    clean_e, shift_e, ee_e = [], [], []
     for e, f in data.items():
         say(f"calibrating tau_dyn on episode {e}")
+        ok = f["valid"].astype(bool)
         clean_e.append(_run(probe, f["point_cloud"], f["state"], f["action"]).e_dyn)
-        shift_e.append(_tau_from_shift(policy, f["point_cloud"], f["state"], f["valid"].astype(bool), point_part,
-                                       cfg.tau_shift_m, rng))
+        shift_e.append(_tau_from_shift(policy, f["point_cloud"], f["state"], ok, point_part, cfg.tau_shift_m, rng))
+        if scene is not None:
+            ee_e.append(_tau_from_ee_shift(policy, scene, f["point_cloud"], f["state"], ok, cfg.tau_shift_m, rng))
     e_clean = np.concatenate(clean_e)
     finite = e_clean[np.isfinite(e_clean)]
-    tau_pct = float(np.percentile(finite, cfg.tau_percentile)) if len(finite) else float("inf")
+    pct = float(np.percentile(finite, cfg.tau_percentile)) if len(finite) else float("inf")
     shifts = np.concatenate(shift_e)
-    tau_1cm = float(np.median(shifts)) if len(shifts) else float("nan")
-    tau = cfg.tau_dyn if cfg.tau_dyn is not None else float(np.nanmax([tau_pct, tau_1cm]))
-    if not policy.variant.pretrained:
-        tau = float("inf")
-    return tau, tau_pct, tau_1cm
+    obj = float(np.median(shifts)) if len(shifts) else float("nan")
+    ee_all = np.concatenate(ee_e) if ee_e else np.zeros(0)
+    ee = float(np.median(ee_all)) if len(ee_all) else float("nan")
+    if cfg.tau_dyn is not None:
+        return TauCalibration(float(cfg.tau_dyn), "fixed", pct, obj, ee)
+    if cfg.tau_rule == "ee-1cm":
+        if scene is None:
+            raise PdxError("tau rule ee-1cm needs the dataset's hand model (or choose --tau-rule percentile-object)")
+        return TauCalibration(ee, "ee-1cm", pct, obj, ee)
+    return TauCalibration(float(np.nanmax([pct, obj])), "percentile-object", pct, obj, ee)
+
+
+def _stage1_diagnostics(policy: Stage2Policy, art: Artifact, lat: dict[str, torch.Tensor], frames: np.ndarray,
+                        bounds: list[tuple[int, int]], valid: np.ndarray, rate: float, cfg: EvalConfig
+                        ) -> dict[str, float]:
+    """fdm_copy_ratio (one step and over ``cfg.dream_horizon_s``), idm_dream_mse and the latent probe
+    (pipelines.evaluation.diagnostics) on the evaluated frames."""
+    stage1, z = policy.stage1, lat["z_obs"]
+    actions = art.array("data/action")[...]
+    out: dict[str, float] = {}
+    one = successor_pairs(frames, bounds, valid, 1)
+    fdm_e, copy_e = fdm_copy_ratio(stage1, z, actions, one, 1)
+    out.update(fdm_error=fdm_e, copy_error=copy_e, fdm_copy_ratio=fdm_e / copy_e if copy_e > 0 else float("nan"))
+    k = max(1, round(cfg.dream_horizon_s * rate))
+    fdm_k, copy_k = fdm_copy_ratio(stage1, z, actions, successor_pairs(frames, bounds, valid, k)[::max(1, k // 4)], k)
+    out["fdm_copy_ratio_horizon"] = fdm_k / copy_k if copy_k > 0 else float("nan")
+    if len(one):
+        dream = idm_dream_latents(stage1, z, actions, one)
+        out["idm_dream_mse"] = float(((dream - lat["z_vae"][torch.as_tensor(one + 1)]) ** 2).sum(-1).mean())
+    names = list(art.root["meta"].attrs["region_names"])
+    palm = np.array([i for i, n in enumerate(names) if n == "palm" or n.startswith("palm.")])
+    point_part, region = art.array("meta/point_part")[...], art.array("meta/hand_region")[...]
+    train = np.concatenate([np.arange(*bounds[int(e)]) for e in split_episodes(art, "train")] or [np.zeros(0, int)])
+    train = train[valid[train]]
+    train = train[np.linspace(0, len(train) - 1, min(len(train), 4000)).astype(int)] if len(train) else train
+    test = frames[valid[frames]]
+    if len(palm) and len(train) and len(test) and (point_part == -1).any():
+        clouds = art.array("data/point_cloud")
+        y_tr = palm_offsets(clouds.get_orthogonal_selection((train,)), point_part, region, palm)
+        y_te = palm_offsets(clouds.get_orthogonal_selection((test,)), point_part, region, palm)
+        rms, base = ridge_probe_rms(z[train].numpy(), y_tr, z[test].numpy(), y_te)
+        out.update(latent_probe_rms_m=rms, latent_probe_baseline_m=base)
+    return out
 
 
 def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, force: bool = False,
@@ -238,12 +336,15 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
         if too_long:
             raise PdxError(f"{dataset_path}: occlusion window of {too_long[0]:g} s ({round(too_long[0] * rate)} "
                            f"frames) is longer than episode {int(e)} ({t - s} frames at {rate:.1f} Hz)")
-    tau, tau_pct, tau_1cm = calibrate_tau_dyn(policy, data, point_part, cfg, say)
+    scene = scene_of_dataset(art) if cfg.tau_rule == "ee-1cm" and cfg.tau_dyn is None and policy.variant.pretrained \
+        else None
+    cal = calibrate_tau_dyn(policy, data, point_part, cfg, say, scene)
+    tau = cal.tau
     # --- clean runs (Dream on), action errors, phase, e_dyn
     ctrl = DreamController(policy, tau, dream=cfg.dream, seed=cfg.seed,
                            attention=policy.variant.backbone == "transformer")
     clean: dict[int, EpisodeRun] = {}
-    first_pred, first_true, chunk_pred, chunk_true = [], [], [], []
+    first_pred, first_true, chunk_pred, chunk_true, chunk_hold = [], [], [], [], []
     for e, f in data.items():
         say(f"evaluating episode {e}")
         run = _run(ctrl, f["point_cloud"], f["state"], f["action"])
@@ -255,17 +356,27 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
             first_true.append(f["action"][t])
             chunk_pred.append(chunk[:n])
             chunk_true.append(f["action"][t:t + n])
-    first = split_mse(np.array(first_pred), np.array(first_true), arm)
-    whole = split_mse(np.concatenate(chunk_pred), np.concatenate(chunk_true), arm)
+            chunk_hold.append(np.repeat(f["action"][max(0, t - 1)][None], n, axis=0))  # repeat the last action
+    # constant action features (commanded at their training value) are left out of the errors
+    moving = ~policy.action_fixed.numpy()
+    arm_moving = int(moving[:arm].sum())
+    first = split_mse(np.array(first_pred)[:, moving], np.array(first_true)[:, moving], arm_moving)
+    whole = split_mse(np.concatenate(chunk_pred)[:, moving], np.concatenate(chunk_true)[:, moving], arm_moving)
+    hold = split_mse(np.concatenate(chunk_hold)[:, moving], np.concatenate(chunk_true)[:, moving], arm_moving)
     # --- IDM and phase on the latent table of the split's frames
     frames = np.concatenate([np.arange(*bounds[e]) for e in data])
     idm = {"latent_mse": float("nan"), "prox_mae": float("nan")}
     phase = {"accuracy": float("nan"), "f1": float("nan")}
     lags = []
+    diag = dict.fromkeys(("fdm_copy_ratio", "fdm_copy_ratio_horizon", "fdm_error", "copy_error",
+                          "idm_dream_mse", "latent_probe_rms_m", "latent_probe_baseline_m"), float("nan"))
     if policy.stage1 is not None:
+        say("diagnostics: FDM against 'nothing changes', IDM on the inference path, latent probe")
         lat = frame_latents(policy.stage1, store, ends, torch.device("cpu"))
-        ok = torch.as_tensor(art.array("data/valid")[...].astype(bool))[frames]
+        valid_all = art.array("data/valid")[...].astype(bool)
+        ok = torch.as_tensor(valid_all)[frames]
         z_idm, z_vae = lat["z_idm"][frames][ok], lat["z_vae"][frames][ok]
+        diag.update(_stage1_diagnostics(policy, art, lat, frames, bounds, valid_all, rate, cfg))
         with torch.inference_mode():
             recon = policy.stage1.vae.decoder(z_idm).numpy()
             prox = np.nan_to_num(art.array("data/prox")[...][frames][ok.numpy()])
@@ -288,7 +399,7 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
     L_max = max(len(f["action"]) for f in data.values())
     deviation = np.full((len(durations), 2, len(data), L_max), np.nan, np.float32)
     occ_rows = []
-    e_dyn_occ, dream_occ = {}, {}
+    e_dyn_occ, dream_occ = np.zeros(0, np.float32), np.zeros(0, np.int8)   # stays empty when no episode has an onset
     references = {cfg.dream: clean}     # the clean run of each Dream setting, computed once
     other = DreamController(policy, tau, dream=not cfg.dream, seed=cfg.seed)
     references[not cfg.dream] = {e: _run(other, f["point_cloud"], f["state"], f["action"]) for e, f in data.items()}
@@ -296,7 +407,7 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
         n = round(d * rate)
         for mi, dream in enumerate((False, True)):
             c = DreamController(policy, tau, dream=dream, seed=cfg.seed)
-            inside, after, horizon = [], [], []
+            inside, after, horizon, dream_in, dream_after = [], [], [], [], []
             for ei, (e, f) in enumerate(data.items()):
                 traj = f["traj"].astype(bool)
                 start = onset(traj)
@@ -313,11 +424,15 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
                 after.append(rec.mean() if len(rec) else np.nan)
                 h = first_exceed(dev[start:stop], cfg.deviation_threshold)
                 horizon.append(h / rate if h is not None else np.nan)
-                if dream and di == 0 and ei == 0:
+                dream_in.append(occ.dream[start:stop].mean())
+                tail = occ.dream[stop:stop + round(cfg.recovery_s * rate)]
+                dream_after.append(tail.mean() if len(tail) else np.nan)
+                if dream and di == 0 and not len(e_dyn_occ):
                     e_dyn_occ, dream_occ = occ.e_dyn, occ.dream
-            occ_rows.append({"duration_s": d, "dream": dream, "deviation_during": float(np.nanmean(inside)),
-                             "deviation_after": float(np.nanmean(after)),
-                             "exceed_horizon_s": float(np.nanmean(horizon)) if np.isfinite(horizon).any() else None})
+            occ_rows.append({"duration_s": d, "dream": dream, "episodes": len(inside),
+                             "deviation_during": _mean(inside), "deviation_after": _mean(after),
+                             "exceed_horizon_s": _mean(horizon), "dream_fraction_during": _mean(dream_in),
+                             "dream_fraction_after": _mean(dream_after)})
     # --- runtime
     timing = {k: np.concatenate([np.asarray(r.timings.get(k, []), np.float64) for r in clean.values()])
               for k in ("encoder", "idm", "phase", "policy", "fdm", "step", "planning_step")}
@@ -330,10 +445,14 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
         "rate_hz": rate, "arm_joints": arm,
         "action_mse": whole["all"], "action_mse_arm": whole["arm"], "action_mse_hand": whole["hand"],
         "action_mse_first": first["all"], "action_mse_first_arm": first["arm"], "action_mse_first_hand": first["hand"],
-        "idm_latent_mse": idm["latent_mse"], "prox_mae": idm["prox_mae"],
+        "action_mse_hold": hold["all"], "action_mse_hold_arm": hold["arm"], "action_mse_hold_hand": hold["hand"],
+        "action_features_scored": int(moving.sum()),
+        "idm_latent_mse": idm["latent_mse"], "idm_inference_mse": idm["latent_mse"], "prox_mae": idm["prox_mae"],
+        **diag,
         "phase_accuracy": phase["accuracy"], "phase_f1": phase["f1"],
         "phase_onset_lag_s": float(np.mean(lags)) if lags else None,
-        "tau_dyn": tau, "tau_dyn_percentile": tau_pct, "tau_dyn_1cm": tau_1cm,
+        "tau_dyn": tau, "tau_dyn_rule": cal.rule, "tau_dyn_percentile": cal.percentile,
+        "tau_dyn_object_1cm": cal.object_1cm, "tau_dyn_ee_1cm": cal.ee_1cm,
         **{f"e_dyn_{k}": v for k, v in percentiles(all_e).items()},
         "dream_fraction_clean": float(all_dream.mean()),
         "occlusion": occ_rows,

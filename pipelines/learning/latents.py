@@ -11,7 +11,8 @@ table holds about (D + P + S + 1) floats per frame.
 - ``z_prox`` (T, P): ``z_vae`` where the frame is valid, ``z_idm`` where the object was not tracked
   (no measured proximity exists there);
 - ``valid`` (T,);
-- ``state`` (T, S): the frame's robot state, raw (for policies conditioned on it).
+- ``state`` (T, S): the frame's robot state, raw (for policies conditioned on it);
+- ``geometry`` (T, G): the cloud's part centroids (``cloud_features.cloud_geometry``), raw metres.
 """
 
 from __future__ import annotations
@@ -19,9 +20,30 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from pipelines.learning.cloud_features import cloud_geometry
 from pipelines.learning.data import FrameStore
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage1 import Stage1Model
+
+
+@torch.no_grad()
+def rollout_proximity(stage1: Stage1Model, z: torch.Tensor, steps: int) -> torch.Tensor:
+    """Proximity latents (..., steps, P) of the ``steps`` frames after each latent z (..., D): the FDM's
+    action-free prediction (all-zero normalised actions, the prior action dropout trains) rolled forward,
+    ẑ_0 = z, ẑ_{k+1} = FDM(ẑ_k), and IDM(ẑ_k, ẑ_{k-1}) at each predicted frame."""
+    lead = z.shape[:-1]
+    prev = z.reshape(-1, z.shape[-1])
+    fdm = stage1.fdm
+    zero = torch.zeros(len(prev), fdm.horizon, fdm.action.in_features, device=z.device)
+    one = torch.ones(len(prev), dtype=torch.long, device=z.device)
+    out = []
+    for _ in range(steps):
+        nxt = fdm.predict(prev, zero, one)
+        out.append(stage1.idm(nxt, prev))
+        prev = nxt
+    if not out:
+        return z.new_zeros(*lead, 0, stage1.cfg.vae.latent)
+    return torch.stack(out, dim=-2).view(*lead, steps, -1)
 
 
 @torch.no_grad()
@@ -29,7 +51,7 @@ def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarr
                   chunk: int = 256) -> dict[str, torch.Tensor]:
     """The latent table of every frame (tensors on ``device``)."""
     total = int(episode_ends[-1]) if len(episode_ends) else 0
-    z_obs, z_vae, valid, states = [], [], [], []
+    z_obs, z_vae, valid, states, geometry = [], [], [], [], []
     stage1 = stage1.eval()
     for s in range(0, total, chunk):
         f = store.frames(np.arange(s, min(total, s + chunk)))
@@ -38,6 +60,7 @@ def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarr
         prox = torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32))).to(device)
         z_obs.append(stage1.encode(cloud, state))
         states.append(state)
+        geometry.append(cloud_geometry(cloud, stage1.point_part))
         z_vae.append(stage1.vae.posterior(prox)[0])
         valid.append(torch.from_numpy(f["valid"].astype(bool)).to(device))
     z = torch.cat(z_obs)
@@ -46,8 +69,8 @@ def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarr
     for start, _end in episode_bounds(episode_ends):
         if start < total:
             before[start] = z[start]
-    z_idm = stage1.idm(z - before)
+    z_idm = stage1.idm(z, before)
     vae = torch.cat(z_vae)
     ok = torch.cat(valid)
     return {"z_obs": z, "z_vae": vae, "z_idm": z_idm, "z_prox": torch.where(ok[:, None], vae, z_idm), "valid": ok,
-            "state": torch.cat(states)}
+            "state": torch.cat(states), "geometry": torch.cat(geometry)}

@@ -3,6 +3,8 @@
 ``limits`` maps each feature's [min, max] onto [-1, 1]; ``gaussian`` maps mean/std onto 0/1.
 Statistics are accumulated streaming (chunk by chunk), NaN values (invalid frames) ignored.
 A feature with no spread is passed through centred (scale 1) instead of divided by zero.
+``min_half`` floors a ``limits`` half-range (robot units): a joint that barely moved in the
+demonstrations is not blown up to [-1, 1], so the loop's slightly wider range stays in distribution.
 """
 
 from __future__ import annotations
@@ -51,13 +53,13 @@ class Normalizer(nn.Module):
         super().__init__()
         self.modes: dict[str, str] = {}
 
-    def fit(self, key: str, stats: StreamingStats, mode: str) -> None:
+    def fit(self, key: str, stats: StreamingStats, mode: str, min_half: float = 0.0) -> None:
         if mode not in MODES:
             raise ValueError(f"normaliser mode must be one of {MODES}, got '{mode}'")
         if (stats.count == 0).any():
             raise ValueError(f"'{key}': a feature has no finite value to fit")
         if mode == "limits":
-            centre, half = (stats.hi + stats.lo) / 2, (stats.hi - stats.lo) / 2
+            centre, half = (stats.hi + stats.lo) / 2, np.maximum((stats.hi - stats.lo) / 2, min_half)
         else:
             centre, half = stats.mean, stats.std
         scale = np.where(half > _EPS, half, 1.0)

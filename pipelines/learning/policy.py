@@ -61,20 +61,23 @@ class PolicyRunner:
 
     @torch.inference_mode()
     def latent_conditions(self, cloud: torch.Tensor, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """z^obs (1, T_o, D) and the IDM's z^prox (1, T_o, P) (None without proximity) of raw frames."""
+        """z^obs (1, T_o, D) and the IDM's z^prox (1, L, P) (None without proximity) of raw frames: the
+        observation frames' and, with ``policy.future_proximity``, the FDM-predicted frames after them."""
         z = self.policy.encode(cloud.to(self.device, torch.float32), state.to(self.device, torch.float32))
         n = self.obs_horizon
         before = torch.cat([z[:1], z[:-1]]) if len(z) == n else z[:-1]
         z = z[-n:]
-        z_prox = self.policy.proximity_from_idm(z, before) if self.policy.variant.proximity else None
-        return z[None], (z_prox[None] if z_prox is not None else None)
+        if not self.policy.variant.proximity:
+            return z[None], None
+        z_prox = self.policy.with_future_proximity(self.policy.proximity_from_idm(z, before)[None], z[-1:])
+        return z[None], z_prox
 
     @torch.inference_mode()
     def act(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, attention: bool = False,
-            state: torch.Tensor | None = None) -> PolicyOutput:
-        """Actions from latent conditions (1, T_o, D) / (1, T_o, P) and the states (1, T_o, S) (used by
-        policies conditioned on the state): the step Algorithm 1 takes."""
-        c = self.policy.condition(z_obs, z_prox, state)
+            state: torch.Tensor | None = None, geometry: torch.Tensor | None = None) -> PolicyOutput:
+        """Actions from latent conditions (1, T_o, D) / (1, T_o, P), the states (1, T_o, S) and the cloud
+        geometry (1, T_o, G) (used by policies conditioned on them): the step Algorithm 1 takes."""
+        c = self.policy.condition(z_obs, z_prox, state, geometry)
         x, weights = self.policy.sample(c, self.generator, 1, want_weights=attention)
         n = self.obs_horizon
         share_obs = share_prox = None
@@ -92,8 +95,10 @@ class PolicyRunner:
 
     def predict_detailed(self, history: dict[str, np.ndarray], attention: bool = False) -> PolicyOutput:
         cloud, state = self._check(history)
-        return self.act(*self.latent_conditions(cloud, state), attention=attention,
-                        state=state[-self.obs_horizon:][None])
+        n = self.obs_horizon
+        geometry = self.policy.observation_geometry(cloud[-n:])
+        return self.act(*self.latent_conditions(cloud, state), attention=attention, state=state[-n:][None],
+                        geometry=geometry[None] if geometry is not None else None)
 
     def predict(self, history: dict[str, np.ndarray]) -> np.ndarray:
         """The T_a actions (T_a, A) to execute next, in robot units."""

@@ -2,7 +2,8 @@
 
 Proximity VAE (pre-trained alone, then frozen; its posterior mean is the proximity target),
 observation encoder, FDM, IDM and phase head trained jointly with
-``L = l_v L_vae + l_f L_for + l_c L_inv + l_t L_traj``.
+``L = l_v L_vae + l_f L_for + l_c L_inv + l_t L_traj (+ l_g L_geo)``; L_for and L_inv are squared
+L2 norms (summed over latent dimensions), as the seed writes them.
 
 Choices where the seed is silent (docs/training.md):
 - the FDM's targets z_{t+h} come from an EMA copy of the encoder (decay ``target_ema``) under
@@ -13,6 +14,21 @@ Choices where the seed is silent (docs/training.md):
 - negative sampling (p = 0.1): a sample's actions are swapped with another sample's in the batch
   and the FDM's prediction for them is pushed at least ``negative_margin`` (mean squared error,
   latent units) away from the true future: the dynamics must depend on the actions.
+
+Deviations from the seed, each measured (docs/training.md, "Deviations from the seed"):
+- half of the FDM's training samples (``fdm.inference_share``) sit at the last diffusion step, the
+  pure-noise step that inference runs: uniform steps gave it 1/K of the training, and at the
+  low-noise steps a denoiser reads the answer from its input, so a falling L_for said nothing
+  about the prediction Algorithm 1 uses (measured: 149 times the error of "nothing changes");
+- the FDM predicts the future in the online encoder's space: its target is z_t plus the change the
+  EMA encoder sees, E'(x_{t+h}) - E'(x_t), so "nothing changes" is its zero and an encoder that
+  drifts during training does not count as dynamics;
+- the IDM is trained on the path inference runs: real encoder latents IDM(z_{t+1}, z_{t+1} - z_t),
+  plus the Dream path on detached FDM predictions, so the IDM term never shapes the FDM;
+- the IDM sees the latent beside its difference (a still hand in contact and a still hand in free
+  space have the same zero difference);
+- a geometry head (weight ``loss.geometry``; 0 is the seed's model) asks z^obs for each tracked
+  part's centroid relative to the hand's, in units of ``GEOMETRY_UNIT_M``.
 """
 
 from __future__ import annotations
@@ -24,8 +40,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pipelines.learning.cloud_features import part_centroids
 from pipelines.learning.models.fdm import ForwardDynamicsModel
-from pipelines.learning.models.heads import InverseDifferentialModule, PhaseHead
+from pipelines.learning.models.heads import GeometryHead, InverseDifferentialModule, PhaseHead
 from pipelines.learning.models.point_encoder import ObservationEncoder
 from pipelines.learning.models.vae import ProximityVAE, vae_loss
 from pipelines.learning.normalizer import Normalizer
@@ -55,6 +72,7 @@ class FDMConfig:
     action_embed: int = 16
     horizon: int = 2
     diffusion_steps: int = 100
+    inference_share: float = 0.5   # share of training samples at the last diffusion step, the one inference runs
 
 
 @dataclass
@@ -63,6 +81,7 @@ class LossConfig:
     forward: float = 1.0
     inverse: float = 1.0
     traj: float = 1.0
+    geometry: float = 1.0      # not in the seed: 0 switches the geometry head's loss off
 
 
 @dataclass
@@ -123,6 +142,8 @@ class Stage1Model(nn.Module):
                                         f.diffusion_steps)
         self.idm = InverseDifferentialModule(e.latent, cfg.vae.latent, cfg.idm_hidden)
         self.phase = PhaseHead(e.latent, max(16, e.latent))
+        self.register_buffer("point_part", point_part.clone(), persistent=False)
+        self.geometry = GeometryHead(e.latent, max(1, -int(point_part.min())), max(16, e.latent))
 
     def forward(self, batch: dict[str, torch.Tensor], vae_phase: bool, generator: torch.Generator
                 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -146,6 +167,9 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * m).sum() / m.sum().clamp(min=1.0)
 
 
+GEOMETRY_UNIT_M = 0.05    # the geometry head's errors are measured in 5 cm units
+
+
 def vae_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
     """VAE pre-training loss on every valid frame of the windows."""
     prox = batch["prox"].flatten(0, 1)
@@ -164,9 +188,11 @@ def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generato
     valid = batch["valid"]                                              # (B, 1 + H)
     B = cloud.shape[0]
     device = cloud.device
-    z_t = model.encode(cloud[:, 0], state[:, 0])
+    z_both = model.encode(cloud[:, :2].flatten(0, 1), state[:, :2].flatten(0, 1)).view(B, 2, -1)
+    z_t, z_next = z_both[:, 0], z_both[:, 1]
     with torch.no_grad():
-        targets = model.encode(cloud[:, 1:].flatten(0, 1), state[:, 1:].flatten(0, 1), target=True).view(B, H, -1)
+        seen = model.encode(cloud.flatten(0, 1), state.flatten(0, 1), target=True).view(B, 1 + H, -1)
+        targets = z_t.detach()[:, None] + (seen[:, 1:] - seen[:, :1])      # future in the online space
         mu_prox, _ = model.vae.posterior(batch["prox"][:, 1:].flatten(0, 1))
         mu_prox = mu_prox.view(B, H, -1)
     actions = model.normalizer.normalize("action", action[:, :H])
@@ -174,19 +200,28 @@ def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generato
     actions = torch.where(drop[:, None, None], torch.zeros_like(actions), actions)
 
     loss_for = torch.zeros((), device=device)
-    loss_inv = torch.zeros((), device=device)
-    previous = z_t
+    loss_dream = torch.zeros((), device=device)
+    previous = z_t.detach()
     for h in range(1, H + 1):
         mask = valid[:, 0] & valid[:, h]
         hh = torch.full((B,), h, dtype=torch.long, device=device)
         step = torch.randint(0, cfg.fdm.diffusion_steps, (B,), generator=generator, device=device)
+        last = torch.rand(B, generator=generator, device=device) < cfg.fdm.inference_share
+        step = torch.where(last, torch.full_like(step, cfg.fdm.diffusion_steps - 1), step)
         eps = torch.randn(targets[:, h - 1].shape, generator=generator, device=device)
         pred = model.fdm(model.fdm.noise(targets[:, h - 1], step, eps), step, z_t, actions, hh)
-        loss_for = loss_for + _masked_mean(((pred - targets[:, h - 1]) ** 2).mean(-1), mask)
-        z_prox = model.idm(pred - previous)
-        loss_inv = loss_inv + _masked_mean(((z_prox - mu_prox[:, h - 1]) ** 2).sum(-1), mask)
-        previous = pred
-    loss_for, loss_inv = loss_for / H, loss_inv / H
+        loss_for = loss_for + _masked_mean(((pred - targets[:, h - 1]) ** 2).sum(-1), mask)
+        z_dream = model.idm(pred.detach(), previous)          # the Dream path; never shapes the FDM
+        loss_dream = loss_dream + _masked_mean(((z_dream - mu_prox[:, h - 1]) ** 2).sum(-1), mask)
+        previous = pred.detach()
+    loss_for, loss_dream = loss_for / H, loss_dream / H
+    z_real = model.idm(z_next, z_t)                           # the Normal path: real encoder latents
+    loss_real = _masked_mean(((z_real - mu_prox[:, 0]) ** 2).sum(-1), valid[:, 0] & valid[:, 1])
+    loss_inv = (loss_real + loss_dream) / 2
+
+    geo_target = part_centroids(cloud[:, 0], model.point_part) / GEOMETRY_UNIT_M
+    geo_err = ((model.geometry(z_t) - torch.nan_to_num(geo_target)) ** 2).sum((-1, -2))
+    loss_geo = _masked_mean(geo_err, valid[:, 0] & torch.isfinite(geo_target).all(-1).all(-1))
 
     neg = (torch.rand(B, generator=generator, device=device) < cfg.negative_sampling) & valid[:, 0] & valid[:, 1]
     loss_neg = torch.zeros((), device=device)
@@ -194,17 +229,17 @@ def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generato
         perm = torch.randperm(B, generator=generator, device=device)
         h1 = torch.ones(B, dtype=torch.long, device=device)
         wrong = model.fdm.predict(z_t, actions[perm], h1)
-        err = ((wrong - targets[:, 0]) ** 2).mean(-1)
+        err = ((wrong - targets[:, 0]) ** 2).mean(-1)  # per dimension: the margin's unit
         loss_neg = _masked_mean(F.relu(cfg.negative_margin - err), neg & (perm != torch.arange(B, device=device)))
 
     logit = model.phase(z_t)
     loss_traj = _masked_mean(F.binary_cross_entropy_with_logits(logit, batch["traj"][:, 0], reduction="none"),
                              valid[:, 0])
     w = cfg.loss
-    total = w.forward * (loss_for + loss_neg) + w.inverse * loss_inv + w.traj * loss_traj
+    total = w.forward * (loss_for + loss_neg) + w.inverse * loss_inv + w.traj * loss_traj + w.geometry * loss_geo
     with torch.no_grad():
         acc = _masked_mean(((logit > 0).float() == batch["traj"][:, 0]).float(), valid[:, 0])
         z_std = z_t[valid[:, 0]].std(dim=0).mean() if int(valid[:, 0].sum()) > 1 else torch.zeros(())
-    parts = {"forward": loss_for, "inverse": loss_inv, "traj": loss_traj, "negative": loss_neg, "phase_acc": acc,
-             "z_std": z_std}
+    parts = {"forward": loss_for, "inverse": loss_inv, "inverse_real": loss_real, "inverse_dream": loss_dream,
+             "traj": loss_traj, "geometry": loss_geo, "negative": loss_neg, "phase_acc": acc, "z_std": z_std}
     return total, {k: v.item() for k, v in parts.items()}

@@ -23,7 +23,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from pipelines.errors import PdxError
+from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
 from pipelines.learning.diffusion import NoiseSchedule
+from pipelines.learning.latents import rollout_proximity
 from pipelines.learning.models.point_encoder import ObservationEncoder
 from pipelines.learning.models.transformer_denoiser import TransformerDenoiser
 from pipelines.learning.models.unet_denoiser import UnetDenoiser
@@ -77,6 +79,9 @@ class PolicyConfig:
     unet_kernel: int = 5
     unet_groups: int = 8
     state_condition: bool = False   # also condition the denoiser on the normalised robot state (docs/training.md)
+    proximity_source: str = "idm"   # "idm": train on the IDM estimate the controller computes; "vae": the seed's
+    geometry_condition: bool = False  # also condition on the cloud's part centroids (docs/training.md)
+    future_proximity: bool = True   # proximity tokens along the action horizon, FDM-predicted (docs/training.md)
 
 
 @dataclass
@@ -162,6 +167,8 @@ class Stage2Policy(nn.Module):
         if not 1 <= p.action_horizon <= p.horizon - p.obs_horizon + 1:
             raise PdxError(f"policy.action_horizon must lie in 1..{p.horizon - p.obs_horizon + 1} "
                            f"(horizon {p.horizon}, obs_horizon {p.obs_horizon})")
+        if p.proximity_source not in ("idm", "vae"):
+            raise PdxError(f"policy.proximity_source must be 'idm' or 'vae', got '{p.proximity_source}'")
         self.normalizer = normalizer
         if self.variant.pretrained:
             if stage1 is None:
@@ -178,13 +185,21 @@ class Stage2Policy(nn.Module):
             obs_dim, prox_dim = e.latent, 0
         if p.state_condition:
             obs_dim += state_dim
+        layout = torch.zeros(0, dtype=torch.long)       # the point parts the cloud geometry is computed over
+        if p.geometry_condition:
+            layout = (stage1.point_part if stage1 is not None else point_part).clone()
+            obs_dim += geometry_dim(layout)
+        self.register_buffer("geometry_part", layout, persistent=False)
         self.noise = NoiseSchedule(p.train_steps, p.inference_steps)
+        self.future_steps = p.horizon - p.obs_horizon if p.future_proximity and self.variant.proximity else 0
+        prox_tokens = p.obs_horizon + self.future_steps
         if self.variant.backbone == "transformer":
             self.denoiser: nn.Module = TransformerDenoiser(action_dim, obs_dim, prox_dim, p.horizon, p.obs_horizon,
-                                                           p.layers, p.heads, p.embed, p.dropout, self.variant.causal)
+                                                           p.layers, p.heads, p.embed, p.dropout, self.variant.causal,
+                                                           prox_tokens)
         else:
-            self.denoiser = UnetDenoiser(action_dim, obs_dim, prox_dim, p.obs_horizon, p.unet_base, 3, p.unet_kernel,
-                                         p.unet_groups)
+            self.denoiser = UnetDenoiser(action_dim, obs_dim, prox_dim, p.obs_horizon, prox_tokens, p.unet_base, 3,
+                                         p.unet_kernel, p.unet_groups)
         self.action_dim = action_dim
         # alpha, tau, warm (1/0) of the gate schedule at the last training step: used at inference
         self.register_buffer("gate_state", torch.tensor([0.0, cfg.gate.tau_start, 1.0]))
@@ -214,9 +229,21 @@ class Stage2Policy(nn.Module):
             z = self.encoder(self.normalizer.normalize("point_cloud", c), self.normalizer.normalize("state", s))
         return z.view(*lead, -1)
 
+    def observation_geometry(self, cloud: torch.Tensor) -> torch.Tensor | None:
+        """The raw cloud geometry (..., G) a ``geometry_condition`` policy is conditioned on, else None."""
+        return cloud_geometry(cloud, self.geometry_part) if self.cfg.policy.geometry_condition else None
+
     def proximity_from_idm(self, z: torch.Tensor, z_before: torch.Tensor) -> torch.Tensor:
         """The inference path: z^prox estimated by the stage-1 IDM from the latent difference."""
-        return self.stage1.idm(z - z_before)
+        return self.stage1.idm(z, z_before)
+
+    def with_future_proximity(self, z_prox: torch.Tensor, z_now: torch.Tensor) -> torch.Tensor:
+        """The proximity tokens (B, T_o + F, P): those of the observation frames (B, T_o, P) and, with
+        ``policy.future_proximity``, the F = T - T_o frames after the current latent z_now (B, D), predicted
+        by the frozen FDM and IDM (latents.rollout_proximity) — the same computation in training and inference."""
+        if not self.future_steps:
+            return z_prox
+        return torch.cat([z_prox, rollout_proximity(self.stage1, z_now, self.future_steps)], dim=1)
 
     def proximity_from_vae(self, prox: torch.Tensor) -> torch.Tensor:
         """The training path: the frozen VAE's posterior mean of the measured region proximity."""
@@ -229,32 +256,38 @@ class Stage2Policy(nn.Module):
         p_int = torch.full_like(logit, 0.5) if bool(warm > 0.5) else torch.sigmoid(logit / tau)
         return p_int, 1 - alpha + alpha * p_int
 
-    def condition(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, state: torch.Tensor | None = None
-                  ) -> Conditioning:
+    def condition(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, state: torch.Tensor | None = None,
+                  geometry: torch.Tensor | None = None) -> Conditioning:
         """Gate the proximity tokens and build the backbone's condition. z_obs (B, T_o, D), z_prox (B, T_o, P);
-        ``state`` (B, T_o, S) radians, raw: needed (and only used) with ``policy.state_condition``."""
+        ``state`` (B, T_o, S) radians, raw: needed (and only used) with ``policy.state_condition``;
+        ``geometry`` (B, T_o, G) metres, raw (``observation_geometry``): with ``policy.geometry_condition``."""
         p_int = gate = None
         if self.variant.proximity and self.variant.gate:
             p_int, gate = self.interaction_gate(z_obs)
-            z_prox = gate[..., None] * z_prox
+            future = z_prox.shape[1] - gate.shape[1]       # predicted frames take the current frame's gate
+            z_prox = torch.cat([gate, gate[:, -1:].expand(-1, future)], dim=1)[..., None] * z_prox
         obs = z_obs
         if self.cfg.policy.state_condition:
             if state is None:
                 raise PdxError("this policy is conditioned on the robot state (policy.state_condition): pass the state")
             obs = torch.cat([z_obs, self.normalizer.normalize("state", state)], dim=-1)
+        if self.cfg.policy.geometry_condition:
+            if geometry is None:
+                raise PdxError("this policy is conditioned on the cloud geometry (policy.geometry_condition): pass it")
+            obs = torch.cat([obs, torch.nan_to_num(self.normalizer.normalize("geometry", geometry))], dim=-1)
         return Conditioning(self.denoiser.prepare(obs, z_prox if self.variant.proximity else None), p_int, gate)
 
     # ------------------------------------------------------------------ diffusion
 
     def loss(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, action: torch.Tensor,
-             generator: torch.Generator | None, state: torch.Tensor | None = None
-             ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+             generator: torch.Generator | None, state: torch.Tensor | None = None,
+             geometry: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_diff + lambda_gate L_gate for raw actions (B, T, A); ``state`` as in ``condition``."""
         x0 = self.normalizer.normalize("action", action)
         B = len(x0)
         k = torch.randint(0, self.noise.train_steps, (B,), generator=generator, device=x0.device)
         eps = torch.randn(x0.shape, generator=generator, device=x0.device)
-        c = self.condition(z_obs, z_prox, state)
+        c = self.condition(z_obs, z_prox, state, geometry)
         pred, _ = self.denoiser(self.noise.add_noise(x0, eps, k), k, c.cond)
         diff = F.mse_loss(pred, eps)
         gate_loss = gate_entropy_loss(c.p_int, self.cfg.gate.eps) if c.p_int is not None else torch.zeros_like(diff)

@@ -33,7 +33,7 @@ from pipelines.errors import PdxError
 from pipelines.learning.config import flatten, override
 from pipelines.learning.data import FrameStore, split_episodes, split_frames
 from pipelines.learning.ema import EMA
-from pipelines.learning.latents import frame_latents
+from pipelines.learning.latents import frame_latents, rollout_proximity
 from pipelines.learning.normalizer import Normalizer
 from pipelines.learning.sampler import make_windows
 from pipelines.learning.stage1 import Stage1Config, Stage1Model
@@ -100,14 +100,19 @@ class PolicyWindows(torch.utils.data.Dataset):
 
 
 def window_conditions(policy: Stage2Policy, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None
-                      ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
-    """z^obs (B, T_o, D), z^prox (B, T_o, P) (None without proximity) and the raw states (B, T_o, S) of a
-    batch of windows."""
+                      ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
+    """z^obs (B, T_o, D), z^prox (B, T_o, P) (None without proximity), the raw states (B, T_o, S) and the
+    raw cloud geometry (B, T_o, G) (None unless ``policy.geometry_condition``) of a batch of windows."""
     obs = batch["frames"][:, :policy.cfg.policy.obs_horizon]
     if latents is None:
-        return policy.encode(batch["point_cloud"], batch["state"]), None, batch["state"]
-    z_prox = latents["z_prox"][obs] if policy.variant.proximity else None
-    return latents["z_obs"][obs], z_prox, latents["state"][obs]
+        cloud = batch["point_cloud"]
+        return policy.encode(cloud, batch["state"]), None, batch["state"], policy.observation_geometry(cloud)
+    source = "z_idm" if policy.cfg.policy.proximity_source == "idm" else "z_prox"
+    z_prox = latents[source][obs] if policy.variant.proximity else None
+    if z_prox is not None and policy.future_steps:
+        z_prox = torch.cat([z_prox, latents["z_future"][obs[:, -1]]], dim=1)
+    geometry = latents["geometry"][obs] if policy.cfg.policy.geometry_condition else None
+    return latents["z_obs"][obs], z_prox, latents["state"][obs], geometry
 
 
 class _Step(torch.nn.Module):
@@ -119,8 +124,8 @@ class _Step(torch.nn.Module):
 
     def forward(self, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None,
                 generator: torch.Generator) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        z_obs, z_prox, state = window_conditions(self.policy, batch, latents)
-        return self.policy.loss(z_obs, z_prox, batch["action"], generator, state)
+        z_obs, z_prox, state, geometry = window_conditions(self.policy, batch, latents)
+        return self.policy.loss(z_obs, z_prox, batch["action"], generator, state, geometry)
 
 
 def check_stage1_fits(stage1: Artifact, dataset: Artifact, what: str = "stage-1 model") -> None:
@@ -176,8 +181,8 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     torch.manual_seed(cfg.optim.seed)
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
     store = train.store or FrameStore(art)
-    normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows))
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
+    normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=point_part)
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
     stage1 = load_stage1(stage1_path, str(device)) if s1_art is not None else None
     policy = Stage2Policy(cfg, action_dim, normalizer, stage1, point_part, state_dim).to(device)
@@ -186,6 +191,8 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     latents = None
     if stage1 is not None:
         latents = frame_latents(stage1, store, art.array("meta/episode_ends")[...], device)
+        if policy.future_steps:     # the FDM-predicted proximity after each frame, once (stage 1 is frozen)
+            latents["z_future"] = rollout_proximity(stage1, latents["z_obs"], policy.future_steps)
     step_model, sampler = wrap_distributed(_Step(policy), train, dist_info, cfg.optim.seed)
     ema = EMA(policy, cfg.optim.ema_power)
     params = [q for q in policy.parameters() if q.requires_grad]
@@ -277,13 +284,13 @@ def evaluate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch
     p = policy.cfg.policy
     for batch in loader(data, 256, False, torch.Generator().manual_seed(0)):
         batch = to_device(batch, device)
-        z_obs, z_prox, state = window_conditions(policy, batch, latents)
-        _, parts = policy.loss(z_obs, z_prox, batch["action"], g, state)
+        z_obs, z_prox, state, geometry = window_conditions(policy, batch, latents)
+        _, parts = policy.loss(z_obs, z_prox, batch["action"], g, state, geometry)
         B = len(batch["action"])
         loss_sum += float(parts["diffusion"]) * B
         n += B
         if m < sampled:
-            x, _ = policy.sample(policy.condition(z_obs, z_prox, state), g, B)
+            x, _ = policy.sample(policy.condition(z_obs, z_prox, state, geometry), g, B)
             start = p.obs_horizon - 1
             target = policy.normalizer.normalize("action", batch["action"])[:, start:start + p.action_horizon]
             mse_sum += float(((x[:, start:start + p.action_horizon] - target) ** 2).mean()) * B

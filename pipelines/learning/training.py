@@ -20,6 +20,7 @@ import numpy as np
 import torch
 
 from pipelines.errors import PdxError
+from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
 from pipelines.learning.data import FrameStore
 from pipelines.learning.normalizer import Normalizer, StreamingStats
 
@@ -117,20 +118,32 @@ def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str,
     return {k: v.to(device) for k, v in batch.items()}
 
 
-def fit_dataset_normalizer(store: FrameStore, frames: np.ndarray, chunk: int = 256) -> Normalizer:
-    """Point clouds: gaussian per coordinate over all points; state and action: limits -> [-1, 1].
+STATE_MIN_HALF_RANGE = 0.05   # rad or m: the state normaliser's smallest half-range (docs/training.md)
+
+
+def fit_dataset_normalizer(store: FrameStore, frames: np.ndarray, chunk: int = 256,
+                           point_part: torch.Tensor | None = None) -> Normalizer:
+    """Point clouds: gaussian per coordinate over all points; state and action: limits -> [-1, 1] (the
+    state's half-ranges at least ``STATE_MIN_HALF_RANGE``);
+    with ``point_part`` also the cloud geometry (stage1.cloud_geometry): gaussian per feature.
     ``frames``: boolean mask (T,) of the frames to fit on (the valid training frames)."""
     index = np.flatnonzero(frames)
     stats = {"point_cloud": StreamingStats(3), "state": StreamingStats(store.arrays["state"].shape[1]),
              "action": StreamingStats(store.arrays["action"].shape[1])}
+    if point_part is not None:
+        stats["geometry"] = StreamingStats(geometry_dim(point_part))
     for s in range(0, len(index), chunk):
         f = store.frames(index[s:s + chunk])
+        if point_part is not None:
+            f["geometry"] = cloud_geometry(torch.from_numpy(f["point_cloud"].astype(np.float32)), point_part).numpy()
         for key, st in stats.items():
             st.update(f[key])
     norm = Normalizer()
     norm.fit("point_cloud", stats["point_cloud"], "gaussian")
-    norm.fit("state", stats["state"], "limits")
+    norm.fit("state", stats["state"], "limits", min_half=STATE_MIN_HALF_RANGE)
     norm.fit("action", stats["action"], "limits")
+    if point_part is not None:
+        norm.fit("geometry", stats["geometry"], "gaussian")
     return norm
 
 

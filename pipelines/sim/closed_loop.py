@@ -37,10 +37,10 @@ from pipelines.artifacts import (
     open_artifact,
     plan_output,
 )
-from pipelines.dataset import BuildRequest, Scene, build_scene, compute_frames, phase_label
+from pipelines.dataset import Scene, compute_frames, phase_label, scene_of_dataset
 from pipelines.errors import PdxError, input_error
 from pipelines.evaluation.controller import DREAM, DreamController
-from pipelines.evaluation.offline import EvalConfig, calibrate_tau_dyn, evaluation_label
+from pipelines.evaluation.offline import EvalConfig, TauCalibration, calibrate_tau_dyn, evaluation_label
 from pipelines.learning.data import FrameStore, split_episodes
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
@@ -63,6 +63,7 @@ class SimEvalConfig:
     occlusion_episodes: int | None = None     # default: all of the first seed's episodes
     dream: bool = True
     tau_dyn: float | None = None
+    tau_rule: str = "ee-1cm"                  # as pdx eval's (docs/evaluation.md)
     frames: int = 2                           # rollouts drawn as frame strips (needs rendering); 0: none
     threads: int = 1                          # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
 
@@ -81,6 +82,10 @@ class SimEvalConfig:
         return spec
 
 
+def _finite(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
 def env_seed(seed: int, k: int) -> int:
     """Environment seed of evaluation episode ``k`` of seed block ``seed``."""
     return EVAL_SEED_BASE + 1000 * seed + k
@@ -94,31 +99,14 @@ def dataset_path_of(policy_art: Artifact) -> Path:
 
 
 def scene_from_dataset(dataset: Artifact, task: str) -> Scene:
-    """The build-dataset scene of ``dataset`` (same hand model, objects, samples, regions), checked against
-    the dataset's stored hand samples; the dataset must have been recorded in ``task``."""
+    """The build-dataset scene of ``dataset`` (:func:`pipelines.dataset.scene_of_dataset`); the dataset must
+    have been recorded in ``task``."""
     sources = [str(e.get("source", "")) for e in dataset.root["meta"].attrs["episodes"]]
     if not all(s.startswith(f"sim:{task}:") for s in sources):
         other = next(s for s in sources if not s.startswith(f"sim:{task}:"))
         raise input_error(dataset.path, f"the policy's dataset was not recorded in task {task} (episode source "
                                         f"'{other}')")
-    roles = {i.role: Path(i.path) for i in dataset.meta.inputs}
-    for role in ["hand"] + [r for r in roles if r.startswith("object[")]:
-        if not roles[role].exists():
-            raise input_error(roles[role], f"the dataset's {role} input is missing (run from the folder "
-                                           "build-dataset ran in)")
-    p = dataset.meta.params
-    objects = tuple((r[len("object["):-1], path) for r, path in roles.items() if r.startswith("object["))
-    req = BuildRequest(episodes=roles["episodes"], objects=objects, hand=roles["hand"], regions=roles.get("regions"),
-                       sigma_m=p["sigma_m"], tau_palm=p["tau_palm"], hand_points=p["hand_points"],
-                       object_points=p["object_points"], geometry=p["geometry"], hand_root=p["hand_root"],
-                       inside_test=p["inside_test"], seed=p["seed"])
-    meta = dataset.root["meta"].attrs
-    scene = build_scene(req, list(meta["joint_names"]), list(meta["object_names"]))
-    stored = dataset.array("meta/hand_points_link")[...]
-    if stored.shape != scene.samples.points.shape or not np.allclose(stored, scene.samples.points, atol=1e-6):
-        raise input_error(roles["hand"], "hand samples differ from the ones the dataset was built with "
-                                         "(the hand model changed since)")
-    return scene
+    return scene_of_dataset(dataset)
 
 
 @dataclass
@@ -182,13 +170,13 @@ class SimEvalOutcome:
     strips: list[Path] = dataclasses.field(default_factory=list)
 
 
-def _tau(policy: Stage2Policy, dataset: Artifact, cfg: SimEvalConfig, say: Progress) -> tuple[float, float, float]:
+def _tau(policy: Stage2Policy, dataset: Artifact, scene: Scene, cfg: SimEvalConfig, say: Progress) -> TauCalibration:
     """tau_dyn calibrated on the dataset's validation episodes, as ``pdx eval`` does offline."""
     store = FrameStore(dataset)
     bounds = episode_bounds(dataset.array("meta/episode_ends")[...])
     data = {int(e): store.frames(np.arange(*bounds[int(e)])) for e in split_episodes(dataset, "val")}
-    ecfg = EvalConfig(tau_dyn=cfg.tau_dyn, dream=cfg.dream)
-    return calibrate_tau_dyn(policy, data, dataset.array("meta/point_part")[...], ecfg, say)
+    ecfg = EvalConfig(tau_dyn=cfg.tau_dyn, tau_rule=cfg.tau_rule, dream=cfg.dream)
+    return calibrate_tau_dyn(policy, data, dataset.array("meta/point_part")[...], ecfg, say, scene)
 
 
 def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path: Path | None = None,
@@ -215,7 +203,8 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
     try:
         _check_robot(pol_art, dataset, robot)
         policy = load_policy(policy_path)
-        tau, tau_pct, tau_1cm = _tau(policy, dataset, cfg, say)
+        cal = _tau(policy, dataset, scene, cfg, say)
+        tau = cal.tau
         tau_palm = float(dataset.meta.params["tau_palm"])
         start = time.perf_counter()
         S, E = len(cfg.seeds), cfg.episodes
@@ -249,10 +238,15 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
             frames = round(d / robot.dt)
             for mi, dream in enumerate((False, True)):
                 ctrl = DreamController(policy, tau, dream=dream, seed=cfg.seeds[0])
+                inside = []
                 for k in range(n_occ):
                     ep = sim_rollout(robot, scene, ctrl, env_seed(cfg.seeds[0], k), tau_palm, occlusion_frames=frames)
                     occ[di, mi, k] = ep.rollout.success(cfg.success, spec)
-                occ_rows.append({"duration_s": d, "dream": dream, "success": float(occ[di, mi].mean())})
+                    if ep.onset is not None:
+                        inside.append(float(ep.dream[ep.onset:ep.onset + frames].mean()))
+                occ_rows.append({"duration_s": d, "dream": dream, "success": float(occ[di, mi].mean()),
+                                 "occluded_episodes": len(inside),
+                                 "dream_fraction_during": float(np.mean(inside)) if inside else None})
             say(f"occlusion {d:g} s: success {occ[di, 0].mean():.0%} (Dream off) / {occ[di, 1].mean():.0%} (on)")
     finally:
         robot.close()
@@ -267,8 +261,8 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
         "success_per_seed": [float(x) for x in per_seed],
         f"success_mean_{other_rule}": float(success_other.mean(axis=1).mean()),
         "goal_steps_mean": float(goal_steps.mean()), "dream_fraction": float(dream_frac.mean()),
-        "tau_dyn": tau if np.isfinite(tau) else None, "tau_dyn_percentile": tau_pct if np.isfinite(tau_pct) else None,
-        "tau_dyn_1cm": tau_1cm if np.isfinite(tau_1cm) else None,
+        "tau_dyn": _finite(tau), "tau_dyn_rule": cal.rule, "tau_dyn_percentile": _finite(cal.percentile),
+        "tau_dyn_object_1cm": _finite(cal.object_1cm), "tau_dyn_ee_1cm": _finite(cal.ee_1cm),
         "occlusion": occ_rows, "wall_s": wall, "wall_s_per_episode": wall / (S * E),
         "controller_step_ms_median": float(np.median(steps) * 1e3),
     }

@@ -4,7 +4,8 @@
   tendons, actuators), collision geometry only (primitives: no mesh files), in the world frame
   of the task, which is the robot base frame of the recorded episodes.
 - ``<object>.zarr``: one ``calibrated-object`` artifact per tracked body: its collision geoms as one
-  mesh in the body frame, metres (κ = 1, method ``known-geometry``).
+  mesh in the body frame, metres (κ = 1, method ``known-geometry``); one per goal site too: the
+  site's marker sphere (Relocate's target, radius its ``size``) in the site frame.
 """
 
 from __future__ import annotations
@@ -64,6 +65,11 @@ def body_mesh(mujoco: Any, model: Any, body: int) -> trimesh.Trimesh:
     return trimesh.util.concatenate(parts)
 
 
+def site_mesh(model: Any, site: int) -> trimesh.Trimesh:
+    """A goal site's marker as a sphere of the site's radius in the site frame, metres."""
+    return trimesh.creation.icosphere(subdivisions=3, radius=float(model.site_size[site, 0]))
+
+
 def export_assets(robot: SimRobot, out: Path, force: bool = False) -> dict[str, Path]:
     """Write ``hand.xml`` and one calibrated-object artifact per tracked object into folder ``out``.
 
@@ -79,10 +85,13 @@ def export_assets(robot: SimRobot, out: Path, force: bool = False) -> dict[str, 
         tmp.write_text(text)
         tmp.replace(hand)
     paths = {"hand": hand}
-    for name, body in zip(robot.spec.objects, robot.object_ids, strict=True):
-        mesh = body_mesh(mj, robot.model, body)
+    meshes = [(name, body_mesh(mj, robot.model, body), "body")
+              for name, body in zip(robot.spec.objects, robot.object_ids, strict=True)]
+    meshes += [(name, site_mesh(robot.model, site), "site")
+               for name, site in zip(robot.spec.goals, robot.goal_ids, strict=True)]
+    for name, mesh, element in meshes:
         path = out / f"{name}.zarr"
-        params = {"task": robot.spec.name, "body": name, "mujoco": mj.__version__}
+        params = {"task": robot.spec.name, element: name, "mujoco": mj.__version__}
         plan = plan_output(path, CALIBRATED_OBJECT, params, [file_input("task-model", model_file)], force)
         if not plan.up_to_date:
             with ArtifactWriter(plan) as w:

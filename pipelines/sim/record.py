@@ -97,10 +97,10 @@ def _episode(spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list
     summary = {"frames": T, "rate_hz": 1.0 / dt, "duration_s": (T - 1) * dt, "duplicates": {}, "non_monotonic": {},
                "seed": seed, "goal_steps": int(r.achieved.sum()),
                "objects": {n: {"samples": T, "outliers": 0, "non_rigid": 0, "repaired": 0, "invalid_frames": 0}
-                           for n in spec.objects}}
+                           for n in spec.tracked}}
     return Episode(source=f"sim:{spec.name}:seed={seed}", digest="sha256:" + h.hexdigest(),
                    timestamp=np.arange(T) * dt, joint_pos=r.joint_pos, action=r.action, object_pose=r.object_pose,
-                   pose_valid=np.ones((T, len(spec.objects)), bool), joint_names=list(joint_names),
+                   pose_valid=np.ones((T, len(spec.tracked)), bool), joint_names=list(joint_names),
                    action_names=list(joint_names), summary=summary)
 
 
@@ -143,15 +143,16 @@ def run_record(req: RecordRequest, out: Path, assets: Path, force: bool = False,
         tries = seed - req.seed
         flags = split_flags([], len(kept), req.val_fraction, req.split_seed)
         with ArtifactWriter(plan) as w:
-            write_episodes(w, kept, flags, list(spec.objects), POSES_FRAME)
-            w.attrs(task=spec.name, expert_tries=tries, expert_success=len(kept) / tries)
+            write_episodes(w, kept, flags, list(spec.tracked), POSES_FRAME)
+            w.attrs(task=spec.name, expert_tries=tries, expert_success=len(kept) / tries, goals=list(spec.goals))
         return RecordOutcome(out, False, paths, tries, len(kept))
     finally:
         robot.close()
 
 
-def build_dataset_hint(out: Path, paths: dict[str, Path], tau: float) -> str:
+def build_dataset_hint(out: Path, paths: dict[str, Path], tau: float, goals: tuple[str, ...] = ()) -> str:
     """The ``pdx build-dataset`` command that turns the recording into a dataset."""
     objects = " ".join(f"--object {name}={p}" for name, p in paths.items() if name != "hand")
-    return (f"pdx build-dataset {out} {objects} --hand {paths['hand']} --hand-root {SAMPLE_ROOT} --tau {tau:g} "
-            f"-o {out.with_name(out.stem + '-dataset.zarr')}")
+    goal = "".join(f" --goal {g}" for g in goals)
+    return (f"pdx build-dataset {out} {objects}{goal} --hand {paths['hand']} --hand-root {SAMPLE_ROOT} "
+            f"--tau {tau:g} -o {out.with_name(out.stem + '-dataset.zarr')}")

@@ -51,6 +51,12 @@ class SimRobot:
             if b < 0:
                 raise PdxError(f"task {spec.name}: the simulator model has no body '{body}'")
             self.object_ids.append(b)
+        self.goal_ids = []
+        for site in spec.goals:
+            s = mj.mj_name2id(m, mj.mjtObj.mjOBJ_SITE, site)
+            if s < 0:
+                raise PdxError(f"task {spec.name}: the simulator model has no site '{site}'")
+            self.goal_ids.append(s)
         self.scratch = mj.MjData(m)
         self.steps = 0
 
@@ -74,11 +80,15 @@ class SimRobot:
         return self.observe()
 
     def observe(self) -> Observation:
+        """Joint positions and the poses of the tracked objects, then of the goal sites (base frame)."""
         d = self.data
-        poses = np.zeros((len(self.object_ids), 4, 4))
+        n = len(self.object_ids)
+        poses = np.zeros((n + len(self.goal_ids), 4, 4))
         poses[:, 3, 3] = 1.0
-        poses[:, :3, :3] = d.xmat[self.object_ids].reshape(-1, 3, 3)
-        poses[:, :3, 3] = d.xpos[self.object_ids]
+        poses[:n, :3, :3] = d.xmat[self.object_ids].reshape(-1, 3, 3)
+        poses[:n, :3, 3] = d.xpos[self.object_ids]
+        poses[n:, :3, :3] = d.site_xmat[self.goal_ids].reshape(-1, 3, 3)
+        poses[n:, :3, 3] = d.site_xpos[self.goal_ids]
         return Observation(d.qpos[self.qadr].copy(), poses)
 
     def step(self, targets: np.ndarray) -> bool:

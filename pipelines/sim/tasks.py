@@ -26,6 +26,12 @@ class TaskSpec:
     success_steps: int = 25                      # "steps" rule: goal achieved on more than this many steps
     episode_steps: int = 200                     # env steps (100 Hz)
     tau_palm: float = 0.05                       # phase threshold suggested for build-dataset (docs/sim.md)
+    goals: tuple[str, ...] = ()                  # MuJoCo sites tracked as goal markers, after the objects
+
+    @property
+    def tracked(self) -> tuple[str, ...]:
+        """Every tracked name in episodes' order: the objects, then the goal markers."""
+        return self.objects + self.goals
 
 
 # Servo gains: translations Kp 800 / Kd 80; rotations Kp 800 / Kd 10; the last forearm rotation Kp 200
@@ -35,7 +41,8 @@ _SLIDE, _HINGE, _ROLL = (800.0, 80.0), (800.0, 10.0), (200.0, 10.0)
 TASKS: dict[str, TaskSpec] = {
     "relocate": TaskSpec(
         "relocate", "AdroitHandRelocate-v1", ("Object",),
-        {"ARTx": _SLIDE, "ARTy": _SLIDE, "ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL}),
+        {"ARTx": _SLIDE, "ARTy": _SLIDE, "ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL},
+        goals=("target",)),
     "door": TaskSpec(
         "door", "AdroitHandDoor-v1", ("door", "latch"),
         {"ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL}, tau_palm=0.01),

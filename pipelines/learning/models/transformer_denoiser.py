@@ -3,12 +3,13 @@
 Tokens: the T noised actions (linear embedding + learned position + the diffusion-step
 embedding). Memory, computed once per policy step and shared by every denoising step: T_o
 observation tokens (z^obs of frames 0..T_o-1, globally visible) and, unless the variant drops them,
-T_o proximity tokens (the gated z^prox of the same frames). Pre-LayerNorm decoder layers: masked
+L proximity tokens: the gated z^prox of the observation frames and, with proximity along the
+horizon, of the frames after (predicted by the FDM). Pre-LayerNorm decoder layers: masked
 self-attention over the actions, cross-attention to the memory, MLP.
 
-Time mapping (window frames): action step s is the action of window frame s, observation and
-proximity token j belong to frame j (j < T_o; frame T_o - 1 is the current one). The causal
-memory mask lets action step s see proximity token j only when j <= s; with causal
+Time mapping (window frames): action step s is the action of window frame s, observation token
+j belongs to frame j (j < T_o; frame T_o - 1 is the current one), proximity token j to frame j
+(j < L). The causal memory mask lets action step s see proximity token j only when j <= s; with causal
 self-attention (diffusion_policy's ``causal_attn``) no information from a later proximity token
 reaches an earlier action step through another token. Masks are registered boolean buffers,
 True = may attend (the ``scaled_dot_product_attention`` convention).
@@ -25,14 +26,17 @@ from torch import nn
 from pipelines.learning.models.fdm import timestep_embedding
 
 
-def memory_mask(horizon: int, obs_horizon: int, proximity: bool, causal: bool) -> torch.Tensor:
-    """(T, M) allowed-mask: observation columns always; proximity column j iff j <= s (when causal)."""
+def memory_mask(horizon: int, obs_horizon: int, proximity: bool, causal: bool, prox_tokens: int | None = None
+                ) -> torch.Tensor:
+    """(T, M) allowed-mask: observation columns always; proximity column j (of ``prox_tokens``, default
+    T_o) iff j <= s (when causal)."""
     obs = torch.ones(horizon, obs_horizon, dtype=torch.bool)
     if not proximity:
         return obs
+    L = obs_horizon if prox_tokens is None else prox_tokens
     s = torch.arange(horizon)[:, None]
-    j = torch.arange(obs_horizon)[None, :]
-    prox = (j <= s) if causal else torch.ones(horizon, obs_horizon, dtype=torch.bool)
+    j = torch.arange(L)[None, :]
+    prox = (j <= s) if causal else torch.ones(horizon, L, dtype=torch.bool)
     return torch.cat([obs, prox], dim=1)
 
 
@@ -89,7 +93,8 @@ class TransformerDenoiser(nn.Module):
     """epsilon_theta(A_k, k | z^obs, z^prox): ``prepare`` builds the memory, ``forward`` denoises."""
 
     def __init__(self, action_dim: int, obs_dim: int, prox_dim: int, horizon: int, obs_horizon: int, layers: int = 8,
-                 heads: int = 8, dim: int = 256, dropout: float = 0.1, causal: bool = True) -> None:
+                 heads: int = 8, dim: int = 256, dropout: float = 0.1, causal: bool = True,
+                 prox_tokens: int | None = None) -> None:
         super().__init__()
         if dim % heads:
             raise ValueError(f"embedding {dim} is not divisible by {heads} heads")
@@ -99,19 +104,20 @@ class TransformerDenoiser(nn.Module):
         self.time = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
         self.obs_in = nn.Linear(obs_dim, dim)
         self.prox_in = nn.Linear(prox_dim, dim) if self.proximity else None
-        memory = obs_horizon * (2 if self.proximity else 1)
+        prox_tokens = obs_horizon if prox_tokens is None else prox_tokens
+        memory = obs_horizon + (prox_tokens if self.proximity else 0)
         self.memory_position = nn.Parameter(torch.zeros(1, memory, dim))
         self.memory_mlp = nn.Sequential(nn.Linear(dim, 4 * dim), nn.Mish(), nn.Linear(4 * dim, dim))
         self.layers = nn.ModuleList(DecoderLayer(dim, heads, dropout) for _ in range(layers))
         self.out_norm = nn.LayerNorm(dim)
         self.out = nn.Linear(dim, action_dim)
         self.register_buffer("self_allowed", self_mask(horizon, causal))
-        self.register_buffer("memory_allowed", memory_mask(horizon, obs_horizon, self.proximity, causal))
+        self.register_buffer("memory_allowed", memory_mask(horizon, obs_horizon, self.proximity, causal, prox_tokens))
         nn.init.normal_(self.position, std=0.02)
         nn.init.normal_(self.memory_position, std=0.02)
 
     def prepare(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None) -> list[tuple[torch.Tensor, torch.Tensor]]:
-        """Per-layer memory K/V from z^obs (B, T_o, D) and gated z^prox (B, T_o, P) (None without proximity)."""
+        """Per-layer memory K/V from z^obs (B, T_o, D) and gated z^prox (B, L, P) (None without proximity)."""
         tokens = [self.obs_in(z_obs)]
         if self.proximity:
             tokens.append(self.prox_in(z_prox))

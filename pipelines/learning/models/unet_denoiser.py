@@ -38,13 +38,13 @@ class FiLMResBlock(nn.Module):
 class UnetDenoiser(nn.Module):
     """epsilon_theta(A_k, k | z^obs, z^prox) over (B, T, A) with channels (base, 2 base, 4 base)."""
 
-    def __init__(self, action_dim: int, obs_dim: int, prox_dim: int, obs_horizon: int, base: int = 256,
-                 levels: int = 3, kernel: int = 5, groups: int = 8, step_embed: int = 128) -> None:
+    def __init__(self, action_dim: int, obs_dim: int, prox_dim: int, obs_horizon: int, prox_tokens: int,
+                 base: int = 256, levels: int = 3, kernel: int = 5, groups: int = 8, step_embed: int = 128) -> None:
         super().__init__()
         self.step_embed, self.proximity = step_embed, prox_dim > 0
         self.step = nn.Sequential(nn.Linear(step_embed, 4 * step_embed), nn.Mish(),
                                   nn.Linear(4 * step_embed, step_embed))
-        cond = step_embed + obs_horizon * (obs_dim + prox_dim)
+        cond = step_embed + obs_horizon * obs_dim + prox_tokens * prox_dim
         dims = [action_dim] + [base * 2**i for i in range(levels)]
         self.down = nn.ModuleList()
         for i, (cin, cout) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
@@ -62,7 +62,7 @@ class UnetDenoiser(nn.Module):
         self.final = nn.Sequential(ConvBlock(base, base, kernel, groups), nn.Conv1d(base, action_dim, 1))
 
     def prepare(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None) -> torch.Tensor:
-        """The global condition (B, T_o (D + P)) from z^obs (B, T_o, D) and gated z^prox (B, T_o, P) or None."""
+        """The global condition (B, T_o D + L P) from z^obs (B, T_o, D) and gated z^prox (B, L, P) or None."""
         parts = [z_obs.flatten(1)] + ([z_prox.flatten(1)] if self.proximity else [])
         return torch.cat(parts, dim=-1)
 
