@@ -27,10 +27,12 @@ def run(
       pdx run sample_data/pipeline.toml --out runs/sample
 
       pdx run sample_data/pipeline.toml --out runs/sample --force
+
+      pdx run benchmarks/sim/relocate.toml --out runs/bench-relocate
     """
     report = None
     for result in run_pipeline(pipeline, out, force=force, progress=say):
-        if result.step == "viz":
+        if result.step in ("viz", "compare-sim"):
             say(f"[{result.step}] wrote " + ", ".join(str(f) for f in result.files))
             continue
         say(f"[{result.step}] {'up to date' if result.up_to_date else 'written'}: {result.path}")

@@ -21,7 +21,9 @@ from pipelines.errors import PdxError, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 
-STEP_ORDER = ("calibrate", "ingest", "build-dataset", "viz", "train-stage1", "train-stage2", "eval")
+STEP_ORDER = ("calibrate", "ingest", "sim-record", "build-dataset", "viz", "train-stage1", "train-stage2", "eval",
+              "compare-sim")
+REPEATABLE = ("train-stage1", "train-stage2")   # may be arrays of tables ([[train-stage2]]): one run each
 _CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
                    "method", "trim", "cleaning", "fit", "export_mesh", "report"}
 
@@ -110,8 +112,8 @@ def _ingest(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force:
     return StepResult("ingest", out, outcome.up_to_date)
 
 
-_BUILD_KEYS = {"output", "episodes", "objects", "hand", "regions", "sigma", "tau", "hand_points", "object_points",
-               "geometry", "hand_root", "inside_test", "seed", "workers", "zarr_format", "goals"}
+_BUILD_KEYS = {"output", "episodes", "objects", "hand", "hand_output", "regions", "sigma", "tau", "hand_points",
+               "object_points", "geometry", "hand_root", "inside_test", "seed", "workers", "zarr_format", "goals"}
 
 
 def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
@@ -119,15 +121,19 @@ def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path,
     unknown = set(table) - _BUILD_KEYS
     if unknown:
         raise input_error(file, f"[build-dataset] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "episodes", "objects", "hand"):
+    for key in ("output", "episodes", "objects"):
         if key not in table:
             raise input_error(file, f"[build-dataset] lacks '{key}'")
+    if ("hand" in table) == ("hand_output" in table):
+        raise input_error(file, "[build-dataset] needs one of 'hand' (a file beside the pipeline file) or "
+                                "'hand_output' (one an earlier step wrote, e.g. sim-record's assets)")
+    hand = base / table["hand"] if "hand" in table else out_dir / table["hand_output"]
     d = BuildRequest(episodes=Path(), objects=(), hand=Path())
     objects = table["objects"]
     pairs = tuple((n, out_dir / p) for n, p in objects.items()) if isinstance(objects, dict) else \
         tuple((None, out_dir / p) for p in objects)
     req = BuildRequest(
-        episodes=out_dir / table["episodes"], objects=pairs, hand=base / table["hand"],
+        episodes=out_dir / table["episodes"], objects=pairs, hand=hand,
         regions=base / table["regions"] if "regions" in table else None,
         sigma_m=float(table.get("sigma", d.sigma_m)), tau_palm=float(table.get("tau", d.tau_palm)),
         hand_points=int(table.get("hand_points", d.hand_points)),
@@ -217,6 +223,62 @@ def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: b
     return StepResult("eval", out, outcome.up_to_date, (report / "report.md",))
 
 
+_SIM_RECORD_KEYS = {"output", "task", "episodes", "seed", "val_fraction", "split_seed", "assets"}
+
+
+def _sim_record(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+                progress: Progress | None) -> StepResult:
+    """``pdx sim record``: expert demonstrations; the hand and objects go to ``assets`` in the output folder."""
+    from pipelines.sim.record import RecordRequest, run_record
+
+    unknown = set(table) - _SIM_RECORD_KEYS
+    if unknown:
+        raise input_error(file, f"[sim-record] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in ("output", "task"):
+        if key not in table:
+            raise input_error(file, f"[sim-record] lacks '{key}'")
+    d = RecordRequest(task=str(table["task"]))
+    req = RecordRequest(task=d.task, episodes=int(table.get("episodes", d.episodes)),
+                        seed=int(table.get("seed", d.seed)),
+                        val_fraction=float(table.get("val_fraction", d.val_fraction)),
+                        split_seed=int(table.get("split_seed", d.split_seed)))
+    out = out_dir / table["output"]
+    assets = out_dir / table.get("assets", f"{req.task}-assets")
+    outcome = run_record(req, out, assets, force=force, progress=progress)
+    return StepResult("sim-record", out, outcome.up_to_date)
+
+
+_COMPARE_SIM_KEYS = {"output", "policies", "task", "episodes", "seeds", "success", "occlusion", "occlusion_episodes",
+                     "dream", "tau_rule", "frames", "threads"}
+
+
+def _compare_sim(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
+                 progress: Progress | None) -> StepResult:
+    """``pdx eval --compare POLICIES --sim TASK``: closed loop for each policy, one table (``output`` folder)."""
+    from pipelines.evaluation.compare import compare_sim
+    from pipelines.sim.closed_loop import SimEvalConfig
+
+    unknown = set(table) - _COMPARE_SIM_KEYS
+    if unknown:
+        raise input_error(file, f"[compare-sim] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in ("output", "policies", "task"):
+        if key not in table:
+            raise input_error(file, f"[compare-sim] lacks '{key}'")
+    d = SimEvalConfig(task=str(table["task"]))
+    occ_episodes = table.get("occlusion_episodes")
+    cfg = SimEvalConfig(task=d.task, episodes=int(table.get("episodes", d.episodes)),
+                        seeds=[int(s) for s in table.get("seeds", d.seeds)],
+                        success=str(table.get("success", d.success)),
+                        occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
+                        occlusion_episodes=int(occ_episodes) if occ_episodes is not None else None,
+                        dream=bool(table.get("dream", d.dream)), tau_rule=str(table.get("tau_rule", d.tau_rule)),
+                        frames=int(table.get("frames", d.frames)), threads=int(table.get("threads", d.threads)))
+    folder = out_dir / table["output"]
+    _, files = compare_sim([out_dir / p for p in _paths(table["policies"], Path(), "policies", file)], folder, cfg,
+                           force=force, progress=progress)
+    return StepResult("compare-sim", folder, False, tuple(files))
+
+
 def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
                  ) -> Iterator[StepResult]:
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
@@ -233,11 +295,15 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
         raise input_error(file, "no steps")
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
-    runners = {"calibrate": _calibrate, "ingest": _ingest, "build-dataset": _build_dataset, "viz": _viz,
-               "train-stage1": partial(_train, "train-stage1"), "train-stage2": partial(_train, "train-stage2"),
-               "eval": _eval}
+    runners = {"calibrate": _calibrate, "ingest": _ingest, "sim-record": _sim_record, "build-dataset": _build_dataset,
+               "viz": _viz, "train-stage1": partial(_train, "train-stage1"),
+               "train-stage2": partial(_train, "train-stage2"), "eval": _eval, "compare-sim": _compare_sim}
     for step in STEP_ORDER:
-        if step in spec:
-            if not isinstance(spec[step], dict):
-                raise PdxError(f"{file}: [{step}] must be a table")
-            yield runners[step](spec[step], base, out_dir, file, force, progress)
+        if step not in spec:
+            continue
+        tables = spec[step] if step in REPEATABLE and isinstance(spec[step], list) else [spec[step]]
+        for table in tables:
+            if not isinstance(table, dict):
+                raise PdxError(f"{file}: [{step}] must be a table" + (" or an array of tables ([[{step}]])"
+                                                                      if step in REPEATABLE else ""))
+            yield runners[step](table, base, out_dir, file, force, progress)

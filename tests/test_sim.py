@@ -242,3 +242,73 @@ def test_compare_table_and_frame_strips(sim_chain: dict[str, Path], tmp_path: Pa
     assert files[1].suffix == ".png" and files[1].stat().st_size > 1000
     strip = tmp_path / "table" / "twin_frames" / "rollout_100000.png"
     assert strip.stat().st_size > 1000                          # 8 rendered frames of the first rollout
+
+
+SIM_PIPELINE = """
+[sim-record]
+task = "relocate"
+episodes = 2
+val_fraction = 0.5
+output = "relocate.zarr"
+
+[build-dataset]
+episodes = "relocate.zarr"
+objects = { Object = "relocate-assets/Object.zarr", target = "relocate-assets/target.zarr" }
+goals = ["target"]
+hand_output = "relocate-assets/hand.xml"
+hand_root = "palm"
+tau = 0.05
+hand_points = 128
+object_points = 64
+output = "dataset.zarr"
+
+[train-stage1]
+dataset = "dataset.zarr"
+preset = "tiny"
+set = { "optim.epochs" = 1, "optim.max_steps" = 2 }
+output = "stage1.zarr"
+
+[[train-stage2]]
+dataset = "dataset.zarr"
+stage1 = "stage1.zarr"
+preset = "tiny"
+set = { "optim.epochs" = 1, "optim.max_steps" = 2, "policy.state_condition" = true, "policy.geometry_condition" = true }
+output = "proxidex.zarr"
+
+[[train-stage2]]
+dataset = "dataset.zarr"
+variant = "lowdim"
+preset = "tiny"
+set = { "optim.epochs" = 1, "optim.max_steps" = 2 }
+output = "lowdim.zarr"
+
+[compare-sim]
+task = "relocate"
+policies = ["proxidex.zarr", "lowdim.zarr"]
+episodes = 1
+seeds = [0]
+occlusion = [0.25]
+occlusion_episodes = 1
+frames = 0
+output = "table"
+"""
+
+
+def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> None:
+    """sim-record -> build-dataset (goal marker, hand from the recording) -> stage 1 -> two [[train-stage2]]
+    -> compare-sim, from one file; a second run finds every artifact up to date."""
+    file = tmp_path / "bench.toml"
+    file.write_text(SIM_PIPELINE)
+    out = tmp_path / "out"
+    r = cli("run", str(file), "--out", str(out))
+    assert r.exit_code == 0, r.output
+    table = (out / "table" / "table.md").read_text()
+    assert "proxidex + state + geometry" in table and "lowdim + state + geometry" in table
+    assert open_artifact(out / "lowdim.zarr").attrs["variant"] == "lowdim"
+    assert open_artifact(out / "table" / "proxidex.zarr", SIM_EVALUATION).attrs["tau_dyn_rule"] == "ee-1cm"
+    again = cli("run", str(file), "--out", str(out))
+    assert again.exit_code == 0 and again.output.count("up to date") >= 5
+    bad = tmp_path / "bad.toml"
+    bad.write_text(SIM_PIPELINE.replace('hand_output = "relocate-assets/hand.xml"\n', ""))
+    r = cli("run", str(bad), "--out", str(tmp_path / "bad"))
+    assert r.exit_code == 2 and "needs one of 'hand'" in r.stderr

@@ -186,7 +186,7 @@ def trained_variants(chain_outputs: Path, tmp_path_factory) -> dict[str, Path]:
     out = {}
     for name in VARIANTS:
         path = root / f"{name}.zarr"
-        stage1 = None if name == "no-pretrain" else chain_outputs / "stage1.zarr"
+        stage1 = None if not VARIANTS[name].pretrained else chain_outputs / "stage1.zarr"
         outcome = train_stage2(chain_outputs / "dataset.zarr", path, _tiny(name, epochs=2, max_steps=4), stage1,
                                "cpu", checkpoint_every=1)
         assert outcome.metrics and math.isfinite(outcome.metrics[-1]["val_loss"])
@@ -201,7 +201,7 @@ def test_each_variant_trains_and_loads_back_bit_identically(trained_variants, na
     assert art.meta.kind == "policy" and art.attrs["variant"] == name
     assert art.attrs["variant_flags"]["backbone"] == VARIANTS[name].backbone
     roles = [i.role for i in art.meta.inputs]
-    assert roles == (["dataset"] if name == "no-pretrain" else ["dataset", "stage1"])
+    assert roles == (["dataset"] if not VARIANTS[name].pretrained else ["dataset", "stage1"])
     ckpt = torch.load(path.parent / f"{name}.zarr.ckpt", weights_only=False)
     assert ckpt["variant"] == name
     for use_ema, stored in ((False, ckpt["model"]), (True, ckpt["ema"]["model"])):
@@ -210,7 +210,12 @@ def test_each_variant_trains_and_loads_back_bit_identically(trained_variants, na
             if isinstance(value, torch.Tensor):
                 assert torch.equal(value, stored[key]), key
     policy = load_policy(path)
-    assert (policy.stage1 is None) == (name == "no-pretrain")
+    assert (policy.stage1 is None) == (not VARIANTS[name].pretrained)
+    if name == "lowdim":      # joint state and cloud geometry, nothing else
+        cfg = art.attrs["config"]
+        assert cfg["policy.state_condition"] and cfg["policy.geometry_condition"]
+        assert policy.denoiser.obs_in.in_features == art.attrs["state_dim"] + geometry_dim(policy.geometry_part)
+        assert not any(k.startswith(("encoder.", "stage1.")) for k in policy.state_dict())
     assert policy.gate_state.tolist()[0] == art.attrs["schedule"]["alpha"]
 
 

@@ -43,6 +43,7 @@ class Variant:
     proximity: bool
     pretrained: bool
     summary: str
+    point_encoder: bool = True      # False: no latent at all, the robot state and the cloud geometry only
 
 
 VARIANTS: dict[str, Variant] = {
@@ -54,6 +55,9 @@ VARIANTS: dict[str, Variant] = {
     "no-prox": Variant("transformer", True, False, False, True, "proximity tokens removed (w/o Prox)"),
     "no-pretrain": Variant("unet", False, False, False, False,
                            "no stage 1: encoder trained end to end with a U-Net policy (DP3-style)"),
+    "lowdim": Variant("transformer", True, False, False, False,
+                      "privileged low-dim sanity row: joint state + object and goal positions (cloud centroids), "
+                      "no point encoder", point_encoder=False),
 }
 
 
@@ -177,12 +181,18 @@ class Stage2Policy(nn.Module):
             obs_dim = stage1.cfg.encoder.latent
             prox_dim = stage1.cfg.vae.latent if self.variant.proximity else 0
             self.phase = copy.deepcopy(stage1.phase).requires_grad_(cfg.gate.train_phase_head and self.variant.gate)
-        else:
+        elif self.variant.point_encoder:
             e = cfg.encoder
             self.stage1 = None
             self.encoder = ObservationEncoder(point_part, state_dim, e.point_feature, e.state_hidden, e.latent,
                                               (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden))
             obs_dim, prox_dim = e.latent, 0
+        else:                       # lowdim: conditioned on the state and the cloud geometry alone
+            if not (p.state_condition and p.geometry_condition):
+                raise PdxError(f"variant '{p.variant}' is conditioned on the state and the cloud geometry: set "
+                               "policy.state_condition and policy.geometry_condition (pdx train stage2 does)")
+            self.stage1 = None
+            obs_dim, prox_dim = 0, 0
         if p.state_condition:
             obs_dim += state_dim
         layout = torch.zeros(0, dtype=torch.long)       # the point parts the cloud geometry is computed over
@@ -225,6 +235,8 @@ class Stage2Policy(nn.Module):
         c, s = cloud.reshape(-1, *cloud.shape[-2:]), state.reshape(-1, state.shape[-1])
         if self.stage1 is not None:
             z = self.stage1.encode(c, s)
+        elif not self.variant.point_encoder:
+            z = c.new_zeros(len(c), 0)
         else:
             z = self.encoder(self.normalizer.normalize("point_cloud", c), self.normalizer.normalize("state", s))
         return z.view(*lead, -1)

@@ -157,6 +157,9 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     """Train the stage-2 policy of ``cfg.policy.variant`` on a dataset and write a ``policy`` artifact."""
     say = progress or (lambda _m: None)
     var = variant(cfg.policy.variant)
+    if not var.point_encoder:   # lowdim: its only conditions
+        cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, state_condition=True,
+                                                                  geometry_condition=True))
     art = open_artifact(dataset, DATASET)
     inputs = [artifact_input("dataset", art)]
     s1_art = None
