@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ import torch
 from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
-from pipelines.dataset import end_effector_shift, hand_points_base, scene_of_dataset
+from pipelines.dataset import end_effector_shift, hand_points_base, relabel, scene_of_dataset
 from pipelines.evaluation.compare import compare, row_values
 from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
 from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs
@@ -125,6 +126,17 @@ def test_controller_switches_exactly_at_tau_and_dreams_with_fdm_latents(policy, 
     assert torch.allclose(ctrl._last_z_in, expected_z, atol=1e-6)     # z^in is the FDM latent, not E(P)
 
 
+def test_an_unseen_object_is_dream_mode_whatever_e_dyn_says(policy, frames, chain_outputs: Path) -> None:
+    part = open_artifact(chain_outputs / "dataset.zarr").array("meta/point_part")[...]
+    clouds, states, actions = frames["point_cloud"].copy(), frames["state"], frames["action"]
+    clouds[2:4, part < 0] = np.nan                                   # the tracker lost the object for 2 frames
+    ctrl = DreamController(policy, float("inf"))                     # e_dyn never exceeds tau
+    modes = [ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None).mode for t in range(6)]
+    assert modes == [NORMAL, NORMAL, DREAM, DREAM, NORMAL, NORMAL]
+    off = DreamController(policy, float("inf"), dream=False)         # w/o closed-loop: never dreams
+    assert {off.step(clouds[t], states[t]).mode for t in range(6)} == {NORMAL}
+
+
 def test_two_controllers_do_not_interfere(policy, frames) -> None:
     clouds, states = frames["point_cloud"], frames["state"]
     a, b, c = DreamController(policy, 0.5, seed=1), DreamController(policy, 0.5, seed=1), \
@@ -149,6 +161,20 @@ def evaluated(chain_outputs: Path, tmp_path_factory) -> tuple[Path, dict]:
     return out, outcome.headline
 
 
+def test_an_episode_without_contact_evaluates_with_null_occlusion_rows(chain_outputs: Path, tmp_path: Path) -> None:
+    """A valid dataset whose episodes never reach contact (here: relabelled with tau 0.99) has no occlusion
+    window: the rows say 0 episodes and hold null, the report says why, and nothing warns."""
+    relabel(chain_outputs / "dataset.zarr", 0.99, tmp_path / "no_contact.zarr")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        outcome = evaluate(chain_outputs / "policy.zarr", tmp_path / "no_contact.zarr", tmp_path / "e.zarr",
+                           EvalConfig(occlusion_s=[1.0]), report=tmp_path / "report")
+    rows = outcome.headline["occlusion"]
+    assert [r["episodes"] for r in rows] == [0, 0] and all(r["deviation_during"] is None for r in rows)
+    assert "have no occlusion window" in (tmp_path / "report" / "report.md").read_text()
+    assert open_artifact(tmp_path / "e.zarr").array("occlusion/e_dyn_example").shape == (0,)
+
+
 def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
     out, h = evaluated
     art = open_artifact(out)
@@ -157,6 +183,11 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
         assert isinstance(art.attrs[key], float) and np.isfinite(art.attrs[key]), key
     assert art.attrs["phase_accuracy"] > 0.8 and art.attrs["episodes"] == 1
     assert art.attrs["tau_dyn_rule"] == "ee-1cm" and art.attrs["tau_dyn"] == art.attrs["tau_dyn_ee_1cm"] > 0
+    for key in ("action_mse_hold", "fdm_copy_ratio", "fdm_copy_ratio_horizon", "idm_inference_mse", "idm_dream_mse",
+                "latent_probe_rms_m", "latent_probe_baseline_m"):
+        assert art.attrs[key] is not None and art.attrs[key] > 0, key
+    moving = int((~load_policy(chain_outputs / "policy.zarr").action_fixed).sum())
+    assert art.attrs["action_features_scored"] == moving > 0
     assert art.array("occlusion/deviation").shape[:2] == (2, 2)
     assert len(art.attrs["occlusion"]) == 4
     errors = art.array("chunks/error_chunk")[...]

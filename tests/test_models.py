@@ -10,7 +10,7 @@ import torch
 from pipelines.errors import PdxError
 from pipelines.learning.config import flatten, override, parse_sets
 from pipelines.learning.models.fdm import ForwardDynamicsModel
-from pipelines.learning.models.heads import InverseDifferentialModule, PhaseHead
+from pipelines.learning.models.heads import GeometryHead, InverseDifferentialModule, PhaseHead
 from pipelines.learning.models.point_encoder import ObservationEncoder, part_codes
 from pipelines.learning.models.vae import ProximityVAE, vae_loss
 
@@ -77,8 +77,13 @@ def test_fdm_masks_unused_actions_and_predicts_deterministically() -> None:
 
 
 def test_heads_shapes() -> None:
-    assert InverseDifferentialModule(6, 3, hidden=8)(torch.randn(5, 6)).shape == (5, 3)
+    idm = InverseDifferentialModule(6, 3, hidden=8)
+    z, before = torch.randn(5, 6), torch.randn(5, 6)
+    assert idm(z, before).shape == (5, 3)
+    # the latent itself is an input: the same (zero) difference at two latents gives two estimates
+    assert not torch.allclose(idm(z, z), idm(before, before))
     assert PhaseHead(6, hidden=8)(torch.randn(5, 6)).shape == (5,)
+    assert GeometryHead(6, 2, hidden=8)(torch.randn(5, 6)).shape == (5, 2, 3)
 
 
 @dataclass

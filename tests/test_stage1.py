@@ -43,20 +43,27 @@ def test_losses_fall_and_latent_does_not_collapse(trained) -> None:
     assert min(m["val_z_std"] for m in joint) > 0.05
 
 
-def test_fdm_prediction_is_closer_than_the_latent_spread(trained, chain_outputs: Path) -> None:
+def test_fdm_beats_nothing_changes_on_the_inference_path(trained, chain_outputs: Path) -> None:
+    """``predict`` (Algorithm 1's path) against "z_{t+1} = z_t", both scored against the online encoder's
+    next latent; and its fixed noise draws are no special input (a loss term that used them once taught
+    the FDM to recognise them and answer far from the truth)."""
     path, _ = trained
     model = load_stage1(path)
     data = WindowDataset(chain_outputs / "dataset.zarr", "val", 3, 2)
     batch = torch.utils.data.default_collate([data[i] for i in range(0, len(data), 4)])
+    ok = batch["valid"][:, 0] & batch["valid"][:, 1]
     with torch.no_grad():
-        z0 = model.encode(batch["point_cloud"][:, 0], batch["state"][:, 0])
-        z1 = model.encode(batch["point_cloud"][:, 1], batch["state"][:, 1], target=True)
-        actions = model.normalizer.normalize("action", batch["action"][:, :2])
-        pred = model.fdm.predict(z0, actions, torch.ones(len(z0), dtype=torch.long))
-    error = (pred - z1).norm(dim=-1).mean()
-    spread = (z1 - z1.mean(0)).norm(dim=-1).mean()
-    assert error < 0.5 * spread
-    again = model.fdm.predict(z0[:3], actions[:3], torch.ones(3, dtype=torch.long))
+        z0 = model.encode(batch["point_cloud"][ok, 0], batch["state"][ok, 0])
+        z1 = model.encode(batch["point_cloud"][ok, 1], batch["state"][ok, 1])
+        actions = model.normalizer.normalize("action", batch["action"][ok, :2])
+        one = torch.ones(len(z0), dtype=torch.long)
+        pred = model.fdm.predict(z0, actions, one)
+        last = torch.full_like(one, model.fdm.steps - 1)
+        fresh = model.fdm(torch.randn(z0.shape, generator=torch.Generator().manual_seed(7)), last, z0, actions, one)
+    fdm, copy = ((pred - z1) ** 2).sum(-1).mean(), ((z0 - z1) ** 2).sum(-1).mean()
+    assert fdm < copy
+    assert fdm < 2 * ((fresh - z1) ** 2).sum(-1).mean()
+    again = model.fdm.predict(z0[:3], actions[:3], one[:3])
     assert torch.allclose(again, pred[:3], atol=1e-5)                 # deterministic, batch-independent
 
 

@@ -17,8 +17,10 @@ action to execute now. Per frame t:
 Sec. 4.4 against a one-step prediction from the last observation. With the former, once in Dream
 mode the prediction drifts away from every later observation and the controller can never return
 to Normal; with the latter the check asks "are consecutive observations consistent with the
-dynamics?", which fails during an occlusion and holds again once it ends. This controller checks
-with the equation and dreams with Algorithm 1's chain (one batched FDM call when they differ).
+dynamics?". This controller checks with the equation and dreams with Algorithm 1's chain (one
+batched FDM call when they differ). A frame whose cloud lacks an object (NaN rows: the tracker lost
+it) is Dream mode whenever a prediction exists: consecutive object-less latents agree with each
+other, so the check alone ended Dream mode inside such occlusions (measured, docs/evaluation.md).
 
 Dream mode can be switched off (``dream=False``: the observation is always used, e^dyn is still
 measured — the seed's "w/o closed-loop" ablation). A policy without stage 1 (``no-pretrain``) has
@@ -125,7 +127,10 @@ class DreamController:
         e_dyn = float("nan")
         if check is not None:
             e_dyn = float(torch.linalg.vector_norm(z_obs - check))
-            self.mode = DREAM if (self.dream and e_dyn > self.tau_dyn) else NORMAL
+            # an object that is not seen (NaN rows: the tracker lost it) is an occlusion whatever e_dyn says:
+            # consecutive object-less latents agree with each other, so the check alone would end Dream mode
+            unseen = bool(torch.isnan(c).any())
+            self.mode = DREAM if (self.dream and (e_dyn > self.tau_dyn or unseen)) else NORMAL
         z_in = self._predicted if self.mode == DREAM else z_obs
         if self.policy.variant.proximity:
             t1 = time.perf_counter()

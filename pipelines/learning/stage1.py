@@ -12,8 +12,9 @@ Choices where the seed is silent (docs/training.md):
 - action dropout (p = 0.1): a sample's action sequence is replaced by zeros, so the FDM also
   learns the action-free prior and does not rely on every command being present;
 - negative sampling (p = 0.1): a sample's actions are swapped with another sample's in the batch
-  and the FDM's prediction for them is pushed at least ``negative_margin`` (mean squared error,
-  latent units) away from the true future: the dynamics must depend on the actions.
+  and the FDM's prediction for them (at the last diffusion step, from fresh noise) is pushed at
+  least ``negative_margin`` (mean squared error, latent units) away from the true future: the
+  dynamics must depend on the actions.
 
 Deviations from the seed, each measured (docs/training.md, "Deviations from the seed"):
 - half of the FDM's training samples (``fdm.inference_share``) sit at the last diffusion step, the
@@ -228,7 +229,11 @@ def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generato
     if neg.any() and B > 1:
         perm = torch.randperm(B, generator=generator, device=device)
         h1 = torch.ones(B, dtype=torch.long, device=device)
-        wrong = model.fdm.predict(z_t, actions[perm], h1)
+        last = torch.full((B,), cfg.fdm.diffusion_steps - 1, dtype=torch.long, device=device)
+        # fresh noise, never predict()'s fixed draws: a hinge on fixed inputs teaches the FDM to recognise
+        # them and answer "far from the truth" on exactly the path inference takes
+        eps = torch.randn(targets[:, 0].shape, generator=generator, device=device)
+        wrong = model.fdm(model.fdm.noise(targets[:, 0], last, eps), last, z_t, actions[perm], h1)
         err = ((wrong - targets[:, 0]) ** 2).mean(-1)  # per dimension: the margin's unit
         loss_neg = _masked_mean(F.relu(cfg.negative_margin - err), neg & (perm != torch.arange(B, device=device)))
 
