@@ -86,6 +86,8 @@ output = "policy.zarr"
 dataset = "dataset.zarr"
 stage1 = "stage1.zarr"
 preset = "tiny"
+# also conditioned on the joint state and the cloud's part centroids (docs/training.md, deviation 9)
+set = { "policy.state_condition" = true, "policy.geometry_condition" = true }
 
 # The sample episodes are 7.5 s long with contact at about 2.7 s: occlusions of 1, 2 and 3 s
 # (the seed's 2, 4, 6 s scaled to the episode length).

@@ -334,7 +334,8 @@ def test_cloud_geometry_is_centroids_relative_to_the_hand() -> None:
 
 def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_outputs: Path, tmp_path: Path) -> None:
     cfg = _tiny(epochs=1, max_steps=3)
-    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, geometry_condition=True))
+    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, geometry_condition=True,
+                                                              future_proximity=True))
     path = tmp_path / "geometry.zarr"
     train_stage2(chain_outputs / "dataset.zarr", path, cfg, chain_outputs / "stage1.zarr", "cpu")
     runner = PolicyRunner.load(path)

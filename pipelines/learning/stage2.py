@@ -85,7 +85,7 @@ class PolicyConfig:
     state_condition: bool = False   # also condition the denoiser on the normalised robot state (docs/training.md)
     proximity_source: str = "idm"   # "idm": train on the IDM estimate the controller computes; "vae": the seed's
     geometry_condition: bool = False  # also condition on the cloud's part centroids (docs/training.md)
-    future_proximity: bool = True   # proximity tokens along the action horizon, FDM-predicted (docs/training.md)
+    future_proximity: bool = False  # proximity tokens along the action horizon, FDM-predicted (docs/training.md)
 
 
 @dataclass
