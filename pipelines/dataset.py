@@ -189,8 +189,15 @@ def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_
 
 def scene_of_dataset(dataset: Artifact) -> Scene:
     """The build-dataset scene of a ``dataset`` artifact (same hand model, objects, samples, regions), rebuilt
-    from its lineage and checked against the stored hand samples; a PdxError naming a missing input."""
+    from its lineage (through ``pdx label``'s relabelled copies) and checked against the stored hand samples;
+    a PdxError naming a missing input."""
     roles = {i.role: Path(i.path) for i in dataset.meta.inputs}
+    if "hand" not in roles and "dataset" in roles:       # a relabelled dataset: the scene of its source
+        if not roles["dataset"].exists():
+            raise input_error(roles["dataset"], f"the source dataset of {dataset.path} is missing")
+        return scene_of_dataset(open_artifact(roles["dataset"], DATASET))
+    if "hand" not in roles:
+        raise input_error(dataset.path, "the dataset's lineage names no hand model")
     for role in ["hand"] + [r for r in roles if r.startswith("object[")]:
         if not roles[role].exists():
             raise input_error(roles[role], f"the dataset's {role} input is missing (run from the folder "

@@ -43,6 +43,16 @@ class StepResult:
     files: tuple[Path, ...] = ()
 
 
+def _check_keys(table: dict[str, Any], step: str, allowed: set[str], required: tuple[str, ...], file: Path) -> None:
+    """One line naming the file and the step for an unknown or a missing key."""
+    unknown = set(table) - allowed
+    if unknown:
+        raise input_error(file, f"[{step}] has unknown keys: {', '.join(sorted(unknown))}")
+    for key in required:
+        if key not in table:
+            raise input_error(file, f"[{step}] lacks '{key}'")
+
+
 def _paths(value: Any, base: Path, key: str, file: Path) -> tuple[Path, ...]:
     items = value if isinstance(value, list) else [value]
     if not all(isinstance(v, str) for v in items):
@@ -52,12 +62,7 @@ def _paths(value: Any, base: Path, key: str, file: Path) -> tuple[Path, ...]:
 
 def _calibrate(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
                progress: Progress | None) -> StepResult:
-    unknown = set(table) - _CALIBRATE_KEYS
-    if unknown:
-        raise input_error(file, f"[calibrate] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "mesh", "depth", "mask", "intrinsics"):
-        if key not in table:
-            raise input_error(file, f"[calibrate] lacks '{key}'")
+    _check_keys(table, "calibrate", _CALIBRATE_KEYS, ("output", "mesh", "depth", "mask", "intrinsics"), file)
     defaults = CalibrationConfig()
     config = config_from_options(table.get("method", defaults.method), float(table.get("trim", defaults.trim)),
                                  table.get("cleaning", {}), table.get("fit", {}))
@@ -80,12 +85,7 @@ def _calibrate(table: dict[str, Any], base: Path, out_dir: Path, file: Path, for
 
 def _ingest(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
             progress: Progress | None) -> StepResult:
-    unknown = set(table) - _INGEST_KEYS
-    if unknown:
-        raise input_error(file, f"[ingest] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "recordings"):
-        if key not in table:
-            raise input_error(file, f"[ingest] lacks '{key}'")
+    _check_keys(table, "ingest", _INGEST_KEYS, ("output", "recordings"), file)
     d = SyncConfig()
     sync = SyncConfig(
         rate_hz=table.get("rate"),
@@ -118,12 +118,7 @@ _BUILD_KEYS = {"output", "episodes", "objects", "hand", "hand_output", "regions"
 
 def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
                    progress: Progress | None) -> StepResult:
-    unknown = set(table) - _BUILD_KEYS
-    if unknown:
-        raise input_error(file, f"[build-dataset] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "episodes", "objects"):
-        if key not in table:
-            raise input_error(file, f"[build-dataset] lacks '{key}'")
+    _check_keys(table, "build-dataset", _BUILD_KEYS, ("output", "episodes", "objects"), file)
     if ("hand" in table) == ("hand_output" in table):
         raise input_error(file, "[build-dataset] needs one of 'hand' (a file beside the pipeline file) or "
                                 "'hand_output' (one an earlier step wrote, e.g. sim-record's assets)")
@@ -152,11 +147,7 @@ def _viz(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bo
          progress: Progress | None) -> StepResult:
     from pipelines.viz import visualise
 
-    unknown = set(table) - {"dataset", "episode", "frame", "output"}
-    if unknown:
-        raise input_error(file, f"[viz] has unknown keys: {', '.join(sorted(unknown))}")
-    if "dataset" not in table:
-        raise input_error(file, "[viz] lacks 'dataset'")
+    _check_keys(table, "viz", {"dataset", "episode", "frame", "output"}, ("dataset",), file)
     folder = out_dir / table.get("output", "viz")
     files = visualise(out_dir / table["dataset"], int(table.get("episode", 0)), table.get("frame"), folder)
     return StepResult("viz", folder, False, tuple(files))
@@ -169,12 +160,7 @@ def _train(step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Pa
 
     stage2 = step == "train-stage2"
     allowed = {"output", "dataset", "preset", "config", "set", "device"} | ({"stage1", "variant"} if stage2 else set())
-    unknown = set(table) - allowed
-    if unknown:
-        raise input_error(file, f"[{step}] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "dataset"):
-        if key not in table:
-            raise input_error(file, f"[{step}] lacks '{key}'")
+    _check_keys(table, step, allowed, ("output", "dataset"), file)
     sets = dict(table.get("set", {}))
     if stage2:
         from pipelines.learning.stage2 import preset
@@ -202,12 +188,7 @@ def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: b
           progress: Progress | None) -> StepResult:
     from pipelines.evaluation.offline import EvalConfig, evaluate
 
-    unknown = set(table) - _EVAL_KEYS
-    if unknown:
-        raise input_error(file, f"[eval] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "policy", "dataset"):
-        if key not in table:
-            raise input_error(file, f"[eval] lacks '{key}'")
+    _check_keys(table, "eval", _EVAL_KEYS, ("output", "policy", "dataset"), file)
     d = EvalConfig()
     cfg = EvalConfig(split=str(table.get("split", d.split)),
                      occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
@@ -231,12 +212,7 @@ def _sim_record(table: dict[str, Any], base: Path, out_dir: Path, file: Path, fo
     """``pdx sim record``: expert demonstrations; the hand and objects go to ``assets`` in the output folder."""
     from pipelines.sim.record import RecordRequest, run_record
 
-    unknown = set(table) - _SIM_RECORD_KEYS
-    if unknown:
-        raise input_error(file, f"[sim-record] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "task"):
-        if key not in table:
-            raise input_error(file, f"[sim-record] lacks '{key}'")
+    _check_keys(table, "sim-record", _SIM_RECORD_KEYS, ("output", "task"), file)
     d = RecordRequest(task=str(table["task"]))
     req = RecordRequest(task=d.task, episodes=int(table.get("episodes", d.episodes)),
                         seed=int(table.get("seed", d.seed)),
@@ -258,12 +234,7 @@ def _compare_sim(table: dict[str, Any], base: Path, out_dir: Path, file: Path, f
     from pipelines.evaluation.compare import compare_sim
     from pipelines.sim.closed_loop import SimEvalConfig
 
-    unknown = set(table) - _COMPARE_SIM_KEYS
-    if unknown:
-        raise input_error(file, f"[compare-sim] has unknown keys: {', '.join(sorted(unknown))}")
-    for key in ("output", "policies", "task"):
-        if key not in table:
-            raise input_error(file, f"[compare-sim] lacks '{key}'")
+    _check_keys(table, "compare-sim", _COMPARE_SIM_KEYS, ("output", "policies", "task"), file)
     d = SimEvalConfig(task=str(table["task"]))
     occ_episodes = table.get("occlusion_episodes")
     cfg = SimEvalConfig(task=d.task, episodes=int(table.get("episodes", d.episodes)),

@@ -208,7 +208,7 @@ def test_compare_table_equals_single_evaluations(evaluated, chain_outputs: Path,
     shutil.copytree(chain_outputs / "policy.zarr", twin)
     rows, files = compare([chain_outputs / "policy.zarr", twin], None, tmp_path / "table",
                           EvalConfig(occlusion_s=[1.0, 2.0]))
-    assert len(rows) == 1 and rows[0]["artifacts"] == 2 and rows[0]["variant"] == "proxidex"
+    assert len(rows) == 1 and rows[0]["artifacts"] == 2 and rows[0]["variant"] == "proxidex + state + geometry"
     single = row_values(dict(open_artifact(out).attrs))
     for key in ("action_mse", "phase_accuracy", "occlusion_deviation_dream", "idm_latent_mse"):
         assert rows[0][key] == pytest.approx(single[key], rel=1e-6), key

@@ -267,10 +267,10 @@ def test_training_and_inference_take_the_same_proximity_path(chain_outputs: Path
     policy = runner.policy
     assert policy.cfg.policy.proximity_source == "idm"
     frames = torch.arange(30, 30 + policy.cfg.policy.horizon)[None]
-    _, z_train, _ = window_conditions(policy, {"frames": frames}, lat)
+    _, z_train, _, _ = window_conditions(policy, {"frames": frames}, lat)
     assert torch.equal(z_train[0], lat["z_idm"][30:30 + policy.cfg.policy.obs_horizon])
     policy.cfg.policy.proximity_source = "vae"
-    _, z_seed, _ = window_conditions(policy, {"frames": frames}, lat)
+    _, z_seed, _, _ = window_conditions(policy, {"frames": frames}, lat)
     assert torch.equal(z_seed[0], lat["z_prox"][30:30 + policy.cfg.policy.obs_horizon])
 
 

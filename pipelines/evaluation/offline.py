@@ -472,9 +472,11 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
         w.array("frames/index", frames.astype(np.int64))
         owner = np.concatenate([np.full(bounds[e][1] - bounds[e][0], e) for e in data])
         w.array("frames/episode", owner.astype(np.int32))
-        w.array("chunks/error_first", ((np.array(first_pred) - np.array(first_true)) ** 2).mean(-1).astype(np.float32))
-        w.array("chunks/error_chunk", np.array([((p - t) ** 2).mean() for p, t in zip(chunk_pred, chunk_true,
-                                                                                          strict=True)], np.float32))
+        first_err = (np.array(first_pred) - np.array(first_true))[:, moving] ** 2
+        w.array("chunks/error_first", first_err.mean(-1).astype(np.float32))
+        w.array("chunks/error_chunk", np.array([((p - t)[:, moving] ** 2).mean() for p, t in zip(chunk_pred, chunk_true,
+                                                                                                  strict=True)],
+                                               np.float32))
         w.array("occlusion/deviation", deviation)
         w.array("occlusion/durations_s", np.array(durations, np.float64))
         w.array("occlusion/e_dyn_example", np.asarray(e_dyn_occ, np.float32))

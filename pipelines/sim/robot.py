@@ -45,20 +45,18 @@ class SimRobot:
         self.arm = np.array([self.joint_names.index(j) for j in spec.arm_gains])
         self.kp = np.array([g[0] for g in spec.arm_gains.values()])
         self.kd = np.array([g[1] for g in spec.arm_gains.values()])
-        self.object_ids = []
-        for body in spec.objects:
-            b = mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, body)
-            if b < 0:
-                raise PdxError(f"task {spec.name}: the simulator model has no body '{body}'")
-            self.object_ids.append(b)
-        self.goal_ids = []
-        for site in spec.goals:
-            s = mj.mj_name2id(m, mj.mjtObj.mjOBJ_SITE, site)
-            if s < 0:
-                raise PdxError(f"task {spec.name}: the simulator model has no site '{site}'")
-            self.goal_ids.append(s)
+        self.object_ids = self._ids(mj.mjtObj.mjOBJ_BODY, spec.objects, "body")
+        self.goal_ids = self._ids(mj.mjtObj.mjOBJ_SITE, spec.goals, "site")
         self.scratch = mj.MjData(m)
         self.steps = 0
+
+    def _ids(self, kind: Any, names: tuple[str, ...], what: str) -> list[int]:
+        """MuJoCo ids of named bodies or sites; a PdxError naming one the model lacks."""
+        ids = [int(self.mujoco.mj_name2id(self.model, kind, n)) for n in names]
+        missing = [n for n, i in zip(names, ids, strict=True) if i < 0]
+        if missing:
+            raise PdxError(f"task {self.spec.name}: the simulator model has no {what} '{missing[0]}'")
+        return ids
 
     @property
     def model(self) -> Any:
