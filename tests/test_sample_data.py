@@ -134,7 +134,7 @@ def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
     out_at = args.index("--out") + 1
     args[out_at] = str(tmp_path / "runs")
     pdx = Path(sys.executable).with_name("pdx")
-    # the timeout guards against a hang; it is not a speed target (about 5 min here, benchmarks/ time the steps)
+    # the timeout guards against a hang; it is not a speed target (about 2.5 min here, benchmarks/ time the steps)
     result = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
     assert result.returncode == 0, result.stderr
     assert "kind       calibrated-object" in result.stdout
