@@ -248,6 +248,8 @@ def test_bad_numbers_and_artifacts(cli, chain_outputs: Path, tmp_path: Path) -> 
          objects=["--object", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr")])
     _bad(cli, chain_outputs, tmp_path, ["tool", "not tracked"], objects=["--object",
                                                                          f"tool={chain_outputs / 'object.zarr'}"])
+    _bad(cli, chain_outputs, tmp_path, ["--goal: ball not tracked"], "--goal", "ball")
+    _bad(cli, chain_outputs, tmp_path, ["every tracked object is a goal"], "--goal", "object")
     out = tmp_path / "x.zarr"
     r = cli("build-dataset", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr"),
             "--hand", str(HAND), "-o", str(out))

@@ -233,6 +233,7 @@ def test_eval_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> No
     _one_line_error(cli("eval", pol, str(chain_outputs / "stage1.zarr"), "-o", bad), "dataset")
     _one_line_error(cli("eval", pol, ds, "-o", bad, "--split", "test"), "unknown split 'test'")
     _one_line_error(cli("eval", pol, "-o", bad), "expected POLICY DATASET")
+    _one_line_error(cli("eval", pol, ds, "-o", bad, "--tau-rule", "median"), "tau rule must be one of ee-1cm")
     other = tmp_path / "other_policy.zarr"
     shutil.copytree(pol, other)
     meta = json.loads((other / "zarr.json").read_text())
