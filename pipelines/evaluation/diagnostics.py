@@ -33,6 +33,14 @@ def successor_pairs(frames: np.ndarray, bounds: list[tuple[int, int]], valid: np
     return np.asarray(out, dtype=np.int64)
 
 
+def _one_step(stage1: Stage1Model, z: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+    """FDM(z, a): one-step predictions (B, D) from latents (B, D) and normalised actions (B, A)."""
+    fdm = stage1.fdm
+    a = torch.zeros(len(z), fdm.horizon, actions.shape[-1])
+    a[:, 0] = actions
+    return fdm.predict(z, a, torch.ones(len(z), dtype=torch.long))
+
+
 @torch.no_grad()
 def fdm_copy_ratio(stage1: Stage1Model, z: torch.Tensor, actions: np.ndarray, starts: np.ndarray, k: int
                    ) -> tuple[float, float]:
@@ -40,15 +48,11 @@ def fdm_copy_ratio(stage1: Stage1Model, z: torch.Tensor, actions: np.ndarray, st
     rolled forward k one-step predictions (the Dream chain) and "nothing changes"."""
     if len(starts) == 0:
         return float("nan"), float("nan")
-    fdm = stage1.fdm
     a_all = stage1.normalizer.normalize("action", torch.as_tensor(actions, dtype=torch.float32))
     idx = torch.as_tensor(starts)
     pred = z[idx]
-    one = torch.ones(len(idx), dtype=torch.long)
     for j in range(k):
-        a = torch.zeros(len(idx), fdm.horizon, a_all.shape[-1])
-        a[:, 0] = a_all[idx + j]
-        pred = fdm.predict(pred, a, one)
+        pred = _one_step(stage1, pred, a_all[idx + j])
     target = z[idx + k]
     return float(((pred - target) ** 2).sum(-1).mean()), float(((z[idx] - target) ** 2).sum(-1).mean())
 
@@ -56,12 +60,9 @@ def fdm_copy_ratio(stage1: Stage1Model, z: torch.Tensor, actions: np.ndarray, st
 @torch.no_grad()
 def idm_dream_latents(stage1: Stage1Model, z: torch.Tensor, actions: np.ndarray, starts: np.ndarray) -> torch.Tensor:
     """IDM(ẑ_{t+1}, z_t) with ẑ_{t+1} = FDM(z_t, a_t): the proximity latent of frame t + 1 in Dream mode."""
-    fdm = stage1.fdm
     idx = torch.as_tensor(starts)
-    a = torch.zeros(len(idx), fdm.horizon, actions.shape[-1])
-    a[:, 0] = stage1.normalizer.normalize("action", torch.as_tensor(actions[starts], dtype=torch.float32))
-    pred = fdm.predict(z[idx], a, torch.ones(len(idx), dtype=torch.long))
-    return stage1.idm(pred, z[idx])
+    a = stage1.normalizer.normalize("action", torch.as_tensor(actions[starts], dtype=torch.float32))
+    return stage1.idm(_one_step(stage1, z[idx], a), z[idx])
 
 
 def palm_offsets(clouds: np.ndarray, point_part: np.ndarray, hand_region: np.ndarray, palm_regions: np.ndarray
