@@ -20,7 +20,8 @@ def run(
 ) -> None:
     """Run every step of a pipeline file in order, then inspect what it produced.
 
-    A step whose inputs and parameters are unchanged is reported up to date and skipped.
+    A step whose inputs, parameters and code are unchanged is reported up to date and skipped; a
+    stale one (other inputs, parameters, pdx version or code) is rebuilt, and the reason printed.
 
     Examples:
 

@@ -7,13 +7,16 @@ where kinds, their schema versions and their required arrays are defined.
 
 from __future__ import annotations
 
+import contextvars
 import datetime as dt
+import functools
 import hashlib
 import json
 import os
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,6 +93,18 @@ def file_digest(path: Path) -> str:
         with path.open("rb") as f:
             for block in iter(lambda: f.read(2**20), b""):
                 h.update(block)
+    return DIGEST_PREFIX + h.hexdigest()
+
+
+@functools.cache
+def code_digest() -> str:
+    """SHA-256 of the installed library's source: every ``pipelines/**/*.py``, relative path and bytes.
+
+    It enters every recipe, so an artifact made by other code (an upgrade, a fix) is stale."""
+    root = Path(__file__).resolve().parent
+    h = hashlib.sha256()
+    for src in sorted(root.rglob("*.py")):
+        h.update(src.relative_to(root).as_posix().encode() + b"\0" + src.read_bytes() + b"\0")
     return DIGEST_PREFIX + h.hexdigest()
 
 
@@ -190,12 +205,14 @@ class ArtifactMeta:
     inputs: tuple[InputRecord, ...]
     recipe: str
     digest: str
+    code: str = ""              # code_digest() of the library that wrote it ("" before it was recorded)
 
     def to_json(self) -> dict[str, Any]:
         return {
             "kind": self.kind,
             "schema_version": self.schema_version,
             "pdx_version": self.pdx_version,
+            "code": self.code,
             "created": self.created,
             "params": self.params,
             "inputs": [i.to_json() for i in self.inputs],
@@ -221,16 +238,20 @@ class ArtifactMeta:
                 inputs=tuple(InputRecord.from_json(i) for i in raw["inputs"]),
                 recipe=str(raw.get("recipe", "")),
                 digest=str(raw["digest"]),
+                code=str(raw.get("code", "")),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise input_error(path, f"damaged pdx artifact metadata ({exc})") from None
 
 
 def recipe_digest(kind: ArtifactKind, params: Mapping[str, Any], inputs: Sequence[InputRecord]) -> str:
-    """Digest of what a step was asked to do: kind, schema version, parameters and input digests."""
+    """Digest of what a step was asked to do and by which code: kind, schema version, pdx version,
+    code digest, parameters and input digests."""
     key = {
         "kind": kind.name,
         "schema_version": kind.schema_version,
+        "pdx_version": __version__,
+        "code": code_digest(),
         "params": params,
         "inputs": [(i.role, i.digest) for i in inputs],
     }
@@ -319,6 +340,56 @@ class OutputPlan:
     replaces: bool
 
 
+def _flat(params: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in params.items():
+        if isinstance(v, Mapping):
+            out |= _flat(v, f"{prefix}{k}.")
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str, Any],
+                 inputs: Sequence[InputRecord]) -> str | None:
+    """Why an artifact of ``kind`` is not what this step would write now (None: up to date).
+
+    The first difference found, in order: pdx version, code, schema version, parameters, inputs."""
+    if existing.pdx_version != __version__:
+        return f"made by pdx {existing.pdx_version or '(unknown)'}, this is pdx {__version__}"
+    if existing.code != code_digest():
+        return (f"made by other pdx code (code digest {existing.code[len(DIGEST_PREFIX):][:12] or '(none)'}, "
+                f"this code {code_digest()[len(DIGEST_PREFIX):][:12]})")
+    if existing.schema_version != kind.schema_version:
+        return f"schema version {existing.schema_version}, this pdx writes {kind.schema_version}"
+    old, new = _flat(existing.params), _flat(params)
+    changed = sorted(k for k in old.keys() | new.keys() if old.get(k) != new.get(k))
+    if changed:
+        return "parameters changed: " + ", ".join(changed[:6]) + (" …" if len(changed) > 6 else "")
+    before = {i.role: i for i in existing.inputs}
+    for i in inputs:
+        if i.role not in before or before[i.role].digest != i.digest:
+            return f"input '{i.role}' changed ({i.path})"
+    if existing.recipe != recipe_digest(kind, params, inputs):
+        return "its recipe differs (inputs removed)"
+    return None
+
+
+_REBUILD_STALE: contextvars.ContextVar[Callable[[Path, str], None] | None] = contextvars.ContextVar(
+    "pdx_rebuild_stale", default=None)
+
+
+@contextmanager
+def rebuilding_stale(report: Callable[[Path, str], None]) -> Iterator[None]:
+    """Within this block ``plan_output`` replaces a stale artifact, as ``--force`` would, after telling
+    ``report(path, reason)`` why it is stale; an up-to-date one stays up to date (``pdx run``'s rule)."""
+    token = _REBUILD_STALE.set(report)
+    try:
+        yield
+    finally:
+        _REBUILD_STALE.reset(token)
+
+
 def plan_output(
     path: Path | str,
     kind: ArtifactKind,
@@ -329,8 +400,10 @@ def plan_output(
     """Check the output path before a step runs.
 
     - nothing there: the step writes a new artifact;
-    - an artifact of the same recipe (kind, version, parameters, input digests): up to date,
-      nothing to do unless ``force``;
+    - an artifact of the same recipe (kind, version, pdx version and code, parameters, input
+      digests): up to date, nothing to do unless ``force``;
+    - an artifact of the same kind from other inputs, parameters or code: stale, an error naming
+      what changed unless ``force`` (inside ``rebuilding_stale``: replaced);
     - anything else there: an error unless ``force``; with ``force`` only a pdx artifact is
       replaced (a folder that is not one is never deleted).
     """
@@ -346,10 +419,17 @@ def plan_output(
         if existing is None:
             raise input_error(p, "output path exists and is not a pdx artifact; choose another path")
         if not force:
-            if existing.recipe == recipe and existing.kind == kind.name:
+            if existing.kind != kind.name:
+                raise input_error(p, f"output holds a '{existing.kind}' artifact, not '{kind.name}'; "
+                                     "choose another path or use --force to replace it")
+            reason = stale_reason(existing, kind, params, inputs)
+            rebuild = _REBUILD_STALE.get()
+            if reason is None:
                 up_to_date = True
+            elif rebuild is None:
+                raise input_error(p, f"output exists and is stale ({reason}); use --force to replace it")
             else:
-                raise input_error(p, "output exists (from other inputs or parameters); use --force to replace it")
+                rebuild(p, reason)
         replaces = True
     return OutputPlan(p, kind, params, tuple(inputs), recipe, up_to_date, replaces)
 
@@ -430,6 +510,7 @@ class ArtifactWriter:
             "kind": plan.kind.name,
             "schema_version": plan.kind.schema_version,
             "pdx_version": __version__,
+            "code": code_digest(),
             "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
             "params": plan.params,
             "inputs": [i.to_json() for i in plan.inputs],

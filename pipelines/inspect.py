@@ -7,7 +7,7 @@ from typing import Any
 import numpy as np
 import zarr
 
-from pipelines.artifacts import Artifact, iter_slabs
+from pipelines.artifacts import Artifact, code_digest, iter_slabs
 
 
 def array_stats(arr: zarr.Array) -> dict[str, Any]:
@@ -102,6 +102,8 @@ def render_text(desc: dict[str, Any]) -> str:
         f"  kind       {m['kind']} (schema version {m['schema_version']})",
         f"  created    {m['created']} by pdx {m['pdx_version']}",
         f"  digest     {m['digest']}",
+        f"  code       {m.get('code') or '(not recorded)'}"
+        + ("" if m.get("code") == code_digest() else "  (not this pdx's code: stale)"),
         "  parameters",
     ]
     lines += [f"    {k} = {_short(v)}" for k, v in sorted(m["params"].items())]

@@ -1,25 +1,27 @@
 """Run the chain of steps described by one pipeline file (TOML).
 
 Input paths in the file are relative to the file's folder; each step's ``output`` is relative
-to the run's output folder. Steps run in the chain's order; a step that is up to date is skipped.
+to the run's output folder. Steps run in the chain's order; a step that is up to date is skipped,
+a stale one (other inputs, parameters, pdx version or code) is rebuilt and says why.
 The format is documented in docs/pipeline.md.
 """
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 from typing import Any
 
+from pipelines.artifacts import rebuilding_stale
 from pipelines.calibration import CalibrationConfig, Progress
 from pipelines.calibration.step import CalibrateRequest, config_from_options, run_calibrate
 from pipelines.dataset import BuildRequest, run_build_dataset
 from pipelines.errors import PdxError, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
+from pipelines.parsing import parse_toml
 
 STEP_ORDER = ("calibrate", "ingest", "sim-record", "build-dataset", "viz", "train-stage1", "train-stage2", "eval",
               "compare-sim")
@@ -255,10 +257,7 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
     if not file.is_file():
         raise input_error(file, "no such pipeline file")
-    try:
-        spec = tomllib.loads(file.read_text())
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise input_error(file, f"not valid TOML ({exc})") from None
+    spec = parse_toml(file)
     unknown = set(spec) - set(STEP_ORDER)
     if unknown:
         raise input_error(file, f"unknown steps {', '.join(sorted(unknown))} (known: {', '.join(STEP_ORDER)})")
@@ -266,6 +265,7 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
         raise input_error(file, "no steps")
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
+    say = progress or (lambda _msg: None)
     runners = {"calibrate": _calibrate, "ingest": _ingest, "sim-record": _sim_record, "build-dataset": _build_dataset,
                "viz": _viz, "train-stage1": partial(_train, "train-stage1"),
                "train-stage2": partial(_train, "train-stage2"), "eval": _eval, "compare-sim": _compare_sim}
@@ -277,4 +277,6 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
             if not isinstance(table, dict):
                 raise PdxError(f"{file}: [{step}] must be a table" + (" or an array of tables ([[{step}]])"
                                                                       if step in REPEATABLE else ""))
-            yield runners[step](table, base, out_dir, file, force, progress)
+            with rebuilding_stale(lambda path, why, step=step: say(f"[{step}] {path} is stale ({why}): rebuilding")):
+                result = runners[step](table, base, out_dir, file, force, progress)
+            yield result

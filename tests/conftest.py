@@ -1,8 +1,13 @@
-"""Shared test helpers: small synthetic views written to disk, a CLI runner."""
+"""Shared test helpers: small synthetic views written to disk, a CLI runner, the README's chain run once."""
 
 from __future__ import annotations
 
 import json
+import re
+import shlex
+import subprocess
+import sys
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -67,10 +72,40 @@ def unit_cube() -> Mesh:
     return Mesh(np.asarray(tm.vertices, float), np.asarray(tm.faces, np.int64))
 
 
+def readme_main_command() -> str:
+    """The README's first code block: set-up && the pdx command that runs the chain."""
+    block = re.search(r"```\n(.*?)\n```", (REPO / "README.md").read_text(), re.S)
+    assert block is not None
+    command = block.group(1).strip()
+    assert command.startswith("bash scripts/setup.sh && ")
+    return command.split("&& ", 1)[1]
+
+
+@dataclass(frozen=True)
+class ChainRun:
+    """The README's main command as run by :func:`readme_chain`: its output folder and its process."""
+
+    out: Path
+    result: subprocess.CompletedProcess[str]
+
+
 @pytest.fixture(scope="session")
-def chain_outputs(tmp_path_factory) -> Path:
-    """The sample pipeline run once per test session (calibrate, ingest, build-dataset, viz)."""
-    out = tmp_path_factory.mktemp("chain")
-    r = CliRunner().invoke(app, ["run", str(SAMPLE / "pipeline.toml"), "--out", str(out)])
-    assert r.exit_code == 0, r.output
-    return out
+def readme_chain(tmp_path_factory) -> ChainRun:
+    """The README's main command, run once per session as a user runs it (a subprocess from the
+    repository root, ``--out`` moved into a temporary folder); every test that needs the sample
+    chain's artifacts shares them."""
+    args = shlex.split(readme_main_command())
+    assert args[0] == ".venv/bin/pdx"
+    out = tmp_path_factory.mktemp("chain") / "runs"
+    args[args.index("--out") + 1] = str(out)
+    pdx = Path(sys.executable).with_name("pdx")
+    # the timeout guards against a hang; it is not a speed target (about 2.5 min here, benchmarks/ time the steps)
+    result = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
+    return ChainRun(out, result)
+
+
+@pytest.fixture(scope="session")
+def chain_outputs(readme_chain: ChainRun) -> Path:
+    """The sample pipeline's artifacts (calibrate, ingest, build-dataset, viz, stage 1, stage 2, eval)."""
+    assert readme_chain.result.returncode == 0, readme_chain.result.stderr
+    return readme_chain.out

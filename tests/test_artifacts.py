@@ -14,9 +14,11 @@ from pipelines.artifacts import (
     ArtifactKind,
     ArtifactWriter,
     artifact_input,
+    code_digest,
     file_input,
     open_artifact,
     plan_output,
+    rebuilding_stale,
 )
 from pipelines.errors import PdxError
 
@@ -123,7 +125,7 @@ def test_up_to_date_exists_and_force(tmp_path: Path) -> None:
     out = tmp_path / "a.zarr"
     _write(out, np.arange(3.0))
     assert plan_output(out, TOY, {"n": 3}, []).up_to_date
-    with pytest.raises(PdxError, match="use --force"):
+    with pytest.raises(PdxError, match=r"stale \(parameters changed: n\); use --force"):
         plan_output(out, TOY, {"n": 4}, [])
     forced = plan_output(out, TOY, {"n": 3}, [], force=True)
     assert not forced.up_to_date and forced.replaces
@@ -159,7 +161,7 @@ def test_recipe_depends_on_input_content_not_path(tmp_path: Path) -> None:
     _write(tmp_path / "x.zarr", np.arange(2.0), inputs=[file_input("src", a)])
     assert plan_output(tmp_path / "x.zarr", TOY, {"n": 2}, [file_input("src", b)]).up_to_date
     b.write_text("changed")
-    with pytest.raises(PdxError, match="use --force"):
+    with pytest.raises(PdxError, match=r"input 'src' changed .*b\.txt"):
         plan_output(tmp_path / "x.zarr", TOY, {"n": 2}, [file_input("src", b)])
 
 
@@ -171,3 +173,31 @@ def test_arrays_must_be_numeric_and_params_json(tmp_path: Path) -> None:
     with pytest.raises(TypeError):
         plan_output(tmp_path / "b.zarr", TOY, {"bad": object()}, [])
     assert json.loads(json.dumps(plan_output(tmp_path / "c.zarr", TOY, {"p": Path("x").as_posix()}, []).params))
+
+
+def _rewrite_meta(path: Path, **changes: str) -> None:
+    root = zarr.open_group(str(path), mode="r+")
+    meta = dict(root.attrs["pdx"])
+    meta.update(changes)
+    root.attrs["pdx"] = meta
+
+
+def test_an_artifact_from_another_pdx_version_or_code_is_stale(tmp_path: Path) -> None:
+    out = tmp_path / "a.zarr"
+    _write(out, np.arange(3.0))
+    assert open_artifact(out).meta.code == code_digest()
+    assert plan_output(out, TOY, {"n": 3}, []).up_to_date
+    _rewrite_meta(out, pdx_version="0.0.0")
+    with pytest.raises(PdxError, match=r"a\.zarr: output exists and is stale \(made by pdx 0\.0\.0, this is pdx "):
+        plan_output(out, TOY, {"n": 3}, [])
+    _write(out, np.arange(3.0), force=True)
+    _rewrite_meta(out, code="sha256:" + "0" * 64)
+    with pytest.raises(PdxError, match=r"made by other pdx code \(code digest 000000000000, this code "):
+        plan_output(out, TOY, {"n": 3}, [])
+    seen: list[tuple[Path, str]] = []
+    with rebuilding_stale(lambda p, why: seen.append((p, why))):
+        plan = plan_output(out, TOY, {"n": 3}, [])
+    assert not plan.up_to_date and plan.replaces and "other pdx code" in seen[0][1]
+    with pytest.raises(PdxError, match="stale"):        # the rule ends with the block
+        plan_output(out, TOY, {"n": 3}, [])
+

@@ -202,7 +202,7 @@ def _bad(cli, chain, tmp_path, fragments, *extra, **kw):
 def test_bad_hand_models(cli, chain_outputs: Path, tmp_path: Path) -> None:
     broken = tmp_path / "broken.urdf"
     broken.write_text("<robot name='x'><link name='a'>")
-    _bad(cli, chain_outputs, tmp_path, ["broken.urdf", "does not parse"], hand=broken)
+    _bad(cli, chain_outputs, tmp_path, ["broken.urdf", "not a valid URDF file: line 1, column 33"], hand=broken)
     folder = tmp_path / "hand"
     shutil.copytree(HAND.parent, folder)
     (folder / "meshes" / "palm.obj").unlink()

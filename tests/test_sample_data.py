@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import copy
 import re
-import shlex
 import subprocess
 import sys
 from pathlib import Path
 
 import cv2
 import numpy as np
-from conftest import REPO, SAMPLE
+from conftest import REPO, SAMPLE, ChainRun
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -119,23 +118,8 @@ def _nudge(value: object) -> object:
     raise AssertionError("no float in the message")
 
 
-def _readme_main_command() -> str:
-    """The README's first code block: set-up && the pdx command that runs the chain."""
-    block = re.search(r"```\n(.*?)\n```", (REPO / "README.md").read_text(), re.S)
-    assert block is not None
-    command = block.group(1).strip()
-    assert command.startswith("bash scripts/setup.sh && ")
-    return command.split("&& ", 1)[1]
-
-
-def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
-    args = shlex.split(_readme_main_command())
-    assert args[0] == ".venv/bin/pdx"
-    out_at = args.index("--out") + 1
-    args[out_at] = str(tmp_path / "runs")
-    pdx = Path(sys.executable).with_name("pdx")
-    # the timeout guards against a hang; it is not a speed target (about 2.5 min here, benchmarks/ time the steps)
-    result = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
+def test_readme_main_command_end_to_end(readme_chain: ChainRun) -> None:
+    out, result = readme_chain.out, readme_chain.result
     assert result.returncode == 0, result.stderr
     assert "kind       calibrated-object" in result.stdout
     assert "kind       episodes" in result.stdout
@@ -143,9 +127,9 @@ def test_readme_main_command_end_to_end(tmp_path: Path) -> None:
     assert "kind       stage1-model" in result.stdout
     assert "kind       policy" in result.stdout and "kind       evaluation" in result.stdout
     assert result.stderr.strip().endswith("eval_report/report.md")
-    assert (tmp_path / "runs" / "eval_report" / "report.md").is_file()
-    assert (tmp_path / "runs" / "viz" / "episode1_proximity.png").is_file()
-    art = open_artifact(tmp_path / "runs" / "object.zarr")
+    assert (out / "eval_report" / "report.md").is_file()
+    assert (out / "viz" / "episode1_proximity.png").is_file()
+    art = open_artifact(out / "object.zarr")
     assert art.verify()
     # Paths in the lineage are as given (relative), never absolute machine paths.
     assert all(not Path(i.path).is_absolute() for i in art.meta.inputs)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -13,6 +12,7 @@ import trimesh
 from pipelines.errors import input_error
 from pipelines.geometry.camera import Intrinsics
 from pipelines.geometry.mesh import Mesh
+from pipelines.parsing import library_output_captured, parse_json
 
 MESH_SUFFIXES = (".obj", ".ply", ".stl", ".glb", ".gltf")
 DEPTH_QUANTISATION = ("nearest", "floor")
@@ -66,7 +66,8 @@ def load_mesh(path: Path) -> Mesh:
 
 def _read_image(path: Path) -> np.ndarray:
     _require_file(path)
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    with library_output_captured():         # libpng reports a damaged file on stderr as well
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise input_error(path, "cannot read image (not a PNG/JPEG or damaged)")
     return img
@@ -145,10 +146,7 @@ def load_rgb(path: Path) -> np.ndarray:
 def load_intrinsics(path: Path) -> Intrinsics:
     """Intrinsics JSON: ``fx, fy, cx, cy, width, height``, or ``K`` (3x3) with ``width, height``."""
     _require_file(path)
-    try:
-        data = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise input_error(path, f"not valid JSON ({exc})") from None
+    data = parse_json(path, "intrinsics JSON")
     if not isinstance(data, dict):
         raise input_error(path, "intrinsics JSON must be an object")
     if "K" in data:

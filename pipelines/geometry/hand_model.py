@@ -26,6 +26,7 @@ import trimesh
 import yourdfpy
 
 from pipelines.errors import PdxError, input_error
+from pipelines.parsing import library_output_captured, parse_xml
 
 GEOMETRY_KINDS = ("collision", "visual")
 
@@ -74,6 +75,29 @@ class Mimic:
     offset: float
 
 
+def check_urdf_structure(robot: Any, path: Path) -> None:
+    """The elements kinematics needs, each present: every link named; every joint named and typed, with
+    ``<parent link=…>`` and ``<child link=…>`` naming links of the file. One line names the element."""
+    links = set()
+    for link in robot.iter("link"):
+        if not link.get("name"):
+            raise input_error(path, f"<link> at line {link.sourceline} has no name")
+        links.add(link.get("name"))
+    if not links:
+        raise input_error(path, "URDF has no <link>")
+    for joint in robot.iter("joint"):
+        label = f"joint '{joint.get('name')}' (line {joint.sourceline})" if joint.get("name") \
+            else f"<joint> at line {joint.sourceline}"
+        if not joint.get("name") or not joint.get("type"):
+            raise input_error(path, f"{label} needs a name and a type")
+        for end in ("parent", "child"):
+            el = joint.find(end)
+            if el is None or not el.get("link"):
+                raise input_error(path, f"{label} lacks <{end} link=\"…\"/>")
+            if el.get("link") not in links:
+                raise input_error(path, f"{label}: {end} link '{el.get('link')}' is not a link of this file")
+
+
 class UrdfHand:
     """A URDF hand (or arm + hand): geometry per link and batched FK (pytorch-kinematics)."""
 
@@ -83,10 +107,12 @@ class UrdfHand:
         if not path.is_file():
             raise input_error(path, "no such hand model")
         self.path = path
+        check_urdf_structure(parse_xml(path, "robot", "URDF"), path)
         text = path.read_bytes()
         try:
-            urdf = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=False,
-                                      build_collision_scene_graph=False)
+            with library_output_captured():     # yourdfpy and urdf_parser_py print their fallbacks
+                urdf = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=False,
+                                          build_collision_scene_graph=False)
         except Exception as exc:  # yourdfpy/lxml raise many types
             raise input_error(path, f"URDF does not parse ({type(exc).__name__}: {exc})") from None
         self._urdf = urdf
@@ -98,7 +124,8 @@ class UrdfHand:
                                      float(j.mimic.offset or 0.0)) for j in urdf.robot.joints if j.mimic}
         self.parent = {j.child: j.parent for j in urdf.robot.joints}
         try:
-            chain = pk.build_chain_from_urdf(text)
+            with library_output_captured():
+                chain = pk.build_chain_from_urdf(text)
         except Exception as exc:
             raise input_error(path, f"URDF does not parse for kinematics ({type(exc).__name__}: {exc})") from None
         chain = chain.to(dtype=torch.float64)
@@ -237,9 +264,11 @@ class MjcfHand:
             raise input_error(path, "no such hand model")
         self.path = path
         self._mj = mujoco
+        parse_xml(path, "mujoco", "MJCF")
         try:
-            spec = mujoco.MjSpec.from_file(str(path))
-            self.model = spec.compile()
+            with library_output_captured():
+                spec = mujoco.MjSpec.from_file(str(path))
+                self.model = spec.compile()
         except Exception as exc:  # mujoco raises ValueError with the compiler's message
             raise input_error(path, f"MJCF does not compile ({str(exc).splitlines()[0]})") from None
         m = self.model

@@ -18,9 +18,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from pipelines.errors import PdxError, input_error
+from pipelines.parsing import parse_yaml
 
 PALM = "palm"
 
@@ -66,10 +66,7 @@ def regions_from_file(path: Path, point_link: np.ndarray, link_names: list[str],
     """Regions from a YAML file; ``rest_points`` are the samples at the zero joint configuration (root frame)."""
     if not path.is_file():
         raise input_error(path, "no such regions file")
-    try:
-        spec = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise input_error(path, f"cannot parse regions YAML ({str(exc).splitlines()[0]})") from None
+    spec = parse_yaml(path)
     if not isinstance(spec, dict) or not spec:
         raise input_error(path, "regions file must map region names to lists of links")
     sampled = {link_names[i] for i in np.unique(point_link)}

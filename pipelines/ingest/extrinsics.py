@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import re
 from pathlib import Path
 
@@ -10,6 +9,7 @@ import numpy as np
 
 from pipelines.errors import input_error
 from pipelines.geometry.transforms import orthonormalise, rigidity_error
+from pipelines.parsing import parse_json, read_text
 
 RIGID_TOL = 1e-4
 _JSON_KEYS = ("T_base_cam", "matrix", "transform")
@@ -20,10 +20,9 @@ def load_extrinsics(path: Path) -> np.ndarray:
     (16 numbers); it must be rigid within 1e-4 (and is then re-orthonormalised)."""
     if not path.is_file():
         raise input_error(path, "no such extrinsics file")
-    text = path.read_text()
     try:
         if path.suffix.lower() == ".json":
-            data = json.loads(text)
+            data = parse_json(path, "extrinsics JSON")
             if isinstance(data, dict):
                 key = next((k for k in _JSON_KEYS if k in data), None)
                 if key is None:
@@ -31,8 +30,9 @@ def load_extrinsics(path: Path) -> np.ndarray:
                 data = data[key]
             T = np.asarray(data, dtype=np.float64)
         else:
+            text = read_text(path, "extrinsics text")
             T = np.array([float(x) for x in re.split(r"[\s,]+", text.strip()) if x], dtype=np.float64)
-    except (ValueError, TypeError, json.JSONDecodeError) as exc:
+    except (ValueError, TypeError) as exc:
         raise input_error(path, f"cannot read extrinsics ({exc})") from None
     if T.size != 16:
         raise input_error(path, f"extrinsics must be a 4x4 matrix, got {T.size} numbers")

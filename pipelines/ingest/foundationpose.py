@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.errors import input_error
+from pipelines.parsing import read_text
 
 _NS_THRESHOLD = 1e15
 
@@ -53,7 +54,7 @@ def _timestamps(folder: Path, stems: list[str]) -> dict[str, float]:
                                   "timestamps")
     path = found[0]
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text(path, "timestamps").splitlines(), 1):
         line = line.split("#", 1)[0].strip()
         if not line:
             continue
