@@ -22,6 +22,8 @@ def record(
                                        "(default: TASK-assets beside the output)."),
     seed: int = typer.Option(0, help="First environment seed; seeds are tried in order."),
     val_fraction: float = typer.Option(0.2, help="Share of episodes held out for validation."),
+    noise: float = typer.Option(0.0, help="DART-style recoveries: std (rad) of smooth noise on the executed arm "
+                                "targets; the recorded action stays the expert's."),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ) -> None:
     """Record scripted-expert demonstrations as an episodes artifact, like pdx ingest does for a real robot.
@@ -31,12 +33,14 @@ def record(
       pdx sim record relocate -n 30 -o runs/sim/relocate.zarr
 
       pdx sim record door -n 30 --seed 100 -o runs/sim/door.zarr --assets runs/sim/door-assets
+
+      pdx sim record door -n 30 --noise 0.02 -o runs/sim/door-noisy.zarr
     """
     from pipelines.sim.record import RecordRequest, build_dataset_hint, run_record
     from pipelines.sim.tasks import task_spec
 
     folder = assets if assets is not None else output.parent / f"{task}-assets"
-    req = RecordRequest(task=task, episodes=episodes, seed=seed, val_fraction=val_fraction)
+    req = RecordRequest(task=task, episodes=episodes, seed=seed, val_fraction=val_fraction, noise=noise)
     outcome = run_record(req, output, folder, force=force, progress=say)
     if outcome.up_to_date:
         say(f"{output}: up to date (same task and parameters); use --force to record again")

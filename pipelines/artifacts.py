@@ -12,6 +12,7 @@ import datetime as dt
 import functools
 import hashlib
 import json
+import logging
 import os
 import shutil
 import uuid
@@ -390,6 +391,52 @@ def rebuilding_stale(report: Callable[[Path, str], None]) -> Iterator[None]:
         _REBUILD_STALE.reset(token)
 
 
+_log = logging.getLogger(__name__)
+
+
+def _writer_alive(leftover: Path) -> bool:
+    """Whether the process named in a ``.NAME.tmp-PID-…`` / ``.NAME.old-PID-…`` folder still runs."""
+    try:
+        pid = int(leftover.name.rsplit(".", 1)[1].split("-")[1])
+    except (IndexError, ValueError):
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return pid != os.getpid()
+
+
+def _remove(p: Path) -> None:
+    if p.is_dir() and not p.is_symlink():
+        shutil.rmtree(p, ignore_errors=True)
+    else:
+        p.unlink(missing_ok=True)
+
+
+def recover_leftovers(path: Path) -> None:
+    """Tidy what a killed writer of ``path`` (an artifact or a checkpoint) left (SIGKILL, power loss): its
+    temporary folder or file is removed;
+    a previous artifact it had moved aside is put back when nothing took its place, else removed. Folders
+    of a writer that still runs are left alone. Each action is logged (stderr by default)."""
+    leftovers = sorted(path.parent.glob(f".{path.name}.tmp-*")) + sorted(path.parent.glob(f".{path.name}.old-*"))
+    for left in leftovers:
+        if _writer_alive(left):
+            _log.warning("%s: left %s alone: the process that wrote it is still running", path, left)
+    for tmp in (t for t in leftovers if ".tmp-" in t.name and not _writer_alive(t)):
+        _remove(tmp)
+        _log.warning("%s: removed %s, the unfinished output of a run that was killed", path, tmp.name)
+    for old in (o for o in leftovers if ".old-" in o.name and not _writer_alive(o)):
+        if not (path.exists() or path.is_symlink()):
+            os.replace(old, path)
+            _log.warning("%s: put back the previous artifact (%s) that a killed run had moved aside", path, old.name)
+        else:
+            _remove(old)
+            _log.warning("%s: removed %s, the replaced artifact a killed run had not deleted", path, old.name)
+
+
 def plan_output(
     path: Path | str,
     kind: ArtifactKind,
@@ -408,6 +455,8 @@ def plan_output(
       replaced (a folder that is not one is never deleted).
     """
     p = Path(path)
+    if p.parent.is_dir():
+        recover_leftovers(p)
     params = json.loads(_canonical_json(dict(params)))  # JSON-clean copy; fails early on odd values
     recipe = recipe_digest(kind, params, inputs)
     up_to_date = replaces = False
@@ -525,7 +574,7 @@ class ArtifactWriter:
         old = None
         if out.exists() or out.is_symlink():
             # Only reached with --force on a checked pdx artifact (plan_output).
-            old = out.parent / f".{out.name}.old-{uuid.uuid4().hex[:8]}"
+            old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
             os.replace(out, old)
         try:
             os.replace(self._tmp, out)

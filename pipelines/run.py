@@ -206,7 +206,7 @@ def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: b
     return StepResult("eval", out, outcome.up_to_date, (report / "report.md",))
 
 
-_SIM_RECORD_KEYS = {"output", "task", "episodes", "seed", "val_fraction", "split_seed", "assets"}
+_SIM_RECORD_KEYS = {"output", "task", "episodes", "seed", "val_fraction", "split_seed", "assets", "noise"}
 
 
 def _sim_record(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
@@ -219,7 +219,8 @@ def _sim_record(table: dict[str, Any], base: Path, out_dir: Path, file: Path, fo
     req = RecordRequest(task=d.task, episodes=int(table.get("episodes", d.episodes)),
                         seed=int(table.get("seed", d.seed)),
                         val_fraction=float(table.get("val_fraction", d.val_fraction)),
-                        split_seed=int(table.get("split_seed", d.split_seed)))
+                        split_seed=int(table.get("split_seed", d.split_seed)),
+                        noise=float(table.get("noise", d.noise)))
     out = out_dir / table["output"]
     assets = out_dir / table.get("assets", f"{req.task}-assets")
     outcome = run_record(req, out, assets, force=force, progress=progress)

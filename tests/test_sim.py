@@ -21,7 +21,7 @@ from pipelines.dataset import BuildRequest, compute_frames, run_build_dataset  #
 from pipelines.errors import PdxError  # noqa: E402
 from pipelines.ingest.step import load_episodes  # noqa: E402
 from pipelines.sim.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
-from pipelines.sim.experts import DoorExpert  # noqa: E402
+from pipelines.sim.experts import EXPERTS, DoorExpert  # noqa: E402
 from pipelines.sim.export import SAMPLE_ROOT  # noqa: E402
 from pipelines.sim.record import RecordRequest, expert_rollout, run_record  # noqa: E402
 from pipelines.sim.robot import SimRobot  # noqa: E402
@@ -194,6 +194,26 @@ def test_expert_success_is_measured_by_both_rules() -> None:
     assert r.success("steps", spec) and not r.success("end", spec)
     with pytest.raises(PdxError, match="--success must be one of steps, end"):
         r.success("sometimes", spec)
+
+
+def test_noise_perturbs_what_is_executed_not_what_is_recorded() -> None:
+    """DART-style recording: the perturbed arm shows in the joint positions; the recorded action is the
+    expert's (from the same first state it is the noise-free one); noise 0 changes nothing."""
+    spec = task_spec("relocate")
+    robot = SimRobot(spec)
+    try:
+        expert = EXPERTS["relocate"]()
+        clean, again = expert_rollout(robot, expert, 3), expert_rollout(robot, expert, 3, 0.0)
+        assert np.array_equal(clean.joint_pos, again.joint_pos)
+        noisy = expert_rollout(robot, expert, 3, 0.01)
+        assert np.array_equal(noisy.action[0], clean.action[0])
+        arm = robot.arm
+        assert np.abs(noisy.joint_pos[60:, arm] - clean.joint_pos[60:, arm]).max() > 1e-3
+        assert noisy.success("steps", spec)
+    finally:
+        robot.close()
+    with pytest.raises(PdxError, match=r"--noise must be in \[0, 0.2\] rad, got 0.5"):
+        RecordRequest(task="relocate", noise=0.5).check()
 
 
 def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch) -> None:

@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pipelines.artifacts import recover_leftovers
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
 from pipelines.learning.data import FrameStore
@@ -154,7 +155,7 @@ def run_independent(config: dict[str, Any]) -> dict[str, Any]:
 
 def save_atomic(state: dict[str, Any], path: Path) -> None:
     """torch.save through a temporary sibling, so a crash never leaves half a checkpoint."""
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     torch.save(state, tmp)
     os.replace(tmp, path)
 
@@ -162,6 +163,7 @@ def save_atomic(state: dict[str, Any], path: Path) -> None:
 def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] | None = None) -> dict[str, Any]:
     """The checkpoint at ``ckpt`` for ``--resume``, refused when one of its ``expect`` entries (e.g. the
     variant) differs or when it was trained with another config."""
+    recover_leftovers(ckpt)         # a run killed while it saved leaves a temporary file beside it
     if not ckpt.is_file():
         raise PdxError(f"--resume: no checkpoint at {ckpt}")
     state = torch.load(ckpt, weights_only=False)
@@ -218,7 +220,7 @@ def epoch_line(epoch: int, epochs: int, label: str, row: dict[str, float]) -> st
 
 def write_metrics_csv(path: Path, metrics: list[dict[str, float]]) -> None:
     keys = sorted({k for row in metrics for k in row}, key=lambda k: (k not in ("epoch", "step", "phase"), k))
-    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
     with tmp.open("w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=keys)
         w.writeheader()

@@ -6,6 +6,11 @@ records, per control step (100 Hz), the joint positions before the step, the joi
 episodes the expert solves are kept (a failed demonstration is not a demonstration); seeds are
 tried in order from ``seed`` until ``episodes`` succeed, and a task whose expert succeeds on fewer
 than half of its tries is refused.
+
+``noise`` > 0 records DART-style recoveries: the arm joint targets that are *executed* carry smooth
+Gaussian noise (standard deviation ``noise`` rad or m, correlation ``NOISE_CORRELATION`` per step),
+while the recorded action stays the expert's own target for the state it saw, so the data show
+how the expert brings a perturbed arm back (docs/sim.md).
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
 
 Progress = Callable[[str], None]
 POSES_FRAME = "base (simulator world)"
+NOISE_CORRELATION = 0.9     # AR(1) coefficient of the executed-action noise per control step (~0.1 s)
 
 
 @dataclass(frozen=True)
@@ -37,6 +43,7 @@ class RecordRequest:
     seed: int = 0
     val_fraction: float = 0.2
     split_seed: int = 0
+    noise: float = 0.0          # rad or m: std of the noise on executed arm targets (0: none)
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
@@ -46,6 +53,8 @@ class RecordRequest:
             raise PdxError(f"-n must be 1 or more, got {self.episodes}")
         if not 0 <= self.val_fraction < 1:
             raise PdxError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0 <= self.noise <= 0.2:
+            raise PdxError(f"--noise must be in [0, 0.2] rad, got {self.noise}")
         return spec
 
     def params(self) -> dict[str, Any]:
@@ -54,6 +63,7 @@ class RecordRequest:
 
         return {"task": self.task, "episodes": self.episodes, "seed": self.seed, "val_fraction": self.val_fraction,
                 "split_seed": self.split_seed, "mujoco": mujoco.__version__,
+                **({"noise": self.noise, "noise_correlation": NOISE_CORRELATION} if self.noise else {}),
                 "gymnasium_robotics": gymnasium_robotics.__version__}
 
 
@@ -74,17 +84,26 @@ class Rollout:
         return bool(self.achieved[-1]) if rule == "end" else int(self.achieved.sum()) > spec.success_steps
 
 
-def expert_rollout(robot: SimRobot, expert: Any, seed: int) -> Rollout:
-    """Run the expert for one full episode from ``reset(seed)``."""
+def expert_rollout(robot: SimRobot, expert: Any, seed: int, noise: float = 0.0) -> Rollout:
+    """Run the expert for one full episode from ``reset(seed)``; with ``noise`` the executed arm targets
+    are perturbed (AR(1) Gaussian, seeded by ``seed``) and the recorded action is the expert's."""
     obs = robot.reset(seed)
     expert.reset(robot)
+    rng = np.random.default_rng(seed)
+    drift = np.zeros(len(robot.arm))
     q, a, poses, ok = [], [], [], []
     for _ in range(robot.spec.episode_steps):
         target = expert.act(robot)
         q.append(obs.joint_pos)
         poses.append(obs.object_pose)
         a.append(target)
-        ok.append(robot.step(target))
+        executed = target
+        if noise:
+            drift = NOISE_CORRELATION * drift + np.sqrt(1 - NOISE_CORRELATION**2) * noise * rng.standard_normal(
+                len(drift))
+            executed = target.copy()
+            executed[robot.arm] += drift
+        ok.append(robot.step(executed))
         obs = robot.observe()
     return Rollout(np.array(q), np.array(a), np.array(poses), np.array(ok))
 
@@ -129,7 +148,7 @@ def run_record(req: RecordRequest, out: Path, assets: Path, force: bool = False,
         kept: list[Episode] = []
         seed = req.seed
         while len(kept) < req.episodes:
-            r = expert_rollout(robot, expert, seed)
+            r = expert_rollout(robot, expert, seed, req.noise)
             if r.success("steps", spec):
                 kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names))
                 say(f"seed {seed}: solved ({int(r.achieved.sum())} goal steps) — {len(kept)}/{req.episodes}")
