@@ -7,7 +7,6 @@ where kinds, their schema versions and their required arrays are defined.
 
 from __future__ import annotations
 
-import contextvars
 import datetime as dt
 import functools
 import hashlib
@@ -16,8 +15,7 @@ import logging
 import os
 import shutil
 import uuid
-from collections.abc import Callable, Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -26,7 +24,7 @@ import numpy as np
 import zarr
 
 from pipelines import __version__
-from pipelines.errors import PdxError, input_error
+from pipelines.errors import PdxError, StaleArtifact, input_error
 
 META_KEY = "pdx"
 DIGEST_PREFIX = "sha256:"
@@ -376,21 +374,6 @@ def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str
     return None
 
 
-_REBUILD_STALE: contextvars.ContextVar[Callable[[Path, str], None] | None] = contextvars.ContextVar(
-    "pdx_rebuild_stale", default=None)
-
-
-@contextmanager
-def rebuilding_stale(report: Callable[[Path, str], None]) -> Iterator[None]:
-    """Within this block ``plan_output`` replaces a stale artifact, as ``--force`` would, after telling
-    ``report(path, reason)`` why it is stale; an up-to-date one stays up to date (``pdx run``'s rule)."""
-    token = _REBUILD_STALE.set(report)
-    try:
-        yield
-    finally:
-        _REBUILD_STALE.reset(token)
-
-
 _log = logging.getLogger(__name__)
 
 
@@ -449,8 +432,8 @@ def plan_output(
     - nothing there: the step writes a new artifact;
     - an artifact of the same recipe (kind, version, pdx version and code, parameters, input
       digests): up to date, nothing to do unless ``force``;
-    - an artifact of the same kind from other inputs, parameters or code: stale, an error naming
-      what changed unless ``force`` (inside ``rebuilding_stale``: replaced);
+    - an artifact of the same kind from other inputs, parameters or code: stale, ``StaleArtifact``
+      naming what changed unless ``force``;
     - anything else there: an error unless ``force``; with ``force`` only a pdx artifact is
       replaced (a folder that is not one is never deleted).
     """
@@ -472,13 +455,9 @@ def plan_output(
                 raise input_error(p, f"output holds a '{existing.kind}' artifact, not '{kind.name}'; "
                                      "choose another path or use --force to replace it")
             reason = stale_reason(existing, kind, params, inputs)
-            rebuild = _REBUILD_STALE.get()
-            if reason is None:
-                up_to_date = True
-            elif rebuild is None:
-                raise input_error(p, f"output exists and is stale ({reason}); use --force to replace it")
-            else:
-                rebuild(p, reason)
+            if reason is not None:
+                raise StaleArtifact(p, reason)
+            up_to_date = True
         replaces = True
     return OutputPlan(p, kind, params, tuple(inputs), recipe, up_to_date, replaces)
 

@@ -12,3 +12,13 @@ class PdxError(Exception):
 def input_error(path: object, problem: str) -> PdxError:
     """Build a PdxError of the form ``<path>: <problem>``."""
     return PdxError(f"{path}: {problem}")
+
+
+class StaleArtifact(PdxError):
+    """The output path holds an artifact of the same kind from other inputs, parameters or code.
+
+    Raised before the step does any work; ``pdx run`` catches it and reruns the step with ``force``."""
+
+    def __init__(self, path: object, reason: str) -> None:
+        super().__init__(f"{path}: output exists and is stale ({reason}); use --force to replace it")
+        self.path, self.reason = path, reason

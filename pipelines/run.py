@@ -14,11 +14,10 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from pipelines.artifacts import rebuilding_stale
 from pipelines.calibration import CalibrationConfig, Progress
 from pipelines.calibration.step import CalibrateRequest, config_from_options, run_calibrate
 from pipelines.dataset import BuildRequest, run_build_dataset
-from pipelines.errors import PdxError, input_error
+from pipelines.errors import PdxError, StaleArtifact, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 from pipelines.parsing import parse_toml
@@ -278,6 +277,9 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
             if not isinstance(table, dict):
                 raise PdxError(f"{file}: [{step}] must be a table" + (" or an array of tables ([[{step}]])"
                                                                       if step in REPEATABLE else ""))
-            with rebuilding_stale(lambda path, why, step=step: say(f"[{step}] {path} is stale ({why}): rebuilding")):
+            try:
                 result = runners[step](table, base, out_dir, file, force, progress)
+            except StaleArtifact as stale:          # raised before the step did any work
+                say(f"[{step}] {stale.path} is stale ({stale.reason}): rebuilding")
+                result = runners[step](table, base, out_dir, file, True, progress)
             yield result

@@ -90,16 +90,17 @@ def visualise(dataset: Path, episode: int, frame: int | None, out: Path) -> list
         fig, (ax, ax2) = plt.subplots(2, 1, figsize=(10, 2 + 0.25 * len(names)), sharex=True, layout="constrained",
                                       gridspec_kw={"height_ratios": [max(3, len(names) // 3), 1]})
         cmap = plt.get_cmap("inferno").with_extremes(bad="0.6")  # invalid frames (proximity unknown) in grey
+        dt = float(np.median(np.diff(t))) if len(t) > 1 else 1 / 30   # s per frame (one frame: 30 Hz assumed)
         im = ax.imshow(np.ma.masked_invalid(prox.T), aspect="auto", origin="lower", cmap=cmap, vmin=0, vmax=1,
-                       extent=(t[0], t[-1], -0.5, len(names) - 0.5), interpolation="nearest")
+                       extent=(t[0] - dt / 2, t[-1] + dt / 2, -0.5, len(names) - 0.5), interpolation="nearest")
         ax.set_yticks(range(len(names)), names, fontsize=7)
         ax.set_title(f"region proximity, episode {episode} (sigma {art.attrs['sigma']} m)", fontsize=9)
         fig.colorbar(im, ax=[ax, ax2], label="gamma")
         ax2.step(t, traj, where="mid", color="k", label=f"phase (tau {art.attrs['tau_palm']})")
         for i in np.flatnonzero(~valid):
-            ax2.axvspan(t[i] - 0.5 / 30, t[i] + 0.5 / 30, color="tab:red", alpha=0.3, lw=0)
+            ax2.axvspan(t[i] - dt / 2, t[i] + dt / 2, color="tab:red", alpha=0.3, lw=0)
         ax2.axvline(t[frame], color="tab:blue", lw=0.8)
-        ax2.set(ylim=(-0.1, 1.1), yticks=[0, 1], xlabel="time (s)", xlim=(t[0], t[-1]))
+        ax2.set(ylim=(-0.1, 1.1), yticks=[0, 1], xlabel="time (s)", xlim=(t[0] - dt / 2, t[-1] + dt / 2))
         ax2.legend(loc="upper right", fontsize=7, title="red: invalid frames", title_fontsize=7)
         fig.savefig(path, dpi=110, format="png")
         plt.close(fig)

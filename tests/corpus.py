@@ -7,7 +7,8 @@ Each variant is an ``episodes`` artifact written by ingest's own writer, so ever
   validation: an episode with no contact onset (the object 1 m away) and one with contact from the
   first frame (cut at contact); training: an episode shorter than the policy horizon T (10 frames),
   one shorter than T_o (3 frames), one with every pose invalid, and two ordinary episodes, in one of
-  which ``spare`` is never tracked; one joint is constant in every episode;
+  which ``spare`` is never tracked; the last finger joint is constant in every episode (beside the
+  sample's own constant wrist joints);
 - ``one-val-frame``: the validation split is a single frame;
 - the hand with one region is a build-dataset option on ``mixed`` (a regions file, :func:`one_region_file`).
 """
@@ -82,7 +83,7 @@ def make_corpus(chain: Path, folder: Path) -> dict[str, Path]:
     base = [_episode(data, k) for k in range(len(data.episode_ends))]
     names = [*data.object_names, "spare"]
     rate = 1.0 / float(np.median(np.diff(base[0].timestamp)))
-    j = data.joint_names.index(data.action_names[0]) if data.action_names[0] in data.joint_names else 0
+    j = len(data.joint_names) - 1      # the last finger joint never moves (the sample's wrist joints do not either)
     still = float(base[0].joint_pos[0, j])
     onset = int(CONTACT_S * rate)
     mixed = [

@@ -18,9 +18,8 @@ from pipelines.artifacts import (
     file_input,
     open_artifact,
     plan_output,
-    rebuilding_stale,
 )
-from pipelines.errors import PdxError
+from pipelines.errors import PdxError, StaleArtifact
 
 TOY = ArtifactKind("toy", 2, ("values",))
 
@@ -194,10 +193,9 @@ def test_an_artifact_from_another_pdx_version_or_code_is_stale(tmp_path: Path) -
     _rewrite_meta(out, code="sha256:" + "0" * 64)
     with pytest.raises(PdxError, match=r"made by other pdx code \(code digest 000000000000, this code "):
         plan_output(out, TOY, {"n": 3}, [])
-    seen: list[tuple[Path, str]] = []
-    with rebuilding_stale(lambda p, why: seen.append((p, why))):
-        plan = plan_output(out, TOY, {"n": 3}, [])
-    assert not plan.up_to_date and plan.replaces and "other pdx code" in seen[0][1]
-    with pytest.raises(PdxError, match="stale"):        # the rule ends with the block
+    with pytest.raises(StaleArtifact) as stale:
         plan_output(out, TOY, {"n": 3}, [])
+    assert stale.value.path == out and stale.value.reason.startswith("made by other pdx code")
+    with pytest.raises(PdxError, match="output holds a 'toy' artifact, not 'calibrated-object'"):
+        plan_output(out, CALIBRATED_OBJECT, {"n": 3}, [])
 

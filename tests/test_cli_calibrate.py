@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 import zarr
-from conftest import SAMPLE, calibrate_args
+from conftest import REPO, SAMPLE, calibrate_args
 
 from pipelines.artifacts import open_artifact
 from pipelines.calibration.step import load_calibrated_object
@@ -237,16 +237,17 @@ def test_inspect_errors(cli, tmp_path: Path) -> None:
     _one_line_error(cli("inspect", str(tmp_path / "plain")), "not a Zarr group")
 
 
-def _test_a_stale_step_is_rebuilt_alone(cli, out: Path, tmp_path: Path) -> None:
+def _test_a_stale_step_is_rebuilt_alone(cli, out: Path, tmp_path: Path, monkeypatch) -> None:
     """An artifact from another pdx version: the single command refuses and says so, ``pdx run``
     rebuilds that step alone (its content, hence every downstream recipe, comes out the same)."""
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
+    monkeypatch.chdir(REPO)         # the pipeline file as the README names it: the same input paths
     root = zarr.open_group(str(copy / "object.zarr"), mode="r+")
     root.attrs["pdx"] = {**root.attrs["pdx"], "pdx_version": "0.0.0"}
     shown = cli("inspect", str(copy / "object.zarr"))
     assert shown.exit_code == 0 and "by pdx 0.0.0" in shown.stdout
-    rerun = cli("run", str(SAMPLE / "pipeline.toml"), "--out", str(copy))
+    rerun = cli("run", "sample_data/pipeline.toml", "--out", str(copy))
     assert rerun.exit_code == 0, rerun.output
     steps = [ln for ln in rerun.stderr.splitlines() if ln.startswith("[") and "viz" not in ln]
     assert steps[0].startswith("[calibrate]") and "stale (made by pdx 0.0.0, this is pdx" in steps[0]
@@ -255,7 +256,7 @@ def _test_a_stale_step_is_rebuilt_alone(cli, out: Path, tmp_path: Path) -> None:
     assert open_artifact(copy / "object.zarr").meta.pdx_version != "0.0.0"
 
 
-def test_run_pipeline_and_its_errors(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_run_pipeline_and_its_errors(cli, chain_outputs: Path, tmp_path: Path, monkeypatch) -> None:
     out = chain_outputs                      # the session's run of the sample pipeline
     assert (out / "object.zarr").is_dir() and (out / "object_metric.obj").is_file()
     report = cv2.imread(str(out / "calibration_report" / "view0.png"))
@@ -267,7 +268,7 @@ def test_run_pipeline_and_its_errors(cli, chain_outputs: Path, tmp_path: Path) -
     assert len(steps) == 6 and all("up to date" in ln for ln in steps), steps
     assert again.stderr.strip().endswith("eval_report/report.md")
     bad = tmp_path / "bad.toml"
-    _test_a_stale_step_is_rebuilt_alone(cli, out, tmp_path)
+    _test_a_stale_step_is_rebuilt_alone(cli, out, tmp_path, monkeypatch)
     bad.write_text("[calibrate]\nmesh = 'm.obj'\nsurprise = 1\n")
     _one_line_error(cli("run", str(bad), "--out", str(out)), "bad.toml", "surprise")
     bad.write_text("[calibrat]\n")

@@ -59,7 +59,7 @@ def test_a_killed_build_dataset_leaves_the_previous_artifact(chain_outputs: Path
     assert rerun.returncode == 0, rerun.stderr
     assert f"removed {left[0].name}, the unfinished output of a run that was killed" in rerun.stderr
     assert not temps() and not list(tmp_path.glob(".dataset.zarr.old-*"))
-    assert open_artifact(out).meta.params["tau"] == 0.2 and open_artifact(out).verify()
+    assert open_artifact(out).meta.params["tau_palm"] == 0.2 and open_artifact(out).verify()
 
 
 def test_a_moved_aside_artifact_is_put_back(chain_outputs: Path, tmp_path: Path) -> None:

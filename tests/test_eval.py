@@ -227,8 +227,6 @@ def test_eval_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> No
     info = json.loads(cli("inspect", str(out), "--json").stdout)
     assert {"controller_hz", "action_mse", "phase_accuracy", "tau_dyn"} <= set(info["attrs"])
     bad = str(tmp_path / "x.zarr")
-    _one_line_error(cli("eval", pol, ds, "-o", bad, "--occlusion", "60"), "occlusion window of 60 s",
-                    "longer than episode")
     _one_line_error(cli("eval", ds, ds, "-o", bad), "expected a 'policy' artifact")
     _one_line_error(cli("eval", pol, str(chain_outputs / "stage1.zarr"), "-o", bad), "dataset")
     _one_line_error(cli("eval", pol, ds, "-o", bad, "--split", "test"), "unknown split 'test'")

@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 
 from pipelines.artifacts import POLICY, open_artifact  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
+from pipelines.evaluation.metrics import finite_mean  # noqa: E402
 from pipelines.evaluation.offline import EvalConfig, Progress, evaluate  # noqa: E402
 from pipelines.viz import _atomic  # noqa: E402
 
@@ -87,7 +88,7 @@ def _rows(per_variant: dict[str, list[dict[str, float]]], columns: tuple[str, ..
         row: dict[str, Any] = {"variant": variant, "artifacts": len(values)}
         for k in columns:
             v = np.array([x[k] for x in values], np.float64)
-            row[k] = float(np.nanmean(v)) if np.isfinite(v).any() else float("nan")
+            row[k] = finite_mean(v)
             row[f"{k}_std"] = float(np.nanstd(v)) if np.isfinite(v).sum() > 1 else 0.0
         rows.append(row)
     return rows

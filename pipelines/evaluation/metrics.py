@@ -48,6 +48,17 @@ def first_exceed(values: np.ndarray, threshold: float) -> int | None:
     return onset(np.nan_to_num(v, nan=-np.inf) > threshold)
 
 
+def finite_mean(values: np.ndarray, axis: int | None = None) -> np.ndarray | float:
+    """The mean of the finite values (along ``axis``); NaN where there are none — a figure that does not
+    apply — without numpy's empty-slice warning."""
+    v = np.asarray(values, np.float64)
+    ok = np.isfinite(v)
+    n = ok.sum(axis=axis)
+    total = np.where(ok, v, 0.0).sum(axis=axis)
+    mean = np.where(n > 0, total / np.maximum(n, 1), np.nan)
+    return float(mean) if axis is None else mean
+
+
 def percentiles(values: np.ndarray, qs: tuple[float, ...] = (50, 90, 99)) -> dict[str, float]:
     v = np.asarray(values, np.float64)
     v = v[np.isfinite(v)]

@@ -40,7 +40,15 @@ from pipelines.evaluation.diagnostics import (
     ridge_probe_rms,
     successor_pairs,
 )
-from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, percentiles, split_mse
+from pipelines.evaluation.metrics import (
+    arm_joint_count,
+    binary_scores,
+    finite_mean,
+    first_exceed,
+    onset,
+    percentiles,
+    split_mse,
+)
 from pipelines.learning.data import FrameStore, split_episodes
 from pipelines.learning.latents import frame_latents
 from pipelines.learning.sampler import episode_bounds
@@ -118,27 +126,21 @@ def occlude(clouds: np.ndarray, valid: np.ndarray, point_part: np.ndarray, start
 
 def check_policy_fits(policy_art: Artifact, policy: Stage2Policy, dataset: Artifact, frames: np.ndarray) -> None:
     """The policy must have been trained on data of this dataset's dimensions, regions and names, and its
-    action normaliser must cover the dataset's actions (a range more than 50 % wider means other units)."""
+    action normaliser must nearly cover the dataset's actions: values more than 3 training spans outside its
+    range mean other units (degrees for radians: 57×); less is a shift between demonstrations and is evaluated."""
     check_stage1_fits(policy_art, dataset, "policy")
     actions = dataset.array("data/action")[...][frames]
     lo = (policy.normalizer.action_offset - policy.normalizer.action_scale).numpy()
     hi = (policy.normalizer.action_offset + policy.normalizer.action_scale).numpy()
     span = np.maximum(hi - lo, 1e-6)
     outside = np.maximum(lo - actions.min(0), actions.max(0) - hi) / span
-    bad = np.flatnonzero(outside > 0.5)
+    bad = np.flatnonzero(outside > 3.0)
     if len(bad):
         names = dataset_names(dataset).get("action_names", [])
         name = names[bad[0]] if bad[0] < len(names) else f"#{bad[0]}"
         raise PdxError(f"{dataset.path}: action '{name}' spans [{actions[:, bad[0]].min():.3g}, "
                        f"{actions[:, bad[0]].max():.3g}] but the policy's normaliser was fitted on "
                        f"[{lo[bad[0]]:.3g}, {hi[bad[0]]:.3g}] (other units or another robot?)")
-
-
-def _mean(values: list[float]) -> float:
-    """The mean of the finite values; NaN (a figure that does not apply) when there are none, without a warning."""
-    v = np.asarray(values, np.float64)
-    v = v[np.isfinite(v)]
-    return float(v.mean()) if len(v) else float("nan")
 
 
 def _finite_or_none(value: Any) -> Any:
@@ -336,10 +338,6 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
         s, t = bounds[int(e)]
         f = store.frames(np.arange(s, t))
         data[int(e)] = f
-        too_long = [d for d in cfg.occlusion_s if round(d * rate) > t - s]
-        if too_long:
-            raise PdxError(f"{dataset_path}: occlusion window of {too_long[0]:g} s ({round(too_long[0] * rate)} "
-                           f"frames) is longer than episode {int(e)} ({t - s} frames at {rate:.1f} Hz)")
     scene = scene_of_dataset(art) if cfg.tau_rule == "ee-1cm" and cfg.tau_dyn is None and policy.variant.pretrained \
         else None
     cal = calibrate_tau_dyn(policy, data, point_part, cfg, say, scene)
@@ -434,9 +432,9 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
                 if dream and di == 0 and not len(e_dyn_occ):
                     e_dyn_occ, dream_occ = occ.e_dyn, occ.dream
             occ_rows.append({"duration_s": d, "dream": dream, "episodes": len(inside),
-                             "deviation_during": _mean(inside), "deviation_after": _mean(after),
-                             "exceed_horizon_s": _mean(horizon), "dream_fraction_during": _mean(dream_in),
-                             "dream_fraction_after": _mean(dream_after)})
+                             "deviation_during": finite_mean(inside), "deviation_after": finite_mean(after),
+                             "exceed_horizon_s": finite_mean(horizon), "dream_fraction_during": finite_mean(dream_in),
+                             "dream_fraction_after": finite_mean(dream_after)})
     # --- runtime
     timing = {k: np.concatenate([np.asarray(r.timings.get(k, []), np.float64) for r in clean.values()])
               for k in ("encoder", "idm", "phase", "policy", "fdm", "step", "planning_step")}

@@ -12,6 +12,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from pipelines.artifacts import EVALUATION, open_artifact  # noqa: E402
+from pipelines.evaluation.metrics import finite_mean  # noqa: E402
 from pipelines.viz import _atomic, visualise  # noqa: E402
 
 
@@ -75,7 +76,7 @@ def write_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
         for i, d in enumerate(durations):
             ax = axes[0, i]
             for m, label in ((0, "Dream off"), (1, "Dream on")):
-                curve = np.nanmean(dev[i, m], axis=0) if np.isfinite(dev[i, m]).any() else np.zeros(0)
+                curve = finite_mean(dev[i, m], axis=0) if np.isfinite(dev[i, m]).any() else np.zeros(0)
                 ax.plot(np.arange(len(curve)) / rate, curve, lw=0.9, label=label)
             ax.axhline(float(a.get("deviation_threshold", 0.05) or 0.05), color="0.5", lw=0.7, ls=":")
             ax.set(title=f"occlusion {d:g} s", xlabel="time in episode (s)")
