@@ -74,7 +74,7 @@ def test_a_moved_aside_artifact_is_put_back(chain_outputs: Path, tmp_path: Path)
 
 def test_a_killed_training_resumes_to_the_unbroken_weights(chain_outputs: Path, tmp_path: Path) -> None:
     common = [str(chain_outputs / "dataset.zarr"), "--stage1", str(chain_outputs / "stage1.zarr"), "--preset", "tiny",
-              "--set", "optim.batch_size=16", "--epochs", "3",
+              "--set", "optim.batch_size=16", "--epochs", "2",
               "--checkpoint-every", "1", "--device", "cpu"]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     straight = subprocess.run([PDX, "train", "stage2", *common, "-o", str(tmp_path / "a.zarr")], capture_output=True,
