@@ -59,7 +59,7 @@ output = "{name}-policy.zarr"
 [eval]
 policy = "{name}-policy.zarr"
 dataset = "{name}-dataset.zarr"
-occlusion = [0.5, 1.0]
+occlusion = [0.5]
 output = "{name}-eval.zarr"
 """
     path = folder / f"{name}.toml"

@@ -148,8 +148,10 @@ def test_dataset_layout_and_contents(chain_outputs: Path) -> None:
     assert art.verify()
 
 
-def test_determinism_workers_and_zarr2(chain_outputs: Path, tmp_path: Path) -> None:
-    base = dict(episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),), hand=HAND)
+def test_determinism_workers_and_zarr2(chain_outputs: Path, tmp_path: Path, monkeypatch) -> None:
+    monkeypatch.chdir(REPO)     # the hand path as the README's pipeline run recorded it (paths enter the digest)
+    base = dict(episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),),
+                hand=Path("sample_data/hand/hand.urdf"))
     run_build_dataset(BuildRequest(**base, workers=2), tmp_path / "w2.zarr")
     assert open_artifact(tmp_path / "w2.zarr").meta.digest != ""
     a = open_artifact(chain_outputs / "dataset.zarr").meta
@@ -202,7 +204,8 @@ def _bad(cli, chain, tmp_path, fragments, *extra, **kw):
 def test_bad_hand_models(cli, chain_outputs: Path, tmp_path: Path) -> None:
     broken = tmp_path / "broken.urdf"
     broken.write_text("<robot name='x'><link name='a'>")
-    _bad(cli, chain_outputs, tmp_path, ["broken.urdf", "not a valid URDF file: line 1, column 33"], hand=broken)
+    _bad(cli, chain_outputs, tmp_path, ["broken.urdf", "not a valid URDF file: line 1, column 32: Premature end"],
+         hand=broken)
     folder = tmp_path / "hand"
     shutil.copytree(HAND.parent, folder)
     (folder / "meshes" / "palm.obj").unlink()
@@ -335,6 +338,8 @@ def test_mjcf_errors(cli, chain_outputs: Path, tmp_path: Path) -> None:
     pytest.importorskip("mujoco")
     bad = tmp_path / "bad.xml"
     bad.write_text("<mujoco><worldbody><body><geom type='sphere'/></body>")
+    _bad(cli, chain_outputs, tmp_path, ["bad.xml", "not a valid MJCF file: line 1, column 54: Premature end"], hand=bad)
+    bad.write_text("<mujoco><worldbody><body><geom type='blob'/></body></worldbody></mujoco>")
     _bad(cli, chain_outputs, tmp_path, ["bad.xml", "MJCF does not compile"], hand=bad)
     path = _mjcf(tmp_path / "m")
     (tmp_path / "m" / "meshes" / "palm.obj").unlink()

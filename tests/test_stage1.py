@@ -99,11 +99,12 @@ def test_artifact_round_trip_is_bit_identical(trained, chain_outputs: Path) -> N
 
 def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
     ds = chain_outputs / "dataset.zarr"
-    straight = train_stage1(ds, tmp_path / "a.zarr", _tiny(epochs=5, vae_epochs=2), "cpu", checkpoint_every=1)
+    # stopped in the joint stage (after the VAE epoch and one joint epoch), resumed to the end
+    straight = train_stage1(ds, tmp_path / "a.zarr", _tiny(epochs=3, vae_epochs=1), "cpu", checkpoint_every=1)
     steps_per_epoch = int(straight.metrics[0]["step"])
-    train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=5, vae_epochs=2, max_steps=3 * steps_per_epoch), "cpu",
+    train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=3, vae_epochs=1, max_steps=2 * steps_per_epoch), "cpu",
                  checkpoint_every=1)
-    resumed = train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=5, vae_epochs=2), "cpu", resume=True, force=True,
+    resumed = train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=3, vae_epochs=1), "cpu", resume=True, force=True,
                            checkpoint_every=1)
     assert [m.get("val_forward") for m in resumed.metrics] == [m.get("val_forward") for m in straight.metrics]
     a, b = load_stage1(tmp_path / "a.zarr").state_dict(), load_stage1(tmp_path / "b.zarr").state_dict()

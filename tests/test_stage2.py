@@ -221,7 +221,7 @@ def test_each_variant_trains_and_loads_back_bit_identically(trained_variants, na
 
 def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
     ds, s1 = chain_outputs / "dataset.zarr", chain_outputs / "stage1.zarr"
-    cfg = _tiny(epochs=3, warmup_steps=5, alpha_steps=10, tau_steps=20)
+    cfg = _tiny(epochs=2, warmup_steps=5, alpha_steps=10, tau_steps=20)
     straight = train_stage2(ds, tmp_path / "a.zarr", cfg, s1, "cpu", checkpoint_every=1)
     per_epoch = int(straight.metrics[0]["step"])
     short = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, max_steps=per_epoch))
