@@ -350,10 +350,11 @@ def _flat(params: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str, Any],
-                 inputs: Sequence[InputRecord]) -> str | None:
+                 inputs: Sequence[InputRecord], recipe: str) -> str | None:
     """Why an artifact of ``kind`` is not what this step would write now (None: up to date).
 
-    The first difference found, in order: pdx version, code, schema version, parameters, inputs."""
+    The first difference found, in order: pdx version, code, schema version, parameters, inputs;
+    ``recipe`` is this step's ``recipe_digest`` (the last word when nothing else differs)."""
     if existing.pdx_version != __version__:
         return f"made by pdx {existing.pdx_version or '(unknown)'}, this is pdx {__version__}"
     if existing.code != code_digest():
@@ -369,7 +370,7 @@ def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str
     for i in inputs:
         if i.role not in before or before[i.role].digest != i.digest:
             return f"input '{i.role}' changed ({i.path})"
-    if existing.recipe != recipe_digest(kind, params, inputs):
+    if existing.recipe != recipe:
         return "its recipe differs (inputs removed)"
     return None
 
@@ -404,14 +405,16 @@ def recover_leftovers(path: Path) -> None:
     temporary folder or file is removed;
     a previous artifact it had moved aside is put back when nothing took its place, else removed. Folders
     of a writer that still runs are left alone. Each action is logged (stderr by default)."""
-    leftovers = sorted(path.parent.glob(f".{path.name}.tmp-*")) + sorted(path.parent.glob(f".{path.name}.old-*"))
-    for left in leftovers:
+    dead = []
+    for left in sorted(path.parent.glob(f".{path.name}.tmp-*")) + sorted(path.parent.glob(f".{path.name}.old-*")):
         if _writer_alive(left):
             _log.warning("%s: left %s alone: the process that wrote it is still running", path, left)
-    for tmp in (t for t in leftovers if ".tmp-" in t.name and not _writer_alive(t)):
+        else:
+            dead.append(left)
+    for tmp in (t for t in dead if ".tmp-" in t.name):
         _remove(tmp)
         _log.warning("%s: removed %s, the unfinished output of a run that was killed", path, tmp.name)
-    for old in (o for o in leftovers if ".old-" in o.name and not _writer_alive(o)):
+    for old in (o for o in dead if ".old-" in o.name):
         if not (path.exists() or path.is_symlink()):
             os.replace(old, path)
             _log.warning("%s: put back the previous artifact (%s) that a killed run had moved aside", path, old.name)
@@ -454,7 +457,7 @@ def plan_output(
             if existing.kind != kind.name:
                 raise input_error(p, f"output holds a '{existing.kind}' artifact, not '{kind.name}'; "
                                      "choose another path or use --force to replace it")
-            reason = stale_reason(existing, kind, params, inputs)
+            reason = stale_reason(existing, kind, params, inputs, recipe)
             if reason is not None:
                 raise StaleArtifact(p, reason)
             up_to_date = True
