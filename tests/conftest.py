@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import re
 import shlex
 import subprocess
@@ -13,7 +14,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 import trimesh
+from filelock import FileLock
 from typer.testing import CliRunner
 
 from pdx_cli.main import app
@@ -22,6 +25,11 @@ from pipelines.synthetic import SensorModel, default_intrinsics, random_object_p
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "sample_data"
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one thread per worker (and for the pdx processes the tests start): the workers share the cores
+    os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
 
 
 def write_view_files(folder: Path, shape: str = "box", kappa: float = 0.25, seed: int = 3,
@@ -91,17 +99,26 @@ class ChainRun:
 
 @pytest.fixture(scope="session")
 def readme_chain(tmp_path_factory) -> ChainRun:
-    """The README's main command, run once per session as a user runs it (a subprocess from the
+    """The README's main command, run once per test session as a user runs it (a subprocess from the
     repository root, ``--out`` moved into a temporary folder); every test that needs the sample
-    chain's artifacts shares them."""
+    chain's artifacts shares them. Under pytest-xdist the workers share one run: the first to need it
+    runs it under a file lock in the session's common temporary folder, the others read its result."""
     args = shlex.split(readme_main_command())
     assert args[0] == ".venv/bin/pdx"
-    out = tmp_path_factory.mktemp("chain") / "runs"
-    args[args.index("--out") + 1] = str(out)
-    pdx = Path(sys.executable).with_name("pdx")
-    # the timeout guards against a hang; it is not a speed target (about 2.5 min here, benchmarks/ time the steps)
-    result = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
-    return ChainRun(out, result)
+    base = tmp_path_factory.getbasetemp()
+    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    out, record = root / "chain" / "runs", root / "chain" / "result.json"
+    with FileLock(str(root / "chain.lock")):
+        if not record.is_file():
+            args[args.index("--out") + 1] = str(out)
+            pdx = Path(sys.executable).with_name("pdx")
+            # the timeout guards against a hang; it is not a speed target (benchmarks/ time the steps)
+            done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
+            record.write_text(json.dumps({"args": done.args, "returncode": done.returncode,
+                                          "stdout": done.stdout, "stderr": done.stderr}))
+    kept = json.loads(record.read_text())
+    return ChainRun(out, subprocess.CompletedProcess(kept["args"], kept["returncode"], kept["stdout"],
+                                                     kept["stderr"]))
 
 
 @pytest.fixture(scope="session")
