@@ -1,5 +1,5 @@
 """``python -m pdx_cli`` (and ``torchrun -m pdx_cli train stage1 …``) runs the pdx command line."""
 
-from pdx_cli.main import app
+from pdx_cli.launch import main
 
-app()
+main()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from pdx_cli import calibrate, dataset, eval, ingest, inspect, run, sim, train
+from pdx_cli import calibrate, dataset, evaluate, ingest, inspection, run, sim, train
 from pdx_cli.common import DEBUG
 from pipelines import __version__
 
@@ -48,8 +48,8 @@ app.command("ingest", no_args_is_help=True)(ingest.ingest)
 app.command("build-dataset", no_args_is_help=True)(dataset.build_dataset)
 app.command("label", no_args_is_help=True)(dataset.label)
 app.command("viz", no_args_is_help=True)(dataset.viz)
-app.command("inspect", no_args_is_help=True)(inspect.inspect)
+app.command("inspect", no_args_is_help=True)(inspection.inspect)
 app.add_typer(train.app, name="train")
 app.add_typer(sim.app, name="sim")
-app.command("eval", no_args_is_help=True)(eval.eval_command)
+app.command("eval", no_args_is_help=True)(evaluate.eval_command)
 app.command("run", no_args_is_help=True)(run.run)

@@ -8,7 +8,7 @@ import typer
 
 from pdx_cli.common import guarded, say, stdout
 from pipelines.artifacts import open_artifact
-from pipelines.inspect import describe, render_text
+from pipelines.inspection import describe, render_text
 from pipelines.run import run_pipeline
 
 

@@ -13,9 +13,10 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -378,12 +379,51 @@ def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str
 _log = logging.getLogger(__name__)
 
 
-def _writer_alive(leftover: Path) -> bool:
-    """Whether the process named in a ``.NAME.tmp-PID-…`` / ``.NAME.old-PID-…`` folder still runs."""
+def sibling(path: Path, role: str) -> Path:
+    """A hidden sibling ``.NAME.ROLE-PID-RANDOM[SUFFIX]`` of ``path``, ``role`` ``tmp`` (being written) or
+    ``old`` (moved aside): the names :func:`recover_leftovers` knows. The suffix is kept, since writers
+    (images, meshes) choose the format by it."""
+    return path.parent / f".{path.name}.{role}-{os.getpid()}-{uuid.uuid4().hex[:8]}{path.suffix}"
+
+
+def move_into_place(tmp: Path, path: Path) -> None:
+    """Rename a finished file or folder ``tmp`` to ``path``. An existing ``path`` is moved aside first and
+    removed after, so ``path`` always holds the old or the new version, never half of one."""
+    old = None
+    if path.exists() or path.is_symlink():
+        old = sibling(path, "old")
+        os.replace(path, old)
     try:
-        pid = int(leftover.name.rsplit(".", 1)[1].split("-")[1])
-    except (IndexError, ValueError):
+        os.replace(tmp, path)
+    except BaseException:
+        if old is not None:
+            os.replace(old, path)
+        raise
+    if old is not None:
+        _remove(old)
+
+
+def replace_atomic(path: Path, write: Callable[[Path], object]) -> Path:
+    """Write the file or folder ``path`` through a temporary sibling: ``write(tmp)`` builds it there, then
+    :func:`move_into_place`. Whatever fails on the way, the temporary is removed and ``path`` untouched."""
+    tmp = sibling(path, "tmp")
+    try:
+        write(tmp)
+        move_into_place(tmp, path)
+    finally:
+        _remove(tmp)
+    return path
+
+
+_LEFTOVER = re.compile(r"\.(?:tmp|old)-(\d+)-")
+
+
+def _writer_alive(leftover: Path) -> bool:
+    """Whether the process named in a ``.NAME.tmp-PID-…`` / ``.NAME.old-PID-…`` leftover still runs."""
+    found = _LEFTOVER.search(leftover.name)
+    if found is None:
         return False
+    pid = int(found.group(1))
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -478,7 +518,7 @@ class ArtifactWriter:
 
     def __init__(self, plan: OutputPlan, zarr_format: int = 3) -> None:
         self.plan = plan
-        self._tmp = plan.path.parent / f".{plan.path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._tmp = sibling(plan.path, "tmp")
         self._zarr_format = zarr_format
         self.root: zarr.Group | None = None
 
@@ -549,24 +589,5 @@ class ArtifactWriter:
         }
         meta["digest"] = _content_digest(self.root, meta)
         self.root.attrs[META_KEY] = meta
-        self._replace_into_place()
-
-    def _replace_into_place(self) -> None:
-        out = self.plan.path
-        old = None
-        if out.exists() or out.is_symlink():
-            # Only reached with --force on a checked pdx artifact (plan_output).
-            old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-            os.replace(out, old)
-        try:
-            os.replace(self._tmp, out)
-        except BaseException:
-            if old is not None:
-                os.replace(old, out)
-            raise
-        if old is not None:
-            if old.is_dir() and not old.is_symlink():
-                shutil.rmtree(old)
-            else:
-                old.unlink()
-
+        # an existing artifact is only replaced with --force on a checked pdx artifact (plan_output)
+        move_into_place(self._tmp, self.plan.path)

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import uuid
 from pathlib import Path
 
 import matplotlib
@@ -13,7 +11,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import trimesh  # noqa: E402
 
-from pipelines.artifacts import DATASET, open_artifact  # noqa: E402
+from pipelines.artifacts import DATASET, open_artifact, replace_atomic  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
 
 C_BASE = np.array([0.20, 0.45, 1.00])   # hand colour far from objects
@@ -25,16 +23,6 @@ def proximity_colours(eta: np.ndarray) -> np.ndarray:
     """The seed's VR feedback colouring: c = c_base + eta (c_hot - c_base), eta in [0, 1] (NaN -> base)."""
     e = np.nan_to_num(np.clip(eta, 0.0, 1.0), nan=0.0)[:, None]
     return C_BASE + e * (C_HOT - C_BASE)
-
-
-def _atomic(path: Path, write) -> Path:
-    tmp = path.with_name(f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}")
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path
 
 
 def visualise(dataset: Path, episode: int, frame: int | None, out: Path) -> list[Path]:
@@ -82,8 +70,8 @@ def visualise(dataset: Path, episode: int, frame: int | None, out: Path) -> list
         fig.savefig(path, dpi=110, format="png")
         plt.close(fig)
 
-    written.append(_atomic(out / f"{stem}_cloud.png", cloud_png))
-    written.append(_atomic(out / f"{stem}_cloud.ply", lambda p: trimesh.PointCloud(
+    written.append(replace_atomic(out / f"{stem}_cloud.png", cloud_png))
+    written.append(replace_atomic(out / f"{stem}_cloud.ply", lambda p: trimesh.PointCloud(
         cloud[finite], colors=(colours[finite] * 255).astype(np.uint8)).export(str(p), file_type="ply")))
 
     def proximity_png(path: Path) -> None:
@@ -105,5 +93,5 @@ def visualise(dataset: Path, episode: int, frame: int | None, out: Path) -> list
         fig.savefig(path, dpi=110, format="png")
         plt.close(fig)
 
-    written.append(_atomic(out / f"episode{episode}_proximity.png", proximity_png))
+    written.append(replace_atomic(out / f"episode{episode}_proximity.png", proximity_png))
     return written

@@ -19,7 +19,7 @@ from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
 from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs
 from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, split_mse
 from pipelines.evaluation.offline import EvalConfig, evaluate, occlude
-from pipelines.learning.train_stage2 import load_policy
+from pipelines.learning.model_io import load_policy
 
 
 def test_metrics_on_hand_computed_cases() -> None:

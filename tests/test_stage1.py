@@ -12,8 +12,9 @@ from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
 from pipelines.learning.data import WindowDataset
+from pipelines.learning.model_io import load_stage1
 from pipelines.learning.stage1 import preset
-from pipelines.learning.train_stage1 import load_stage1, train_stage1
+from pipelines.learning.train_stage1 import train_stage1
 
 
 def _tiny(epochs: int = 8, vae_epochs: int = 3, max_steps: int = 0) -> object:

@@ -21,12 +21,12 @@ from pipelines.learning.data import FrameStore
 from pipelines.learning.diffusion import NoiseSchedule
 from pipelines.learning.ema import EMA, ema_decay
 from pipelines.learning.latents import frame_latents
+from pipelines.learning.model_io import load_policy, load_stage1
 from pipelines.learning.models.transformer_denoiser import TransformerDenoiser, memory_mask
 from pipelines.learning.models.unet_denoiser import UnetDenoiser
 from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage2 import VARIANTS, GateConfig, gate_entropy_loss, gate_schedule, preset
-from pipelines.learning.train_stage1 import load_stage1
-from pipelines.learning.train_stage2 import load_policy, train_stage2, window_conditions
+from pipelines.learning.train_stage2 import train_stage2, window_conditions
 
 
 def _tiny(variant: str = "proxidex", epochs: int = 1, max_steps: int = 0, **gate) -> object:

@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import uuid
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from pipelines.artifacts import replace_atomic
 from pipelines.calibration import Calibration
 from pipelines.calibration.inputs import View
 from pipelines.errors import input_error
@@ -69,22 +67,13 @@ def write_report(calib: Calibration, views: list[View], folder: Path, force: boo
     """Write ``view<i>.png`` for every view into ``folder`` (built aside, renamed into place)."""
     check_report_folder(folder, force)
     folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = folder.parent / f".{folder.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        names = []
+    names = [folder / f"view{i}.png" for i in range(len(views))]
+
+    def build(tmp: Path) -> None:
+        tmp.mkdir()
         for i, view in enumerate(views):
-            name = f"view{i}.png"
-            if not cv2.imwrite(str(tmp / name), view_overlay(calib, view, i)):
-                raise input_error(tmp / name, "could not write the report image")
-            names.append(folder / name)
-        if folder.exists():
-            old = folder.parent / f".{folder.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(folder, old)
-            os.replace(tmp, folder)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, folder)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            if not cv2.imwrite(str(tmp / names[i].name), view_overlay(calib, view, i)):
+                raise input_error(names[i], "could not write the report image")
+
+    replace_atomic(folder, build)
     return names

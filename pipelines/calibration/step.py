@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import dataclasses
-import os
-import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,6 +17,7 @@ from pipelines.artifacts import (
     file_input,
     open_artifact,
     plan_output,
+    replace_atomic,
 )
 from pipelines.calibration import METHODS, Calibration, CalibrationConfig, Progress, calibrate
 from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig
@@ -84,12 +83,7 @@ def _export_mesh(mesh: Mesh, path: Path, force: bool) -> None:
     """Write the metric mesh atomically (temporary sibling, then rename)."""
     if path.exists() and not force:
         raise input_error(path, "exists; use --force to replace it")
-    tmp = path.parent / f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}"
-    try:
-        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(str(tmp))
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    replace_atomic(path, lambda tmp: trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(str(tmp)))
 
 
 def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_mesh: Path | None = None,

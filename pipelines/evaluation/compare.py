@@ -21,11 +21,10 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipelines.artifacts import POLICY, open_artifact  # noqa: E402
+from pipelines.artifacts import POLICY, open_artifact, replace_atomic  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
 from pipelines.evaluation.offline import EvalConfig, Progress, evaluate  # noqa: E402
-from pipelines.viz import _atomic  # noqa: E402
 
 COLUMNS = ("action_mse", "action_mse_hold", "action_mse_first", "action_mse_arm", "action_mse_hand", "phase_accuracy",
            "idm_latent_mse", "fdm_copy_ratio", "latent_probe_rms_m", "occlusion_deviation_dream",
@@ -148,14 +147,14 @@ def _write_tables(rows: list[dict[str, Any]], out_dir: Path, columns: tuple[str,
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()
     w.writerows(rows)
-    _atomic(out_dir / "table.csv", lambda p: p.write_text(buf.getvalue()))
+    replace_atomic(out_dir / "table.csv", lambda p: p.write_text(buf.getvalue()))
 
     def cell(r: dict[str, Any], k: str) -> str:
         return f"{r[k]:.4g}" + (f" ± {r[k + '_std']:.2g}" if r["artifacts"] > 1 or k in always_std else "")
 
     lines = ["| variant | n | " + " | ".join(columns) + " |", "| --- | --- |" + " --- |" * len(columns)]
     lines += [f"| {r['variant']} | {r['artifacts']} | " + " | ".join(cell(r, k) for k in columns) + " |" for r in rows]
-    return _atomic(out_dir / "table.md", lambda p: p.write_text("\n".join(lines) + "\n"))
+    return replace_atomic(out_dir / "table.md", lambda p: p.write_text("\n".join(lines) + "\n"))
 
 
 def _bar_chart(rows: list[dict[str, Any]], path: Path, key: str, ylabel: str, title: str) -> Path:
@@ -168,4 +167,4 @@ def _bar_chart(rows: list[dict[str, Any]], path: Path, key: str, ylabel: str, ti
         fig.savefig(p, dpi=110, format="png")
         plt.close(fig)
 
-    return _atomic(path, draw)
+    return replace_atomic(path, draw)

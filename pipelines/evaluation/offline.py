@@ -51,10 +51,9 @@ from pipelines.evaluation.metrics import (
 )
 from pipelines.learning.data import FrameStore, split_episodes
 from pipelines.learning.latents import frame_latents
+from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_policy
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
-from pipelines.learning.train_stage1 import dataset_names
-from pipelines.learning.train_stage2 import check_stage1_fits, load_policy
 
 Progress = Callable[[str], None]
 

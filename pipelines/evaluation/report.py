@@ -11,9 +11,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipelines.artifacts import EVALUATION, open_artifact  # noqa: E402
+from pipelines.artifacts import EVALUATION, open_artifact, replace_atomic  # noqa: E402
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
-from pipelines.viz import _atomic, visualise  # noqa: E402
+from pipelines.viz import visualise  # noqa: E402
 
 
 def _fmt(v: Any) -> str:
@@ -97,9 +97,9 @@ def write_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
         fig.savefig(path, dpi=110, format="png")
         plt.close(fig)
 
-    files.append(_atomic(folder / "e_dyn.png", edyn_png))
-    files.append(_atomic(folder / "occlusion.png", occlusion_png))
-    files.append(_atomic(folder / "p_int_attention.png", pint_png))
+    files.append(replace_atomic(folder / "e_dyn.png", edyn_png))
+    files.append(replace_atomic(folder / "occlusion.png", occlusion_png))
+    files.append(replace_atomic(folder / "p_int_attention.png", pint_png))
     files += [f for f in visualise(dataset, first_ep, None, folder) if f.suffix == ".png"]
 
     rt = a.get("runtime_ms") or {}
@@ -157,5 +157,5 @@ def write_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
         "## Figures", "", "![p_int](p_int_attention.png)", "",
         *[f"![{f.stem}]({f.name})" for f in files[3:]], "",
     ]
-    files.append(_atomic(folder / "report.md", lambda p: p.write_text("\n".join(lines))))
+    files.append(replace_atomic(folder / "report.md", lambda p: p.write_text("\n".join(lines))))
     return files

@@ -17,8 +17,8 @@ import numpy as np
 import torch
 
 from pipelines.errors import PdxError
+from pipelines.learning.model_io import load_policy
 from pipelines.learning.stage2 import Stage2Policy
-from pipelines.learning.train_stage2 import load_policy
 
 
 @dataclass

@@ -14,16 +14,22 @@ from __future__ import annotations
 import math
 import time
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from pipelines.artifacts import STAGE1_MODEL, ArtifactWriter, artifact_input, open_artifact, plan_output
+from pipelines.artifacts import (
+    STAGE1_MODEL,
+    ArtifactWriter,
+    artifact_input,
+    open_artifact,
+    plan_output,
+    replace_atomic,
+)
 from pipelines.errors import PdxError
-from pipelines.learning.config import flatten, override
+from pipelines.learning.config import flatten
 from pipelines.learning.data import WindowDataset
-from pipelines.learning.normalizer import Normalizer
+from pipelines.learning.model_io import dataset_names, load_weights
 from pipelines.learning.stage1 import Stage1Config, Stage1Model, joint_step_loss, vae_step_loss
 from pipelines.learning.training import (
     Progress,
@@ -35,12 +41,9 @@ from pipelines.learning.training import (
     fit_dataset_normalizer,
     init_distributed,
     load_checkpoint,
-    load_weights,
     loader,
     log_epoch,
     pick_device,
-    read_weights,
-    save_atomic,
     tensorboard_writer,
     to_device,
     wrap_distributed,
@@ -100,10 +103,11 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
 
     def save_checkpoint() -> None:
         if dist_info.main:
-            save_atomic({"model": model.state_dict(), "vae_opt": vae_opt.state_dict(),
-                         "joint_opt": joint_opt.state_dict(), "vae_sched": vae_sched.state_dict(),
-                         "joint_sched": joint_sched.state_dict(), "generator": generator.get_state(),
-                         "epoch": epoch, "step": step, "metrics": metrics, "config": flatten(cfg)}, ckpt)
+            state = {"model": model.state_dict(), "vae_opt": vae_opt.state_dict(),
+                     "joint_opt": joint_opt.state_dict(), "vae_sched": vae_sched.state_dict(),
+                     "joint_sched": joint_sched.state_dict(), "generator": generator.get_state(),
+                     "epoch": epoch, "step": step, "metrics": metrics, "config": flatten(cfg)}
+            replace_atomic(ckpt, lambda tmp: torch.save(state, tmp))
 
     writer = tensorboard_writer(tensorboard) if tensorboard is not None and dist_info.main else None
     started, seen = time.perf_counter(), 0
@@ -174,12 +178,6 @@ def evaluate(model: Stage1Model, data: WindowDataset, device: torch.device, vae_
     return {k: v / max(1, n) for k, v in sums.items()}
 
 
-def dataset_names(art) -> dict[str, list[str]]:
-    """The names a model must agree on with a dataset: regions, state joints, actions."""
-    meta = art.root["meta"].attrs
-    return {k: list(meta[k]) for k in ("region_names", "joint_names", "action_names") if k in meta}
-
-
 def write_stage1(plan, model: Stage1Model, cfg: Stage1Config, metrics: list[dict[str, float]], state_dim: int,
                  action_dim: int, regions: int, point_part: torch.Tensor, dataset) -> None:
     """Weights as one Zarr array per state-dict entry (group ``weights``), config, metrics."""
@@ -192,16 +190,3 @@ def write_stage1(plan, model: Stage1Model, cfg: Stage1Config, metrics: list[dict
                 epochs=len(metrics), **{k: float(v) for k, v in last.items() if k.startswith("val_")})
 
 
-def load_stage1(path: Path | str, device: str = "cpu") -> Stage1Model:
-    """Rebuild a trained stage-1 model from its artifact (kind and version checked); eval mode."""
-    art = open_artifact(path, STAGE1_MODEL)
-    cfg = override(Stage1Config(), dict(art.attrs["config"]), source=str(path))
-    weights = read_weights(art)
-    norm = Normalizer.from_weights(dict(art.root["meta"].attrs["normalizer_modes"]), weights, "normalizer.")
-    point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
-    model = Stage1Model(cfg, point_part, int(art.attrs["state_dim"]), int(art.attrs["action_dim"]),
-                        int(art.attrs["regions"]), norm)
-    state: dict[str, Any] = dict(weights)
-    state["normalizer._extra_state"] = norm.modes
-    load_weights(model, state, path)
-    return model.to(device).eval()

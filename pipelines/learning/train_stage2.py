@@ -28,17 +28,16 @@ from pipelines.artifacts import (
     artifact_input,
     open_artifact,
     plan_output,
+    replace_atomic,
 )
 from pipelines.errors import PdxError
-from pipelines.learning.config import flatten, override
+from pipelines.learning.config import flatten
 from pipelines.learning.data import FrameStore, split_episodes, split_frames
 from pipelines.learning.ema import EMA
 from pipelines.learning.latents import frame_latents, rollout_proximity
-from pipelines.learning.normalizer import Normalizer
+from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_stage1, load_weights
 from pipelines.learning.sampler import make_windows
-from pipelines.learning.stage1 import Stage1Config, Stage1Model
 from pipelines.learning.stage2 import Stage2Config, Stage2Policy, variant
-from pipelines.learning.train_stage1 import dataset_names, load_stage1
 from pipelines.learning.training import (
     Progress,
     RunningMeans,
@@ -51,12 +50,9 @@ from pipelines.learning.training import (
     fit_dataset_normalizer,
     init_distributed,
     load_checkpoint,
-    load_weights,
     loader,
     log_epoch,
     pick_device,
-    read_weights,
-    save_atomic,
     tensorboard_writer,
     to_device,
     warmup_cosine,
@@ -126,28 +122,6 @@ class _Step(torch.nn.Module):
                 generator: torch.Generator) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         z_obs, z_prox, state, geometry = window_conditions(self.policy, batch, latents)
         return self.policy.loss(z_obs, z_prox, batch["action"], generator, state, geometry)
-
-
-def check_stage1_fits(stage1: Artifact, dataset: Artifact, what: str = "stage-1 model") -> None:
-    """A model (``what``) must have been trained on data of this dataset's dimensions, regions and names."""
-    meta = dataset.root["meta"].attrs
-    ours = {"state_dim": dataset.array("data/state").shape[1], "action_dim": dataset.array("data/action").shape[1],
-            "regions": dataset.array("data/prox").shape[1]}
-    for key, value in ours.items():
-        if int(stage1.attrs[key]) != int(value):
-            raise PdxError(f"{stage1.path}: {what} was trained with {key} {stage1.attrs[key]}, "
-                           f"{dataset.path} has {value}")
-    theirs_part = stage1.array("meta/point_part")[...]
-    ours_part = dataset.array("meta/point_part")[...]
-    if theirs_part.shape != ours_part.shape or not np.array_equal(theirs_part, ours_part):
-        raise PdxError(f"{stage1.path}: {what} was trained on clouds of {len(theirs_part)} points with "
-                       f"another hand/object layout than {dataset.path} ({len(ours_part)} points)")
-    s1_meta = stage1.root["meta"].attrs
-    for key in ("region_names", "joint_names", "action_names"):
-        if key in s1_meta and key in meta and list(s1_meta[key]) != list(meta[key]):
-            diff = next(f"{a!r} vs {b!r}" for a, b in zip(s1_meta[key], meta[key], strict=False) if a != b) \
-                if len(s1_meta[key]) == len(meta[key]) else f"{len(s1_meta[key])} vs {len(meta[key])}"
-            raise PdxError(f"{stage1.path}: {what} {key} differ from {dataset.path}'s ({diff})")
 
 
 def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path | None = None,
@@ -224,7 +198,8 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
 
     def save_checkpoint() -> None:
         if dist_info.main:
-            save_atomic(checkpoint_state(), ckpt)
+            state = checkpoint_state()
+            replace_atomic(ckpt, lambda tmp: torch.save(state, tmp))
 
     writer = tensorboard_writer(tensorboard) if tensorboard is not None and dist_info.main else None
     started, seen = time.perf_counter(), 0
@@ -328,25 +303,3 @@ def write_policy(plan, policy: Stage2Policy, ema: EMA, cfg: Stage2Config, metric
                 **{k: float(v) for k, v in last.items() if k.startswith("val_")})
 
 
-def load_policy(path: Path | str, device: str = "cpu", use_ema: bool = True) -> Stage2Policy:
-    """Rebuild a trained policy from its artifact (kind and version checked), EMA weights by default; eval mode."""
-    art = open_artifact(path, POLICY)
-    cfg = override(Stage2Config(), dict(art.attrs["config"]), source=str(path))
-    weights = read_weights(art, "ema" if use_ema else "weights")
-    modes = dict(art.root["meta"].attrs["normalizer_modes"])
-    norm = Normalizer.from_weights(modes, weights, "normalizer.")
-    point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
-    state_dim, action_dim = int(art.attrs["state_dim"]), int(art.attrs["action_dim"])
-    stage1 = None
-    if art.attrs.get("stage1_config") is not None:
-        s1_cfg = override(Stage1Config(), dict(art.attrs["stage1_config"]), source=str(path))
-        s1_modes = dict(art.root["meta"].attrs["stage1_normalizer_modes"])
-        s1_norm = Normalizer.from_weights(s1_modes, weights, "stage1.normalizer.")
-        stage1 = Stage1Model(s1_cfg, point_part, state_dim, action_dim, int(art.attrs["regions"]), s1_norm)
-    policy = Stage2Policy(cfg, action_dim, norm, stage1, point_part, state_dim)
-    state: dict[str, Any] = dict(weights)
-    state["normalizer._extra_state"] = modes
-    if stage1 is not None:
-        state["stage1.normalizer._extra_state"] = s1_modes
-    load_weights(policy, state, path)
-    return policy.to(device).eval()

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipelines.artifacts import recover_leftovers
+from pipelines.artifacts import recover_leftovers, replace_atomic
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
 from pipelines.learning.data import FrameStore
@@ -153,13 +152,6 @@ def run_independent(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k != "optim.max_steps"}
 
 
-def save_atomic(state: dict[str, Any], path: Path) -> None:
-    """torch.save through a temporary sibling, so a crash never leaves half a checkpoint."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] | None = None) -> dict[str, Any]:
     """The checkpoint at ``ckpt`` for ``--resume``, refused when one of its ``expect`` entries (e.g. the
     variant) differs or when it was trained with another config."""
@@ -177,15 +169,6 @@ def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] |
         shown = ", ".join(f"{k} ({theirs.get(k)!r} there, {ours.get(k)!r} here)" for k in differ[:3])
         raise PdxError(f"--resume: {ckpt} was trained with another config: {shown}; drop --resume or use the same one")
     return state
-
-
-def load_weights(model: torch.nn.Module, weights: dict[str, Any], source: Path | str) -> None:
-    """``load_state_dict`` whose size mismatches become one line naming ``source``."""
-    try:
-        model.load_state_dict(weights)
-    except RuntimeError as exc:
-        detail = next((ln.strip() for ln in str(exc).splitlines() if "size mismatch" in ln), str(exc)[:200])
-        raise PdxError(f"{source} does not fit this dataset's dimensions ({detail})") from None
 
 
 def check_finite(loss: torch.Tensor, step: int, epoch: int, ckpt: Path) -> None:
@@ -220,12 +203,14 @@ def epoch_line(epoch: int, epochs: int, label: str, row: dict[str, float]) -> st
 
 def write_metrics_csv(path: Path, metrics: list[dict[str, float]]) -> None:
     keys = sorted({k for row in metrics for k in row}, key=lambda k: (k not in ("epoch", "step", "phase"), k))
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(metrics)
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(metrics)
+
+    replace_atomic(path, write)
 
 
 def write_weights_and_metrics(w, state_dict: dict[str, Any], metrics: list[dict[str, float]],
@@ -236,12 +221,6 @@ def write_weights_and_metrics(w, state_dict: dict[str, Any], metrics: list[dict[
             w.array(f"{group}/{name}", tensor.detach().cpu().numpy())
     for k in sorted({k for row in metrics for k in row}):
         w.array(f"metrics/{k}", np.array([row.get(k, np.nan) for row in metrics], dtype=np.float64))
-
-
-def read_weights(art, group: str = "weights") -> dict[str, torch.Tensor]:
-    """The tensors stored by :func:`write_weights_and_metrics` under ``group``."""
-    prefix = f"{group}/"
-    return {n[len(prefix):]: torch.as_tensor(np.asarray(a[...])) for n, a in art.arrays() if n.startswith(prefix)}
 
 
 def warmup_cosine(step: int, warmup: int, total: int) -> float:
@@ -284,7 +263,8 @@ class TopK:
             return False
         self.folder.mkdir(parents=True, exist_ok=True)
         name = f"epoch={epoch:04d}-val_loss={loss:.6f}.ckpt"
-        save_atomic(state(), self.folder / name)
+        kept = state()
+        replace_atomic(self.folder / name, lambda tmp: torch.save(kept, tmp))
         self.kept = sorted([*self.kept, (loss, epoch, name)])
         while len(self.kept) > self.k:
             _, _, dropped = self.kept.pop()

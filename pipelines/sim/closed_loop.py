@@ -36,15 +36,16 @@ from pipelines.artifacts import (
     artifact_input,
     open_artifact,
     plan_output,
+    replace_atomic,
 )
 from pipelines.dataset import Scene, compute_frames, phase_label, scene_of_dataset
 from pipelines.errors import PdxError, input_error
 from pipelines.evaluation.controller import DREAM, DreamController
 from pipelines.evaluation.offline import EvalConfig, TauCalibration, calibrate_tau_dyn, evaluation_label
 from pipelines.learning.data import FrameStore, split_episodes
+from pipelines.learning.model_io import check_stage1_fits, load_policy
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
-from pipelines.learning.train_stage2 import check_stage1_fits, load_policy
 from pipelines.sim.record import Rollout
 from pipelines.sim.robot import SimRobot
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, task_spec
@@ -286,7 +287,6 @@ def _write_strips(rollouts: list[tuple[int, bool, list[np.ndarray]]], folder: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipelines.viz import _atomic
 
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
@@ -301,5 +301,5 @@ def _write_strips(rollouts: list[tuple[int, bool, list[np.ndarray]]], folder: Pa
             fig.savefig(p, dpi=120, format="png")
             plt.close(fig)
 
-        paths.append(_atomic(folder / f"rollout_{seed}.png", draw))
+        paths.append(replace_atomic(folder / f"rollout_{seed}.png", draw))
     return paths
