@@ -21,7 +21,7 @@ from torch import nn
 from pipelines.artifacts import open_artifact
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.models.point_encoder import PointEncoder
-from pipelines.learning.stage1 import Stage1Model, joint_step_loss, preset
+from pipelines.learning.stage1 import Stage1Model, joint_step_loss, stage1_preset
 from pipelines.learning.training import fit_dataset_normalizer
 
 
@@ -55,7 +55,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20)
     args = parser.parse_args()
     torch.manual_seed(0)
-    cfg = preset("default")
+    cfg = stage1_preset("default")
     H = cfg.fdm.horizon
     data = WindowDataset(args.dataset, "train", 1 + H, H)
     art = open_artifact(args.dataset)

@@ -24,10 +24,8 @@ from pipelines.artifacts import open_artifact
 from pipelines.learning.data import FrameStore
 from pipelines.learning.latents import frame_latents
 from pipelines.learning.policy import PolicyRunner
-from pipelines.learning.stage1 import Stage1Model
-from pipelines.learning.stage1 import preset as stage1_preset
-from pipelines.learning.stage2 import Stage2Policy
-from pipelines.learning.stage2 import preset as stage2_preset
+from pipelines.learning.stage1 import Stage1Model, stage1_preset
+from pipelines.learning.stage2 import Stage2Policy, stage2_preset
 from pipelines.learning.train_stage2 import PolicyWindows, _Step
 from pipelines.learning.training import fit_dataset_normalizer, loader
 

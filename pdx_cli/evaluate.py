@@ -9,7 +9,7 @@ import typer
 from pdx_cli.common import guarded, say
 from pipelines.errors import PdxError
 from pipelines.evaluation.compare import compare
-from pipelines.evaluation.offline import EvalConfig, evaluate
+from pipelines.evaluation.offline import EvalConfig, evaluate_offline
 from pipelines.sim.tasks import TASKS
 
 
@@ -72,7 +72,7 @@ def eval_command(
     if len(targets) != 2:
         raise PdxError(f"pdx eval: expected POLICY DATASET, got {len(targets)} paths (several policies: --compare)")
     folder = report or output.with_name(output.name.removesuffix(".zarr") + "_report")
-    outcome = evaluate(targets[0], targets[1], output, cfg, force=force, progress=say, report=folder)
+    outcome = evaluate_offline(targets[0], targets[1], output, cfg, force=force, progress=say, report=folder)
     if outcome.up_to_date:
         say(f"{output}: up to date (same policy, dataset and settings); use --force to re-evaluate")
         return

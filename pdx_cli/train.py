@@ -8,9 +8,8 @@ import typer
 
 from pdx_cli.common import guarded, say, steps_bar
 from pipelines.learning.config import parse_sets, resolve_config
-from pipelines.learning.stage1 import preset as stage1_preset
-from pipelines.learning.stage2 import VARIANTS
-from pipelines.learning.stage2 import preset as stage2_preset
+from pipelines.learning.stage1 import stage1_preset
+from pipelines.learning.stage2 import VARIANTS, stage2_preset
 from pipelines.learning.train_stage1 import train_stage1
 from pipelines.learning.train_stage2 import train_stage2
 from pipelines.learning.training import TrainOutcome

@@ -164,12 +164,12 @@ def _train(step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Pa
     _check_keys(table, step, allowed, ("output", "dataset"), file)
     sets = dict(table.get("set", {}))
     if stage2:
-        from pipelines.learning.stage2 import preset
+        from pipelines.learning.stage2 import stage2_preset as preset
         from pipelines.learning.train_stage2 import train_stage2 as trainer
         if "variant" in table:
             sets["policy.variant"] = table["variant"]
     else:
-        from pipelines.learning.stage1 import preset
+        from pipelines.learning.stage1 import stage1_preset as preset
         from pipelines.learning.train_stage1 import train_stage1 as trainer
     cfg = resolve_config(preset, str(table.get("preset", "default")),
                          base / table["config"] if "config" in table else None, sets,
@@ -187,7 +187,7 @@ _EVAL_KEYS = {"output", "policy", "dataset", "report", "split", "occlusion", "oc
 
 def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
           progress: Progress | None) -> StepResult:
-    from pipelines.evaluation.offline import EvalConfig, evaluate
+    from pipelines.evaluation.offline import EvalConfig, evaluate_offline
 
     _check_keys(table, "eval", _EVAL_KEYS, ("output", "policy", "dataset"), file)
     d = EvalConfig()
@@ -200,7 +200,7 @@ def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: b
                      seed=int(table.get("seed", 0)))
     out = out_dir / table["output"]
     report = out_dir / table.get("report", out.name.removesuffix(".zarr") + "_report")
-    outcome = evaluate(out_dir / table["policy"], out_dir / table["dataset"], out, cfg, force=force,
+    outcome = evaluate_offline(out_dir / table["policy"], out_dir / table["dataset"], out, cfg, force=force,
                        progress=progress, report=report)
     return StepResult("eval", out, outcome.up_to_date, (report / "report.md",))
 

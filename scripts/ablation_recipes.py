@@ -27,10 +27,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from pipelines.artifacts import open_artifact  # noqa: E402
 from pipelines.evaluation.compare import compare  # noqa: E402
-from pipelines.evaluation.offline import EvalConfig, evaluate  # noqa: E402
+from pipelines.evaluation.offline import EvalConfig, evaluate_offline  # noqa: E402
 from pipelines.learning.config import override  # noqa: E402
-from pipelines.learning.stage1 import preset as stage1_preset  # noqa: E402
-from pipelines.learning.stage2 import preset as stage2_preset  # noqa: E402
+from pipelines.learning.stage1 import stage1_preset  # noqa: E402
+from pipelines.learning.stage2 import stage2_preset  # noqa: E402
 from pipelines.learning.train_stage1 import train_stage1  # noqa: E402
 from pipelines.learning.train_stage2 import train_stage2  # noqa: E402
 from pipelines.run import run_pipeline  # noqa: E402
@@ -82,7 +82,7 @@ def scalability(out: Path, epochs: int) -> None:
     counts, errors = [], []
     for pct in (5, 10, 20, 30, 50, 100):
         p = policy(dataset, c / "stage1.zarr", out / f"proxidex_{pct}pct.zarr", "proxidex", epochs, 0, pct / 100)
-        h = evaluate(p, dataset, out / f"eval_{pct}pct.zarr", EVAL).headline
+        h = evaluate_offline(p, dataset, out / f"eval_{pct}pct.zarr", EVAL).headline
         counts.append(int(open_artifact(p).attrs["train_episodes"]))
         errors.append(h["action_mse"])
         print(f"{pct:3d} % -> {counts[-1]} episodes: action MSE {errors[-1]:.4g}")

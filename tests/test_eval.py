@@ -18,7 +18,7 @@ from pipelines.evaluation.compare import compare, row_values
 from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
 from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs
 from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, split_mse
-from pipelines.evaluation.offline import EvalConfig, evaluate, occlude
+from pipelines.evaluation.offline import EvalConfig, evaluate_offline, occlude
 from pipelines.learning.model_io import load_policy
 
 
@@ -156,7 +156,7 @@ def test_two_controllers_do_not_interfere(policy, frames) -> None:
 def evaluated(chain_outputs: Path, tmp_path_factory) -> tuple[Path, dict]:
     root = tmp_path_factory.mktemp("eval")
     out = root / "eval.zarr"
-    outcome = evaluate(chain_outputs / "policy.zarr", chain_outputs / "dataset.zarr", out,
+    outcome = evaluate_offline(chain_outputs / "policy.zarr", chain_outputs / "dataset.zarr", out,
                        EvalConfig(occlusion_s=[1.0, 2.0]), report=root / "report")
     return out, outcome.headline
 
@@ -167,7 +167,7 @@ def test_an_episode_without_contact_evaluates_with_null_occlusion_rows(chain_out
     relabel(chain_outputs / "dataset.zarr", 0.99, tmp_path / "no_contact.zarr")
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        outcome = evaluate(chain_outputs / "policy.zarr", tmp_path / "no_contact.zarr", tmp_path / "e.zarr",
+        outcome = evaluate_offline(chain_outputs / "policy.zarr", tmp_path / "no_contact.zarr", tmp_path / "e.zarr",
                            EvalConfig(occlusion_s=[1.0]), report=tmp_path / "report")
     rows = outcome.headline["occlusion"]
     assert [r["episodes"] for r in rows] == [0, 0] and all(r["deviation_during"] is None for r in rows)

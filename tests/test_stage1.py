@@ -13,12 +13,12 @@ from test_cli_calibrate import _one_line_error
 from pipelines.artifacts import open_artifact
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.model_io import load_stage1
-from pipelines.learning.stage1 import preset
+from pipelines.learning.stage1 import stage1_preset
 from pipelines.learning.train_stage1 import train_stage1
 
 
 def _tiny(epochs: int = 8, vae_epochs: int = 3, max_steps: int = 0) -> object:
-    cfg = preset("tiny")
+    cfg = stage1_preset("tiny")
     return dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, epochs=vae_epochs),
                                optim=dataclasses.replace(cfg.optim, epochs=epochs, max_steps=max_steps))
 
@@ -177,7 +177,7 @@ def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: P
     torch.manual_seed(0)
     data = WindowDataset(chain_outputs / "dataset.zarr", "train", 3, 2)
     art = open_artifact(chain_outputs / "dataset.zarr")
-    cfg = dataclasses.replace(preset("tiny"), action_dropout=0.0, negative_sampling=0.0)
+    cfg = dataclasses.replace(stage1_preset("tiny"), action_dropout=0.0, negative_sampling=0.0)
     model = Stage1Model(cfg, torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
                         art.array("data/state").shape[1], art.array("data/action").shape[1],
                         art.array("data/prox").shape[1], fit_dataset_normalizer(data.store, data.train_frames()))

@@ -25,12 +25,12 @@ from pipelines.learning.model_io import load_policy, load_stage1
 from pipelines.learning.models.transformer_denoiser import TransformerDenoiser, memory_mask
 from pipelines.learning.models.unet_denoiser import UnetDenoiser
 from pipelines.learning.policy import PolicyRunner
-from pipelines.learning.stage2 import VARIANTS, GateConfig, gate_entropy_loss, gate_schedule, preset
+from pipelines.learning.stage2 import VARIANTS, GateConfig, gate_entropy_loss, gate_schedule, stage2_preset
 from pipelines.learning.train_stage2 import train_stage2, window_conditions
 
 
 def _tiny(variant: str = "proxidex", epochs: int = 1, max_steps: int = 0, **gate) -> object:
-    cfg = preset("tiny")
+    cfg = stage2_preset("tiny")
     return dataclasses.replace(
         cfg, policy=dataclasses.replace(cfg.policy, variant=variant),
         gate=dataclasses.replace(cfg.gate, **gate),

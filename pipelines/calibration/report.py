@@ -63,7 +63,7 @@ def check_report_folder(folder: Path, force: bool) -> None:
         raise input_error(folder, "--report: exists; use --force to replace it")
 
 
-def write_report(calib: Calibration, views: list[View], folder: Path, force: bool = False) -> list[Path]:
+def write_calibration_report(calib: Calibration, views: list[View], folder: Path, force: bool = False) -> list[Path]:
     """Write ``view<i>.png`` for every view into ``folder`` (built aside, renamed into place)."""
     check_report_folder(folder, force)
     folder.parent.mkdir(parents=True, exist_ok=True)

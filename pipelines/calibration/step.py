@@ -23,7 +23,7 @@ from pipelines.calibration import METHODS, Calibration, CalibrationConfig, Progr
 from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig
 from pipelines.calibration.fit import FitConfig
 from pipelines.calibration.inputs import MESH_SUFFIXES, load_intrinsics, load_mesh, load_view
-from pipelines.calibration.report import check_report_folder, write_report
+from pipelines.calibration.report import check_report_folder, write_calibration_report
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.mesh import Mesh
 
@@ -134,7 +134,7 @@ def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_
         if export_mesh is not None:
             _export_mesh(calib.mesh_m, export_mesh, force=True)
     if report is not None:
-        write_report(calib, views, report, force=True)
+        write_calibration_report(calib, views, report, force=True)
     return StepOutcome(path=out, up_to_date=plan.up_to_date, calibration=calib)
 
 

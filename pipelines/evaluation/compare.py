@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 from pipelines.artifacts import POLICY, open_artifact, replace_atomic  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
-from pipelines.evaluation.offline import EvalConfig, Progress, evaluate  # noqa: E402
+from pipelines.evaluation.offline import EvalConfig, Progress, evaluate_offline  # noqa: E402
 
 COLUMNS = ("action_mse", "action_mse_hold", "action_mse_first", "action_mse_arm", "action_mse_hand", "phase_accuracy",
            "idm_latent_mse", "fdm_copy_ratio", "latent_probe_rms_m", "occlusion_deviation_dream",
@@ -71,7 +71,7 @@ def compare(policies: list[Path], dataset: Path | None, out_dir: Path, cfg: Eval
     for policy, name in zip(policies, names, strict=True):
         if progress:
             progress(f"evaluating {policy}")
-        outcome = evaluate(policy, dataset, out_dir / f"{name}.zarr", cfg, force=force, progress=progress)
+        outcome = evaluate_offline(policy, dataset, out_dir / f"{name}.zarr", cfg, force=force, progress=progress)
         per_variant.setdefault(str(outcome.headline["label"]), []).append(row_values(outcome.headline))
     rows = _rows(per_variant, COLUMNS)
     files = [_write_tables(rows, out_dir, COLUMNS),

@@ -304,7 +304,7 @@ def _stage1_diagnostics(policy: Stage2Policy, art: Artifact, lat: dict[str, torc
     return out
 
 
-def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, force: bool = False,
+def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, force: bool = False,
              progress: Progress | None = None, report: Path | None = None) -> EvalOutcome:
     """Evaluate ``policy_path`` on ``dataset_path``'s ``cfg.split`` episodes; writes an ``evaluation`` artifact
     (and, with ``report``, report.md and figures in that folder)."""
@@ -318,9 +318,9 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
                        force)
     if plan.up_to_date:
         if report is not None and not (report / "report.md").is_file():
-            from pipelines.evaluation.report import write_report
+            from pipelines.evaluation.report import write_evaluation_report
 
-            write_report(out, dataset_path, report)
+            write_evaluation_report(out, dataset_path, report)
         return EvalOutcome(out, True, dict(open_artifact(out).attrs))
     policy = load_policy(policy_path)
     store = FrameStore(art)
@@ -482,7 +482,7 @@ def evaluate(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, 
             w.array(f"timing/{k}", v)
         w.attrs(**headline)
     if report is not None:
-        from pipelines.evaluation.report import write_report
+        from pipelines.evaluation.report import write_evaluation_report
 
-        write_report(out, dataset_path, report)
+        write_evaluation_report(out, dataset_path, report)
     return EvalOutcome(out, False, headline)

@@ -32,7 +32,7 @@ def _shade(ax, t: np.ndarray, flags: np.ndarray, colour: str, label: str) -> Non
         first = False
 
 
-def write_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
+def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
     """Write report.md and the figures into ``folder``; returns the files written."""
     art = open_artifact(evaluation, EVALUATION)
     a = art.attrs

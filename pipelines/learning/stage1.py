@@ -109,7 +109,7 @@ class Stage1Config:
     target_ema: float = 0.99
 
 
-def preset(name: str) -> Stage1Config:
+def stage1_preset(name: str) -> Stage1Config:
     """``default`` (the seed's Table 4) or ``tiny`` (small and short, for tests and the demo)."""
     if name == "default":
         return Stage1Config()

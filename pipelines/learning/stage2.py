@@ -120,7 +120,7 @@ class Stage2Config:
     optim: PolicyOptimConfig = field(default_factory=PolicyOptimConfig)
 
 
-def preset(name: str) -> Stage2Config:
+def stage2_preset(name: str) -> Stage2Config:
     """``default`` (the seed's Table 5) or ``tiny`` (small and short, for tests and the demo)."""
     if name == "default":
         return Stage2Config()

@@ -146,7 +146,7 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
             row = {"epoch": float(epoch), "step": float(step), "phase": 0.0 if in_vae else 1.0}
             row.update({f"train_{k}": v / max(1, count) for k, v in sums.items()})
             if dist_info.main:
-                row.update({f"val_{k}": v for k, v in evaluate(model, val, device, in_vae).items()})
+                row.update({f"val_{k}": v for k, v in validate(model, val, device, in_vae).items()})
                 say(epoch_line(epoch, cfg.optim.epochs, "vae" if in_vae else "joint", row))
             metrics.append(row)
             log_epoch(writer, row, epoch)
@@ -162,7 +162,7 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
 
 
 @torch.no_grad()
-def evaluate(model: Stage1Model, data: WindowDataset, device: torch.device, vae_only: bool) -> dict[str, float]:
+def validate(model: Stage1Model, data: WindowDataset, device: torch.device, vae_only: bool) -> dict[str, float]:
     """Mean validation losses (same losses as training; noise from a fixed, separate generator)."""
     model.eval()
     g = torch.Generator().manual_seed(12345)

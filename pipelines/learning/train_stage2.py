@@ -233,7 +233,7 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
                    "sched_warmup": float(warm), "sched_lr": sched.get_last_lr()[0]}
             row.update({f"train_{k}": v for k, v in means.means().items()})
             if dist_info.main:
-                row.update({f"val_{k}": v for k, v in evaluate(ema.model, val, latents, device).items()})
+                row.update({f"val_{k}": v for k, v in validate(ema.model, val, latents, device).items()})
                 say(epoch_line(epoch, cfg.optim.epochs, cfg.policy.variant, row))
             metrics.append(row)
             log_epoch(writer, row, epoch)
@@ -252,7 +252,7 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
 
 
 @torch.no_grad()
-def evaluate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch.Tensor] | None,
+def validate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch.Tensor] | None,
              device: torch.device, sampled: int = 256) -> dict[str, float]:
     """Validation denoising loss (fixed noise) and the executed-action MSE of DDIM samples (first ``sampled``
     windows), both with ``policy`` (the EMA weights) in eval mode."""
