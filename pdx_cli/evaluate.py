@@ -90,7 +90,7 @@ def eval_command(
 def _sim(targets: list[Path], output: Path, compare_: bool, dataset: Path | None, task: str, episodes: int,
          seeds: list[int], success: str, occlusion: list[float] | None, occlusion_episodes: int | None, dream: bool,
          tau_dyn: float | None, tau_rule: str, frames: int, threads: int, report: Path | None, force: bool) -> None:
-    from pipelines.sim.closed_loop import SimEvalConfig, evaluate_sim
+    from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim
 
     cfg = SimEvalConfig(task=task, episodes=episodes, seeds=list(seeds), success=success, dream=dream,
                         tau_dyn=tau_dyn, tau_rule=tau_rule, occlusion_episodes=occlusion_episodes, frames=frames,

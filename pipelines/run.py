@@ -233,8 +233,8 @@ _COMPARE_SIM_KEYS = {"output", "policies", "task", "episodes", "seeds", "success
 def _compare_sim(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
                  progress: Progress | None) -> StepResult:
     """``pdx eval --compare POLICIES --sim TASK``: closed loop for each policy, one table (``output`` folder)."""
+    from pipelines.evaluation.closed_loop import SimEvalConfig
     from pipelines.evaluation.compare import compare_sim
-    from pipelines.sim.closed_loop import SimEvalConfig
 
     _check_keys(table, "compare-sim", _COMPARE_SIM_KEYS, ("output", "policies", "task"), file)
     d = SimEvalConfig(task=str(table["task"]))

@@ -19,8 +19,8 @@ from pdx_cli.main import app  # noqa: E402
 from pipelines.artifacts import SIM_EVALUATION, open_artifact  # noqa: E402
 from pipelines.dataset import BuildRequest, compute_frames, run_build_dataset  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
+from pipelines.evaluation.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
 from pipelines.ingest.step import load_episodes  # noqa: E402
-from pipelines.sim.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
 from pipelines.sim.experts import EXPERTS, DoorExpert  # noqa: E402
 from pipelines.sim.export import SAMPLE_ROOT  # noqa: E402
 from pipelines.sim.record import RecordRequest, expert_rollout, run_record  # noqa: E402

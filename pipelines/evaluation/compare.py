@@ -23,6 +23,7 @@ import numpy as np  # noqa: E402
 
 from pipelines.artifacts import POLICY, open_artifact, replace_atomic  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
+from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim  # noqa: E402
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
 from pipelines.evaluation.offline import EvalConfig, Progress, evaluate_offline  # noqa: E402
 
@@ -112,12 +113,10 @@ def sim_row_values(attrs: dict[str, Any]) -> dict[str, float]:
             "controller_step_ms": attrs["controller_step_ms_median"]}
 
 
-def compare_sim(policies: list[Path], out_dir: Path, cfg: Any, force: bool = False,
+def compare_sim(policies: list[Path], out_dir: Path, cfg: SimEvalConfig, force: bool = False,
                 progress: Progress | None = None) -> tuple[list[dict[str, Any]], list[Path]]:
     """Closed-loop evaluation of every policy in ``cfg.task`` and one table: success mean ± std over the
     seeds (one policy per label) or over the policies sharing a label; frame strips per policy."""
-    from pipelines.sim.closed_loop import evaluate_sim
-
     if not policies:
         raise PdxError("--compare: name at least one policy artifact")
     names = [p.name.removesuffix(".zarr") for p in policies]

@@ -71,6 +71,15 @@ class SimRobot:
         """Control period, seconds (one env step)."""
         return float(self.sim.dt)
 
+    @property
+    def episode_steps(self) -> int:
+        """Control steps of one episode."""
+        return self.spec.episode_steps
+
+    def render(self) -> np.ndarray:
+        """An RGB frame (H, W, 3) uint8 of the current state (needs ``render=True``)."""
+        return self.env.render()
+
     def reset(self, seed: int) -> Observation:
         """A new episode from the environment's seeded initial state distribution."""
         self.env.reset(seed=int(seed))

@@ -1,4 +1,4 @@
-"""``pdx eval POLICY --sim TASK``: the policy in the loop of the simulator, success rates.
+"""``pdx eval POLICY --sim TASK``: the policy in the loop of an environment (the simulator), success rates.
 
 Per control step (100 Hz) the interaction cloud is rebuilt from simulator state with the same
 code and the same samples as ``pdx build-dataset`` (``dataset.compute_frames`` on a scene rebuilt
@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -47,7 +47,7 @@ from pipelines.learning.model_io import check_stage1_fits, load_policy
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
 from pipelines.sim.record import Rollout
-from pipelines.sim.robot import SimRobot
+from pipelines.sim.robot import Observation, SimRobot
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, task_spec
 
 Progress = Callable[[str], None]
@@ -110,6 +110,29 @@ def scene_from_dataset(dataset: Artifact, task: str) -> Scene:
     return scene_of_dataset(dataset)
 
 
+class Environment(Protocol):
+    """What the closed-loop runner needs of an environment (``pipelines.sim.robot.SimRobot`` is one; a
+    real robot's bridge can be another). It knows nothing of policies: joint targets in, observations out."""
+
+    joint_names: list[str]
+
+    @property
+    def dt(self) -> float: ...                      # control period, seconds
+
+    @property
+    def episode_steps(self) -> int: ...
+
+    def reset(self, seed: int) -> Observation: ...  # a new episode; joint positions and object poses
+
+    def observe(self) -> Observation: ...
+
+    def step(self, targets: np.ndarray) -> bool: ...  # one control period towards joint targets; goal achieved?
+
+    def render(self) -> np.ndarray: ...             # RGB frame (H, W, 3)
+
+    def close(self) -> None: ...
+
+
 @dataclass
 class SimEpisode:
     rollout: Rollout
@@ -120,7 +143,7 @@ class SimEpisode:
     images: list[np.ndarray] = field(default_factory=list)
 
 
-def sim_rollout(robot: SimRobot, scene: Scene, controller: DreamController, seed: int, tau_palm: float,
+def sim_rollout(robot: Environment, scene: Scene, controller: DreamController, seed: int, tau_palm: float,
                 occlusion_frames: int = 0, render_every: int = 0) -> SimEpisode:
     """One closed-loop episode from ``robot.reset(seed)``; with ``occlusion_frames`` the object points freeze
     for that many frames from contact onset."""
@@ -128,7 +151,7 @@ def sim_rollout(robot: SimRobot, scene: Scene, controller: DreamController, seed
     controller.reset()
     n_hand = len(scene.samples.points)
     n_obj = len(scene.fields)
-    T = robot.spec.episode_steps
+    T = robot.episode_steps
     q, a, poses = [], [], []
     ok, dream, e_dyn, step_s = np.zeros(T, bool), np.zeros(T, bool), np.full(T, np.nan), np.zeros(T)
     onset, frozen, images = None, None, []
@@ -147,7 +170,7 @@ def sim_rollout(robot: SimRobot, scene: Scene, controller: DreamController, seed
         ok[t] = robot.step(step.action)
         dream[t], e_dyn[t], step_s[t] = step.mode == DREAM, step.e_dyn, step.timings["step"]
         if render_every and t % render_every == 0:
-            images.append(robot.env.render())
+            images.append(robot.render())
         obs = robot.observe()
     return SimEpisode(Rollout(np.array(q), np.array(a), np.array(poses), ok), dream, e_dyn, onset, step_s, images)
 
