@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.dataset import Scene, compute_frames, hand_points_base
+from pipelines.dataset.interaction import Scene, compute_frames, hand_points_base
 from pipelines.geometry.hand_model import UrdfHand, sample_links
 from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances
 from pipelines.geometry.proximity_reference import reference_distances, reference_hand_points
@@ -39,7 +39,8 @@ from pipelines.synthetic import (
 _CHILD = """
 import resource, sys, time
 from pathlib import Path
-from pipelines.dataset import BuildRequest, run_build_dataset
+from pipelines.dataset.build import run_build_dataset
+from pipelines.dataset.request import BuildRequest
 d, points, workers = Path(sys.argv[1]), int(sys.argv[3]), int(sys.argv[4])
 t0 = time.perf_counter()
 out = run_build_dataset(BuildRequest(episodes=d / "episodes.zarr", objects=((None, d / "object.zarr"),),

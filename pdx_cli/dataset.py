@@ -7,7 +7,8 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import frames_bar, guarded, say
-from pipelines.dataset import BuildRequest, relabel, run_build_dataset
+from pipelines.dataset.build import relabel, run_build_dataset
+from pipelines.dataset.request import BuildRequest
 from pipelines.errors import PdxError
 
 _D = BuildRequest(episodes=Path(), objects=(), hand=Path())

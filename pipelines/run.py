@@ -16,7 +16,8 @@ from typing import Any
 
 from pipelines.calibration import CalibrationConfig, Progress
 from pipelines.calibration.step import CalibrateRequest, config_from_options, run_calibrate
-from pipelines.dataset import BuildRequest, run_build_dataset
+from pipelines.dataset.build import run_build_dataset
+from pipelines.dataset.request import BuildRequest
 from pipelines.errors import PdxError, StaleArtifact, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig

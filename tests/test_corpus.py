@@ -14,7 +14,7 @@ from conftest import SAMPLE
 from corpus import SHORTER_THAN_T, SHORTER_THAN_TO, make_corpus, one_region_file
 
 from pipelines.artifacts import open_artifact
-from pipelines.dataset import relabel
+from pipelines.dataset.build import relabel
 from pipelines.geometry.hand_model import load_hand
 from pipelines.run import run_pipeline
 from pipelines.viz import visualise

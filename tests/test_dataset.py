@@ -14,7 +14,9 @@ from conftest import REPO, SAMPLE
 from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
-from pipelines.dataset import BuildRequest, build_scene, compute_frames, run_build_dataset
+from pipelines.dataset.build import run_build_dataset
+from pipelines.dataset.interaction import build_scene, compute_frames
+from pipelines.dataset.request import BuildRequest
 from pipelines.geometry.hand_model import UrdfHand, allocate
 from pipelines.geometry.mesh import Mesh
 from pipelines.geometry.proximity import ObjectField, hand_distances, kernel, region_means

@@ -13,7 +13,8 @@ import torch
 from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
-from pipelines.dataset import end_effector_shift, hand_points_base, relabel, scene_of_dataset
+from pipelines.dataset.build import relabel
+from pipelines.dataset.interaction import end_effector_shift, hand_points_base, scene_of_dataset
 from pipelines.evaluation.compare import compare, row_values
 from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
 from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs

@@ -17,7 +17,9 @@ pytest.importorskip("gymnasium_robotics")
 
 from pdx_cli.main import app  # noqa: E402
 from pipelines.artifacts import SIM_EVALUATION, open_artifact  # noqa: E402
-from pipelines.dataset import BuildRequest, compute_frames, run_build_dataset  # noqa: E402
+from pipelines.dataset.build import run_build_dataset  # noqa: E402
+from pipelines.dataset.interaction import compute_frames  # noqa: E402
+from pipelines.dataset.request import BuildRequest  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
 from pipelines.ingest.step import load_episodes  # noqa: E402

@@ -1,7 +1,7 @@
 """``pdx eval POLICY --sim TASK``: the policy in the loop of an environment (the simulator), success rates.
 
 Per control step (100 Hz) the interaction cloud is rebuilt from simulator state with the same
-code and the same samples as ``pdx build-dataset`` (``dataset.compute_frames`` on a scene rebuilt
+code and the same samples as ``pdx build-dataset`` (``dataset.interaction.compute_frames`` on a scene rebuilt
 from the policy's dataset: its hand model, object artifacts and parameters, checked against the
 dataset's stored hand samples), passed to the Algorithm-1 controller, and its action (joint
 targets) is executed through the robot's servo.
@@ -38,7 +38,7 @@ from pipelines.artifacts import (
     plan_output,
     replace_atomic,
 )
-from pipelines.dataset import Scene, compute_frames, phase_label, scene_of_dataset
+from pipelines.dataset.interaction import Scene, compute_frames, phase_label, scene_of_dataset
 from pipelines.errors import PdxError, input_error
 from pipelines.evaluation.controller import DREAM, DreamController
 from pipelines.evaluation.offline import EvalConfig, TauCalibration, calibrate_tau_dyn, evaluation_label
@@ -100,7 +100,7 @@ def dataset_path_of(policy_art: Artifact) -> Path:
 
 
 def scene_from_dataset(dataset: Artifact, task: str) -> Scene:
-    """The build-dataset scene of ``dataset`` (:func:`pipelines.dataset.scene_of_dataset`); the dataset must
+    """The build-dataset scene of ``dataset`` (:func:`pipelines.dataset.interaction.scene_of_dataset`); the dataset must
     have been recorded in ``task``."""
     sources = [str(e.get("source", "")) for e in dataset.root["meta"].attrs["episodes"]]
     if not all(s.startswith(f"sim:{task}:") for s in sources):

@@ -30,7 +30,7 @@ from pipelines.artifacts import (
     open_artifact,
     plan_output,
 )
-from pipelines.dataset import Scene, end_effector_shift, scene_of_dataset
+from pipelines.dataset.interaction import Scene, end_effector_shift, scene_of_dataset
 from pipelines.errors import PdxError
 from pipelines.evaluation.controller import DREAM, DreamController
 from pipelines.evaluation.diagnostics import (

@@ -1,0 +1,211 @@
+"""The ``build-dataset`` step: episodes + calibrated objects + hand model -> a ``dataset`` artifact.
+
+Per frame (seed Sec. 4.1, App. A.3): the interaction cloud o^p = P^o ∪ P^h (hand samples moved by
+FK, object samples moved by their poses, base frame), per-hand-point proximity eta, region means
+o^prox = [gamma^1 .. gamma^K], the phase label o^traj = 1[gamma_palm > tau], state and action.
+Episodes are processed in chunks of frames and written slab by slab: memory does not grow with
+the number of episodes.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipelines.artifacts import (
+    DATASET,
+    EPISODES,
+    ArtifactWriter,
+    artifact_input,
+    file_input,
+    open_artifact,
+    plan_output,
+)
+from pipelines.dataset.interaction import FrameBlock, Scene, build_scene, compute_frames, match_objects, phase_label
+from pipelines.dataset.request import BuildRequest
+from pipelines.errors import PdxError, input_error
+
+Progress = Callable[[str], None]
+CHUNK_FRAMES = 256
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(req: BuildRequest, joint_names: list[str], tracked: list[str]) -> None:
+    import torch
+
+    torch.set_num_threads(1)  # one core per worker process
+    _WORKER["scene"] = build_scene(req, joint_names, tracked, query_threads=1)
+
+
+def _worker_episode(args: tuple[np.ndarray, np.ndarray, np.ndarray]) -> FrameBlock:
+    return _episode_blocks(_WORKER["scene"], *args)
+
+
+def _episode_blocks(scene: Scene, q: np.ndarray, poses: np.ndarray, valid: np.ndarray) -> FrameBlock:
+    """One episode's outputs, computed chunk by chunk (in a worker process)."""
+    blocks = [compute_frames(scene, q[s:s + CHUNK_FRAMES], poses[s:s + CHUNK_FRAMES], valid[s:s + CHUNK_FRAMES])
+              for s in range(0, len(q), CHUNK_FRAMES)]
+    return FrameBlock(*(np.concatenate([getattr(b, k) for b in blocks]) for k in
+                        ("point_cloud", "hand_eta", "prox", "valid")))
+
+
+@dataclass(frozen=True)
+class BuildOutcome:
+    path: Path
+    up_to_date: bool
+    frames: int = 0
+    seconds: float = 0.0
+    regions: list[str] = field(default_factory=list)
+    derived_regions: bool = False
+
+
+FramesProgress = Callable[[int, int, int, int, float], None]
+
+
+def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progress: Progress | None = None,
+                      frames_progress: FramesProgress | None = None) -> BuildOutcome:
+    """Run the build-dataset step; does nothing when ``out`` is up to date (unless ``force``).
+
+    ``frames_progress(episode, episodes, done, frames, frames_per_s)`` is called after every chunk
+    (after every episode with ``workers > 1``); without it one line per episode goes to ``progress``.
+    """
+    req.check()
+    say = progress or (lambda _m: None)
+    episodes_art = open_artifact(req.episodes, EPISODES)
+    meta = episodes_art.root["meta"].attrs.asdict()
+    joint_names, tracked = list(meta["joint_names"]), list(meta["object_names"])
+    object_paths = match_objects(req, tracked)
+    object_arts = [open_artifact(p, None) for p in object_paths]
+    for p, a in zip(object_paths, object_arts, strict=True):
+        if a.meta.kind != "calibrated-object":
+            raise input_error(p, f"expected a 'calibrated-object' artifact, found '{a.meta.kind}'")
+    scene = build_scene(req, joint_names, tracked)
+    inputs = [artifact_input("episodes", episodes_art)]
+    inputs += [artifact_input(f"object[{n}]", a) for n, a in zip(tracked, object_arts, strict=True)]
+    inputs.append(file_input("hand", req.hand))
+    inputs += [file_input(f"hand-mesh[{i}]", p) for i, p in enumerate(scene.hand.mesh_files)]
+    if req.regions is not None:
+        inputs.append(file_input("regions", req.regions))
+    plan = plan_output(out, DATASET, req.params(), inputs, force)
+    if plan.up_to_date:
+        return BuildOutcome(out, True)
+    if req.regions is None:
+        say("regions derived from the link tree: " + ", ".join(
+            f"{n} ({c} pts)" for n, c in zip(scene.regions.names, scene.regions.sizes, strict=True)))
+
+    ends = episodes_art.array("meta/episode_ends")[...]
+    total = int(ends[-1]) if len(ends) else 0
+    n_hand = len(scene.samples.points)
+    n_points = n_hand + req.object_points * len(tracked)
+    K = len(scene.regions.names)
+    chunk = min(CHUNK_FRAMES, max(1, total))
+    start_time = time.perf_counter()
+    with ArtifactWriter(plan, zarr_format=req.zarr_format) as w:
+        cloud = w.create("data/point_cloud", (total, n_points, 3), np.float32, (chunk, n_points, 3), units="m",
+                         frame="base")
+        eta_arr = w.create("data/hand_eta", (total, n_hand), np.float32, (chunk, n_hand))
+        prox_arr = w.create("data/prox", (total, K), np.float32, (chunk, K))
+        traj_arr = w.create("data/traj", (total,), np.uint8, (chunk,))
+        valid_arr = w.create("data/valid", (total,), bool, (chunk,), fill_value=False)
+        src = {k: episodes_art.array(f"data/{k}") for k in ("timestamp", "joint_pos", "action", "object_pose",
+                                                              "pose_valid")}
+        for name, key, units in (("data/timestamp", "timestamp", "s"), ("data/state", "joint_pos", None),
+                                 ("data/action", "action", None), ("data/object_pose", "object_pose", "m")):
+            a = src[key]
+            dst = w.create(name, a.shape, a.dtype, (chunk, *a.shape[1:]), **({"units": units} if units else {}))
+            for s in range(0, total, chunk):
+                dst[s:s + chunk] = a[s:s + chunk]
+        bounds = [(0 if e == 0 else int(ends[e - 1]), int(ends[e])) for e in range(len(ends))]
+
+        def write_block(start: int, block: FrameBlock) -> None:
+            stop = start + len(block.valid)
+            cloud[start:stop] = block.point_cloud
+            eta_arr[start:stop] = block.hand_eta
+            prox_arr[start:stop] = block.prox
+            valid_arr[start:stop] = block.valid
+            traj_arr[start:stop] = phase_label(block.prox, scene.regions.palm, scene.regions.sizes, req.tau_palm)
+
+        def episode_inputs(a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            return src["joint_pos"][a:b], src["object_pose"][a:b], src["pose_valid"][a:b].astype(bool)
+
+        def report(e: int, done: int, a: int, b: int) -> None:
+            fps = (a + done) / max(1e-9, time.perf_counter() - start_time)
+            if frames_progress is not None:
+                frames_progress(e, len(bounds), done, b - a, fps)
+            elif done == b - a:
+                say(f"episode {e + 1}/{len(bounds)}: {b - a} frames ({fps:,.0f} frames/s so far)")
+
+        if req.workers > 1:  # whole episodes per worker process; each holds one episode's outputs
+            # spawn, not fork: torch and open3d hold thread pools that a forked child would inherit locked
+            with ProcessPoolExecutor(req.workers, mp_context=multiprocessing.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(req, joint_names, tracked)) as pool:
+                results = pool.map(_worker_episode, (episode_inputs(a, b) for a, b in bounds))
+                for e, ((a, b), block) in enumerate(zip(bounds, results, strict=True)):
+                    write_block(a, block)
+                    report(e, b - a, a, b)
+        else:  # chunk by chunk: memory does not grow with episode length or count
+            for e, (a, b) in enumerate(bounds):
+                q, poses, pose_valid = episode_inputs(a, b)
+                for s in range(0, b - a, CHUNK_FRAMES):
+                    sl = slice(s, s + CHUNK_FRAMES)
+                    write_block(a + s, compute_frames(scene, q[sl], poses[sl], pose_valid[sl]))
+                    report(e, min(s + CHUNK_FRAMES, b - a), a, b)
+        w.array("meta/episode_ends", ends.astype(np.int64))
+        w.array("meta/split", episodes_art.array("meta/split")[...], values=["train", "val"])
+        part = np.concatenate([scene.samples.link] + [np.full(req.object_points, -1 - o) for o in range(len(tracked))])
+        w.array("meta/point_part", part.astype(np.int32))
+        w.array("meta/hand_region", scene.regions.index.astype(np.int32))
+        w.array("meta/region_sizes", scene.regions.sizes.astype(np.int64))
+        w.array("meta/hand_points_link", scene.samples.points.astype(np.float32), units="m", frame="link")
+        w.group_attrs("meta", region_names=scene.regions.names, joint_names=joint_names,
+                      action_names=list(meta["action_names"]), link_names=scene.links, object_names=tracked,
+                      goal_names=list(req.goals),
+                      episodes=[{"source": e.get("source"), "digest": e.get("digest")} for e in meta["episodes"]])
+        valid_all = valid_arr[...]
+        traj_all = traj_arr[...]
+        w.attrs(sigma=req.sigma_m, tau_palm=req.tau_palm, frames=total, episodes=len(ends),
+                invalid_frames=int(np.sum(~valid_all)),
+                contact_fraction=float(traj_all[valid_all].mean()) if valid_all.any() else 0.0)
+    seconds = time.perf_counter() - start_time
+    return BuildOutcome(out, False, total, seconds, scene.regions.names, req.regions is None)
+
+
+def relabel(dataset: Path, tau: float, out: Path, force: bool = False) -> BuildOutcome:
+    """``pdx label``: a new dataset artifact with o^traj recomputed for ``tau``; clouds are copied, not rebuilt."""
+    if not 0 < tau < 1:
+        raise PdxError(f"--tau must be in (0, 1), got {tau}")
+    art = open_artifact(dataset, DATASET)
+    names = list(art.root["meta"].attrs["region_names"])
+    palm = np.array([k for k, n in enumerate(names) if n == "palm" or n.startswith("palm.")])
+    sizes = art.array("meta/region_sizes")[...]
+    params = {**art.meta.params, "tau_palm": tau, "relabelled_from": art.meta.digest}
+    plan = plan_output(out, DATASET, params, [artifact_input("dataset", art)], force)
+    if plan.up_to_date:
+        return BuildOutcome(out, True)
+    start = time.perf_counter()
+    fmt = 2 if art.root.metadata.zarr_format == 2 else 3
+    with ArtifactWriter(plan, zarr_format=fmt) as w:
+        for name, arr in art.arrays():
+            dst = w.create(name, arr.shape, arr.dtype, tuple(arr.chunks), **arr.attrs.asdict())
+            step = arr.chunks[0] if arr.ndim else 1
+            for s in range(0, arr.shape[0] if arr.ndim else 1, step):
+                block = arr[s:s + step]
+                if name == "data/traj":
+                    block = phase_label(art.array("data/prox")[s:s + step], palm, sizes, tau)
+                dst[s:s + step] = block
+        for gname in ("meta",):
+            w.group_attrs(gname, **art.root[gname].attrs.asdict())
+        valid = art.array("data/valid")[...]
+        traj = phase_label(art.array("data/prox")[...], palm, sizes, tau)
+        w.attrs(**{**art.attrs, "tau_palm": tau,
+                   "contact_fraction": float(traj[valid].mean()) if valid.any() else 0.0})
+    return BuildOutcome(out, False, int(art.array("data/traj").shape[0]), time.perf_counter() - start, names)
