@@ -22,7 +22,8 @@ import numpy as np
 from pipelines.calibration import CalibrationConfig, calibrate
 from pipelines.calibration.inputs import View
 from pipelines.geometry.mesh import Mesh
-from pipelines.synthetic import SHAPES, SensorModel, default_intrinsics, random_object_pose, render_view, shape_mesh
+from pipelines.synthetic.shapes import SHAPES, shape_mesh
+from pipelines.synthetic.views import SensorModel, default_intrinsics, random_object_pose, render_view
 
 
 def main() -> None:

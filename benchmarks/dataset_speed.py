@@ -28,13 +28,8 @@ from pipelines.geometry.hand_model import UrdfHand, sample_links
 from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances
 from pipelines.geometry.proximity_reference import reference_distances, reference_hand_points
 from pipelines.geometry.regions import derived_regions
-from pipelines.synthetic import (
-    SAMPLE_JOINT_NAMES,
-    Demonstration,
-    can_mesh,
-    palm_mesh_obj,
-    sample_hand_urdf,
-)
+from pipelines.synthetic.demos import SAMPLE_JOINT_NAMES, Demonstration, can_mesh
+from pipelines.synthetic.hands import palm_mesh_obj, sample_hand_urdf
 
 _CHILD = """
 import resource, sys, time
@@ -97,7 +92,8 @@ def speed(args: argparse.Namespace, urdf: Path) -> None:
 def memory(urdf: Path) -> None:
     from pipelines.artifacts import CALIBRATED_OBJECT, ArtifactWriter, plan_output
     from pipelines.ingest.step import IngestRequest, run_ingest
-    from pipelines.synthetic import look_at, write_demo_recording
+    from pipelines.synthetic.recordings import write_demo_recording
+    from pipelines.synthetic.views import look_at
 
     T_base_cam = look_at(np.array([0.5, -0.6, 0.55]), np.array([0.5, 0.0, 0.05]))
     for factor in (1, 10):

@@ -22,7 +22,9 @@ import numpy as np
 
 from pipelines.ingest.mcap_io import list_topics
 from pipelines.ingest.step import IngestRequest, run_ingest
-from pipelines.synthetic import PHASE_TIMES_S, Demonstration, look_at, write_demo_recording
+from pipelines.synthetic.demos import PHASE_TIMES_S, Demonstration
+from pipelines.synthetic.recordings import write_demo_recording
+from pipelines.synthetic.views import look_at
 
 
 def main() -> None:

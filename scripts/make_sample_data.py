@@ -25,19 +25,10 @@ import cv2
 import numpy as np
 import trimesh
 
-from pipelines.synthetic import (
-    Demonstration,
-    SensorModel,
-    StreamFaults,
-    can_mesh,
-    default_intrinsics,
-    look_at,
-    palm_mesh_obj,
-    render_view,
-    sample_hand_mjcf,
-    sample_hand_urdf,
-    write_demo_recording,
-)
+from pipelines.synthetic.demos import Demonstration, can_mesh
+from pipelines.synthetic.hands import palm_mesh_obj, sample_hand_mjcf, sample_hand_urdf
+from pipelines.synthetic.recordings import StreamFaults, write_demo_recording
+from pipelines.synthetic.views import SensorModel, default_intrinsics, look_at, render_view
 
 SEED = 20261212
 DEPTH_SCALE = 0.001

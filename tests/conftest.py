@@ -21,7 +21,8 @@ from typer.testing import CliRunner
 
 from pdx_cli.main import app
 from pipelines.geometry.mesh import Mesh
-from pipelines.synthetic import SensorModel, default_intrinsics, random_object_pose, render_view, shape_mesh
+from pipelines.synthetic.shapes import shape_mesh
+from pipelines.synthetic.views import SensorModel, default_intrinsics, random_object_pose, render_view
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "sample_data"

@@ -13,7 +13,8 @@ from pipelines.calibration import CalibrationConfig, calibrate
 from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig, clean_view
 from pipelines.calibration.inputs import View, load_depth
 from pipelines.geometry.mesh import Mesh
-from pipelines.synthetic import SensorModel, default_intrinsics, random_object_pose, render_view, shape_mesh
+from pipelines.synthetic.shapes import shape_mesh
+from pipelines.synthetic.views import SensorModel, default_intrinsics, random_object_pose, render_view
 
 K = default_intrinsics(320, 240, 300.0)
 CLEAN_SENSOR = SensorModel(sigma_m=0.0, sigma_rel=0.0, missing=0.0, outliers=0.0, mask_dilate_px=0)

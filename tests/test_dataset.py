@@ -305,7 +305,7 @@ MJCF = """<mujoco>
 
 
 def _mjcf(folder: Path) -> Path:
-    from pipelines.synthetic import palm_mesh_obj
+    from pipelines.synthetic.hands import palm_mesh_obj
 
     (folder / "meshes").mkdir(parents=True, exist_ok=True)
     (folder / "meshes" / "palm.obj").write_text(palm_mesh_obj())
@@ -352,7 +352,7 @@ def test_mjcf_errors(cli, chain_outputs: Path, tmp_path: Path) -> None:
 def test_sample_hand_mjcf_matches_urdf(cli, chain_outputs: Path, tmp_path: Path) -> None:
     pytest.importorskip("mujoco")
     from pipelines.geometry.hand_model import MjcfHand
-    from pipelines.synthetic import SAMPLE_JOINT_LOWER, SAMPLE_JOINT_NAMES, SAMPLE_JOINT_UPPER
+    from pipelines.synthetic.demos import SAMPLE_JOINT_LOWER, SAMPLE_JOINT_NAMES, SAMPLE_JOINT_UPPER
 
     urdf, mjcf = UrdfHand(HAND), MjcfHand(SAMPLE / "hand" / "hand.xml")
     assert sorted(mjcf.actuated) == sorted(SAMPLE_JOINT_NAMES) and set(mjcf.meshes) == set(urdf.meshes)

@@ -15,7 +15,7 @@ from pipelines.artifacts import open_artifact
 from pipelines.geometry.transforms import rotation_angle
 from pipelines.ingest.mcap_io import RecordingWriter
 from pipelines.ingest.step import load_episodes
-from pipelines.synthetic import SAMPLE_JOINT_NAMES, Demonstration
+from pipelines.synthetic.demos import SAMPLE_JOINT_NAMES, Demonstration
 
 DEMOS = SAMPLE / "demos"
 EXTRINSICS = SAMPLE / "camera" / "extrinsics.json"
