@@ -291,10 +291,34 @@ def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> N
         assert out.attention_obs + out.attention_prox == pytest.approx(1.0)
         assert np.array_equal(out.actions, b.predict_detailed(history, attention=True).actions)  # same seed
         fast, explained = PolicyRunner(a.policy, seed=7), PolicyRunner(a.policy, seed=7)
-        assert np.allclose(fast.predict(history), explained.predict_detailed(history, attention=True).actions,
-                           atol=1e-4)                                 # fused attention = explicit softmax
+        detailed = explained.predict_detailed(history, attention=True).actions
+        assert np.allclose(fast.predict_action_chunk(history), detailed, atol=1e-4)  # fused attention = softmax
     metrics = open_artifact(chain_outputs / "policy.zarr").attrs
     assert metrics["val_action_mse"] < 0.5 and metrics["val_loss"] < 0.2
+
+
+def test_runner_and_controller_offer_one_policy_interface(chain_outputs: Path) -> None:
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    runner = PolicyRunner.load(chain_outputs / "policy.zarr", seed=2)
+    frames = [{"point_cloud": art.array("data/point_cloud")[t], "state": art.array("data/state")[t]}
+              for t in range(20, 30)]
+    T_a, n = runner.policy.cfg.policy.action_horizon, runner.obs_horizon
+    first = np.stack([runner.select_action(f) for f in frames])
+    assert first.shape == (len(frames), int(art.array("data/action").shape[1]))
+    # the first chunk is planned from the first frame alone (repeated), the next one after T_a frames
+    padded = {k: np.stack([frames[0][k]] * (n + 1)) for k in ("point_cloud", "state")}
+    assert np.allclose(first[:T_a], PolicyRunner(runner.policy, seed=2).predict_action_chunk(padded), atol=1e-5)
+    runner.reset()
+    assert np.array_equal(first, np.stack([runner.select_action(f) for f in frames]))   # reset: the same again
+    ctrl = DreamController(runner.policy, tau_dyn=1e9, seed=2)
+    one = {k: v[None] for k, v in frames[0].items()}
+    assert np.allclose(ctrl.predict_action_chunk(one), first[:T_a], atol=1e-5)         # the same policy step
+    ctrl.reset()
+    assert np.allclose(ctrl.select_action(frames[0]), first[0], atol=1e-5)
+    history = {k: np.stack([f[k] for f in frames[:n]]) for k in ("point_cloud", "state")}
+    assert ctrl.predict_action_chunk(history).shape == (T_a, first.shape[1])
+    with pytest.raises(PdxError, match="no frame"):
+        ctrl.predict_action_chunk({"point_cloud": np.zeros((0, 3, 3)), "state": np.zeros((0, 2))})
 
 
 def test_state_conditioned_policy_sees_the_state(chain_outputs: Path, tmp_path: Path) -> None:
@@ -317,7 +341,7 @@ def test_state_conditioned_policy_sees_the_state(chain_outputs: Path, tmp_path: 
     with pytest.raises(PdxError, match="state_condition"):
         runner.act(z_obs, z_prox)
     history = {"point_cloud": cloud.numpy(), "state": state.numpy()}
-    assert np.allclose(PolicyRunner(policy, seed=1).predict(history),
+    assert np.allclose(PolicyRunner(policy, seed=1).predict_action_chunk(history),
                        PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=state[None]).actions)
 
 
@@ -353,7 +377,7 @@ def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_outputs: Path
     with pytest.raises(PdxError, match="geometry_condition"):
         runner.act(z_obs, z_prox)
     history = {"point_cloud": cloud.numpy(), "state": state.numpy()}
-    assert np.allclose(PolicyRunner(policy, seed=1).predict(history),
+    assert np.allclose(PolicyRunner(policy, seed=1).predict_action_chunk(history),
                        PolicyRunner(policy, seed=1).act(z_obs, z_prox, geometry=geometry[None]).actions)
     # the controller (Algorithm 1) plans from the same geometry: its first plan, from padded histories
     plan = DreamController(policy, float("inf"), dream=False, seed=1).step(cloud[0].numpy(), state[0].numpy()).plan

@@ -31,11 +31,13 @@ controllers run side by side); ``reset()`` starts a new episode.
 from __future__ import annotations
 
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
 import torch
 
+from pipelines.errors import PdxError
 from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage2 import Stage2Policy
 
@@ -58,7 +60,8 @@ class ControllerStep:
 
 
 class DreamController:
-    """Algorithm 1 around a trained policy; ``step(cloud, state)`` once per control frame."""
+    """Algorithm 1 around a trained policy; ``step(cloud, state)`` once per control frame. It is a
+    :class:`~pipelines.learning.policy.Policy`: ``select_action(observation)`` is ``step(...).action``."""
 
     def __init__(self, policy: Stage2Policy, tau_dyn: float, dream: bool = True, device: str = "cpu",
                  seed: int = 0, attention: bool = False) -> None:
@@ -85,6 +88,25 @@ class DreamController:
         self._last_z_in: torch.Tensor | None = None
         self._last_z_obs: torch.Tensor | None = None
         self._att: tuple[float | None, float | None] = (None, None)
+
+    def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The action (A,) to execute now for an observation (``point_cloud`` (N, 3) m, ``state`` (S,) rad)."""
+        return self.step(observation["point_cloud"], observation["state"]).action
+
+    def predict_action_chunk(self, history: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The T_a actions (T_a, A) Algorithm 1 plans after the frames of ``history`` (``point_cloud`` (T, N, 3),
+        ``state`` (T, S), optionally ``action`` (T, A): the actions executed after each frame, else the
+        controller's own). Starts a new episode: the frames run through the latent path and the mode
+        switching as in the loop, and the chunk is planned at the last frame."""
+        self.reset()
+        actions = history.get("action")
+        out = None
+        for t, (cloud, state) in enumerate(zip(history["point_cloud"], history["state"], strict=True)):
+            self._plan = []         # plan at every frame: the chunk of the last one is returned
+            out = self.step(cloud, state, None if actions is None or t == 0 else actions[t - 1])
+        if out is None:
+            raise PdxError("predict_action_chunk: the history holds no frame")
+        return np.asarray(out.plan)
 
     def _history(self, items: list[torch.Tensor]) -> torch.Tensor:
         n = self.runner.obs_horizon

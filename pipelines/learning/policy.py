@@ -1,6 +1,11 @@
 """The inference API of a trained policy: observation history in, T_a actions in robot units out.
 
-``PolicyRunner.predict(history)`` is stateless: ``history`` holds the last T_o frames (``point_cloud``
+:class:`Policy` is the one interface every runner of a policy offers (``PolicyRunner`` here, the
+Algorithm-1 ``DreamController`` of evaluation): ``reset()`` starts an episode, ``select_action(observation)``
+returns the action to execute now (receding horizon: a chunk is planned when the last one is used up),
+``predict_action_chunk(history)`` the T_a actions after an observation history.
+
+``PolicyRunner.predict_action_chunk(history)`` is stateless: ``history`` holds the last T_o frames (``point_cloud``
 (T_o, N, 3) in metres, robot base frame, NaN rows for untracked object points, and ``state`` (T_o, S)
 in radians), optionally one frame more at the front, used only for the first IDM difference (without
 it the first difference is zero). ``predict_detailed`` also returns p^int, the gate and the share of
@@ -10,8 +15,10 @@ denoising steps reuse it. Each runner owns its noise generator (no global state)
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -19,6 +26,18 @@ import torch
 from pipelines.errors import PdxError
 from pipelines.learning.model_io import load_policy
 from pipelines.learning.stage2 import Stage2Policy
+
+
+class Policy(Protocol):
+    """A trained policy as its callers see it. Observations are mappings with ``point_cloud`` (N, 3) metres,
+    robot base frame (NaN rows: untracked object points) and ``state`` (S,) radians; a history stacks
+    them over frames (T, N, 3) / (T, S). Actions are in robot units."""
+
+    def reset(self) -> None: ...
+
+    def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray: ...     # (A,)
+
+    def predict_action_chunk(self, history: Mapping[str, np.ndarray]) -> np.ndarray: ...  # (T_a, A)
 
 
 @dataclass
@@ -37,7 +56,26 @@ class PolicyRunner:
     def __init__(self, policy: Stage2Policy, device: str | torch.device = "cpu", seed: int = 0) -> None:
         self.policy = policy.to(device).eval()
         self.device = torch.device(device)
+        self.seed = seed
         self.generator = torch.Generator(device=self.device).manual_seed(seed)
+        self.reset()
+
+    def reset(self) -> None:
+        """A new episode: the frames kept by ``select_action`` and its planned actions are dropped, the noise
+        generator is reseeded."""
+        self.generator.manual_seed(self.seed)
+        self._frames: list[Mapping[str, np.ndarray]] = []
+        self._queue: list[np.ndarray] = []
+
+    def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
+        """The action (A,) to execute now: the next of the chunk planned from the last T_o + 1 observations
+        (the first frame repeated at an episode's start); a new chunk when the last is used up."""
+        self._frames = [*self._frames, observation][-(self.obs_horizon + 1):]
+        if not self._queue:
+            frames = [self._frames[0]] * (self.obs_horizon + 1 - len(self._frames)) + self._frames
+            history = {k: np.stack([np.asarray(f[k]) for f in frames]) for k in ("point_cloud", "state")}
+            self._queue = list(self.predict_action_chunk(history))
+        return self._queue.pop(0)
 
     @classmethod
     def load(cls, path: Path | str, device: str = "cpu", seed: int = 0, use_ema: bool = True) -> PolicyRunner:
@@ -47,7 +85,7 @@ class PolicyRunner:
     def obs_horizon(self) -> int:
         return self.policy.cfg.policy.obs_horizon
 
-    def _check(self, history: dict[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
+    def _check(self, history: Mapping[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         for key in ("point_cloud", "state"):
             if key not in history:
                 raise PdxError(f"observation history lacks '{key}'")
@@ -93,13 +131,13 @@ class PolicyRunner:
             gate=c.gate[0].cpu().numpy() if c.gate is not None else None,
             attention_obs=share_obs, attention_prox=share_prox)
 
-    def predict_detailed(self, history: dict[str, np.ndarray], attention: bool = False) -> PolicyOutput:
+    def predict_detailed(self, history: Mapping[str, np.ndarray], attention: bool = False) -> PolicyOutput:
         cloud, state = self._check(history)
         n = self.obs_horizon
         geometry = self.policy.observation_geometry(cloud[-n:])
         return self.act(*self.latent_conditions(cloud, state), attention=attention, state=state[-n:][None],
                         geometry=geometry[None] if geometry is not None else None)
 
-    def predict(self, history: dict[str, np.ndarray]) -> np.ndarray:
+    def predict_action_chunk(self, history: Mapping[str, np.ndarray]) -> np.ndarray:
         """The T_a actions (T_a, A) to execute next, in robot units."""
         return self.predict_detailed(history).actions
