@@ -55,14 +55,19 @@ def main() -> None:
         for method in methods:
             e = np.array(errors[(shape, method)])
             worst = e[np.argmax(np.abs(e))]
-            print(f"{shape:9s} {method:5s} mean {e.mean():+7.2f} %  worst {worst:+7.2f} %  "
-                  f"{np.mean(seconds[(shape, method)]):5.2f} s/view  (n={len(e)})", flush=True)
+            print(
+                f"{shape:9s} {method:5s} mean {e.mean():+7.2f} %  worst {worst:+7.2f} %  "
+                f"{np.mean(seconds[(shape, method)]):5.2f} s/view  (n={len(e)})",
+                flush=True,
+            )
     worst_by_method = {m: max(abs(e) for (s, mm), es in errors.items() if mm == m for e in es) for m in methods}
     for m in methods:
         ratio = f"  ({worst_by_method[m] / worst_by_method['seed']:.3f} x seed)" if "seed" in methods else ""
         times = [t for (s, mm), ts in seconds.items() if mm == m for t in ts]
-        print(f"worst |error| {m:5s} {worst_by_method[m]:7.2f} %{ratio}  median {np.median(times):.2f} s/view "
-              f"max {np.max(times):.2f} s/view")
+        print(
+            f"worst |error| {m:5s} {worst_by_method[m]:7.2f} %{ratio}  median {np.median(times):.2f} s/view "
+            f"max {np.max(times):.2f} s/view"
+        )
 
 
 if __name__ == "__main__":

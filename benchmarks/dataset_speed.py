@@ -55,9 +55,16 @@ def write_hand(folder: Path) -> Path:
 def speed(args: argparse.Namespace, urdf: Path) -> None:
     hand = UrdfHand(urdf)
     samples = sample_links(hand.meshes, hand.link_names, args.hand_points, 0)
-    scene = Scene(hand, hand.link_names, samples, derived_regions(samples.link, hand.link_names, hand.parent),
-                  [ObjectField(can_mesh(), args.object_points, 1, True)], ["can"], SAMPLE_JOINT_NAMES,
-                  ProximityConfig())
+    scene = Scene(
+        hand,
+        hand.link_names,
+        samples,
+        derived_regions(samples.link, hand.link_names, hand.parent),
+        [ObjectField(can_mesh(), args.object_points, 1, True)],
+        ["can"],
+        SAMPLE_JOINT_NAMES,
+        ProximityConfig(),
+    )
     cycles = int(np.ceil(args.frames / 30 / 7.5))
     demo = Demonstration(0, 0.0, cycles=cycles)
     t = np.arange(args.frames) / 30.0
@@ -66,11 +73,13 @@ def speed(args: argparse.Namespace, urdf: Path) -> None:
     compute_frames(scene, q[:64], poses[:64], valid[:64])  # warm-up
     t0 = time.perf_counter()
     for s in range(0, len(t), 256):
-        compute_frames(scene, q[s:s + 256], poses[s:s + 256], valid[s:s + 256])
+        compute_frames(scene, q[s : s + 256], poses[s : s + 256], valid[s : s + 256])
     fast_s = time.perf_counter() - t0
     fast_fps = len(t) / fast_s
-    print(f"fast path: {len(t)} frames, {args.hand_points} hand + {args.object_points} object points: "
-          f"{fast_s:.2f} s, {fast_fps:,.0f} frames/s")
+    print(
+        f"fast path: {len(t)} frames, {args.hand_points} hand + {args.object_points} object points: "
+        f"{fast_s:.2f} s, {fast_fps:,.0f} frames/s"
+    )
 
     pick = np.linspace(0, len(t) - 1, args.reference_frames).astype(int)
     t0 = time.perf_counter()
@@ -84,9 +93,11 @@ def speed(args: argparse.Namespace, urdf: Path) -> None:
     hand_fast = hand_points_base(scene, q[pick])
     d_fast = hand_distances(hand_fast, poses[pick], valid[pick], scene.fields, scene.prox.bound_m)
     near = d_ref < scene.prox.bound_m
-    print(f"largest differences: hand points {np.abs(hand_fast - ref_hand).max():.2e} m, distances within the "
-          f"bound {np.abs(d_fast[near] - d_ref[near]).max():.2e} m over {near.sum()} points, "
-          f"beyond it {np.isinf(d_fast[~near]).mean():.3f} of {np.sum(~near)} points get eta = 0")
+    print(
+        f"largest differences: hand points {np.abs(hand_fast - ref_hand).max():.2e} m, distances within the "
+        f"bound {np.abs(d_fast[near] - d_ref[near]).max():.2e} m over {near.sum()} points, "
+        f"beyond it {np.isinf(d_fast[~near]).mean():.3f} of {np.sum(~near)} points get eta = 0"
+    )
 
 
 def memory(urdf: Path) -> None:
@@ -102,8 +113,9 @@ def memory(urdf: Path) -> None:
             recs = []
             for k in range(4 * factor):
                 rec = d / f"demo{k}.mcap"
-                write_demo_recording(rec, Demonstration(k % 4, 1765500000.0 + 100 * k), T_base_cam,
-                                     np.random.default_rng(k))
+                write_demo_recording(
+                    rec, Demonstration(k % 4, 1765500000.0 + 100 * k), T_base_cam, np.random.default_rng(k)
+                )
                 recs.append(rec)
             run_ingest(IngestRequest(recordings=tuple(recs)), d / "episodes.zarr")
             can = can_mesh()
@@ -113,17 +125,27 @@ def memory(urdf: Path) -> None:
                 for name in ("ratios", "extents_rgbd", "extents_mesh", "views/points_kept", "views/points_removed"):
                     w.array(name, np.ones(3))
                 w.attrs(kappa=1.0)
-            out = subprocess.run([sys.executable, "-c", _CHILD, str(d), str(urdf), "512", "1"], capture_output=True,
-                                 text=True, check=True)
+            out = subprocess.run(
+                [sys.executable, "-c", _CHILD, str(d), str(urdf), "512", "1"],
+                capture_output=True,
+                text=True,
+                check=True,
+            )
             rss, _ = map(float, out.stdout.split())
             print(f"memory: {4 * factor} episodes ({factor}x the sample): peak RSS {rss:.0f} MiB")
             if factor == 10:
                 for workers in (1, 2):
-                    out = subprocess.run([sys.executable, "-c", _CHILD, str(d), str(urdf), "1024", str(workers)],
-                                         capture_output=True, text=True, check=True)
+                    out = subprocess.run(
+                        [sys.executable, "-c", _CHILD, str(d), str(urdf), "1024", str(workers)],
+                        capture_output=True,
+                        text=True,
+                        check=True,
+                    )
                     _, fps = map(float, out.stdout.split())
-                    print(f"end to end: pdx build-dataset, {4 * factor} episodes, 1024 + 1024 points, "
-                          f"--workers {workers}: {fps:,.0f} frames/s (worker start-up and writing included)")
+                    print(
+                        f"end to end: pdx build-dataset, {4 * factor} episodes, 1024 + 1024 points, "
+                        f"--workers {workers}: {fps:,.0f} frames/s (worker start-up and writing included)"
+                    )
 
 
 def main() -> None:

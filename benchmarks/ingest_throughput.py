@@ -36,21 +36,26 @@ def main() -> None:
         rec = Path(tmp) / "long.mcap"
         demo = Demonstration(0, 1765500000.0, cycles=cycles)
         t0 = time.perf_counter()
-        write_demo_recording(rec, demo, look_at(np.array([0.5, -0.6, 0.55]), np.array([0.5, 0.0, 0.05])),
-                             np.random.default_rng(0))
+        write_demo_recording(
+            rec, demo, look_at(np.array([0.5, -0.6, 0.55]), np.array([0.5, 0.0, 0.05])), np.random.default_rng(0)
+        )
         write_s = time.perf_counter() - t0
         messages = sum(t.count for t in list_topics(rec))
-        print(f"recording: {demo.duration_s / 60:.1f} min, {messages} messages, "
-              f"{rec.stat().st_size / 2**20:.1f} MiB (written in {write_s:.1f} s)")
+        print(
+            f"recording: {demo.duration_s / 60:.1f} min, {messages} messages, "
+            f"{rec.stat().st_size / 2**20:.1f} MiB (written in {write_s:.1f} s)"
+        )
         rss_before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         t0 = time.perf_counter()
         outcome = run_ingest(IngestRequest(recordings=(rec,)), Path(tmp) / "episodes.zarr")
         seconds = time.perf_counter() - t0
         rss_after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
         frames = len(outcome.episodes[0].timestamp)
-        print(f"ingest: {seconds:.2f} s, {messages / seconds:,.0f} messages/s, {frames} frames, "
-              f"{demo.duration_s / seconds:.0f}x real time, peak RSS {rss_after / 1024:.0f} MiB "
-              f"(+{max(0, rss_after - rss_before) / 1024:.0f} MiB during ingest)")
+        print(
+            f"ingest: {seconds:.2f} s, {messages / seconds:,.0f} messages/s, {frames} frames, "
+            f"{demo.duration_s / seconds:.0f}x real time, peak RSS {rss_after / 1024:.0f} MiB "
+            f"(+{max(0, rss_after - rss_before) / 1024:.0f} MiB during ingest)"
+        )
 
 
 if __name__ == "__main__":

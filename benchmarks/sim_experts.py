@@ -39,9 +39,11 @@ def main() -> None:
             steps = np.mean([r.success("steps", spec) for r in runs])
             end = np.mean([r.success("end", spec) for r in runs])
             goal = np.mean([r.achieved.sum() for r in runs])
-            print(f"{task}, noise {noise:g} rad: success {steps:.0%} (steps rule) / {end:.0%} (end rule) over "
-                  f"{args.episodes} episodes, {goal:.0f} goal steps of {spec.episode_steps} on average, "
-                  f"{seconds:.2f} s per episode")
+            print(
+                f"{task}, noise {noise:g} rad: success {steps:.0%} (steps rule) / {end:.0%} (end rule) over "
+                f"{args.episodes} episodes, {goal:.0f} goal steps of {spec.episode_steps} on average, "
+                f"{seconds:.2f} s per episode"
+            )
         robot.close()
 
 

@@ -59,12 +59,18 @@ def main() -> None:
     H = cfg.fdm.horizon
     data = WindowDataset(args.dataset, "train", 1 + H, H)
     art = open_artifact(args.dataset)
-    model = Stage1Model(cfg, torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
-                        art.array("data/state").shape[1], art.array("data/action").shape[1],
-                        art.array("data/prox").shape[1], fit_dataset_normalizer(data.store, data.train_frames()))
+    model = Stage1Model(
+        cfg,
+        torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
+        art.array("data/state").shape[1],
+        art.array("data/action").shape[1],
+        art.array("data/prox").shape[1],
+        fit_dataset_normalizer(data.store, data.train_frames()),
+    )
     n_points = art.array("data/point_cloud").shape[1]
-    loader = torch.utils.data.DataLoader(data, batch_size=cfg.optim.batch_size, shuffle=True,
-                                         generator=torch.Generator().manual_seed(0))
+    loader = torch.utils.data.DataLoader(
+        data, batch_size=cfg.optim.batch_size, shuffle=True, generator=torch.Generator().manual_seed(0)
+    )
 
     t0 = time.perf_counter()
     batches = []
@@ -87,8 +93,10 @@ def main() -> None:
         model.update_target()
     train_s = time.perf_counter() - t0
     trained = sum(len(b["valid"]) for b in batches[: args.steps])
-    print(f"training (joint stage, default sizes): {trained / train_s:,.0f} samples/s "
-          f"(loader supplies {loaded / load_s / (trained / train_s):.1f}x that)")
+    print(
+        f"training (joint stage, default sizes): {trained / train_s:,.0f} samples/s "
+        f"(loader supplies {loaded / load_s / (trained / train_s):.1f}x that)"
+    )
 
     model.eval()
     b1 = {k: v[:1] for k, v in batches[0].items()}
@@ -97,18 +105,22 @@ def main() -> None:
         z = model.encode(cloud, state)
         act = model.normalizer.normalize("action", b1["action"][:, :H])
         h1 = torch.ones(1, dtype=torch.long)
-        for name, fn in (("encoder", lambda: model.encode(cloud, state)),
-                         ("IDM", lambda: model.idm(z - z)),
-                         ("phase head", lambda: model.phase(z)),
-                         ("FDM prediction (1 step)", lambda: model.fdm.predict(z, act, h1))):
+        for name, fn in (
+            ("encoder", lambda: model.encode(cloud, state)),
+            ("IDM", lambda: model.idm(z - z)),
+            ("phase head", lambda: model.phase(z)),
+            ("FDM prediction (1 step)", lambda: model.fdm.predict(z, act, h1)),
+        ):
             print(f"latency batch 1, {name}: {_time(fn, 200) * 1e3:.2f} ms")
         ours = model.encoder.points
         plain = PlainDP3Encoder(cfg.encoder.point_feature, (64, 128, 256))
         x = torch.nan_to_num(batches[0]["point_cloud"][:, 0])
         t_ours = _time(lambda: ours(x), 20)
         t_plain = _time(lambda: plain(x), 20)
-        print(f"point encoder, batch {len(x)} x {n_points} points: pdx {len(x) / t_ours:,.0f} clouds/s, plain DP3 "
-              f"{len(x) / t_plain:,.0f} clouds/s (ratio {t_plain / t_ours:.2f})")
+        print(
+            f"point encoder, batch {len(x)} x {n_points} points: pdx {len(x) / t_ours:,.0f} clouds/s, plain DP3 "
+            f"{len(x) / t_plain:,.0f} clouds/s (ratio {t_plain / t_ours:.2f})"
+        )
     assert isinstance(ours, PointEncoder)
 
 

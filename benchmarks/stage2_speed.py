@@ -74,11 +74,15 @@ def policy_step(name: str, stage1: Stage1Model, norm, point_part, S: int, A: int
 
         t_full = _time(full_step, repeats)
     t_denoise = t_full - t_enc - t_idm - t_phase - t_cond
-    print(f"[{label}] batch-1 latency: encoder {t_enc * 1e3:.2f} ms, IDM {t_idm * 1e3:.3f} ms, phase head "
-          f"{t_phase * 1e3:.3f} ms, gate + conditioning {t_cond * 1e3:.2f} ms, 10 denoising steps "
-          f"{t_denoise * 1e3:.1f} ms ({t_denoise * 1e2:.2f} ms/step)")
-    print(f"[{label}] full policy step (encoder + IDM + phase + gate + 10 DDIM steps): {t_full * 1e3:.1f} ms = "
-          f"{1 / t_full:.1f} Hz (target >= 30 Hz)")
+    print(
+        f"[{label}] batch-1 latency: encoder {t_enc * 1e3:.2f} ms, IDM {t_idm * 1e3:.3f} ms, phase head "
+        f"{t_phase * 1e3:.3f} ms, gate + conditioning {t_cond * 1e3:.2f} ms, 10 denoising steps "
+        f"{t_denoise * 1e3:.1f} ms ({t_denoise * 1e2:.2f} ms/step)"
+    )
+    print(
+        f"[{label}] full policy step (encoder + IDM + phase + gate + 10 DDIM steps): {t_full * 1e3:.1f} ms = "
+        f"{1 / t_full:.1f} Hz (target >= 30 Hz)"
+    )
 
 
 def controller_step(stage1: Stage1Model, norm, point_part, S: int, A: int, art, frames: int) -> None:
@@ -89,8 +93,8 @@ def controller_step(stage1: Stage1Model, norm, point_part, S: int, A: int, art, 
     policy = Stage2Policy(cfg, A, norm, stage1, point_part, S).eval()
     policy.set_schedule(10**6)
     ctrl = DreamController(policy, tau_dyn=1e9)
-    clouds = art.array("data/point_cloud")[100:100 + frames]
-    states, actions = art.array("data/state")[100:100 + frames], art.array("data/action")[100:100 + frames]
+    clouds = art.array("data/point_cloud")[100 : 100 + frames]
+    states, actions = art.array("data/state")[100 : 100 + frames], art.array("data/action")[100 : 100 + frames]
     planning, every = [], []
     for t in range(frames):
         s = ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
@@ -99,8 +103,10 @@ def controller_step(stage1: Stage1Model, norm, point_part, S: int, A: int, art, 
             if s.plan is not None:
                 planning.append(s.timings["step"])
     step, frame = float(np.median(planning)), float(np.mean(every))
-    print(f"[controller] whole Algorithm-1 step on a planning frame: {step * 1e3:.1f} ms = {1 / step:.1f} Hz; "
-          f"average control frame (plans every T_a = 8): {frame * 1e3:.1f} ms = {1 / frame:.0f} Hz")
+    print(
+        f"[controller] whole Algorithm-1 step on a planning frame: {step * 1e3:.1f} ms = {1 / step:.1f} Hz; "
+        f"average control frame (plans every T_a = 8): {frame * 1e3:.1f} ms = {1 / frame:.0f} Hz"
+    )
 
 
 def training_speed(name: str, stage1: Stage1Model, norm, point_part, S: int, A: int, art, store, steps: int) -> None:
@@ -110,8 +116,9 @@ def training_speed(name: str, stage1: Stage1Model, norm, point_part, S: int, A: 
     pretrained = name != "no-pretrain"
     policy = Stage2Policy(cfg, A, norm, stage1 if pretrained else None, point_part, S)
     data = PolicyWindows(art, "train", 16, 4, 8, not pretrained)
-    latents = frame_latents(stage1, store, art.array("meta/episode_ends")[...], torch.device("cpu")) \
-        if pretrained else None
+    latents = (
+        frame_latents(stage1, store, art.array("meta/episode_ends")[...], torch.device("cpu")) if pretrained else None
+    )
     step = _Step(policy).train()
     opt = torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-4)
     g = torch.Generator().manual_seed(0)
@@ -147,8 +154,10 @@ def main() -> None:
         policy_step(name, stage1, norm, point_part, S, A, art, args.repeats)
     controller_step(stage1, norm, point_part, S, A, art, 8 + 8 * max(3, args.repeats // 5))
     t_plain = _plain_decoder_step(max(5, args.repeats // 5), 10)
-    print(f"plain nn.TransformerDecoder (8 x 256, 8 heads), 10 steps at batch 1: {t_plain * 1e3:.1f} ms "
-          f"({t_plain * 1e2:.2f} ms/step)")
+    print(
+        f"plain nn.TransformerDecoder (8 x 256, 8 heads), 10 steps at batch 1: {t_plain * 1e3:.1f} ms "
+        f"({t_plain * 1e2:.2f} ms/step)"
+    )
     for name in ("proxidex", "no-pretrain"):
         training_speed(name, stage1, norm, point_part, S, A, art, store, args.train_steps)
 

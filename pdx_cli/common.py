@@ -40,8 +40,9 @@ def guarded(fn: F) -> F:
         except Exception as exc:
             if DEBUG["on"]:
                 raise
-            typer.echo(f"pdx: internal error: {type(exc).__name__}: {exc} (run 'pdx --debug ...' for the traceback)",
-                       err=True)
+            typer.echo(
+                f"pdx: internal error: {type(exc).__name__}: {exc} (run 'pdx --debug ...' for the traceback)", err=True
+            )
             raise typer.Exit(1) from None
 
     return wrapper  # type: ignore[return-value]
@@ -55,8 +56,10 @@ def frames_bar(episode: int, episodes: int, done: int, total: int, fps: float) -
     """A progress bar per episode on a terminal (one line per finished episode elsewhere)."""
     width = 30
     filled = int(width * done / max(1, total))
-    line = (f"episode {episode + 1}/{episodes} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames, "
-            f"{fps:,.0f} frames/s")
+    line = (
+        f"episode {episode + 1}/{episodes} [{'#' * filled}{'.' * (width - filled)}] {done}/{total} frames, "
+        f"{fps:,.0f} frames/s"
+    )
     if sys.stderr.isatty():
         sys.stderr.write("\r" + line + ("\n" if done == total else ""))
         sys.stderr.flush()

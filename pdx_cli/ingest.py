@@ -35,33 +35,50 @@ def _pick(cli_value, config: dict, key: str, default):
 def ingest(
     recordings: list[Path] = typer.Argument(..., help="ROS 2 MCAP recordings, one episode each."),
     output: Path | None = typer.Option(None, "-o", "--output", help="Output episodes artifact (.zarr)."),
-    state_topic: str | None = typer.Option(None, help="Robot state (sensor_msgs/msg/JointState). "
-                                           "[default: /joint_states]"),
-    action_topic: str | None = typer.Option(None, help="Commanded actions (JointState or Float64MultiArray). "
-                                            "[default: /joint_commands]"),
-    object_topic: list[str] = typer.Option([], help="NAME=/topic of a tracked object's PoseStamped; repeat for "
-                                           "several objects. [default: object=/object_pose]"),
-    poses: list[str] = typer.Option([], help="NAME=DIR: a FoundationPose-style folder (ob_in_cam/*.txt + "
-                                    "timestamps) for that object, instead of a topic."),
-    extrinsics: Path | None = typer.Option(None, help="Camera-to-base 4x4 (JSON or text); without it poses are "
-                                           "taken as already in the robot base frame."),
+    state_topic: str | None = typer.Option(
+        None, help="Robot state (sensor_msgs/msg/JointState). [default: /joint_states]"
+    ),
+    action_topic: str | None = typer.Option(
+        None, help="Commanded actions (JointState or Float64MultiArray). [default: /joint_commands]"
+    ),
+    object_topic: list[str] = typer.Option(
+        [],
+        help="NAME=/topic of a tracked object's PoseStamped; repeat for "
+        "several objects. [default: object=/object_pose]",
+    ),
+    poses: list[str] = typer.Option(
+        [],
+        help="NAME=DIR: a FoundationPose-style folder (ob_in_cam/*.txt + "
+        "timestamps) for that object, instead of a topic.",
+    ),
+    extrinsics: Path | None = typer.Option(
+        None, help="Camera-to-base 4x4 (JSON or text); without it poses are taken as already in the robot base frame."
+    ),
     rate: float | None = typer.Option(None, help="Control-clock rate in Hz. [default: the state topic's median]"),
-    max_pose_gap: float | None = typer.Option(None, help=f"Longest pose gap (s) to interpolate. [default: "
-                                              f"{_S.max_pose_gap_s}]"),
+    max_pose_gap: float | None = typer.Option(
+        None, help=f"Longest pose gap (s) to interpolate. [default: {_S.max_pose_gap_s}]"
+    ),
     max_speed: float | None = typer.Option(None, help=f"Pose outlier limit, m/s. [default: {_S.max_speed_m_s}]"),
-    max_angular_speed: float | None = typer.Option(None, help="Pose outlier limit, rad/s. "
-                                                   f"[default: {_S.max_angular_speed_rad_s:.3g}]"),
-    rigid_tol: float | None = typer.Option(None, help=f"Repairable deviation from a rigid matrix. "
-                                           f"[default: {_S.rigid_tol}]"),
+    max_angular_speed: float | None = typer.Option(
+        None, help=f"Pose outlier limit, rad/s. [default: {_S.max_angular_speed_rad_s:.3g}]"
+    ),
+    rigid_tol: float | None = typer.Option(
+        None, help=f"Repairable deviation from a rigid matrix. [default: {_S.rigid_tol}]"
+    ),
     min_frames: int | None = typer.Option(None, help=f"Shortest episode in frames. [default: {_S.min_frames}]"),
     val_fraction: float | None = typer.Option(None, help="Fraction of episodes for validation. [default: 0.2]"),
     split_seed: int | None = typer.Option(None, help="Seed of the train/validation split. [default: 0]"),
-    config: Path | None = typer.Option(None, help="Ingest config (TOML or YAML) with these options as keys; "
-                                       "flags override it."),
-    append: Path | None = typer.Option(None, help="Existing episodes artifact: write a new artifact with its "
-                                       "episodes plus these (the old one is not changed)."),
-    list_topics_: bool = typer.Option(False, "--list-topics", help="Only list each recording's topics "
-                                      "(type, count, rate)."),
+    config: Path | None = typer.Option(
+        None, help="Ingest config (TOML or YAML) with these options as keys; flags override it."
+    ),
+    append: Path | None = typer.Option(
+        None,
+        help="Existing episodes artifact: write a new artifact with its "
+        "episodes plus these (the old one is not changed).",
+    ),
+    list_topics_: bool = typer.Option(
+        False, "--list-topics", help="Only list each recording's topics (type, count, rate)."
+    ),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ) -> None:
     """Synchronise demonstrations (robot state, actions, object poses) into one episodes artifact.
@@ -114,5 +131,6 @@ def ingest(
         say(f"{output}: up to date (same inputs and parameters); use --force to rebuild")
         return
     frames = sum(len(e.timestamp) for e in outcome.episodes)
-    say(f"{len(outcome.episodes)} episode(s), {frames} frames ingested; {outcome.total_episodes} episode(s) "
-        f"in {output}")
+    say(
+        f"{len(outcome.episodes)} episode(s), {frames} frames ingested; {outcome.total_episodes} episode(s) in {output}"
+    )

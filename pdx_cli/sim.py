@@ -18,12 +18,16 @@ def record(
     task: str = typer.Argument(..., help=f"Task with a scripted expert ({', '.join(sorted(EXPERTS))})."),
     episodes: int = typer.Option(30, "-n", "--episodes", help="Successful expert episodes to record."),
     output: Path = typer.Option(..., "-o", "--output", help="Output episodes artifact (.zarr)."),
-    assets: Path | None = typer.Option(None, help="Folder for the exported hand model and object artifacts "
-                                       "(default: TASK-assets beside the output)."),
+    assets: Path | None = typer.Option(
+        None, help="Folder for the exported hand model and object artifacts (default: TASK-assets beside the output)."
+    ),
     seed: int = typer.Option(0, help="First environment seed; seeds are tried in order."),
     val_fraction: float = typer.Option(0.2, help="Share of episodes held out for validation."),
-    noise: float = typer.Option(0.0, help="DART-style recoveries: std (rad) of smooth noise on the executed arm "
-                                "targets; the recorded action stays the expert's."),
+    noise: float = typer.Option(
+        0.0,
+        help="DART-style recoveries: std (rad) of smooth noise on the executed arm "
+        "targets; the recorded action stays the expert's.",
+    ),
     force: bool = typer.Option(False, "--force", help="Replace an existing output."),
 ) -> None:
     """Record scripted-expert demonstrations as an episodes artifact, like pdx ingest does for a real robot.

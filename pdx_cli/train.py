@@ -23,8 +23,9 @@ MAX_STEPS = typer.Option(None, help="Stop after this many optimiser steps.")
 DEVICE = typer.Option("auto", help="auto, cpu or cuda.")
 RESUME = typer.Option(False, "--resume", help="Continue from OUTPUT.ckpt.")
 CHECKPOINT_EVERY = typer.Option(5, help="Epochs between checkpoints (OUTPUT.ckpt).")
-TENSORBOARD = typer.Option(None, help="Also log the epoch losses for TensorBoard in this folder "
-                           "(pip install tensorboard).")
+TENSORBOARD = typer.Option(
+    None, help="Also log the epoch losses for TensorBoard in this folder (pip install tensorboard)."
+)
 FORCE = typer.Option(False, "--force", help="Replace an existing output.")
 
 
@@ -45,8 +46,11 @@ def _report(outcome: TrainOutcome, output: Path) -> None:
     if not outcome.main_process:
         return
     last = outcome.metrics[-1] if outcome.metrics else {}
-    say(f"trained {len(outcome.metrics)} epochs, {outcome.samples_per_s:,.0f} samples/s; validation: "
-        + ", ".join(f"{k[4:]} {v:.4g}" for k, v in last.items() if k.startswith("val_")) + f" -> {output}")
+    say(
+        f"trained {len(outcome.metrics)} epochs, {outcome.samples_per_s:,.0f} samples/s; validation: "
+        + ", ".join(f"{k[4:]} {v:.4g}" for k, v in last.items() if k.startswith("val_"))
+        + f" -> {output}"
+    )
 
 
 @app.command("stage1", no_args_is_help=True)
@@ -76,8 +80,21 @@ def stage1(
       torchrun --nproc_per_node 2 -m pdx_cli train stage1 dataset.zarr -o stage1.zarr
     """
     cfg = resolve_config(stage1_preset, preset, config, _sets(set_, epochs, max_steps))
-    _report(train_stage1(dataset, output, cfg, device, resume=resume, force=force, checkpoint_every=checkpoint_every,
-                         progress=say, step_progress=steps_bar, tensorboard=tensorboard), output)
+    _report(
+        train_stage1(
+            dataset,
+            output,
+            cfg,
+            device,
+            resume=resume,
+            force=force,
+            checkpoint_every=checkpoint_every,
+            progress=say,
+            step_progress=steps_bar,
+            tensorboard=tensorboard,
+        ),
+        output,
+    )
 
 
 @app.command("stage2", no_args_is_help=True)
@@ -113,6 +130,19 @@ def stage2(
     """
     extra = {"policy.variant": variant} if variant is not None else None
     cfg = resolve_config(stage2_preset, preset, config, _sets(set_, epochs, max_steps, extra))
-    _report(train_stage2(dataset, output, cfg, stage1, device, resume=resume, force=force,
-                         checkpoint_every=checkpoint_every, progress=say, step_progress=steps_bar,
-                         tensorboard=tensorboard), output)
+    _report(
+        train_stage2(
+            dataset,
+            output,
+            cfg,
+            stage1,
+            device,
+            resume=resume,
+            force=force,
+            checkpoint_every=checkpoint_every,
+            progress=say,
+            step_progress=steps_bar,
+            tensorboard=tensorboard,
+        ),
+        output,
+    )

@@ -50,16 +50,36 @@ CALIBRATED_OBJECT = ArtifactKind(
 EPISODES = ArtifactKind(
     "episodes",
     1,
-    ("data/timestamp", "data/joint_pos", "data/action", "data/object_pose", "data/pose_valid", "meta/episode_ends",
-     "meta/split"),
+    (
+        "data/timestamp",
+        "data/joint_pos",
+        "data/action",
+        "data/object_pose",
+        "data/pose_valid",
+        "meta/episode_ends",
+        "meta/split",
+    ),
 )
 
 DATASET = ArtifactKind(
     "dataset",
     1,
-    ("data/point_cloud", "data/state", "data/action", "data/object_pose", "data/prox", "data/hand_eta", "data/traj",
-     "data/valid", "data/timestamp", "meta/episode_ends", "meta/split", "meta/point_part", "meta/hand_region",
-     "meta/region_sizes"),
+    (
+        "data/point_cloud",
+        "data/state",
+        "data/action",
+        "data/object_pose",
+        "data/prox",
+        "data/hand_eta",
+        "data/traj",
+        "data/valid",
+        "data/timestamp",
+        "meta/episode_ends",
+        "meta/split",
+        "meta/point_part",
+        "meta/hand_region",
+        "meta/region_sizes",
+    ),
 )
 
 STAGE1_MODEL = ArtifactKind("stage1-model", 2, ("meta/point_part", "metrics/epoch"))
@@ -68,11 +88,13 @@ POLICY = ArtifactKind("policy", 2, ("meta/point_part", "metrics/epoch", "metrics
 
 EVALUATION = ArtifactKind("evaluation", 1, ("frames/e_dyn", "frames/mode", "chunks/error_first", "occlusion/deviation"))
 
-SIM_EVALUATION = ArtifactKind("sim-evaluation", 1, ("episodes/success", "episodes/goal_steps", "episodes/env_seed",
-                                                    "occlusion/success"))
+SIM_EVALUATION = ArtifactKind(
+    "sim-evaluation", 1, ("episodes/success", "episodes/goal_steps", "episodes/env_seed", "occlusion/success")
+)
 
-KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY,
-                                                      EVALUATION, SIM_EVALUATION)}
+KINDS: dict[str, ArtifactKind] = {
+    k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY, EVALUATION, SIM_EVALUATION)
+}
 
 
 # --------------------------------------------------------------------------- digests
@@ -205,7 +227,7 @@ class ArtifactMeta:
     inputs: tuple[InputRecord, ...]
     recipe: str
     digest: str
-    code: str = ""              # code_digest() of the library that wrote it ("" before it was recorded)
+    code: str = ""  # code_digest() of the library that wrote it ("" before it was recorded)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -350,8 +372,9 @@ def _flat(params: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str, Any],
-                 inputs: Sequence[InputRecord], recipe: str) -> str | None:
+def stale_reason(
+    existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str, Any], inputs: Sequence[InputRecord], recipe: str
+) -> str | None:
     """Why an artifact of ``kind`` is not what this step would write now (None: up to date).
 
     The first difference found, in order: pdx version, code, schema version, parameters, inputs;
@@ -359,8 +382,10 @@ def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str
     if existing.pdx_version != __version__:
         return f"made by pdx {existing.pdx_version or '(unknown)'}, this is pdx {__version__}"
     if existing.code != code_digest():
-        return (f"made by other pdx code (code digest {existing.code[len(DIGEST_PREFIX):][:12] or '(none)'}, "
-                f"this code {code_digest()[len(DIGEST_PREFIX):][:12]})")
+        return (
+            f"made by other pdx code (code digest {existing.code[len(DIGEST_PREFIX) :][:12] or '(none)'}, "
+            f"this code {code_digest()[len(DIGEST_PREFIX) :][:12]})"
+        )
     if existing.schema_version != kind.schema_version:
         return f"schema version {existing.schema_version}, this pdx writes {kind.schema_version}"
     old, new = _flat(existing.params), _flat(params)
@@ -495,8 +520,11 @@ def plan_output(
             raise input_error(p, "output path exists and is not a pdx artifact; choose another path")
         if not force:
             if existing.kind != kind.name:
-                raise input_error(p, f"output holds a '{existing.kind}' artifact, not '{kind.name}'; "
-                                     "choose another path or use --force to replace it")
+                raise input_error(
+                    p,
+                    f"output holds a '{existing.kind}' artifact, not '{kind.name}'; "
+                    "choose another path or use --force to replace it",
+                )
             reason = stale_reason(existing, kind, params, inputs, recipe)
             if reason is not None:
                 raise StaleArtifact(p, reason)
@@ -543,8 +571,9 @@ class ArtifactWriter:
         if attrs:
             arr.attrs.update(attrs)
 
-    def create(self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...],
-               fill_value: Any = 0, **attrs: Any) -> zarr.Array:
+    def create(
+        self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...], fill_value: Any = 0, **attrs: Any
+    ) -> zarr.Array:
         """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory)."""
         group, leaf = self._parent(name, np.dtype(dtype))
         arr = group.create_array(leaf, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value)

@@ -70,8 +70,9 @@ def parse_xml(path: Path, root_tag: str, what: str) -> etree._Element:
     except OSError as exc:
         raise input_error(path, f"cannot read {what} file ({exc})") from None
     if root.tag != root_tag:
-        raise input_error(path, f"not a {what} file: the root element is <{root.tag}> (line {root.sourceline}), "
-                                f"not <{root_tag}>")
+        raise input_error(
+            path, f"not a {what} file: the root element is <{root.tag}> (line {root.sourceline}), not <{root_tag}>"
+        )
     return root
 
 

@@ -23,16 +23,53 @@ from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 from pipelines.parsing import parse_toml
 
-STEP_ORDER = ("calibrate", "ingest", "sim-record", "build-dataset", "viz", "train-stage1", "train-stage2", "eval",
-              "compare-sim")
-REPEATABLE = ("train-stage1", "train-stage2")   # may be arrays of tables ([[train-stage2]]): one run each
-_CALIBRATE_KEYS = {"output", "mesh", "depth", "mask", "intrinsics", "rgb", "depth_scale", "depth_quantisation",
-                   "method", "trim", "cleaning", "fit", "export_mesh", "report"}
+STEP_ORDER = (
+    "calibrate",
+    "ingest",
+    "sim-record",
+    "build-dataset",
+    "viz",
+    "train-stage1",
+    "train-stage2",
+    "eval",
+    "compare-sim",
+)
+REPEATABLE = ("train-stage1", "train-stage2")  # may be arrays of tables ([[train-stage2]]): one run each
+_CALIBRATE_KEYS = {
+    "output",
+    "mesh",
+    "depth",
+    "mask",
+    "intrinsics",
+    "rgb",
+    "depth_scale",
+    "depth_quantisation",
+    "method",
+    "trim",
+    "cleaning",
+    "fit",
+    "export_mesh",
+    "report",
+}
 
 
-_INGEST_KEYS = {"output", "recordings", "state_topic", "action_topic", "object_topics", "poses", "extrinsics",
-                "rate", "max_pose_gap", "max_speed", "max_angular_speed", "rigid_tol", "min_frames", "val_fraction",
-                "split_seed"}
+_INGEST_KEYS = {
+    "output",
+    "recordings",
+    "state_topic",
+    "action_topic",
+    "object_topics",
+    "poses",
+    "extrinsics",
+    "rate",
+    "max_pose_gap",
+    "max_speed",
+    "max_angular_speed",
+    "rigid_tol",
+    "min_frames",
+    "val_fraction",
+    "split_seed",
+}
 
 
 @dataclass(frozen=True)
@@ -62,12 +99,17 @@ def _paths(value: Any, base: Path, key: str, file: Path) -> tuple[Path, ...]:
     return tuple(base / v for v in items)
 
 
-def _calibrate(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-               progress: Progress | None) -> StepResult:
+def _calibrate(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     _check_keys(table, "calibrate", _CALIBRATE_KEYS, ("output", "mesh", "depth", "mask", "intrinsics"), file)
     defaults = CalibrationConfig()
-    config = config_from_options(table.get("method", defaults.method), float(table.get("trim", defaults.trim)),
-                                 table.get("cleaning", {}), table.get("fit", {}))
+    config = config_from_options(
+        table.get("method", defaults.method),
+        float(table.get("trim", defaults.trim)),
+        table.get("cleaning", {}),
+        table.get("fit", {}),
+    )
     req = CalibrateRequest(
         mesh=_paths(table["mesh"], base, "mesh", file)[0],
         depth=_paths(table["depth"], base, "depth", file),
@@ -85,8 +127,9 @@ def _calibrate(table: dict[str, Any], base: Path, out_dir: Path, file: Path, for
     return StepResult("calibrate", out, outcome.up_to_date)
 
 
-def _ingest(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-            progress: Progress | None) -> StepResult:
+def _ingest(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     _check_keys(table, "ingest", _INGEST_KEYS, ("output", "recordings"), file)
     d = SyncConfig()
     sync = SyncConfig(
@@ -114,30 +157,60 @@ def _ingest(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force:
     return StepResult("ingest", out, outcome.up_to_date)
 
 
-_BUILD_KEYS = {"output", "episodes", "objects", "hand", "hand_output", "regions", "sigma", "tau", "hand_points",
-               "object_points", "geometry", "hand_root", "inside_test", "seed", "workers", "zarr_format", "goals"}
+_BUILD_KEYS = {
+    "output",
+    "episodes",
+    "objects",
+    "hand",
+    "hand_output",
+    "regions",
+    "sigma",
+    "tau",
+    "hand_points",
+    "object_points",
+    "geometry",
+    "hand_root",
+    "inside_test",
+    "seed",
+    "workers",
+    "zarr_format",
+    "goals",
+}
 
 
-def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-                   progress: Progress | None) -> StepResult:
+def _build_dataset(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     _check_keys(table, "build-dataset", _BUILD_KEYS, ("output", "episodes", "objects"), file)
     if ("hand" in table) == ("hand_output" in table):
-        raise input_error(file, "[build-dataset] needs one of 'hand' (a file beside the pipeline file) or "
-                                "'hand_output' (one an earlier step wrote, e.g. sim-record's assets)")
+        raise input_error(
+            file,
+            "[build-dataset] needs one of 'hand' (a file beside the pipeline file) or "
+            "'hand_output' (one an earlier step wrote, e.g. sim-record's assets)",
+        )
     hand = base / table["hand"] if "hand" in table else out_dir / table["hand_output"]
     d = BuildRequest(episodes=Path(), objects=(), hand=Path())
     objects = table["objects"]
-    pairs = tuple((n, out_dir / p) for n, p in objects.items()) if isinstance(objects, dict) else \
-        tuple((None, out_dir / p) for p in objects)
+    pairs = (
+        tuple((n, out_dir / p) for n, p in objects.items())
+        if isinstance(objects, dict)
+        else tuple((None, out_dir / p) for p in objects)
+    )
     req = BuildRequest(
-        episodes=out_dir / table["episodes"], objects=pairs, hand=hand,
+        episodes=out_dir / table["episodes"],
+        objects=pairs,
+        hand=hand,
         regions=base / table["regions"] if "regions" in table else None,
-        sigma_m=float(table.get("sigma", d.sigma_m)), tau_palm=float(table.get("tau", d.tau_palm)),
+        sigma_m=float(table.get("sigma", d.sigma_m)),
+        tau_palm=float(table.get("tau", d.tau_palm)),
         hand_points=int(table.get("hand_points", d.hand_points)),
         object_points=int(table.get("object_points", d.object_points)),
-        geometry=str(table.get("geometry", d.geometry)), hand_root=table.get("hand_root"),
-        inside_test=bool(table.get("inside_test", True)), seed=int(table.get("seed", 0)),
-        workers=int(table.get("workers", 1)), zarr_format=int(table.get("zarr_format", 3)),
+        geometry=str(table.get("geometry", d.geometry)),
+        hand_root=table.get("hand_root"),
+        inside_test=bool(table.get("inside_test", True)),
+        seed=int(table.get("seed", 0)),
+        workers=int(table.get("workers", 1)),
+        zarr_format=int(table.get("zarr_format", 3)),
         goals=tuple(str(g) for g in table.get("goals", [])),
     )
     out = out_dir / table["output"]
@@ -145,8 +218,9 @@ def _build_dataset(table: dict[str, Any], base: Path, out_dir: Path, file: Path,
     return StepResult("build-dataset", out, outcome.up_to_date)
 
 
-def _viz(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-         progress: Progress | None) -> StepResult:
+def _viz(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     from pipelines.viz import visualise
 
     _check_keys(table, "viz", {"dataset", "episode", "frame", "output"}, ("dataset",), file)
@@ -155,8 +229,9 @@ def _viz(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bo
     return StepResult("viz", folder, False, tuple(files))
 
 
-def _train(step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-           progress: Progress | None) -> StepResult:
+def _train(
+    step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     """``train-stage1`` and ``train-stage2``: the same keys as the CLI (``stage1`` and ``variant`` for stage 2)."""
     from pipelines.learning.config import resolve_config
 
@@ -167,72 +242,117 @@ def _train(step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Pa
     if stage2:
         from pipelines.learning.stage2 import stage2_preset as preset
         from pipelines.learning.train_stage2 import train_stage2 as trainer
+
         if "variant" in table:
             sets["policy.variant"] = table["variant"]
     else:
         from pipelines.learning.stage1 import stage1_preset as preset
         from pipelines.learning.train_stage1 import train_stage1 as trainer
-    cfg = resolve_config(preset, str(table.get("preset", "default")),
-                         base / table["config"] if "config" in table else None, sets,
-                         source=f"{file} [{step}.set]", preset_source=f"{file} [{step}] preset")
+    cfg = resolve_config(
+        preset,
+        str(table.get("preset", "default")),
+        base / table["config"] if "config" in table else None,
+        sets,
+        source=f"{file} [{step}.set]",
+        preset_source=f"{file} [{step}] preset",
+    )
     out = out_dir / table["output"]
     extra = {"stage1_path": out_dir / table["stage1"] if "stage1" in table else None} if stage2 else {}
-    outcome = trainer(out_dir / table["dataset"], out, cfg, device_name=str(table.get("device", "auto")), force=force,
-                      progress=progress, **extra)
+    outcome = trainer(
+        out_dir / table["dataset"],
+        out,
+        cfg,
+        device_name=str(table.get("device", "auto")),
+        force=force,
+        progress=progress,
+        **extra,
+    )
     return StepResult(step, out, outcome.up_to_date)
 
 
-_EVAL_KEYS = {"output", "policy", "dataset", "report", "split", "occlusion", "occlusion_mode", "tau_dyn", "tau_rule",
-              "arm_joints", "seed"}
+_EVAL_KEYS = {
+    "output",
+    "policy",
+    "dataset",
+    "report",
+    "split",
+    "occlusion",
+    "occlusion_mode",
+    "tau_dyn",
+    "tau_rule",
+    "arm_joints",
+    "seed",
+}
 
 
-def _eval(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-          progress: Progress | None) -> StepResult:
+def _eval(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     from pipelines.evaluation.offline import EvalConfig, evaluate_offline
 
     _check_keys(table, "eval", _EVAL_KEYS, ("output", "policy", "dataset"), file)
     d = EvalConfig()
-    cfg = EvalConfig(split=str(table.get("split", d.split)),
-                     occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
-                     occlusion_mode=str(table.get("occlusion_mode", d.occlusion_mode)),
-                     tau_dyn=float(table["tau_dyn"]) if "tau_dyn" in table else None,
-                     tau_rule=str(table.get("tau_rule", d.tau_rule)),
-                     arm_joints=int(table["arm_joints"]) if "arm_joints" in table else None,
-                     seed=int(table.get("seed", 0)))
+    cfg = EvalConfig(
+        split=str(table.get("split", d.split)),
+        occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
+        occlusion_mode=str(table.get("occlusion_mode", d.occlusion_mode)),
+        tau_dyn=float(table["tau_dyn"]) if "tau_dyn" in table else None,
+        tau_rule=str(table.get("tau_rule", d.tau_rule)),
+        arm_joints=int(table["arm_joints"]) if "arm_joints" in table else None,
+        seed=int(table.get("seed", 0)),
+    )
     out = out_dir / table["output"]
     report = out_dir / table.get("report", out.name.removesuffix(".zarr") + "_report")
-    outcome = evaluate_offline(out_dir / table["policy"], out_dir / table["dataset"], out, cfg, force=force,
-                       progress=progress, report=report)
+    outcome = evaluate_offline(
+        out_dir / table["policy"], out_dir / table["dataset"], out, cfg, force=force, progress=progress, report=report
+    )
     return StepResult("eval", out, outcome.up_to_date, (report / "report.md",))
 
 
 _SIM_RECORD_KEYS = {"output", "task", "episodes", "seed", "val_fraction", "split_seed", "assets", "noise"}
 
 
-def _sim_record(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-                progress: Progress | None) -> StepResult:
+def _sim_record(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     """``pdx sim record``: expert demonstrations; the hand and objects go to ``assets`` in the output folder."""
     from pipelines.sim.record import RecordRequest, run_record
 
     _check_keys(table, "sim-record", _SIM_RECORD_KEYS, ("output", "task"), file)
     d = RecordRequest(task=str(table["task"]))
-    req = RecordRequest(task=d.task, episodes=int(table.get("episodes", d.episodes)),
-                        seed=int(table.get("seed", d.seed)),
-                        val_fraction=float(table.get("val_fraction", d.val_fraction)),
-                        split_seed=int(table.get("split_seed", d.split_seed)),
-                        noise=float(table.get("noise", d.noise)))
+    req = RecordRequest(
+        task=d.task,
+        episodes=int(table.get("episodes", d.episodes)),
+        seed=int(table.get("seed", d.seed)),
+        val_fraction=float(table.get("val_fraction", d.val_fraction)),
+        split_seed=int(table.get("split_seed", d.split_seed)),
+        noise=float(table.get("noise", d.noise)),
+    )
     out = out_dir / table["output"]
     assets = out_dir / table.get("assets", f"{req.task}-assets")
     outcome = run_record(req, out, assets, force=force, progress=progress)
     return StepResult("sim-record", out, outcome.up_to_date)
 
 
-_COMPARE_SIM_KEYS = {"output", "policies", "task", "episodes", "seeds", "success", "occlusion", "occlusion_episodes",
-                     "dream", "tau_rule", "frames", "threads"}
+_COMPARE_SIM_KEYS = {
+    "output",
+    "policies",
+    "task",
+    "episodes",
+    "seeds",
+    "success",
+    "occlusion",
+    "occlusion_episodes",
+    "dream",
+    "tau_rule",
+    "frames",
+    "threads",
+}
 
 
-def _compare_sim(table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool,
-                 progress: Progress | None) -> StepResult:
+def _compare_sim(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
     """``pdx eval --compare POLICIES --sim TASK``: closed loop for each policy, one table (``output`` folder)."""
     from pipelines.evaluation.closed_loop import SimEvalConfig
     from pipelines.evaluation.compare import compare_sim
@@ -240,21 +360,32 @@ def _compare_sim(table: dict[str, Any], base: Path, out_dir: Path, file: Path, f
     _check_keys(table, "compare-sim", _COMPARE_SIM_KEYS, ("output", "policies", "task"), file)
     d = SimEvalConfig(task=str(table["task"]))
     occ_episodes = table.get("occlusion_episodes")
-    cfg = SimEvalConfig(task=d.task, episodes=int(table.get("episodes", d.episodes)),
-                        seeds=[int(s) for s in table.get("seeds", d.seeds)],
-                        success=str(table.get("success", d.success)),
-                        occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
-                        occlusion_episodes=int(occ_episodes) if occ_episodes is not None else None,
-                        dream=bool(table.get("dream", d.dream)), tau_rule=str(table.get("tau_rule", d.tau_rule)),
-                        frames=int(table.get("frames", d.frames)), threads=int(table.get("threads", d.threads)))
+    cfg = SimEvalConfig(
+        task=d.task,
+        episodes=int(table.get("episodes", d.episodes)),
+        seeds=[int(s) for s in table.get("seeds", d.seeds)],
+        success=str(table.get("success", d.success)),
+        occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
+        occlusion_episodes=int(occ_episodes) if occ_episodes is not None else None,
+        dream=bool(table.get("dream", d.dream)),
+        tau_rule=str(table.get("tau_rule", d.tau_rule)),
+        frames=int(table.get("frames", d.frames)),
+        threads=int(table.get("threads", d.threads)),
+    )
     folder = out_dir / table["output"]
-    _, files = compare_sim([out_dir / p for p in _paths(table["policies"], Path(), "policies", file)], folder, cfg,
-                           force=force, progress=progress)
+    _, files = compare_sim(
+        [out_dir / p for p in _paths(table["policies"], Path(), "policies", file)],
+        folder,
+        cfg,
+        force=force,
+        progress=progress,
+    )
     return StepResult("compare-sim", folder, False, tuple(files))
 
 
-def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
-                 ) -> Iterator[StepResult]:
+def run_pipeline(
+    file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
+) -> Iterator[StepResult]:
     """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
     if not file.is_file():
         raise input_error(file, "no such pipeline file")
@@ -267,20 +398,30 @@ def run_pipeline(file: Path, out_dir: Path, force: bool = False, progress: Progr
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
     say = progress or (lambda _msg: None)
-    runners = {"calibrate": _calibrate, "ingest": _ingest, "sim-record": _sim_record, "build-dataset": _build_dataset,
-               "viz": _viz, "train-stage1": partial(_train, "train-stage1"),
-               "train-stage2": partial(_train, "train-stage2"), "eval": _eval, "compare-sim": _compare_sim}
+    runners = {
+        "calibrate": _calibrate,
+        "ingest": _ingest,
+        "sim-record": _sim_record,
+        "build-dataset": _build_dataset,
+        "viz": _viz,
+        "train-stage1": partial(_train, "train-stage1"),
+        "train-stage2": partial(_train, "train-stage2"),
+        "eval": _eval,
+        "compare-sim": _compare_sim,
+    }
     for step in STEP_ORDER:
         if step not in spec:
             continue
         tables = spec[step] if step in REPEATABLE and isinstance(spec[step], list) else [spec[step]]
         for table in tables:
             if not isinstance(table, dict):
-                raise PdxError(f"{file}: [{step}] must be a table" + (" or an array of tables ([[{step}]])"
-                                                                      if step in REPEATABLE else ""))
+                raise PdxError(
+                    f"{file}: [{step}] must be a table"
+                    + (" or an array of tables ([[{step}]])" if step in REPEATABLE else "")
+                )
             try:
                 result = runners[step](table, base, out_dir, file, force, progress)
-            except StaleArtifact as stale:          # raised before the step did any work
+            except StaleArtifact as stale:  # raised before the step did any work
                 say(f"[{step}] {stale.path} is stale ({stale.reason}): rebuilding")
                 result = runners[step](table, base, out_dir, file, True, progress)
             yield result

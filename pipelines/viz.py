@@ -14,8 +14,8 @@ import trimesh  # noqa: E402
 from pipelines.artifacts import DATASET, open_artifact, replace_atomic  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
 
-C_BASE = np.array([0.20, 0.45, 1.00])   # hand colour far from objects
-C_HOT = np.array([1.00, 0.15, 0.10])    # hand colour in contact
+C_BASE = np.array([0.20, 0.45, 1.00])  # hand colour far from objects
+C_HOT = np.array([1.00, 0.15, 0.10])  # hand colour in contact
 C_OBJECT = np.array([0.55, 0.55, 0.55])
 
 
@@ -63,24 +63,53 @@ def visualise(dataset: Path, episode: int, frame: int | None, out: Path) -> list
         ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=c, s=3, depthshade=False)
         span = (p.max(axis=0) - p.min(axis=0)).max() / 2
         mid = (p.max(axis=0) + p.min(axis=0)) / 2
-        ax.set(xlim=(mid[0] - span, mid[0] + span), ylim=(mid[1] - span, mid[1] + span),
-               zlim=(mid[2] - span, mid[2] + span), xlabel="x (m)", ylabel="y (m)", zlabel="z (m)")
-        ax.set_title(f"episode {episode}, frame {frame} (t = {t[frame]:.2f} s): hand coloured by proximity"
-                     + ("" if valid[frame] else " — object pose invalid"), fontsize=9)
+        ax.set(
+            xlim=(mid[0] - span, mid[0] + span),
+            ylim=(mid[1] - span, mid[1] + span),
+            zlim=(mid[2] - span, mid[2] + span),
+            xlabel="x (m)",
+            ylabel="y (m)",
+            zlabel="z (m)",
+        )
+        ax.set_title(
+            f"episode {episode}, frame {frame} (t = {t[frame]:.2f} s): hand coloured by proximity"
+            + ("" if valid[frame] else " — object pose invalid"),
+            fontsize=9,
+        )
         fig.savefig(path, dpi=110, format="png")
         plt.close(fig)
 
     written.append(replace_atomic(out / f"{stem}_cloud.png", cloud_png))
-    written.append(replace_atomic(out / f"{stem}_cloud.ply", lambda p: trimesh.PointCloud(
-        cloud[finite], colors=(colours[finite] * 255).astype(np.uint8)).export(str(p), file_type="ply")))
+    written.append(
+        replace_atomic(
+            out / f"{stem}_cloud.ply",
+            lambda p: trimesh.PointCloud(cloud[finite], colors=(colours[finite] * 255).astype(np.uint8)).export(
+                str(p), file_type="ply"
+            ),
+        )
+    )
 
     def proximity_png(path: Path) -> None:
-        fig, (ax, ax2) = plt.subplots(2, 1, figsize=(10, 2 + 0.25 * len(names)), sharex=True, layout="constrained",
-                                      gridspec_kw={"height_ratios": [max(3, len(names) // 3), 1]})
+        fig, (ax, ax2) = plt.subplots(
+            2,
+            1,
+            figsize=(10, 2 + 0.25 * len(names)),
+            sharex=True,
+            layout="constrained",
+            gridspec_kw={"height_ratios": [max(3, len(names) // 3), 1]},
+        )
         cmap = plt.get_cmap("inferno").with_extremes(bad="0.6")  # invalid frames (proximity unknown) in grey
-        dt = float(np.median(np.diff(t))) if len(t) > 1 else 1 / 30   # s per frame (one frame: 30 Hz assumed)
-        im = ax.imshow(np.ma.masked_invalid(prox.T), aspect="auto", origin="lower", cmap=cmap, vmin=0, vmax=1,
-                       extent=(t[0] - dt / 2, t[-1] + dt / 2, -0.5, len(names) - 0.5), interpolation="nearest")
+        dt = float(np.median(np.diff(t))) if len(t) > 1 else 1 / 30  # s per frame (one frame: 30 Hz assumed)
+        im = ax.imshow(
+            np.ma.masked_invalid(prox.T),
+            aspect="auto",
+            origin="lower",
+            cmap=cmap,
+            vmin=0,
+            vmax=1,
+            extent=(t[0] - dt / 2, t[-1] + dt / 2, -0.5, len(names) - 0.5),
+            interpolation="nearest",
+        )
         ax.set_yticks(range(len(names)), names, fontsize=7)
         ax.set_title(f"region proximity, episode {episode} (sigma {art.attrs['sigma']} m)", fontsize=9)
         fig.colorbar(im, ax=[ax, ax2], label="gamma")

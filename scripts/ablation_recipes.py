@@ -45,10 +45,13 @@ def chain(out: Path) -> Path:
     return out / "chain"
 
 
-def policy(dataset: Path, stage1: Path | None, out: Path, variant: str, epochs: int, seed: int,
-           fraction: float = 1.0) -> Path:
-    cfg = override(stage2_preset("tiny"), {"policy.variant": variant, "optim.epochs": epochs, "optim.seed": seed,
-                                           "optim.episode_fraction": fraction})
+def policy(
+    dataset: Path, stage1: Path | None, out: Path, variant: str, epochs: int, seed: int, fraction: float = 1.0
+) -> Path:
+    cfg = override(
+        stage2_preset("tiny"),
+        {"policy.variant": variant, "optim.epochs": epochs, "optim.seed": seed, "optim.episode_fraction": fraction},
+    )
     train_stage2(dataset, out, cfg, stage1, "auto", progress=None)
     return out
 
@@ -66,12 +69,18 @@ def ablation(out: Path, epochs: int, seeds: list[int]) -> None:
             s1 = None if variant == "no-pretrain" else stage1["full"]
             policies.append(policy(dataset, s1, out / f"{variant}_s{seed}.zarr", variant, epochs, seed))
         for name in ("no_fdm", "no_idm"):
-            policies.append(policy(dataset, stage1[name], out / f"proxidex_{name}_s{seed}.zarr", "proxidex", epochs,
-                                   seed))
+            policies.append(
+                policy(dataset, stage1[name], out / f"proxidex_{name}_s{seed}.zarr", "proxidex", epochs, seed)
+            )
     compare(policies, dataset, out / "table", EVAL, progress=print)
     no_loop = dataclasses.replace(EVAL, dream=False)
-    compare([p for p in policies if p.name.startswith("proxidex_s")], dataset,
-                           out / "table_no_closed_loop", no_loop, progress=print)
+    compare(
+        [p for p in policies if p.name.startswith("proxidex_s")],
+        dataset,
+        out / "table_no_closed_loop",
+        no_loop,
+        progress=print,
+    )
     print((out / "table" / "table.md").read_text())
     print((out / "table_no_closed_loop" / "table.md").read_text())
 

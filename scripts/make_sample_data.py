@@ -117,10 +117,17 @@ def write_demos(out: Path, rng: np.random.Generator) -> list[dict]:
         demo = Demonstration(index=k, start_s=DEMO_START_S + 100.0 * k)
         info = write_demo_recording(demos_dir / f"demo{k}.mcap", demo, T_base_cam, rng, faults)
         outlier = info["pose_times"][info["pose_outlier"]]
-        truth.append({"file": f"demo{k}.mcap", "index": k, "start_s": demo.start_s,
-                      "dropout_s": list(faults.dropout_s) if faults.dropout_s else None,
-                      "outlier_s": float(outlier[0]) if len(outlier) else None,
-                      "duplicate_state": faults.duplicate_state, "out_of_order_state": faults.out_of_order_state})
+        truth.append(
+            {
+                "file": f"demo{k}.mcap",
+                "index": k,
+                "start_s": demo.start_s,
+                "dropout_s": list(faults.dropout_s) if faults.dropout_s else None,
+                "outlier_s": float(outlier[0]) if len(outlier) else None,
+                "duplicate_state": faults.duplicate_state,
+                "out_of_order_state": faults.out_of_order_state,
+            }
+        )
         if k == 0:
             folder = demos_dir / "demo0_poses" / "ob_in_cam"
             folder.mkdir(parents=True, exist_ok=True)
@@ -153,8 +160,9 @@ def write(out: Path) -> dict[str, float]:
     obj = out / "object"
     (obj / "view0").mkdir(parents=True, exist_ok=True)
     recon = trimesh.Trimesh(true_mesh.vertices / kappa, true_mesh.faces, process=False)
-    (obj / "mesh.obj").write_text(trimesh.exchange.obj.export_obj(recon, include_normals=False,
-                                                                  include_texture=False, header=None))
+    (obj / "mesh.obj").write_text(
+        trimesh.exchange.obj.export_obj(recon, include_normals=False, include_texture=False, header=None)
+    )
     depth_units = np.clip(np.round(view.depth_m / DEPTH_SCALE), 0, 65535).astype(np.uint16)
     cv2.imwrite(str(obj / "view0" / "depth.png"), depth_units)
     cv2.imwrite(str(obj / "view0" / "mask.png"), view.mask.astype(np.uint8) * 255)

@@ -33,8 +33,14 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     torch.set_num_threads(1)
 
 
-def write_view_files(folder: Path, shape: str = "box", kappa: float = 0.25, seed: int = 3,
-                     sensor: SensorModel | None = None, size_m: float = 0.12) -> dict[str, Path]:
+def write_view_files(
+    folder: Path,
+    shape: str = "box",
+    kappa: float = 0.25,
+    seed: int = 3,
+    sensor: SensorModel | None = None,
+    size_m: float = 0.12,
+) -> dict[str, Path]:
     """Render a view of a test shape and write mesh (at scale 1/kappa), depth PNG, mask, intrinsics."""
     rng = np.random.default_rng(seed)
     mesh = shape_mesh(shape, size_m)
@@ -57,8 +63,20 @@ def write_view_files(folder: Path, shape: str = "box", kappa: float = 0.25, seed
 
 
 def calibrate_args(p: dict[str, Path], out: Path, *extra: str) -> list[str]:
-    return ["calibrate", "--mesh", str(p["mesh"]), "--depth", str(p["depth"]), "--mask", str(p["mask"]),
-            "--intrinsics", str(p["intrinsics"]), "-o", str(out), *extra]
+    return [
+        "calibrate",
+        "--mesh",
+        str(p["mesh"]),
+        "--depth",
+        str(p["depth"]),
+        "--mask",
+        str(p["mask"]),
+        "--intrinsics",
+        str(p["intrinsics"]),
+        "-o",
+        str(out),
+        *extra,
+    ]
 
 
 @pytest.fixture()
@@ -115,11 +133,13 @@ def readme_chain(tmp_path_factory) -> ChainRun:
             pdx = Path(sys.executable).with_name("pdx")
             # the timeout guards against a hang; it is not a speed target (benchmarks/ time the steps)
             done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
-            record.write_text(json.dumps({"args": done.args, "returncode": done.returncode,
-                                          "stdout": done.stdout, "stderr": done.stderr}))
+            record.write_text(
+                json.dumps(
+                    {"args": done.args, "returncode": done.returncode, "stdout": done.stdout, "stderr": done.stderr}
+                )
+            )
     kept = json.loads(record.read_text())
-    return ChainRun(out, subprocess.CompletedProcess(kept["args"], kept["returncode"], kept["stdout"],
-                                                     kept["stderr"]))
+    return ChainRun(out, subprocess.CompletedProcess(kept["args"], kept["returncode"], kept["stdout"], kept["stderr"]))
 
 
 @pytest.fixture(scope="session")

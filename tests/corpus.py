@@ -24,23 +24,36 @@ from pipelines.artifacts import EPISODES, ArtifactWriter, plan_output
 from pipelines.ingest.step import Episode, EpisodesData, load_episodes, write_episodes
 
 SHORTER_THAN_T, SHORTER_THAN_TO = 10, 3
-CONTACT_S = 3.5                 # the sample's contact starts at about 2.7 s
+CONTACT_S = 3.5  # the sample's contact starts at about 2.7 s
 SPARE_OFFSET_M = 0.4
 
 
 def _episode(data: EpisodesData, k: int) -> Episode:
     ends = np.concatenate([[0], data.episode_ends])
     a, b = int(ends[k]), int(ends[k + 1])
-    return Episode(source=f"corpus/{k}", digest=data.episodes[k]["digest"], timestamp=data.timestamp[a:b],
-                   joint_pos=data.joint_pos[a:b], action=data.action[a:b], object_pose=data.object_pose[a:b],
-                   pose_valid=data.pose_valid[a:b], joint_names=data.joint_names, action_names=data.action_names,
-                   summary={k2: v for k2, v in data.episodes[k].items() if k2 not in ("source", "digest")})
+    return Episode(
+        source=f"corpus/{k}",
+        digest=data.episodes[k]["digest"],
+        timestamp=data.timestamp[a:b],
+        joint_pos=data.joint_pos[a:b],
+        action=data.action[a:b],
+        object_pose=data.object_pose[a:b],
+        pose_valid=data.pose_valid[a:b],
+        joint_names=data.joint_names,
+        action_names=data.action_names,
+        summary={k2: v for k2, v in data.episodes[k].items() if k2 not in ("source", "digest")},
+    )
 
 
 def _cut(e: Episode, start: int, stop: int) -> Episode:
-    return replace(e, timestamp=e.timestamp[start:stop] - e.timestamp[start], joint_pos=e.joint_pos[start:stop],
-                   action=e.action[start:stop], object_pose=e.object_pose[start:stop],
-                   pose_valid=e.pose_valid[start:stop])
+    return replace(
+        e,
+        timestamp=e.timestamp[start:stop] - e.timestamp[start],
+        joint_pos=e.joint_pos[start:stop],
+        action=e.action[start:stop],
+        object_pose=e.object_pose[start:stop],
+        pose_valid=e.pose_valid[start:stop],
+    )
 
 
 def _with_spare(e: Episode, tracked: bool = True) -> Episode:
@@ -49,8 +62,12 @@ def _with_spare(e: Episode, tracked: bool = True) -> Episode:
     valid = e.pose_valid[:, :1].copy() & tracked
     spare[~valid] = np.nan
     summary = {**e.summary, "objects": {**e.summary["objects"], "spare": next(iter(e.summary["objects"].values()))}}
-    return replace(e, object_pose=np.concatenate([e.object_pose, spare], axis=1),
-                   pose_valid=np.concatenate([e.pose_valid, valid], axis=1), summary=summary)
+    return replace(
+        e,
+        object_pose=np.concatenate([e.object_pose, spare], axis=1),
+        pose_valid=np.concatenate([e.pose_valid, valid], axis=1),
+        summary=summary,
+    )
 
 
 def _moved(e: Episode, metres: float) -> Episode:
@@ -83,24 +100,25 @@ def make_corpus(chain: Path, folder: Path) -> dict[str, Path]:
     base = [_episode(data, k) for k in range(len(data.episode_ends))]
     names = [*data.object_names, "spare"]
     rate = 1.0 / float(np.median(np.diff(base[0].timestamp)))
-    j = len(data.joint_names) - 1      # the last finger joint never moves (the sample's wrist joints do not either)
+    j = len(data.joint_names) - 1  # the last finger joint never moves (the sample's wrist joints do not either)
     still = float(base[0].joint_pos[0, j])
     onset = int(CONTACT_S * rate)
     mixed = [
-        _with_spare(_moved(base[0], 1.0)),                        # val: no contact onset
+        _with_spare(_moved(base[0], 1.0)),  # val: no contact onset
         _with_spare(_cut(base[1], onset, len(base[1].timestamp))),  # val: contact from the first frame
         _with_spare(_cut(base[2], 0, SHORTER_THAN_T)),
         _with_spare(_cut(base[2], 0, SHORTER_THAN_TO)),
-        _blind(_with_spare(base[3])),                             # every pose invalid
-        _with_spare(base[2], tracked=False),                      # spare never tracked
+        _blind(_with_spare(base[3])),  # every pose invalid
+        _with_spare(base[2], tracked=False),  # spare never tracked
         _with_spare(base[3]),
     ]
     mixed = [_constant_joint(e, j, still) for e in mixed]
     one_frame = [_with_spare(base[1]), _with_spare(base[2]), _with_spare(base[3]), _with_spare(_cut(base[0], 0, 1))]
     return {
         "mixed": _write(folder / "mixed.zarr", mixed, [True, True, False, False, False, False, False], names, "mixed"),
-        "one-val-frame": _write(folder / "one_val_frame.zarr", one_frame, [False, False, False, True], names,
-                                "one-val-frame"),
+        "one-val-frame": _write(
+            folder / "one_val_frame.zarr", one_frame, [False, False, False, True], names, "one-val-frame"
+        ),
     }
 
 

@@ -12,8 +12,10 @@ PACKAGE = Path(__file__).resolve().parent.parent / "pipelines"
 
 def import_graph() -> dict[str, set[str]]:
     """Module -> the ``pipelines`` modules (and ``pdx_cli``) it imports anywhere in its source."""
-    modules = {".".join(f.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__"): f
-               for f in PACKAGE.rglob("*.py")}
+    modules = {
+        ".".join(f.relative_to(PACKAGE.parent).with_suffix("").parts).removesuffix(".__init__"): f
+        for f in PACKAGE.rglob("*.py")
+    }
     graph: dict[str, set[str]] = {m: set() for m in modules}
     for m, f in modules.items():
         for node in ast.walk(ast.parse(f.read_text())):
@@ -53,8 +55,13 @@ def test_no_module_imports_one_that_imports_it_back() -> None:
 def test_inference_does_not_import_training() -> None:
     graph = import_graph()
     training = {"pipelines.learning.train_stage1", "pipelines.learning.train_stage2", "pipelines.learning.training"}
-    for inference in ("pipelines.learning.policy", "pipelines.learning.model_io", "pipelines.evaluation.controller",
-                      "pipelines.evaluation.offline", "pipelines.evaluation.closed_loop"):
+    for inference in (
+        "pipelines.learning.policy",
+        "pipelines.learning.model_io",
+        "pipelines.evaluation.controller",
+        "pipelines.evaluation.offline",
+        "pipelines.evaluation.closed_loop",
+    ):
         assert not reachable(graph, inference) & training, inference
 
 

@@ -24,8 +24,9 @@ from pipelines.errors import PdxError, StaleArtifact
 TOY = ArtifactKind("toy", 2, ("values",))
 
 
-def _write(path: Path, values: np.ndarray, params: dict | None = None, inputs=(), force: bool = False,
-           kind: ArtifactKind = TOY) -> None:
+def _write(
+    path: Path, values: np.ndarray, params: dict | None = None, inputs=(), force: bool = False, kind: ArtifactKind = TOY
+) -> None:
     plan = plan_output(path, kind, params or {"n": len(values)}, list(inputs), force)
     with ArtifactWriter(plan) as w:
         w.array("values", values, units="m")
@@ -165,8 +166,10 @@ def test_recipe_depends_on_input_content_not_path(tmp_path: Path) -> None:
 
 
 def test_arrays_must_be_numeric_and_params_json(tmp_path: Path) -> None:
-    with pytest.raises(TypeError, match="hold numbers"), \
-            ArtifactWriter(plan_output(tmp_path / "a.zarr", TOY, {}, [])) as w:
+    with (
+        pytest.raises(TypeError, match="hold numbers"),
+        ArtifactWriter(plan_output(tmp_path / "a.zarr", TOY, {}, [])) as w,
+    ):
         w.array("names", np.array(["a", "b"]))
     assert not (tmp_path / "a.zarr").exists()
     with pytest.raises(TypeError):
@@ -198,4 +201,3 @@ def test_an_artifact_from_another_pdx_version_or_code_is_stale(tmp_path: Path) -
     assert stale.value.path == out and stale.value.reason.startswith("made by other pdx code")
     with pytest.raises(PdxError, match="output holds a 'toy' artifact, not 'calibrated-object'"):
         plan_output(out, CALIBRATED_OBJECT, {"n": 3}, [])
-

@@ -29,10 +29,23 @@ def _one_line_error(result, *fragments: str) -> None:
 def test_calibrate_sample_data_within_one_percent(cli, tmp_path: Path) -> None:
     out = tmp_path / "object.zarr"
     view = SAMPLE / "object" / "view0"
-    r = cli("calibrate", "--mesh", str(SAMPLE / "object" / "mesh.obj"), "--depth", str(view / "depth.png"),
-            "--mask", str(view / "mask.png"), "--rgb", str(view / "rgb.png"),
-            "--intrinsics", str(SAMPLE / "object" / "intrinsics.json"), "-o", str(out),
-            "--export-mesh", str(tmp_path / "metric.ply"))
+    r = cli(
+        "calibrate",
+        "--mesh",
+        str(SAMPLE / "object" / "mesh.obj"),
+        "--depth",
+        str(view / "depth.png"),
+        "--mask",
+        str(view / "mask.png"),
+        "--rgb",
+        str(view / "rgb.png"),
+        "--intrinsics",
+        str(SAMPLE / "object" / "intrinsics.json"),
+        "-o",
+        str(out),
+        "--export-mesh",
+        str(tmp_path / "metric.ply"),
+    )
     assert r.exit_code == 0, r.output
     truth = json.loads((SAMPLE / "object" / "truth.json").read_text())["kappa"]
     obj = load_calibrated_object(out)
@@ -79,9 +92,25 @@ def test_two_views_from_the_cli(cli, tmp_path: Path) -> None:
     a = write_view_files(tmp_path / "a", "cylinder", kappa=2.0, seed=11)
     b = write_view_files(tmp_path / "b", "cylinder", kappa=2.0, seed=12)
     out = tmp_path / "o.zarr"
-    r = cli("calibrate", "--mesh", str(a["mesh"]), "--depth", str(a["depth"]), "--mask", str(a["mask"]),
-            "--depth", str(b["depth"]), "--mask", str(b["mask"]), "--intrinsics", str(a["intrinsics"]),
-            "-o", str(out), "--method", "obb")
+    r = cli(
+        "calibrate",
+        "--mesh",
+        str(a["mesh"]),
+        "--depth",
+        str(a["depth"]),
+        "--mask",
+        str(a["mask"]),
+        "--depth",
+        str(b["depth"]),
+        "--mask",
+        str(b["mask"]),
+        "--intrinsics",
+        str(a["intrinsics"]),
+        "-o",
+        str(out),
+        "--method",
+        "obb",
+    )
     assert r.exit_code == 0, r.output
     art = load_calibrated_object(out).artifact
     assert art.array("views/kappa").shape == (2,)
@@ -188,10 +217,25 @@ def _bad_no_depth_in_mask(p):
     return ["depth.png", "no valid depth inside the mask"]
 
 
-BAD = [_bad_empty_mask, _bad_mask_size, _bad_zero_depth, _bad_nonfinite_depth, _bad_depth_8bit,
-       _bad_intrinsics_keys, _bad_intrinsics_size, _bad_intrinsics_json, _bad_mesh_flat, _bad_mesh_zero,
-       _bad_mesh_no_faces, _bad_mesh_garbage, _bad_mesh_format, _bad_unreadable_mask, _bad_missing_file,
-       _bad_too_few_points, _bad_no_depth_in_mask]
+BAD = [
+    _bad_empty_mask,
+    _bad_mask_size,
+    _bad_zero_depth,
+    _bad_nonfinite_depth,
+    _bad_depth_8bit,
+    _bad_intrinsics_keys,
+    _bad_intrinsics_size,
+    _bad_intrinsics_json,
+    _bad_mesh_flat,
+    _bad_mesh_zero,
+    _bad_mesh_no_faces,
+    _bad_mesh_garbage,
+    _bad_mesh_format,
+    _bad_unreadable_mask,
+    _bad_missing_file,
+    _bad_too_few_points,
+    _bad_no_depth_in_mask,
+]
 
 
 @pytest.mark.parametrize("spoil", BAD, ids=[f.__name__[5:] for f in BAD])
@@ -242,7 +286,7 @@ def _test_a_stale_step_is_rebuilt_alone(cli, out: Path, tmp_path: Path, monkeypa
     rebuilds that step alone (its content, hence every downstream recipe, comes out the same)."""
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
-    monkeypatch.chdir(REPO)         # the pipeline file as the README names it: the same input paths
+    monkeypatch.chdir(REPO)  # the pipeline file as the README names it: the same input paths
     root = zarr.open_group(str(copy / "object.zarr"), mode="r+")
     root.attrs["pdx"] = {**root.attrs["pdx"], "pdx_version": "0.0.0"}
     shown = cli("inspect", str(copy / "object.zarr"))
@@ -257,7 +301,7 @@ def _test_a_stale_step_is_rebuilt_alone(cli, out: Path, tmp_path: Path, monkeypa
 
 
 def test_run_pipeline_and_its_errors(cli, chain_outputs: Path, tmp_path: Path, monkeypatch) -> None:
-    out = chain_outputs                      # the session's run of the sample pipeline
+    out = chain_outputs  # the session's run of the sample pipeline
     assert (out / "object.zarr").is_dir() and (out / "object_metric.obj").is_file()
     report = cv2.imread(str(out / "calibration_report" / "view0.png"))
     assert report is not None and report.shape == (480, 640, 3)

@@ -21,8 +21,9 @@ from pipelines.viz import visualise
 
 HAND = SAMPLE / "hand" / "hand.urdf"
 _QUICK = '{ "optim.epochs" = 2, "vae.epochs" = 1, "optim.max_steps" = 6 }'
-_QUICK2 = '{ "optim.epochs" = 1, "optim.max_steps" = 4, "policy.state_condition" = true, ' \
-          '"policy.geometry_condition" = true }'
+_QUICK2 = (
+    '{ "optim.epochs" = 1, "optim.max_steps" = 4, "policy.state_condition" = true, "policy.geometry_condition" = true }'
+)
 
 
 def _pipeline(folder: Path, chain: Path, episodes: Path, name: str, regions: Path | None = None) -> Path:
@@ -35,7 +36,7 @@ def _pipeline(folder: Path, chain: Path, episodes: Path, name: str, regions: Pat
 episodes = "{episodes}"
 objects = {{ {objects} }}
 hand = "{HAND}"
-{f'regions = "{regions}"' if regions else ''}
+{f'regions = "{regions}"' if regions else ""}
 output = "{name}-dataset.zarr"
 
 [viz]
@@ -73,8 +74,11 @@ def corpus_runs(chain_outputs: Path, tmp_path_factory) -> dict[str, Path]:
     folder = tmp_path_factory.mktemp("corpus")
     episodes = make_corpus(chain_outputs, folder)
     links = sorted(load_hand(HAND).meshes)
-    variants = {"mixed": (episodes["mixed"], None), "one-val-frame": (episodes["one-val-frame"], None),
-                "one-region": (episodes["mixed"], one_region_file(links, folder))}
+    variants = {
+        "mixed": (episodes["mixed"], None),
+        "one-val-frame": (episodes["one-val-frame"], None),
+        "one-region": (episodes["mixed"], one_region_file(links, folder)),
+    }
     out = folder / "runs"
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -119,7 +123,7 @@ def test_viz_over_the_corpus(corpus_runs: dict[str, Path], tmp_path: Path) -> No
     assert (corpus_runs["mixed"] / "mixed-viz" / "episode0_proximity.png").is_file()
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        for episode in (3, 4, 5):              # shorter than T_o, every pose invalid, spare never tracked
+        for episode in (3, 4, 5):  # shorter than T_o, every pose invalid, spare never tracked
             files = visualise(ds, episode, None, tmp_path / f"e{episode}")
             assert files and all(f.is_file() for f in files)
 
@@ -136,7 +140,7 @@ def test_trainings_over_the_corpus(corpus_runs: dict[str, Path]) -> None:
 def test_eval_over_the_corpus(corpus_runs: dict[str, Path]) -> None:
     mixed = open_artifact(corpus_runs["mixed"] / "mixed-eval.zarr").attrs
     assert mixed["episodes"] == 2 and math.isfinite(mixed["action_mse"])
-    assert mixed["occlusion"] and all(row["episodes"] == 1 for row in mixed["occlusion"])   # one has no onset
+    assert mixed["occlusion"] and all(row["episodes"] == 1 for row in mixed["occlusion"])  # one has no onset
     one = open_artifact(corpus_runs["one-val-frame"] / "one-val-frame-eval.zarr").attrs
     assert one["episodes"] == 1 and one["frames"] == 1
     report = (corpus_runs["one-val-frame"] / "one-val-frame-eval_report" / "report.md").read_text()

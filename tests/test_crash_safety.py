@@ -45,8 +45,20 @@ def test_a_killed_build_dataset_leaves_the_previous_artifact(chain_outputs: Path
     out = tmp_path / "dataset.zarr"
     shutil.copytree(chain_outputs / "dataset.zarr", out)
     before = file_digest(out)
-    args = [PDX, "build-dataset", str(chain_outputs / "episodes.zarr"), "--object", str(chain_outputs / "object.zarr"),
-            "--hand", str(SAMPLE_HAND), "--tau", "0.2", "-o", str(out), "--force"]
+    args = [
+        PDX,
+        "build-dataset",
+        str(chain_outputs / "episodes.zarr"),
+        "--object",
+        str(chain_outputs / "object.zarr"),
+        "--hand",
+        str(SAMPLE_HAND),
+        "--tau",
+        "0.2",
+        "-o",
+        str(out),
+        "--force",
+    ]
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     temps = lambda: list(tmp_path.glob(".dataset.zarr.tmp-*"))  # noqa: E731
     _wait_for(lambda: any(_chunks(t) for t in temps()), proc)
@@ -66,30 +78,57 @@ def test_a_moved_aside_artifact_is_put_back(chain_outputs: Path, tmp_path: Path)
     """Killed between moving the old artifact aside and renaming the new one in (the --force window)."""
     out = tmp_path / "object.zarr"
     shutil.copytree(chain_outputs / "object.zarr", tmp_path / ".object.zarr.old-999999999-deadbeef")
-    plan = plan_output(out, CALIBRATED_OBJECT, open_artifact(chain_outputs / "object.zarr").meta.params,
-                       open_artifact(chain_outputs / "object.zarr").meta.inputs)
+    plan = plan_output(
+        out,
+        CALIBRATED_OBJECT,
+        open_artifact(chain_outputs / "object.zarr").meta.params,
+        open_artifact(chain_outputs / "object.zarr").meta.inputs,
+    )
     assert file_digest(out) == file_digest(chain_outputs / "object.zarr") and plan.up_to_date
     assert not list(tmp_path.glob(".object.zarr.*"))
 
 
 def test_a_killed_training_resumes_to_the_unbroken_weights(chain_outputs: Path, tmp_path: Path) -> None:
-    common = [str(chain_outputs / "dataset.zarr"), "--stage1", str(chain_outputs / "stage1.zarr"), "--preset", "tiny",
-              "--set", "optim.batch_size=16", "--epochs", "2",
-              "--checkpoint-every", "1", "--device", "cpu"]
+    common = [
+        str(chain_outputs / "dataset.zarr"),
+        "--stage1",
+        str(chain_outputs / "stage1.zarr"),
+        "--preset",
+        "tiny",
+        "--set",
+        "optim.batch_size=16",
+        "--epochs",
+        "2",
+        "--checkpoint-every",
+        "1",
+        "--device",
+        "cpu",
+    ]
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    straight = subprocess.run([PDX, "train", "stage2", *common, "-o", str(tmp_path / "a.zarr")], capture_output=True,
-                              text=True, env=env, timeout=900)
+    straight = subprocess.run(
+        [PDX, "train", "stage2", *common, "-o", str(tmp_path / "a.zarr")],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert straight.returncode == 0, straight.stderr
     out = tmp_path / "b.zarr"
     ckpt = tmp_path / "b.zarr.ckpt"
-    proc = subprocess.Popen([PDX, "train", "stage2", *common, "-o", str(out)], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, env=env)
+    proc = subprocess.Popen(
+        [PDX, "train", "stage2", *common, "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env
+    )
     _wait_for(ckpt.is_file, proc)
     time.sleep(random.Random(os.getpid()).uniform(0.0, 0.3))
     _kill(proc)
     assert not out.exists()
-    resumed = subprocess.run([PDX, "train", "stage2", *common, "-o", str(out), "--resume"], capture_output=True,
-                             text=True, env=env, timeout=900)
+    resumed = subprocess.run(
+        [PDX, "train", "stage2", *common, "-o", str(out), "--resume"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=900,
+    )
     assert resumed.returncode == 0, resumed.stderr
     assert "resumed from" in resumed.stderr
     a, b = load_policy(tmp_path / "a.zarr").state_dict(), load_policy(out).state_dict()

@@ -40,7 +40,7 @@ def test_sphere_distances_kernel_and_inside() -> None:
     outside = dirs * (0.05 + gaps)[:, None]
     inside = dirs[:10] * 0.03
     d = field.distances(np.concatenate([outside, inside]), bound_m=0.05)
-    np.testing.assert_allclose(d[:50], gaps, atol=6e-4)   # sample spacing on the sphere bounds the error
+    np.testing.assert_allclose(d[:50], gaps, atol=6e-4)  # sample spacing on the sphere bounds the error
     assert (d[50:] == 0).all()
     eta = kernel(d, 0.01)
     np.testing.assert_allclose(eta[:50], np.exp(-0.5 * (gaps / 0.01) ** 2), atol=0.05)
@@ -103,14 +103,16 @@ def test_hand_root_limits_samples_to_the_hand() -> None:
 
 def test_fast_path_matches_the_reference(chain_outputs: Path) -> None:
     ep = load_episodes(chain_outputs / "episodes.zarr")
-    req = BuildRequest(episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),),
-                       hand=HAND)
+    req = BuildRequest(
+        episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),), hand=HAND
+    )
     scene = build_scene(req, ep.joint_names, ep.object_names)
     frames = np.arange(60, 140, 8)  # approach, grasp and carry of episode 0
     block = compute_frames(scene, ep.joint_pos[frames], ep.object_pose[frames], ep.pose_valid[frames])
     n_h = len(scene.samples.points)
-    ref_hand = reference_hand_points(HAND, ep.joint_names, ep.joint_pos[frames], scene.links, scene.samples.link,
-                                     scene.samples.points)
+    ref_hand = reference_hand_points(
+        HAND, ep.joint_names, ep.joint_pos[frames], scene.links, scene.samples.link, scene.samples.points
+    )
     np.testing.assert_allclose(block.point_cloud[:, :n_h], ref_hand, atol=1e-6)
     obj = open_artifact(chain_outputs / "object.zarr")
     mesh = Mesh(obj.array("vertices")[...], obj.array("faces")[...])
@@ -151,9 +153,12 @@ def test_dataset_layout_and_contents(chain_outputs: Path) -> None:
 
 
 def test_determinism_workers_and_zarr2(chain_outputs: Path, tmp_path: Path, monkeypatch) -> None:
-    monkeypatch.chdir(REPO)     # the hand path as the README's pipeline run recorded it (paths enter the digest)
-    base = dict(episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),),
-                hand=Path("sample_data/hand/hand.urdf"))
+    monkeypatch.chdir(REPO)  # the hand path as the README's pipeline run recorded it (paths enter the digest)
+    base = dict(
+        episodes=chain_outputs / "episodes.zarr",
+        objects=((None, chain_outputs / "object.zarr"),),
+        hand=Path("sample_data/hand/hand.urdf"),
+    )
     run_build_dataset(BuildRequest(**base, workers=2), tmp_path / "w2.zarr")
     assert open_artifact(tmp_path / "w2.zarr").meta.digest != ""
     a = open_artifact(chain_outputs / "dataset.zarr").meta
@@ -161,12 +166,14 @@ def test_determinism_workers_and_zarr2(chain_outputs: Path, tmp_path: Path, monk
     assert a.digest == b.digest
     run_build_dataset(BuildRequest(**base, zarr_format=2), tmp_path / "v2.zarr")
     assert (tmp_path / "v2.zarr" / ".zgroup").is_file()
-    root = zarr.open_group(str(tmp_path / "v2.zarr"), mode="r", zarr_format=2)   # ReplayBuffer-style access
-    np.testing.assert_array_equal(root["meta/episode_ends"][...], open_artifact(chain_outputs / "dataset.zarr")
-                                  .array("meta/episode_ends")[...])
+    root = zarr.open_group(str(tmp_path / "v2.zarr"), mode="r", zarr_format=2)  # ReplayBuffer-style access
+    np.testing.assert_array_equal(
+        root["meta/episode_ends"][...], open_artifact(chain_outputs / "dataset.zarr").array("meta/episode_ends")[...]
+    )
     assert root["data/point_cloud"].shape[1:] == (1024, 3)
-    np.testing.assert_array_equal(root["data/prox"][...], open_artifact(chain_outputs / "dataset.zarr")
-                                  .array("data/prox")[...])
+    np.testing.assert_array_equal(
+        root["data/prox"][...], open_artifact(chain_outputs / "dataset.zarr").array("data/prox")[...]
+    )
 
 
 def test_label_lineage_and_viz(cli, chain_outputs: Path, tmp_path: Path) -> None:
@@ -193,8 +200,7 @@ def test_label_lineage_and_viz(cli, chain_outputs: Path, tmp_path: Path) -> None
 def _build(cli, chain: Path, tmp_path: Path, *extra: str, hand: Path = HAND, objects=None):
     out = tmp_path / "out" / "d.zarr"
     objs = objects if objects is not None else ["--object", str(chain / "object.zarr")]
-    return out, cli("build-dataset", str(chain / "episodes.zarr"), *objs, "--hand", str(hand), "-o", str(out),
-                    *extra)
+    return out, cli("build-dataset", str(chain / "episodes.zarr"), *objs, "--hand", str(hand), "-o", str(out), *extra)
 
 
 def _bad(cli, chain, tmp_path, fragments, *extra, **kw):
@@ -206,8 +212,13 @@ def _bad(cli, chain, tmp_path, fragments, *extra, **kw):
 def test_bad_hand_models(cli, chain_outputs: Path, tmp_path: Path) -> None:
     broken = tmp_path / "broken.urdf"
     broken.write_text("<robot name='x'><link name='a'>")
-    _bad(cli, chain_outputs, tmp_path, ["broken.urdf", "not a valid URDF file: line 1, column 32: Premature end"],
-         hand=broken)
+    _bad(
+        cli,
+        chain_outputs,
+        tmp_path,
+        ["broken.urdf", "not a valid URDF file: line 1, column 32: Premature end"],
+        hand=broken,
+    )
     folder = tmp_path / "hand"
     shutil.copytree(HAND.parent, folder)
     (folder / "meshes" / "palm.obj").unlink()
@@ -234,8 +245,10 @@ def test_bad_regions(cli, chain_outputs: Path, tmp_path: Path) -> None:
 
 def test_regions_file_with_patches(cli, chain_outputs: Path, tmp_path: Path) -> None:
     reg = tmp_path / "regions.yaml"
-    reg.write_text("palm: {links: [hand_base_link], patches: 4}\nfingers: [index_proximal, index_intermediate, "
-                   "middle_proximal, middle_intermediate]\n")
+    reg.write_text(
+        "palm: {links: [hand_base_link], patches: 4}\nfingers: [index_proximal, index_intermediate, "
+        "middle_proximal, middle_intermediate]\n"
+    )
     out, r = _build(cli, chain_outputs, tmp_path, "--regions", str(reg))
     assert r.exit_code == 0, r.output
     art = open_artifact(out)
@@ -247,17 +260,40 @@ def test_regions_file_with_patches(cli, chain_outputs: Path, tmp_path: Path) -> 
 def test_bad_numbers_and_artifacts(cli, chain_outputs: Path, tmp_path: Path) -> None:
     _bad(cli, chain_outputs, tmp_path, ["--sigma"], "--sigma", "0")
     _bad(cli, chain_outputs, tmp_path, ["--tau"], "--tau", "1.5")
-    _bad(cli, chain_outputs, tmp_path, ["expected a 'calibrated-object' artifact, found 'episodes'"],
-         objects=["--object", str(chain_outputs / "episodes.zarr")])
-    _bad(cli, chain_outputs, tmp_path, ["2 given", "tracks 1"],
-         objects=["--object", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr")])
-    _bad(cli, chain_outputs, tmp_path, ["tool", "not tracked"], objects=["--object",
-                                                                         f"tool={chain_outputs / 'object.zarr'}"])
+    _bad(
+        cli,
+        chain_outputs,
+        tmp_path,
+        ["expected a 'calibrated-object' artifact, found 'episodes'"],
+        objects=["--object", str(chain_outputs / "episodes.zarr")],
+    )
+    _bad(
+        cli,
+        chain_outputs,
+        tmp_path,
+        ["2 given", "tracks 1"],
+        objects=["--object", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr")],
+    )
+    _bad(
+        cli,
+        chain_outputs,
+        tmp_path,
+        ["tool", "not tracked"],
+        objects=["--object", f"tool={chain_outputs / 'object.zarr'}"],
+    )
     _bad(cli, chain_outputs, tmp_path, ["--goal: ball not tracked"], "--goal", "ball")
     _bad(cli, chain_outputs, tmp_path, ["every tracked object is a goal"], "--goal", "object")
     out = tmp_path / "x.zarr"
-    r = cli("build-dataset", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr"),
-            "--hand", str(HAND), "-o", str(out))
+    r = cli(
+        "build-dataset",
+        str(chain_outputs / "object.zarr"),
+        "--object",
+        str(chain_outputs / "object.zarr"),
+        "--hand",
+        str(HAND),
+        "-o",
+        str(out),
+    )
     _one_line_error(r, "expected a 'episodes' artifact, found 'calibrated-object'")
 
 
@@ -358,8 +394,9 @@ def test_sample_hand_mjcf_matches_urdf(cli, chain_outputs: Path, tmp_path: Path)
     assert sorted(mjcf.actuated) == sorted(SAMPLE_JOINT_NAMES) and set(mjcf.meshes) == set(urdf.meshes)
     q = np.random.default_rng(2).uniform(SAMPLE_JOINT_LOWER, SAMPLE_JOINT_UPPER, size=(5, 13))
     links = sorted(urdf.meshes)
-    np.testing.assert_allclose(mjcf.link_poses(SAMPLE_JOINT_NAMES, q, links),
-                               urdf.link_poses(SAMPLE_JOINT_NAMES, q, links), atol=1e-9)
+    np.testing.assert_allclose(
+        mjcf.link_poses(SAMPLE_JOINT_NAMES, q, links), urdf.link_poses(SAMPLE_JOINT_NAMES, q, links), atol=1e-9
+    )
     out, r = _build(cli, chain_outputs, tmp_path, hand=SAMPLE / "hand" / "hand.xml")
     assert r.exit_code == 0, r.output
     a, b = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
@@ -368,7 +405,9 @@ def test_sample_hand_mjcf_matches_urdf(cli, chain_outputs: Path, tmp_path: Path)
 
 def test_package_paths_need_package_dirs(cli, chain_outputs: Path, tmp_path: Path) -> None:
     pkg = tmp_path / "pkg.urdf"
-    pkg.write_text(HAND.read_text().replace('filename="meshes/palm.obj"', 'filename="package://samplehand/meshes/palm.obj"'))
+    pkg.write_text(
+        HAND.read_text().replace('filename="meshes/palm.obj"', 'filename="package://samplehand/meshes/palm.obj"')
+    )
     _bad(cli, chain_outputs, tmp_path, ["pkg.urdf", "--package-dir samplehand=DIR"], hand=pkg)
     out, r = _build(cli, chain_outputs, tmp_path, "--package-dir", f"samplehand={HAND.parent}", hand=pkg)
     assert r.exit_code == 0, r.output

@@ -55,16 +55,15 @@ def test_end_effector_shift_moves_the_palm_one_centimetre(chain_outputs: Path) -
     moved_q, hand = end_effector_shift(scene, q, 0.01, np.random.default_rng(0))
     palm = np.isin(scene.regions.index, scene.regions.palm)
     before = hand_points_base(scene, q)
-    np.testing.assert_allclose(hand, hand_points_base(scene, moved_q))     # the cloud follows the kinematics
-    np.testing.assert_allclose(np.linalg.norm(hand[:, palm].mean(1) - before[:, palm].mean(1), axis=1), 0.01,
-                               rtol=0.02)
+    np.testing.assert_allclose(hand, hand_points_base(scene, moved_q))  # the cloud follows the kinematics
+    np.testing.assert_allclose(np.linalg.norm(hand[:, palm].mean(1) - before[:, palm].mean(1), axis=1), 0.01, rtol=0.02)
     assert not np.allclose(moved_q, q)
 
 
 def test_ridge_probe_and_copy_baseline_on_known_cases() -> None:
     rng = np.random.default_rng(0)
     x = rng.normal(size=(400, 5))
-    y = x[:, :3] * 0.1 + 0.02                              # exactly linear: the probe recovers it
+    y = x[:, :3] * 0.1 + 0.02  # exactly linear: the probe recovers it
     rms, base = ridge_probe_rms(x[:300], y[:300], x[300:], y[300:])
     assert rms < 1e-3 < base
     frames = np.arange(10)
@@ -124,41 +123,49 @@ def test_controller_switches_exactly_at_tau_and_dreams_with_fdm_latents(policy, 
     assert s.mode == DREAM
     with torch.inference_mode():
         expected_z = ctrl._fdm(z_before[None], actions[0])[0]
-    assert torch.allclose(ctrl._last_z_in, expected_z, atol=1e-6)     # z^in is the FDM latent, not E(P)
+    assert torch.allclose(ctrl._last_z_in, expected_z, atol=1e-6)  # z^in is the FDM latent, not E(P)
 
 
 def test_an_unseen_object_is_dream_mode_whatever_e_dyn_says(policy, frames, chain_outputs: Path) -> None:
     part = open_artifact(chain_outputs / "dataset.zarr").array("meta/point_part")[...]
     clouds, states, actions = frames["point_cloud"].copy(), frames["state"], frames["action"]
-    clouds[2:4, part < 0] = np.nan                                   # the tracker lost the object for 2 frames
-    ctrl = DreamController(policy, float("inf"))                     # e_dyn never exceeds tau
+    clouds[2:4, part < 0] = np.nan  # the tracker lost the object for 2 frames
+    ctrl = DreamController(policy, float("inf"))  # e_dyn never exceeds tau
     modes = [ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None).mode for t in range(6)]
     assert modes == [NORMAL, NORMAL, DREAM, DREAM, NORMAL, NORMAL]
-    off = DreamController(policy, float("inf"), dream=False)         # w/o closed-loop: never dreams
+    off = DreamController(policy, float("inf"), dream=False)  # w/o closed-loop: never dreams
     assert {off.step(clouds[t], states[t]).mode for t in range(6)} == {NORMAL}
 
 
 def test_two_controllers_do_not_interfere(policy, frames) -> None:
     clouds, states = frames["point_cloud"], frames["state"]
-    a, b, c = DreamController(policy, 0.5, seed=1), DreamController(policy, 0.5, seed=1), \
-        DreamController(policy, 0.5, seed=1)
+    a, b, c = (
+        DreamController(policy, 0.5, seed=1),
+        DreamController(policy, 0.5, seed=1),
+        DreamController(policy, 0.5, seed=1),
+    )
     solo = [c.step(clouds[t], states[t]).action for t in range(10)]
     mixed = []
     for t in range(10):
         mixed.append(a.step(clouds[t], states[t]).action)
-        b.step(clouds[9 - t], states[9 - t])                          # another episode in between
+        b.step(clouds[9 - t], states[9 - t])  # another episode in between
     assert all(np.array_equal(x, y) for x, y in zip(solo, mixed, strict=True))
     a.reset()
     first = a.step(clouds[0], states[0])
-    assert first.plan is not None and np.array_equal(first.action, solo[0])   # reset: same start again
+    assert first.plan is not None and np.array_equal(first.action, solo[0])  # reset: same start again
 
 
 @pytest.fixture(scope="module")
 def evaluated(chain_outputs: Path, tmp_path_factory) -> tuple[Path, dict]:
     root = tmp_path_factory.mktemp("eval")
     out = root / "eval.zarr"
-    outcome = evaluate_offline(chain_outputs / "policy.zarr", chain_outputs / "dataset.zarr", out,
-                       EvalConfig(occlusion_s=[1.0, 2.0]), report=root / "report")
+    outcome = evaluate_offline(
+        chain_outputs / "policy.zarr",
+        chain_outputs / "dataset.zarr",
+        out,
+        EvalConfig(occlusion_s=[1.0, 2.0]),
+        report=root / "report",
+    )
     return out, outcome.headline
 
 
@@ -168,8 +175,13 @@ def test_an_episode_without_contact_evaluates_with_null_occlusion_rows(chain_out
     relabel(chain_outputs / "dataset.zarr", 0.99, tmp_path / "no_contact.zarr")
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        outcome = evaluate_offline(chain_outputs / "policy.zarr", tmp_path / "no_contact.zarr", tmp_path / "e.zarr",
-                           EvalConfig(occlusion_s=[1.0]), report=tmp_path / "report")
+        outcome = evaluate_offline(
+            chain_outputs / "policy.zarr",
+            tmp_path / "no_contact.zarr",
+            tmp_path / "e.zarr",
+            EvalConfig(occlusion_s=[1.0]),
+            report=tmp_path / "report",
+        )
     rows = outcome.headline["occlusion"]
     assert [r["episodes"] for r in rows] == [0, 0] and all(r["deviation_during"] is None for r in rows)
     assert "have no occlusion window" in (tmp_path / "report" / "report.md").read_text()
@@ -184,8 +196,15 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
         assert isinstance(art.attrs[key], float) and np.isfinite(art.attrs[key]), key
     assert art.attrs["phase_accuracy"] > 0.8 and art.attrs["episodes"] == 1
     assert art.attrs["tau_dyn_rule"] == "ee-1cm" and art.attrs["tau_dyn"] == art.attrs["tau_dyn_ee_1cm"] > 0
-    for key in ("action_mse_hold", "fdm_copy_ratio", "fdm_copy_ratio_horizon", "idm_inference_mse", "idm_dream_mse",
-                "latent_probe_rms_m", "latent_probe_baseline_m"):
+    for key in (
+        "action_mse_hold",
+        "fdm_copy_ratio",
+        "fdm_copy_ratio_horizon",
+        "idm_inference_mse",
+        "idm_dream_mse",
+        "latent_probe_rms_m",
+        "latent_probe_baseline_m",
+    ):
         assert art.attrs[key] is not None and art.attrs[key] > 0, key
     moving = int((~load_policy(chain_outputs / "policy.zarr").action_fixed).sum())
     assert art.attrs["action_features_scored"] == moving > 0
@@ -193,7 +212,8 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
     assert len(art.attrs["occlusion"]) == 4
     errors = art.array("chunks/error_chunk")[...]
     assert art.attrs["action_mse"] == pytest.approx(
-        float(np.average(errors, weights=None)), rel=0.3)              # chunks of equal length but the last
+        float(np.average(errors, weights=None)), rel=0.3
+    )  # chunks of equal length but the last
     report = out.parent / "report"
     text = (report / "report.md").read_text()
     assert "Occlusion robustness" in text and f"{h['controller_hz']:.4g} Hz" in text
@@ -207,8 +227,9 @@ def test_compare_table_equals_single_evaluations(evaluated, chain_outputs: Path,
     out, h = evaluated
     twin = tmp_path / "twin.zarr"
     shutil.copytree(chain_outputs / "policy.zarr", twin)
-    rows, files = compare([chain_outputs / "policy.zarr", twin], None, tmp_path / "table",
-                          EvalConfig(occlusion_s=[1.0, 2.0]))
+    rows, files = compare(
+        [chain_outputs / "policy.zarr", twin], None, tmp_path / "table", EvalConfig(occlusion_s=[1.0, 2.0])
+    )
     assert len(rows) == 1 and rows[0]["artifacts"] == 2 and rows[0]["variant"] == "proxidex + state + geometry"
     single = row_values(dict(open_artifact(out).attrs))
     for key in ("action_mse", "phase_accuracy", "occlusion_deviation_dream", "idm_latent_mse"):
@@ -249,6 +270,11 @@ def test_eval_refuses_actions_in_other_units(cli, chain_outputs: Path, tmp_path:
     shutil.copytree(chain_outputs / "dataset.zarr", degrees)
     actions = zarr.open_array(str(degrees / "data" / "action"), mode="r+")
     actions[...] = np.degrees(actions[...])
-    _one_line_error(cli("eval", str(chain_outputs / "policy.zarr"), str(degrees), "-o", str(tmp_path / "x.zarr"),
-                        "--occlusion", "1"), "action 'joint_", "other units")
+    _one_line_error(
+        cli(
+            "eval", str(chain_outputs / "policy.zarr"), str(degrees), "-o", str(tmp_path / "x.zarr"), "--occlusion", "1"
+        ),
+        "action 'joint_",
+        "other units",
+    )
     assert not (tmp_path / "x.zarr").exists()

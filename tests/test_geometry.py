@@ -65,8 +65,9 @@ def test_box_extents_of_a_rotated_box_at_any_scale(scale: float) -> None:
     pts = np.concatenate([pts, corners]) @ rotvec_to_matrix(np.array([0.3, -0.5, 0.8])).T + 7.0 * scale
     np.testing.assert_allclose(np.sort(obb_extents_minimal(pts)), np.array([1.0, 2.0, 4.0]) * scale, rtol=1e-3)
     np.testing.assert_allclose(np.sort(obb_extents_pca(pts)), np.array([1.0, 2.0, 4.0]) * scale, rtol=2e-2)
-    np.testing.assert_allclose(np.sort(obb_extents_minimal(pts, trim=0.01)), np.array([0.98, 1.96, 3.92]) * scale,
-                               rtol=2e-2)
+    np.testing.assert_allclose(
+        np.sort(obb_extents_minimal(pts, trim=0.01)), np.array([0.98, 1.96, 3.92]) * scale, rtol=2e-2
+    )
 
 
 def test_sorted_ratios_pair_axes_by_size() -> None:

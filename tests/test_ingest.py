@@ -31,8 +31,9 @@ def episodes(tmp_path_factory) -> Path:
 
     out = tmp_path_factory.mktemp("ingest") / "episodes.zarr"
     recs = [str(DEMOS / t["file"]) for t in TRUTH]
-    r = CliRunner().invoke(app, ["ingest", *recs, "--extrinsics", str(EXTRINSICS), "-o", str(out),
-                                 "--val-fraction", "0.25"])
+    r = CliRunner().invoke(
+        app, ["ingest", *recs, "--extrinsics", str(EXTRINSICS), "-o", str(out), "--val-fraction", "0.25"]
+    )
     assert r.exit_code == 0, r.output
     assert "2 duplicate and 2 out-of-order" in r.stderr
     return out
@@ -120,8 +121,9 @@ def test_append_makes_a_new_artifact_and_keeps_the_old(cli, tmp_path: Path) -> N
     recs = [str(DEMOS / f"demo{k}.mcap") for k in range(3)]
     assert cli("ingest", *recs, "--extrinsics", str(EXTRINSICS), "-o", str(first)).exit_code == 0
     before = open_artifact(first).meta.digest
-    r = cli("ingest", str(DEMOS / "demo3.mcap"), "--extrinsics", str(EXTRINSICS), "--append", str(first),
-            "-o", str(second))
+    r = cli(
+        "ingest", str(DEMOS / "demo3.mcap"), "--extrinsics", str(EXTRINSICS), "--append", str(first), "-o", str(second)
+    )
     assert r.exit_code == 0, r.output
     assert open_artifact(first).meta.digest == before
     old, new = load_episodes(first), load_episodes(second)
@@ -159,15 +161,19 @@ def test_config_file_sets_options(cli, tmp_path: Path) -> None:
     assert data.object_names == ["can"]
     assert abs(np.median(np.diff(data.timestamp)) - 1 / 15) < 1e-6  # float64 UNIX seconds: 0.24 us steps
     cfg.write_text("ratee: 15\n")
-    _one_line_error(cli("ingest", str(DEMOS / "demo0.mcap"), "--config", str(cfg), "-o", str(out), "--force"),
-                    "ingest.yaml", "ratee")
+    _one_line_error(
+        cli("ingest", str(DEMOS / "demo0.mcap"), "--config", str(cfg), "-o", str(out), "--force"),
+        "ingest.yaml",
+        "ratee",
+    )
 
 
 # ----------------------------------------------------------------------------- bad input
 
 
-def _write(path: Path, n: int = 60, names_change: bool = False, nan_at: int | None = None,
-           action_type: str = "joint") -> Path:
+def _write(
+    path: Path, n: int = 60, names_change: bool = False, nan_at: int | None = None, action_type: str = "joint"
+) -> Path:
     with RecordingWriter(path) as w:
         for i in range(n):
             t = 100.0 + i / 30
@@ -208,18 +214,27 @@ def test_truncated_mcap(cli, tmp_path: Path) -> None:
 
 
 def test_missing_topic_lists_what_is_there(cli, tmp_path: Path) -> None:
-    _ingest_error(cli, tmp_path, [str(DEMOS / "demo0.mcap"), "--state-topic", "/nope"], "missing topic /nope",
-                  "/joint_states [sensor_msgs/msg/JointState]")
+    _ingest_error(
+        cli,
+        tmp_path,
+        [str(DEMOS / "demo0.mcap"), "--state-topic", "/nope"],
+        "missing topic /nope",
+        "/joint_states [sensor_msgs/msg/JointState]",
+    )
 
 
 def test_wrong_message_type(cli, tmp_path: Path) -> None:
-    _ingest_error(cli, tmp_path, [str(DEMOS / "demo0.mcap"), "--state-topic", "/object_pose"],
-                  "topic /object_pose has type geometry_msgs/msg/PoseStamped", "expected sensor_msgs/msg/JointState")
+    _ingest_error(
+        cli,
+        tmp_path,
+        [str(DEMOS / "demo0.mcap"), "--state-topic", "/object_pose"],
+        "topic /object_pose has type geometry_msgs/msg/PoseStamped",
+        "expected sensor_msgs/msg/JointState",
+    )
 
 
 def test_changing_joint_names(cli, tmp_path: Path) -> None:
-    _ingest_error(cli, tmp_path, [str(_write(tmp_path / "n.mcap", names_change=True))], "n.mcap",
-                  "joint names change")
+    _ingest_error(cli, tmp_path, [str(_write(tmp_path / "n.mcap", names_change=True))], "n.mcap", "joint names change")
 
 
 def test_non_finite_values(cli, tmp_path: Path) -> None:
@@ -235,20 +250,24 @@ def test_too_short_and_no_valid_frames(cli, tmp_path: Path) -> None:
 def test_extrinsics_not_rigid(cli, tmp_path: Path) -> None:
     ext = tmp_path / "ext.json"
     ext.write_text(json.dumps({"T_base_cam": (np.eye(4) * 2).tolist()}))
-    _ingest_error(cli, tmp_path, [str(DEMOS / "demo0.mcap"), "--extrinsics", str(ext)], "ext.json",
-                  "not a rigid transform")
+    _ingest_error(
+        cli, tmp_path, [str(DEMOS / "demo0.mcap"), "--extrinsics", str(ext)], "ext.json", "not a rigid transform"
+    )
     txt = tmp_path / "ext.txt"
     txt.write_text("1 0 0\n0 1 0\n")
     _ingest_error(cli, tmp_path, [str(DEMOS / "demo0.mcap"), "--extrinsics", str(txt)], "ext.txt", "4x4")
 
 
-@pytest.mark.parametrize("spoil,fragment", [
-    ("missing", "no time for pose file"),
-    ("missing_file", "no such pose file"),
-    ("unparsable", "unparsable pose file"),
-    ("not4x4", "not a 4x4 matrix"),
-    ("empty", "no pose files"),
-])
+@pytest.mark.parametrize(
+    "spoil,fragment",
+    [
+        ("missing", "no time for pose file"),
+        ("missing_file", "no such pose file"),
+        ("unparsable", "unparsable pose file"),
+        ("not4x4", "not a 4x4 matrix"),
+        ("empty", "no pose files"),
+    ],
+)
 def test_bad_pose_folders(cli, tmp_path: Path, spoil: str, fragment: str) -> None:
     folder = tmp_path / "poses"
     shutil.copytree(DEMOS / "demo0_poses", folder)
@@ -269,6 +288,10 @@ def test_bad_pose_folders(cli, tmp_path: Path, spoil: str, fragment: str) -> Non
 
 def test_option_errors(cli, tmp_path: Path) -> None:
     _ingest_error(cli, tmp_path, [str(DEMOS / "demo0.mcap"), "--poses", "object"], "NAME=VALUE")
-    _ingest_error(cli, tmp_path, [str(DEMOS / "demo0.mcap"), str(DEMOS / "demo1.mcap"), "--poses",
-                                  f"object={DEMOS / 'demo0_poses'}"], "one recording per call")
+    _ingest_error(
+        cli,
+        tmp_path,
+        [str(DEMOS / "demo0.mcap"), str(DEMOS / "demo1.mcap"), "--poses", f"object={DEMOS / 'demo0_poses'}"],
+        "one recording per call",
+    )
     _ingest_error(cli, tmp_path, [str(tmp_path / "none.mcap")], "no such file")

@@ -18,7 +18,7 @@ def test_windows_known_answer() -> None:
     np.testing.assert_array_equal(first, [[0, 0, 1, 2], [0, 1, 2, 3], [1, 2, 3, 4], [2, 3, 4, 4], [3, 4, 4, 4]])
     np.testing.assert_array_equal(w.padded[w.episode == 0][0], [True, False, False, False])
     np.testing.assert_array_equal(w.padded[w.episode == 0][-1], [False, False, True, True])
-    second = w.frames[w.episode == 1]   # episode of 2 frames: [5, 6]
+    second = w.frames[w.episode == 1]  # episode of 2 frames: [5, 6]
     np.testing.assert_array_equal(second, [[5, 5, 6, 6], [5, 6, 6, 6]])
 
 
@@ -35,9 +35,9 @@ def test_windows_properties(lengths: list[int], horizon: int, before: int, after
     w = make_windows(ends, horizon, before, after)
     starts = np.concatenate([[0], ends[:-1]])
     for frames, padded, e in zip(w.frames, w.padded, w.episode, strict=True):
-        assert ((frames >= starts[e]) & (frames < ends[e])).all()        # never crosses an episode
+        assert ((frames >= starts[e]) & (frames < ends[e])).all()  # never crosses an episode
         inner = frames[~padded]
-        assert (np.diff(inner) == 1).all()                                # real frames are consecutive
+        assert (np.diff(inner) == 1).all()  # real frames are consecutive
         assert (~padded).any()
     b, a = min(before, horizon - 1), min(after, horizon - 1)
     expected = sum(max(0, n - horizon + b + a + 1) for n in lengths if n > 0)

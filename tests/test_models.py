@@ -58,8 +58,9 @@ def test_vae_loss_analytic() -> None:
 
 def test_fdm_masks_unused_actions_and_predicts_deterministically() -> None:
     torch.manual_seed(0)
-    fdm = ForwardDynamicsModel(latent=6, action_dim=3, horizon=2, hidden=16, depth=2, action_embed=4,
-                               diffusion_steps=10)
+    fdm = ForwardDynamicsModel(
+        latent=6, action_dim=3, horizon=2, hidden=16, depth=2, action_embed=4, diffusion_steps=10
+    )
     for p in fdm.parameters():  # adaLN-Zero starts as identity: perturb so the test can see the conditioning
         p.data.add_(0.1 * torch.randn_like(p))
     z = torch.randn(4, 6)

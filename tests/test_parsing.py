@@ -56,10 +56,16 @@ def _mesh_copy(folder: Path) -> None:
 
 def test_urdf_truncated_and_wrong_type(tmp_path: Path, capfd) -> None:
     _mesh_copy(tmp_path)
-    _fails_quietly(load_hand, _truncated(SAMPLE / "hand" / "hand.urdf", tmp_path, "t.urdf"), capfd,
-                   "not a valid URDF file: line ", ", column ")
-    _fails_quietly(load_hand, _wrong_type(tmp_path, "w.urdf"), capfd,
-                   "not a valid URDF file: line 1, column 1: Start tag expected")
+    _fails_quietly(
+        load_hand,
+        _truncated(SAMPLE / "hand" / "hand.urdf", tmp_path, "t.urdf"),
+        capfd,
+        "not a valid URDF file: line ",
+        ", column ",
+    )
+    _fails_quietly(
+        load_hand, _wrong_type(tmp_path, "w.urdf"), capfd, "not a valid URDF file: line 1, column 1: Start tag expected"
+    )
     other = tmp_path / "o.urdf"
     other.write_text("<mujoco><worldbody/></mujoco>\n")
     _fails_quietly(load_hand, other, capfd, "not a URDF file: the root element is <mujoco> (line 1), not <robot>")
@@ -69,7 +75,7 @@ def test_urdf_missing_elements_are_named(tmp_path: Path, capfd) -> None:
     text = (SAMPLE / "hand" / "hand.urdf").read_text()
     no_child = tmp_path / "c.urdf"
     start = text.index("<child ")
-    no_child.write_text(text[:start] + text[text.index("/>", start) + 2:])
+    no_child.write_text(text[:start] + text[text.index("/>", start) + 2 :])
     line = text[:start].rfind("<joint ")
     joint = text[line:].split('"')[1]
     _fails_quietly(load_hand, no_child, capfd, f"joint '{joint}' (line ", 'lacks <child link="…"/>')
@@ -80,8 +86,9 @@ def test_urdf_missing_elements_are_named(tmp_path: Path, capfd) -> None:
 
 def test_mjcf_truncated_and_wrong_type(tmp_path: Path, capfd) -> None:
     pytest.importorskip("mujoco")
-    _fails_quietly(load_hand, _truncated(SAMPLE / "hand" / "hand.xml", tmp_path, "t.xml"), capfd,
-                   "not a valid MJCF file: line ")
+    _fails_quietly(
+        load_hand, _truncated(SAMPLE / "hand" / "hand.xml", tmp_path, "t.xml"), capfd, "not a valid MJCF file: line "
+    )
     _fails_quietly(load_hand, _wrong_type(tmp_path, "w.xml"), capfd, "not a valid MJCF file: line 1, column 1")
     urdf = tmp_path / "u.xml"
     urdf.write_text("<robot name='x'/>\n")
@@ -97,8 +104,9 @@ def test_meshes_truncated_and_wrong_type(tmp_path: Path, capfd, ext: str) -> Non
 
 
 def test_mcap_truncated_and_wrong_type(tmp_path: Path, capfd) -> None:
-    _fails_quietly(list_topics, _truncated(SAMPLE / "demos" / "demo0.mcap", tmp_path, "t.mcap"), capfd,
-                   "truncated or corrupt MCAP")
+    _fails_quietly(
+        list_topics, _truncated(SAMPLE / "demos" / "demo0.mcap", tmp_path, "t.mcap"), capfd, "truncated or corrupt MCAP"
+    )
     _fails_quietly(list_topics, _wrong_type(tmp_path, "w.mcap"), capfd, "not a valid MCAP file")
 
 
@@ -119,8 +127,12 @@ def test_json_truncated_and_wrong_type(tmp_path: Path, capfd, load) -> None:
 def test_toml_and_yaml_truncated_and_wrong_type(tmp_path: Path, capfd) -> None:
     pipeline = _truncated(SAMPLE / "pipeline.toml", tmp_path, "p.toml")
     _fails_quietly(lambda p: list(run_pipeline(p, tmp_path / "out")), pipeline, capfd, "not valid TOML: ")
-    _fails_quietly(lambda p: list(run_pipeline(p, tmp_path / "out")), _wrong_type(tmp_path, "w.toml"), capfd,
-                   "TOML file is not UTF-8 text")
+    _fails_quietly(
+        lambda p: list(run_pipeline(p, tmp_path / "out")),
+        _wrong_type(tmp_path, "w.toml"),
+        capfd,
+        "TOML file is not UTF-8 text",
+    )
     config = tmp_path / "c.yaml"
     config.write_text("optim:\n  lr: [1, 2\n")
     _fails_quietly(read_mapping, config, capfd, "not valid YAML: line 3, column 1: expected ',' or ']'")

@@ -77,15 +77,17 @@ def _difference(ours: Path, theirs: Path) -> str | None:
         ma, mb = _mcap_messages(ours), _mcap_messages(theirs)
         if len(ma) != len(mb):
             return f"{len(ma)} vs {len(mb)} messages"
-        bad = [i for i, (x, y) in enumerate(zip(ma, mb, strict=True))
-               if x[:3] != y[:3] or not _same_values(x[3], y[3])]
+        bad = [i for i, (x, y) in enumerate(zip(ma, mb, strict=True)) if x[:3] != y[:3] or not _same_values(x[3], y[3])]
         return f"messages {bad[:5]} differ" if bad else None
     return _same_text(ours.read_text(), theirs.read_text())
 
 
 def test_generator_reproduces_the_committed_files(tmp_path: Path) -> None:
-    subprocess.run([sys.executable, str(REPO / "scripts" / "make_sample_data.py"), "--out", str(tmp_path)],
-                   check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, str(REPO / "scripts" / "make_sample_data.py"), "--out", str(tmp_path)],
+        check=True,
+        capture_output=True,
+    )
     written = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*") if p.is_file())
     committed = sorted(p.relative_to(SAMPLE) for p in SAMPLE.rglob("*") if p.is_file())
     assert written == committed

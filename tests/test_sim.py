@@ -40,15 +40,50 @@ def sim_chain(tmp_path_factory) -> dict[str, Path]:
     episodes, assets = out / "relocate.zarr", out / "assets"
     rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5), episodes, assets)
     dataset = out / "dataset.zarr"
-    run_build_dataset(BuildRequest(episodes=episodes, objects=(("Object", rec.assets["Object"]),
-                                                               ("target", rec.assets["target"])),
-                                   hand=rec.assets["hand"], hand_root=SAMPLE_ROOT, tau_palm=0.05,
-                                   hand_points=128, object_points=64, goals=("target",)), dataset)
+    run_build_dataset(
+        BuildRequest(
+            episodes=episodes,
+            objects=(("Object", rec.assets["Object"]), ("target", rec.assets["target"])),
+            hand=rec.assets["hand"],
+            hand_root=SAMPLE_ROOT,
+            tau_palm=0.05,
+            hand_points=128,
+            object_points=64,
+            goals=("target",),
+        ),
+        dataset,
+    )
     runner = CliRunner()
-    for args in (["train", "stage1", str(dataset), "--preset", "tiny", "--epochs", "1", "--max-steps", "3", "-o",
-                  str(out / "stage1.zarr")],
-                 ["train", "stage2", str(dataset), "--stage1", str(out / "stage1.zarr"), "--preset", "tiny",
-                  "--epochs", "1", "--max-steps", "3", "-o", str(out / "policy.zarr")]):
+    for args in (
+        [
+            "train",
+            "stage1",
+            str(dataset),
+            "--preset",
+            "tiny",
+            "--epochs",
+            "1",
+            "--max-steps",
+            "3",
+            "-o",
+            str(out / "stage1.zarr"),
+        ],
+        [
+            "train",
+            "stage2",
+            str(dataset),
+            "--stage1",
+            str(out / "stage1.zarr"),
+            "--preset",
+            "tiny",
+            "--epochs",
+            "1",
+            "--max-steps",
+            "3",
+            "-o",
+            str(out / "policy.zarr"),
+        ],
+    ):
         r = runner.invoke(app, args)
         assert r.exit_code == 0, r.output
     return {"episodes": episodes, "dataset": dataset, "policy": out / "policy.zarr", "out": out, **rec.assets}
@@ -86,17 +121,17 @@ def test_recording_is_what_ingest_would_write(sim_chain: dict[str, Path]) -> Non
     assert list(ep.episode_ends) == [200, 400] and sorted(ep.split) == [0, 1]
     np.testing.assert_allclose(np.diff(ep.timestamp[:200]), 0.01)
     ball = ep.object_pose[:, 0, :3, 3]
-    assert abs(ball[0, 2] - 0.035) < 2e-3                    # resting on the table
-    assert ball[150:200, 2].min() > 0.1                     # carried up towards the target
+    assert abs(ball[0, 2] - 0.035) < 2e-3  # resting on the table
+    assert ball[150:200, 2].min() > 0.1  # carried up towards the target
     art = open_artifact(sim_chain["episodes"])
     assert art.attrs["expert_success"] == 1.0 and art.attrs["task"] == "relocate"
     obj = open_artifact(sim_chain["Object"])
     assert obj.attrs["method"] == "known-geometry" and obj.attrs["kappa"] == 1.0
     radius = np.linalg.norm(obj.array("vertices")[...], axis=1)
-    np.testing.assert_allclose(radius, 0.035, rtol=1e-6)     # the ball's sphere geom, metres
+    np.testing.assert_allclose(radius, 0.035, rtol=1e-6)  # the ball's sphere geom, metres
     goal = ep.object_pose[:, 1, :3, 3]
-    assert np.ptp(goal[:200], axis=0).max() < 1e-12           # the target stands still in an episode
-    assert not np.allclose(goal[0], goal[200])                # and moves between episodes (reset draws it)
+    assert np.ptp(goal[:200], axis=0).max() < 1e-12  # the target stands still in an episode
+    assert not np.allclose(goal[0], goal[200])  # and moves between episodes (reset draws it)
     assert 0.15 <= goal[0, 2] <= 0.35
     target = open_artifact(sim_chain["target"])
     np.testing.assert_allclose(np.linalg.norm(target.array("vertices")[...], axis=1), 0.07, rtol=1e-6)
@@ -106,7 +141,7 @@ def test_goal_points_enter_the_cloud_not_the_proximity(sim_chain: dict[str, Path
     dataset = open_artifact(sim_chain["dataset"])
     assert list(dataset.root["meta"].attrs["goal_names"]) == ["target"]
     part = dataset.array("meta/point_part")[...]
-    assert (part == -2).sum() == 64                              # the goal's samples, own part code
+    assert (part == -2).sum() == 64  # the goal's samples, own part code
     scene = scene_from_dataset(dataset, "relocate")
     ep = load_episodes(sim_chain["episodes"])
     q, poses = ep.joint_pos[:1], ep.object_pose[:1].copy()
@@ -119,6 +154,7 @@ def test_goal_points_enter_the_cloud_not_the_proximity(sim_chain: dict[str, Path
     moved = compute_frames(scene, q, poses, np.ones((1, 2), bool))
     assert np.abs(moved.point_cloud[0, part == -2] - base.point_cloud[0, part == -2]).max() > 0.05
     np.testing.assert_array_equal(moved.prox, base.prox)
+
 
 def test_replayed_episode_rebuilds_the_dataset_cloud(sim_chain: dict[str, Path]) -> None:
     """The simulator is deterministic and the loop's cloud is build-dataset's: replaying the recorded
@@ -140,14 +176,13 @@ def test_replayed_episode_rebuilds_the_dataset_cloud(sim_chain: dict[str, Path])
 
 
 def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:
-    cfg = SimEvalConfig(task="relocate", episodes=2, seeds=[0, 1], occlusion_s=[0.25], occlusion_episodes=1,
-                        frames=0)
+    cfg = SimEvalConfig(task="relocate", episodes=2, seeds=[0, 1], occlusion_s=[0.25], occlusion_episodes=1, frames=0)
     out = sim_chain["out"] / "eval.zarr"
     outcome = evaluate_sim(sim_chain["policy"], out, cfg)
     art = open_artifact(out, SIM_EVALUATION)
     assert art.array("episodes/success").shape == (2, 2) and art.array("occlusion/success").shape == (1, 2, 1)
     seeds = art.array("episodes/env_seed")[...]
-    assert len(np.unique(seeds)) == 4 and seeds.min() >= 100_000        # never a recorded seed
+    assert len(np.unique(seeds)) == 4 and seeds.min() >= 100_000  # never a recorded seed
     h = outcome.headline
     assert h["success_rule"] == "steps" and 0.0 <= h["success_mean"] <= 1.0 and "success_mean_end" in h
     assert [r["dream"] for r in h["occlusion"]] == [False, True]
@@ -157,7 +192,7 @@ def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:
 def test_door_frame_round_trip_and_known_points() -> None:
     expert = DoorExpert()
     expert.hinge = np.array([0.3, 0.28, 0.3])
-    np.testing.assert_allclose(expert.door_point(0.0, 0.5, 0.0, 0.1), [-0.2, 0.28, 0.4])   # the closed edge
+    np.testing.assert_allclose(expert.door_point(0.0, 0.5, 0.0, 0.1), [-0.2, 0.28, 0.4])  # the closed edge
     np.testing.assert_allclose(expert.door_point(np.pi / 2, 0.5, 0.0, 0.0), [0.3, -0.22, 0.3], atol=1e-12)
     p = np.array([0.1, -0.05, 0.45])
     for angle in (0.0, 0.7, 1.5):
@@ -178,11 +213,11 @@ def test_door_expert_opens_the_door_and_records_both_bodies(tmp_path: Path) -> N
     rec = run_record(RecordRequest("door", episodes=1, val_fraction=0.0), episodes, assets)
     ep = load_episodes(episodes)
     assert ep.object_names == ["door", "latch"] and ep.joint_names[:4] == ["ARTz", "ARRx", "ARRy", "ARRz"]
-    np.testing.assert_allclose(ep.joint_pos, roll.joint_pos)           # the same episode as the benchmark's
+    np.testing.assert_allclose(ep.joint_pos, roll.joint_pos)  # the same episode as the benchmark's
     hinge_turn = np.arccos(np.clip(ep.object_pose[-1, 0, 0, 0], -1, 1))  # door body's rotation about z
     assert hinge_turn > 1.35
     extent = np.ptp(open_artifact(rec.assets["door"]).array("vertices")[...], axis=0)
-    assert extent[2] == pytest.approx(0.5, abs=1e-6)                    # the panel is 0.5 m tall
+    assert extent[2] == pytest.approx(0.5, abs=1e-6)  # the panel is 0.5 m tall
     assert 'name="ARTz"' in rec.assets["hand"].read_text()
 
 
@@ -191,7 +226,7 @@ def test_expert_success_is_measured_by_both_rules() -> None:
 
     spec = task_spec("relocate")
     achieved = np.zeros(200, bool)
-    achieved[150:190] = True                                  # held 40 steps, then dropped
+    achieved[150:190] = True  # held 40 steps, then dropped
     r = Rollout(np.zeros((200, 1)), np.zeros((200, 1)), np.zeros((200, 1, 4, 4)), achieved)
     assert r.success("steps", spec) and not r.success("end", spec)
     with pytest.raises(PdxError, match="--success must be one of steps, end"):
@@ -241,9 +276,28 @@ def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch
 def test_rendering_unavailable_names_the_gl_backend(sim_chain: dict[str, Path], tmp_path: Path) -> None:
     env = {**os.environ, "MUJOCO_GL": "nonesuch"}
     pdx = Path(sys.executable).parent / "pdx"
-    r = subprocess.run([str(pdx), "eval", str(sim_chain["policy"]), "--sim", "relocate", "--episodes", "1",
-                        "--seeds", "0", "--frames", "1", "-o", str(tmp_path / "e.zarr")],
-                       capture_output=True, text=True, env=env, timeout=300, cwd=REPO)
+    r = subprocess.run(
+        [
+            str(pdx),
+            "eval",
+            str(sim_chain["policy"]),
+            "--sim",
+            "relocate",
+            "--episodes",
+            "1",
+            "--seeds",
+            "0",
+            "--frames",
+            "1",
+            "-o",
+            str(tmp_path / "e.zarr"),
+        ],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=300,
+        cwd=REPO,
+    )
     assert r.returncode == 2, r.stderr
     assert "MUJOCO_GL=nonesuch" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "e.zarr").exists()
@@ -263,7 +317,7 @@ def test_compare_table_and_frame_strips(sim_chain: dict[str, Path], tmp_path: Pa
     assert "| proxidex | 2 |" in table and "success" in table.splitlines()[0]
     assert files[1].suffix == ".png" and files[1].stat().st_size > 1000
     strip = tmp_path / "table" / "twin_frames" / "rollout_100000.png"
-    assert strip.stat().st_size > 1000                          # 8 rendered frames of the first rollout
+    assert strip.stat().st_size > 1000  # 8 rendered frames of the first rollout
 
 
 SIM_PIPELINE = """

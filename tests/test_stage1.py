@@ -19,15 +19,19 @@ from pipelines.learning.train_stage1 import train_stage1
 
 def _tiny(epochs: int = 8, vae_epochs: int = 3, max_steps: int = 0) -> object:
     cfg = stage1_preset("tiny")
-    return dataclasses.replace(cfg, vae=dataclasses.replace(cfg.vae, epochs=vae_epochs),
-                               optim=dataclasses.replace(cfg.optim, epochs=epochs, max_steps=max_steps))
+    return dataclasses.replace(
+        cfg,
+        vae=dataclasses.replace(cfg.vae, epochs=vae_epochs),
+        optim=dataclasses.replace(cfg.optim, epochs=epochs, max_steps=max_steps),
+    )
 
 
 @pytest.fixture(scope="module")
 def trained(chain_outputs: Path, tmp_path_factory) -> tuple[Path, list[dict[str, float]]]:
     out = tmp_path_factory.mktemp("s1") / "stage1.zarr"
-    outcome = train_stage1(chain_outputs / "dataset.zarr", out, _tiny(epochs=20, vae_epochs=14), "cpu",
-                           checkpoint_every=1)
+    outcome = train_stage1(
+        chain_outputs / "dataset.zarr", out, _tiny(epochs=20, vae_epochs=14), "cpu", checkpoint_every=1
+    )
     return out, outcome.metrics
 
 
@@ -65,7 +69,7 @@ def test_fdm_beats_nothing_changes_on_the_inference_path(trained, chain_outputs:
     assert fdm < copy
     assert fdm < 2 * ((fresh - z1) ** 2).sum(-1).mean()
     again = model.fdm.predict(z0[:3], actions[:3], one[:3])
-    assert torch.allclose(again, pred[:3], atol=1e-5)                 # deterministic, batch-independent
+    assert torch.allclose(again, pred[:3], atol=1e-5)  # deterministic, batch-independent
 
 
 def test_vae_reconstructs_far_below_the_data_variance(trained, chain_outputs: Path) -> None:
@@ -103,10 +107,12 @@ def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
     # stopped in the joint stage (after the VAE epoch and one joint epoch), resumed to the end
     straight = train_stage1(ds, tmp_path / "a.zarr", _tiny(epochs=3, vae_epochs=1), "cpu", checkpoint_every=1)
     steps_per_epoch = int(straight.metrics[0]["step"])
-    train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=3, vae_epochs=1, max_steps=2 * steps_per_epoch), "cpu",
-                 checkpoint_every=1)
-    resumed = train_stage1(ds, tmp_path / "b.zarr", _tiny(epochs=3, vae_epochs=1), "cpu", resume=True, force=True,
-                           checkpoint_every=1)
+    train_stage1(
+        ds, tmp_path / "b.zarr", _tiny(epochs=3, vae_epochs=1, max_steps=2 * steps_per_epoch), "cpu", checkpoint_every=1
+    )
+    resumed = train_stage1(
+        ds, tmp_path / "b.zarr", _tiny(epochs=3, vae_epochs=1), "cpu", resume=True, force=True, checkpoint_every=1
+    )
     assert [m.get("val_forward") for m in resumed.metrics] == [m.get("val_forward") for m in straight.metrics]
     a, b = load_stage1(tmp_path / "a.zarr").state_dict(), load_stage1(tmp_path / "b.zarr").state_dict()
     for name in a:
@@ -116,21 +122,77 @@ def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
 
 def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
     out = tmp_path / "s.zarr"
-    r = cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--epochs", "4",
-            "--set", "vae.epochs=2", "-o", str(out), "--device", "cpu")
+    r = cli(
+        "train",
+        "stage1",
+        str(chain_outputs / "dataset.zarr"),
+        "--preset",
+        "tiny",
+        "--epochs",
+        "4",
+        "--set",
+        "vae.epochs=2",
+        "-o",
+        str(out),
+        "--device",
+        "cpu",
+    )
     assert r.exit_code == 0, r.output
     assert "samples/s" in r.stderr and out.is_dir()
-    _one_line_error(cli("train", "stage1", str(chain_outputs / "episodes.zarr"), "--preset", "tiny", "-o",
-                        str(tmp_path / "x.zarr")), "expected a 'dataset' artifact, found 'episodes'")
-    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--set", "fdm.hiden=4", "-o",
-                        str(tmp_path / "x.zarr")), "did you mean 'fdm.hidden'")
-    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "huge", "-o",
-                        str(tmp_path / "x.zarr")), "--preset")
-    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--resume",
-                        "-o", str(tmp_path / "new.zarr")), "no checkpoint")
-    _one_line_error(cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--set",
-                        "optim.lr=1e30", "--set", "vae.epochs=1", "--epochs", "3", "-o", str(tmp_path / "n.zarr")),
-                    "loss is", "at step")
+    _one_line_error(
+        cli(
+            "train", "stage1", str(chain_outputs / "episodes.zarr"), "--preset", "tiny", "-o", str(tmp_path / "x.zarr")
+        ),
+        "expected a 'dataset' artifact, found 'episodes'",
+    )
+    _one_line_error(
+        cli(
+            "train",
+            "stage1",
+            str(chain_outputs / "dataset.zarr"),
+            "--set",
+            "fdm.hiden=4",
+            "-o",
+            str(tmp_path / "x.zarr"),
+        ),
+        "did you mean 'fdm.hidden'",
+    )
+    _one_line_error(
+        cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "huge", "-o", str(tmp_path / "x.zarr")),
+        "--preset",
+    )
+    _one_line_error(
+        cli(
+            "train",
+            "stage1",
+            str(chain_outputs / "dataset.zarr"),
+            "--preset",
+            "tiny",
+            "--resume",
+            "-o",
+            str(tmp_path / "new.zarr"),
+        ),
+        "no checkpoint",
+    )
+    _one_line_error(
+        cli(
+            "train",
+            "stage1",
+            str(chain_outputs / "dataset.zarr"),
+            "--preset",
+            "tiny",
+            "--set",
+            "optim.lr=1e30",
+            "--set",
+            "vae.epochs=1",
+            "--epochs",
+            "3",
+            "-o",
+            str(tmp_path / "n.zarr"),
+        ),
+        "loss is",
+        "at step",
+    )
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "n.zarr").exists()
 
 
@@ -141,12 +203,36 @@ def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None
 
     out = tmp_path / "ddp.zarr"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    r = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "-m", "pdx_cli",
-                        "train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--epochs", "3",
-                        "--set", "vae.epochs=1", "--device", "cpu", "-o", str(out)],
-                       capture_output=True, text=True, timeout=300, env=env)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "torch.distributed.run",
+            "--nproc_per_node",
+            "2",
+            "-m",
+            "pdx_cli",
+            "train",
+            "stage1",
+            str(chain_outputs / "dataset.zarr"),
+            "--preset",
+            "tiny",
+            "--epochs",
+            "3",
+            "--set",
+            "vae.epochs=1",
+            "--device",
+            "cpu",
+            "-o",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env=env,
+    )
     assert r.returncode == 0, r.stderr[-2000:]
-    assert r.stderr.count("trained 3 epochs") == 1          # rank 0 alone reports and writes
+    assert r.stderr.count("trained 3 epochs") == 1  # rank 0 alone reports and writes
     art = open_artifact(out)
     assert art.meta.kind == "stage1-model" and art.array("metrics/epoch").shape == (3,)
     model = load_stage1(out)
@@ -155,18 +241,36 @@ def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None
 
 def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_path: Path) -> None:
     out = tmp_path / "s.zarr"
-    base = ("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "--epochs", "2",
-            "--set", "vae.epochs=1", "--device", "cpu", "-o", str(out))
+    base = (
+        "train",
+        "stage1",
+        str(chain_outputs / "dataset.zarr"),
+        "--preset",
+        "tiny",
+        "--epochs",
+        "2",
+        "--set",
+        "vae.epochs=1",
+        "--device",
+        "cpu",
+        "-o",
+        str(out),
+    )
     assert cli(*base).exit_code == 0
     state = torch.load(tmp_path / "s.zarr.ckpt", weights_only=False)
-    state["model"]["vae.encoder.0.weight"] = torch.zeros(32, 99)   # as if trained on K = 99 regions
+    state["model"]["vae.encoder.0.weight"] = torch.zeros(32, 99)  # as if trained on K = 99 regions
     torch.save(state, tmp_path / "s.zarr.ckpt")
     _one_line_error(cli(*base, "--resume", "--force"), "--resume", "does not fit this dataset's dimensions")
     calls = []
     from pipelines.learning.train_stage1 import train_stage1 as train
 
-    train(chain_outputs / "dataset.zarr", tmp_path / "p.zarr", _tiny(epochs=2, vae_epochs=1), "cpu",
-          step_progress=lambda *a: calls.append(a))
+    train(
+        chain_outputs / "dataset.zarr",
+        tmp_path / "p.zarr",
+        _tiny(epochs=2, vae_epochs=1),
+        "cpu",
+        step_progress=lambda *a: calls.append(a),
+    )
     assert calls and calls[-1][2] == calls[-1][3] and "forward" in calls[-1][4]
 
 
@@ -178,13 +282,18 @@ def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: P
     data = WindowDataset(chain_outputs / "dataset.zarr", "train", 3, 2)
     art = open_artifact(chain_outputs / "dataset.zarr")
     cfg = dataclasses.replace(stage1_preset("tiny"), action_dropout=0.0, negative_sampling=0.0)
-    model = Stage1Model(cfg, torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
-                        art.array("data/state").shape[1], art.array("data/action").shape[1],
-                        art.array("data/prox").shape[1], fit_dataset_normalizer(data.store, data.train_frames()))
+    model = Stage1Model(
+        cfg,
+        torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64)),
+        art.array("data/state").shape[1],
+        art.array("data/action").shape[1],
+        art.array("data/prox").shape[1],
+        fit_dataset_normalizer(data.store, data.train_frames()),
+    )
     batch = torch.utils.data.default_collate([data[i] for i in range(60, 68)])
     opt = torch.optim.Adam([p for p in model.parameters() if p.requires_grad], lr=3e-3)
     g = torch.Generator().manual_seed(0)
-    masked = {**batch, "valid": torch.zeros_like(batch["valid"])}   # invalid or padded frames add nothing
+    masked = {**batch, "valid": torch.zeros_like(batch["valid"])}  # invalid or padded frames add nothing
     _, nothing = joint_step_loss(model, masked, g)
     assert nothing["forward"] == nothing["inverse"] == nothing["traj"] == 0.0
     first = None
@@ -197,6 +306,7 @@ def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: P
     assert parts["traj"] < 0.05 * first["traj"] and parts["phase_acc"] == 1.0
     assert parts["inverse"] < 0.2 * first["inverse"]
     tb = tmp_path / "tb"
-    train_stage1(chain_outputs / "dataset.zarr", tmp_path / "t.zarr", _tiny(epochs=2, vae_epochs=1), "cpu",
-                 tensorboard=tb)
+    train_stage1(
+        chain_outputs / "dataset.zarr", tmp_path / "t.zarr", _tiny(epochs=2, vae_epochs=1), "cpu", tensorboard=tb
+    )
     assert any(p.name.startswith("events.out.tfevents") for p in tb.iterdir())

@@ -32,9 +32,11 @@ from pipelines.learning.train_stage2 import train_stage2, window_conditions
 def _tiny(variant: str = "proxidex", epochs: int = 1, max_steps: int = 0, **gate) -> object:
     cfg = stage2_preset("tiny")
     return dataclasses.replace(
-        cfg, policy=dataclasses.replace(cfg.policy, variant=variant),
+        cfg,
+        policy=dataclasses.replace(cfg.policy, variant=variant),
         gate=dataclasses.replace(cfg.gate, **gate),
-        optim=dataclasses.replace(cfg.optim, epochs=epochs, max_steps=max_steps, batch_size=16))
+        optim=dataclasses.replace(cfg.optim, epochs=epochs, max_steps=max_steps, batch_size=16),
+    )
 
 
 # ---------------------------------------------------------------------------- mask and backbones
@@ -42,7 +44,7 @@ def _tiny(variant: str = "proxidex", epochs: int = 1, max_steps: int = 0, **gate
 
 def test_memory_mask_layout() -> None:
     m = memory_mask(6, 3, proximity=True, causal=True)
-    assert m.shape == (6, 6) and m[:, :3].all()                      # observation tokens: always visible
+    assert m.shape == (6, 6) and m[:, :3].all()  # observation tokens: always visible
     assert m[:, 3:].tolist() == [[True, False, False], [True, True, False]] + [[True, True, True]] * 4
     assert memory_mask(6, 3, proximity=True, causal=False).all()
     assert memory_mask(6, 3, proximity=False, causal=True).shape == (6, 3)
@@ -58,13 +60,13 @@ def test_later_proximity_token_cannot_change_earlier_actions(causal: bool) -> No
     k = torch.tensor([40])
     base, _ = net(x, k, net.prepare(z_obs, z_prox))
     changed = z_prox.clone()
-    changed[:, 2] += 5.0                                              # the proximity token of frame 2
+    changed[:, 2] += 5.0  # the proximity token of frame 2
     moved, _ = net(x, k, net.prepare(z_obs, changed))
     delta = (moved - base).abs().amax(dim=-1)[0]
     if causal:
         assert torch.all(delta[:2] == 0) and torch.all(delta[2:] > 1e-4)
     else:
-        assert torch.all(delta > 1e-4)                               # the standard transformer sees everything
+        assert torch.all(delta > 1e-4)  # the standard transformer sees everything
 
 
 @pytest.mark.parametrize("causal", [True, False])
@@ -75,8 +77,9 @@ def test_the_causal_mask_changes_an_executed_action(causal: bool) -> None:
     the mask and changes it without."""
     torch.manual_seed(0)
     T, To, A = 16, 4, 5
-    net = TransformerDenoiser(A, 6, 3, T, To, layers=2, heads=2, dim=16, dropout=0.0, causal=causal,
-                              prox_tokens=T).eval()
+    net = TransformerDenoiser(
+        A, 6, 3, T, To, layers=2, heads=2, dim=16, dropout=0.0, causal=causal, prox_tokens=T
+    ).eval()
     z_obs, z_prox, x = torch.randn(1, To, 6), torch.randn(1, T, 3), torch.randn(1, T, A)
     k = torch.tensor([40])
     base, _ = net(x, k, net.prepare(z_obs, z_prox))
@@ -84,7 +87,7 @@ def test_the_causal_mask_changes_an_executed_action(causal: bool) -> None:
     changed[:, To + 1] += 5.0
     moved, _ = net(x, k, net.prepare(z_obs, changed))
     delta = (moved - base).abs().amax(dim=-1)[0]
-    executed_first, executed_later = delta[To - 1], delta[To + 1:To + 7]
+    executed_first, executed_later = delta[To - 1], delta[To + 1 : To + 7]
     if causal:
         assert executed_first == 0 and torch.all(executed_later > 1e-4)
     else:
@@ -93,8 +96,12 @@ def test_the_causal_mask_changes_an_executed_action(causal: bool) -> None:
 
 def test_attention_weights_respect_the_mask_and_sum_to_one() -> None:
     net = TransformerDenoiser(5, 6, 3, 8, 4, layers=2, heads=2, dim=16, dropout=0.0, causal=True).eval()
-    _, w = net(torch.randn(2, 8, 5), torch.tensor([3, 50]), net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)),
-               want_weights=True)
+    _, w = net(
+        torch.randn(2, 8, 5),
+        torch.tensor([3, 50]),
+        net.prepare(torch.randn(2, 4, 6), torch.randn(2, 4, 3)),
+        want_weights=True,
+    )
     assert w.shape == (2, 8, 8) and torch.allclose(w.sum(-1), torch.ones(2, 8))
     assert torch.all(w[:, 0, 5:] == 0) and torch.all(w[:, 1, 6:] == 0)
 
@@ -111,7 +118,7 @@ def test_unet_shapes_and_conditioning() -> None:
 
 
 def test_gate_schedule_values_at_chosen_steps() -> None:
-    g = GateConfig()                                                  # the seed's 2,000 / 50,000 / 20,000
+    g = GateConfig()  # the seed's 2,000 / 50,000 / 20,000
     assert gate_schedule(0, g) == (0.0, 2.0, True)
     assert gate_schedule(1999, g) == (0.0, 2.0, True)
     assert gate_schedule(2000, g) == (0.0, 2.0, False)
@@ -120,7 +127,7 @@ def test_gate_schedule_values_at_chosen_steps() -> None:
     assert gate_schedule(22000, g)[0] == 1.0 and gate_schedule(22000, g)[1] == pytest.approx(1.48)
     assert gate_schedule(52000, g)[1] == pytest.approx(0.7) and gate_schedule(10**6, g)[:2] == (1.0, pytest.approx(0.7))
     half = gate_entropy_loss(torch.tensor([0.5]), 1e-6)
-    assert half.item() == pytest.approx(-math.log(2), abs=1e-5)       # the maximum entropy: lowest L_gate
+    assert half.item() == pytest.approx(-math.log(2), abs=1e-5)  # the maximum entropy: lowest L_gate
     assert gate_entropy_loss(torch.tensor([1e-9]), 1e-6).item() > half.item()
 
 
@@ -130,7 +137,7 @@ def test_ema_decay_follows_diffusion_policy_schedule() -> None:
     assert ema_decay(10**9) == 0.9999
     net = torch.nn.Linear(2, 2)
     ema = EMA(net)
-    ema.update(net)                                                   # decay 0: a copy
+    ema.update(net)  # decay 0: a copy
     assert torch.equal(ema.model.weight, net.weight)
     with torch.no_grad():
         net.weight.add_(1.0)
@@ -187,8 +194,9 @@ def trained_variants(chain_outputs: Path, tmp_path_factory) -> dict[str, Path]:
     for name in VARIANTS:
         path = root / f"{name}.zarr"
         stage1 = None if not VARIANTS[name].pretrained else chain_outputs / "stage1.zarr"
-        outcome = train_stage2(chain_outputs / "dataset.zarr", path, _tiny(name, epochs=2, max_steps=4), stage1,
-                               "cpu", checkpoint_every=1)
+        outcome = train_stage2(
+            chain_outputs / "dataset.zarr", path, _tiny(name, epochs=2, max_steps=4), stage1, "cpu", checkpoint_every=1
+        )
         assert outcome.metrics and math.isfinite(outcome.metrics[-1]["val_loss"])
         out[name] = path
     return out
@@ -211,7 +219,7 @@ def test_each_variant_trains_and_loads_back_bit_identically(trained_variants, na
                 assert torch.equal(value, stored[key]), key
     policy = load_policy(path)
     assert (policy.stage1 is None) == (not VARIANTS[name].pretrained)
-    if name == "lowdim":      # joint state and cloud geometry, nothing else
+    if name == "lowdim":  # joint state and cloud geometry, nothing else
         cfg = art.attrs["config"]
         assert cfg["policy.state_condition"] and cfg["policy.geometry_condition"]
         assert policy.denoiser.obs_in.in_features == art.attrs["state_dim"] + geometry_dim(policy.geometry_part)
@@ -235,7 +243,7 @@ def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
             assert torch.equal(a[key], b[key]), key
     kept = sorted((tmp_path / "a.zarr.topk").iterdir())
     assert 1 <= len(kept) <= 3 and all(p.name.startswith("epoch=") for p in kept)
-    losses = sorted(m["val_loss"] for m in straight.metrics)[:len(kept)]
+    losses = sorted(m["val_loss"] for m in straight.metrics)[: len(kept)]
     assert sorted(float(p.stem.split("val_loss=")[1]) for p in kept) == pytest.approx(losses, abs=1e-6)
 
 
@@ -252,7 +260,7 @@ def test_training_and_inference_take_the_same_proximity_path(chain_outputs: Path
         prox = torch.as_tensor(art.array("data/prox")[10:11], dtype=torch.float32)
         assert torch.allclose(lat["z_vae"][10], stage1.vae.posterior(prox)[0][0], atol=1e-6)
         assert torch.allclose(lat["z_idm"][10], stage1.idm(lat["z_obs"][10], lat["z_obs"][9]), atol=1e-5)
-        first = int(ends[0])      # an episode's first frame: zero difference
+        first = int(ends[0])  # an episode's first frame: zero difference
         assert torch.allclose(lat["z_idm"][first], stage1.idm(lat["z_obs"][first], lat["z_obs"][first]), atol=1e-5)
 
     runner = PolicyRunner.load(chain_outputs / "policy.zarr")
@@ -268,10 +276,10 @@ def test_training_and_inference_take_the_same_proximity_path(chain_outputs: Path
     assert policy.cfg.policy.proximity_source == "idm"
     frames = torch.arange(30, 30 + policy.cfg.policy.horizon)[None]
     _, z_train, _, _ = window_conditions(policy, {"frames": frames}, lat)
-    assert torch.equal(z_train[0], lat["z_idm"][30:30 + policy.cfg.policy.obs_horizon])
+    assert torch.equal(z_train[0], lat["z_idm"][30 : 30 + policy.cfg.policy.obs_horizon])
     policy.cfg.policy.proximity_source = "vae"
     _, z_seed, _, _ = window_conditions(policy, {"frames": frames}, lat)
-    assert torch.equal(z_seed[0], lat["z_prox"][30:30 + policy.cfg.policy.obs_horizon])
+    assert torch.equal(z_seed[0], lat["z_prox"][30 : 30 + policy.cfg.policy.obs_horizon])
 
 
 def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> None:
@@ -281,13 +289,15 @@ def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> N
     a = PolicyRunner.load(chain_outputs / "policy.zarr", seed=3)
     b = PolicyRunner.load(chain_outputs / "policy.zarr", seed=3)
     for start in (0, 150, 400):
-        history = {"point_cloud": art.array("data/point_cloud")[start:start + 4],
-                   "state": art.array("data/state")[start:start + 4]}
+        history = {
+            "point_cloud": art.array("data/point_cloud")[start : start + 4],
+            "state": art.array("data/state")[start : start + 4],
+        }
         out = a.predict_detailed(history, attention=True)
         assert out.actions.shape == (8, actions.shape[1])
         assert np.all(out.actions >= lo - 1e-4) and np.all(out.actions <= hi + 1e-4)
         assert out.p_int.shape == (4,) and np.all((out.p_int > 0) & (out.p_int < 1))
-        assert np.allclose(out.gate, 1 - 1.0 + 1.0 * out.p_int)       # alpha = 1 at the end of the tiny schedule
+        assert np.allclose(out.gate, 1 - 1.0 + 1.0 * out.p_int)  # alpha = 1 at the end of the tiny schedule
         assert out.attention_obs + out.attention_prox == pytest.approx(1.0)
         assert np.array_equal(out.actions, b.predict_detailed(history, attention=True).actions)  # same seed
         fast, explained = PolicyRunner(a.policy, seed=7), PolicyRunner(a.policy, seed=7)
@@ -300,8 +310,9 @@ def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> N
 def test_runner_and_controller_offer_one_policy_interface(chain_outputs: Path) -> None:
     art = open_artifact(chain_outputs / "dataset.zarr")
     runner = PolicyRunner.load(chain_outputs / "policy.zarr", seed=2)
-    frames = [{"point_cloud": art.array("data/point_cloud")[t], "state": art.array("data/state")[t]}
-              for t in range(20, 30)]
+    frames = [
+        {"point_cloud": art.array("data/point_cloud")[t], "state": art.array("data/state")[t]} for t in range(20, 30)
+    ]
     T_a, n = runner.policy.cfg.policy.action_horizon, runner.obs_horizon
     first = np.stack([runner.select_action(f) for f in frames])
     assert first.shape == (len(frames), int(art.array("data/action").shape[1]))
@@ -309,10 +320,10 @@ def test_runner_and_controller_offer_one_policy_interface(chain_outputs: Path) -
     padded = {k: np.stack([frames[0][k]] * (n + 1)) for k in ("point_cloud", "state")}
     assert np.allclose(first[:T_a], PolicyRunner(runner.policy, seed=2).predict_action_chunk(padded), atol=1e-5)
     runner.reset()
-    assert np.array_equal(first, np.stack([runner.select_action(f) for f in frames]))   # reset: the same again
+    assert np.array_equal(first, np.stack([runner.select_action(f) for f in frames]))  # reset: the same again
     ctrl = DreamController(runner.policy, tau_dyn=1e9, seed=2)
     one = {k: v[None] for k, v in frames[0].items()}
-    assert np.allclose(ctrl.predict_action_chunk(one), first[:T_a], atol=1e-5)         # the same policy step
+    assert np.allclose(ctrl.predict_action_chunk(one), first[:T_a], atol=1e-5)  # the same policy step
     ctrl.reset()
     assert np.allclose(ctrl.select_action(frames[0]), first[0], atol=1e-5)
     history = {k: np.stack([f[k] for f in frames[:n]]) for k in ("point_cloud", "state")}
@@ -335,14 +346,17 @@ def test_state_conditioned_policy_sees_the_state(chain_outputs: Path, tmp_path: 
     cloud = torch.as_tensor(art.array("data/point_cloud")[20:24], dtype=torch.float32)
     state = torch.as_tensor(art.array("data/state")[20:24], dtype=torch.float32)
     z_obs, z_prox = runner.latent_conditions(cloud, state)
-    same, other = (PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=s[None]).sequence
-                   for s in (state, state + 0.3))
-    assert not np.allclose(same, other)                  # the latents are equal: only the state differs
+    same, other = (
+        PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=s[None]).sequence for s in (state, state + 0.3)
+    )
+    assert not np.allclose(same, other)  # the latents are equal: only the state differs
     with pytest.raises(PdxError, match="state_condition"):
         runner.act(z_obs, z_prox)
     history = {"point_cloud": cloud.numpy(), "state": state.numpy()}
-    assert np.allclose(PolicyRunner(policy, seed=1).predict_action_chunk(history),
-                       PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=state[None]).actions)
+    assert np.allclose(
+        PolicyRunner(policy, seed=1).predict_action_chunk(history),
+        PolicyRunner(policy, seed=1).act(z_obs, z_prox, state=state[None]).actions,
+    )
 
 
 def test_cloud_geometry_is_centroids_relative_to_the_hand() -> None:
@@ -351,15 +365,16 @@ def test_cloud_geometry_is_centroids_relative_to_the_hand() -> None:
     g = cloud_geometry(cloud, part)
     assert g.shape == (1, geometry_dim(part)) == (1, 9)
     torch.testing.assert_close(g[0], torch.tensor([1.0, 1, 0, 5, 4, 5, 0, 0, -1]))
-    cloud[0, 3:5] = float("nan")       # an untracked object: its features are NaN, the others stay
+    cloud[0, 3:5] = float("nan")  # an untracked object: its features are NaN, the others stay
     g = cloud_geometry(cloud, part)[0]
     assert torch.isnan(g[3:6]).all() and torch.isfinite(g[:3]).all() and torch.isfinite(g[6:]).all()
 
 
 def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_outputs: Path, tmp_path: Path) -> None:
     cfg = _tiny(epochs=1, max_steps=3)
-    cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, geometry_condition=True,
-                                                              future_proximity=True))
+    cfg = dataclasses.replace(
+        cfg, policy=dataclasses.replace(cfg.policy, geometry_condition=True, future_proximity=True)
+    )
     path = tmp_path / "geometry.zarr"
     train_stage2(chain_outputs / "dataset.zarr", path, cfg, chain_outputs / "stage1.zarr", "cpu")
     runner = PolicyRunner.load(path)
@@ -371,21 +386,24 @@ def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_outputs: Path
     state = torch.as_tensor(art.array("data/state")[20:24], dtype=torch.float32)
     z_obs, z_prox = runner.latent_conditions(cloud, state)
     geometry = policy.observation_geometry(cloud)
-    same, other = (PolicyRunner(policy, seed=1).act(z_obs, z_prox, geometry=g[None]).sequence
-                   for g in (geometry, geometry + 0.05))
-    assert not np.allclose(same, other)                  # the latents are equal: only the geometry differs
+    same, other = (
+        PolicyRunner(policy, seed=1).act(z_obs, z_prox, geometry=g[None]).sequence for g in (geometry, geometry + 0.05)
+    )
+    assert not np.allclose(same, other)  # the latents are equal: only the geometry differs
     with pytest.raises(PdxError, match="geometry_condition"):
         runner.act(z_obs, z_prox)
     history = {"point_cloud": cloud.numpy(), "state": state.numpy()}
-    assert np.allclose(PolicyRunner(policy, seed=1).predict_action_chunk(history),
-                       PolicyRunner(policy, seed=1).act(z_obs, z_prox, geometry=geometry[None]).actions)
+    assert np.allclose(
+        PolicyRunner(policy, seed=1).predict_action_chunk(history),
+        PolicyRunner(policy, seed=1).act(z_obs, z_prox, geometry=geometry[None]).actions,
+    )
     # the controller (Algorithm 1) plans from the same geometry: its first plan, from padded histories
     plan = DreamController(policy, float("inf"), dream=False, seed=1).step(cloud[0].numpy(), state[0].numpy()).plan
     with torch.no_grad():
         z0 = policy.encode(cloud[:1], state[:1])
         pad = lambda x: x.expand(4, *x.shape[1:])[None]  # noqa: E731
         z_prox = policy.with_future_proximity(pad(policy.proximity_from_idm(z0, z0)), z0)
-        assert z_prox.shape[1] == policy.cfg.policy.horizon      # T_o observed + T - T_o predicted tokens
+        assert z_prox.shape[1] == policy.cfg.policy.horizon  # T_o observed + T - T_o predicted tokens
         ref = PolicyRunner(policy, seed=1).act(pad(z0), z_prox, geometry=pad(geometry[:1])).actions
     np.testing.assert_allclose(plan, ref, atol=1e-5)
 
@@ -401,16 +419,18 @@ def test_stage2_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> 
     bad = str(tmp_path / "x.zarr")
     _one_line_error(cli(*base, "--variant", "dp4", "-o", bad), "unknown variant 'dp4'", "no-pretrain")
     _one_line_error(cli("train", "stage2", ds, "--preset", "tiny", "-o", bad), "needs a stage-1 model")
-    _one_line_error(cli(*base, "--variant", "unet", "--epochs", "1", "--resume", "--force", "-o", str(out)),
-                    "checkpoint of variant 'proxidex', not 'unet'")
+    _one_line_error(
+        cli(*base, "--variant", "unet", "--epochs", "1", "--resume", "--force", "-o", str(out)),
+        "checkpoint of variant 'proxidex', not 'unet'",
+    )
     _one_line_error(cli("train", "stage2", ds, "--stage1", ds, "-o", bad), "stage1-model")
-    _one_line_error(cli(*base, "--set", "optim.lr=1e30", "--epochs", "3", "-o", str(tmp_path / "n.zarr")),
-                    "loss is", "at step")
+    _one_line_error(
+        cli(*base, "--set", "optim.lr=1e30", "--epochs", "3", "-o", str(tmp_path / "n.zarr")), "loss is", "at step"
+    )
     other = tmp_path / "other_s1.zarr"
     shutil.copytree(s1, other)
     meta = json.loads((other / "zarr.json").read_text())
     meta["attributes"]["regions"] = 8
     (other / "zarr.json").write_text(json.dumps(meta))
-    _one_line_error(cli("train", "stage2", ds, "--stage1", str(other), "-o", bad),
-                    "trained with regions 8", "has 12")
+    _one_line_error(cli("train", "stage2", ds, "--stage1", str(other), "-o", bad), "trained with regions 8", "has 12")
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "n.zarr").exists()

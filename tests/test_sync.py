@@ -79,8 +79,7 @@ def test_control_clock_and_linear_resampling_are_exact_on_lines() -> None:
 
 
 def _trajectory(t: np.ndarray) -> np.ndarray:
-    return np.stack([_pose(rotvec_to_matrix(np.array([0.0, 0.0, 0.8 * ti])), [0.3 * ti, 0.1, 0.05 * ti])
-                     for ti in t])
+    return np.stack([_pose(rotvec_to_matrix(np.array([0.0, 0.0, 0.8 * ti])), [0.3 * ti, 0.1, 0.05 * ti]) for ti in t])
 
 
 def test_resample_poses_gaps_and_exact_samples() -> None:
@@ -107,9 +106,9 @@ def test_rejected_samples_are_not_bridged() -> None:
 def test_check_poses_finds_a_spike_and_a_non_rigid_matrix() -> None:
     t = np.arange(0, 3.0, 0.1)
     T = _trajectory(t)
-    T[12, :3, 3] += [0.4, 0.0, 0.0]             # 4 m/s in and out
-    T[20, :3, :3] *= 1.2                         # not a rotation
-    T[25, :3, :3] += 1e-4                        # nearly one: repaired
+    T[12, :3, 3] += [0.4, 0.0, 0.0]  # 4 m/s in and out
+    T[20, :3, :3] *= 1.2  # not a rotation
+    T[25, :3, :3] += 1e-4  # nearly one: repaired
     check = check_poses(t, T, SyncConfig())
     assert np.flatnonzero(~check.accepted).tolist() == [12, 20]
     assert check.outliers == 1 and check.non_rigid == 1 and check.repaired == 1
@@ -123,8 +122,7 @@ def test_slow_streams_have_no_outliers_and_valid_frames_are_rigid(steps: list[fl
     rng = np.random.default_rng(seed)
     axis = rng.normal(size=3)
     axis /= np.linalg.norm(axis)
-    T = np.stack([_pose(rotvec_to_matrix(axis * 1.5 * ti), rng.uniform(-1e-3, 1e-3, 3) + 0.5 * ti * axis)
-                  for ti in t])
+    T = np.stack([_pose(rotvec_to_matrix(axis * 1.5 * ti), rng.uniform(-1e-3, 1e-3, 3) + 0.5 * ti * axis) for ti in t])
     check = check_poses(t, T, SyncConfig())
     assert check.accepted.all()
     grid = np.linspace(t[0] - 0.1, t[-1] + 0.1, 97)

@@ -39,8 +39,14 @@ class CalibrationConfig:
         if self.method != "seed":
             return self.cleaning
         c = self.cleaning
-        return CleaningConfig(**{**SEED_CLEANING.__dict__, "sor_neighbors": c.sor_neighbors,
-                                 "sor_std_ratio": c.sor_std_ratio, "min_points": c.min_points})
+        return CleaningConfig(
+            **{
+                **SEED_CLEANING.__dict__,
+                "sor_neighbors": c.sor_neighbors,
+                "sor_std_ratio": c.sor_std_ratio,
+                "min_points": c.min_points,
+            }
+        )
 
 
 @dataclass(frozen=True)
@@ -67,8 +73,13 @@ class Calibration:
 Progress = Callable[[str], None]
 
 
-def calibrate(mesh: Mesh, views: list[View], config: CalibrationConfig, progress: Progress | None = None,
-              view_paths: list[str] | None = None) -> Calibration:
+def calibrate(
+    mesh: Mesh,
+    views: list[View],
+    config: CalibrationConfig,
+    progress: Progress | None = None,
+    view_paths: list[str] | None = None,
+) -> Calibration:
     """Estimate the metric scale of ``mesh`` from ``views`` and return the calibrated mesh.
 
     Several views are fused: the fit shares one scale across all views (each view has its own
@@ -84,10 +95,11 @@ def calibrate(mesh: Mesh, views: list[View], config: CalibrationConfig, progress
     for view, name in zip(views, names, strict=True):
         cloud = clean_view(view, cleaning)
         if len(cloud.points) < cleaning.min_points:
-            raise PdxError(f"{name}: only {len(cloud.points)} points left after outlier removal "
-                           f"(need {cleaning.min_points}; see --min-points)")
-        say(f"{name}: {cloud.masked_pixels} mask pixels, {len(cloud.points)} points kept, "
-            f"{len(cloud.removed)} removed")
+            raise PdxError(
+                f"{name}: only {len(cloud.points)} points left after outlier removal "
+                f"(need {cleaning.min_points}; see --min-points)"
+            )
+        say(f"{name}: {cloud.masked_pixels} mask pixels, {len(cloud.points)} points kept, {len(cloud.removed)} removed")
         clouds.append(cloud)
 
     if config.method == "seed":
@@ -114,6 +126,16 @@ def calibrate(mesh: Mesh, views: list[View], config: CalibrationConfig, progress
     if not np.isfinite(kappa) or kappa <= 0:
         raise PdxError(f"calibration failed: scale estimate {kappa} is not a positive number")
     mesh_m = Mesh(vertices=mesh.vertices * kappa, faces=mesh.faces)
-    return Calibration(kappa=kappa, method=config.method, mesh_m=mesh_m, ratios=ratios, extents_rgbd=ext_rgbd,
-                       extents_mesh=np.sort(ext_mesh), view_kappas=view_kappas, clouds=clouds, fit=fit,
-                       pose_cam_obj=pose, seconds=time.perf_counter() - start)
+    return Calibration(
+        kappa=kappa,
+        method=config.method,
+        mesh_m=mesh_m,
+        ratios=ratios,
+        extents_rgbd=ext_rgbd,
+        extents_mesh=np.sort(ext_mesh),
+        view_kappas=view_kappas,
+        clouds=clouds,
+        fit=fit,
+        pose_cam_obj=pose,
+        seconds=time.perf_counter() - start,
+    )

@@ -134,8 +134,15 @@ class ViewTerms:
         sigma = max(cfg.sigma_m, cfg.sigma_rel * float(np.median(points[:, 2])))
         return cls(points=points[np.sort(pick)], dist_out=dist_out.astype(np.float64), view=view, sigma=sigma)
 
-    def residuals(self, R: np.ndarray, t: np.ndarray, log_s: float, sdf: Callable[[np.ndarray], np.ndarray],
-                  samples: np.ndarray, slack_px: float) -> np.ndarray:
+    def residuals(
+        self,
+        R: np.ndarray,
+        t: np.ndarray,
+        log_s: float,
+        sdf: Callable[[np.ndarray], np.ndarray],
+        samples: np.ndarray,
+        slack_px: float,
+    ) -> np.ndarray:
         s = np.exp(log_s)
         y = (self.points - t) @ R / s
         r_data = s * sdf(y) / self.sigma
@@ -170,8 +177,14 @@ def _initial_poses(points: np.ndarray, model: MeshModel, cfg: FitConfig, rng: np
     return poses
 
 
-def _optimise(poses: list[Pose], terms: list[ViewTerms], sdf: Callable[[np.ndarray], np.ndarray],
-              samples: np.ndarray, iterations: int, slack_px: float) -> tuple[list[Pose], float]:
+def _optimise(
+    poses: list[Pose],
+    terms: list[ViewTerms],
+    sdf: Callable[[np.ndarray], np.ndarray],
+    samples: np.ndarray,
+    iterations: int,
+    slack_px: float,
+) -> tuple[list[Pose], float]:
     """Least-squares refinement of per-view poses with one shared scale; returns poses and cost."""
     base = [p.R for p in poses]
     x0 = [float(np.mean([p.log_s for p in poses]))]
@@ -191,8 +204,15 @@ def _optimise(poses: list[Pose], terms: list[ViewTerms], sdf: Callable[[np.ndarr
             [tm.residuals(p.R, p.t, p.log_s, sdf, samples, slack_px) for tm, p in zip(terms, unpack(x), strict=True)]
         )
 
-    res = least_squares(fun, np.asarray(x0, dtype=np.float64), loss="soft_l1", f_scale=1.0, method="trf",
-                        x_scale="jac", max_nfev=iterations)
+    res = least_squares(
+        fun,
+        np.asarray(x0, dtype=np.float64),
+        loss="soft_l1",
+        f_scale=1.0,
+        method="trf",
+        x_scale="jac",
+        max_nfev=iterations,
+    )
     return unpack(res.x), float(res.cost)
 
 
@@ -263,8 +283,7 @@ def fit_views(mesh: Mesh, clouds: list[np.ndarray], views: list[View], cfg: FitC
         hypotheses += len(starts)
         scored = []
         for start in starts:
-            (pose,), _ = _optimise([start], [coarse], model.sdf, coarse_samples, cfg.coarse_iterations,
-                                   cfg.slack_px)
+            (pose,), _ = _optimise([start], [coarse], model.sdf, coarse_samples, cfg.coarse_iterations, cfg.slack_px)
             scored.append((render_score(model, pose, view, coarse.sigma, stride=2), pose))
         scored.sort(key=lambda sp: sp[0])
         refined = []

@@ -55,8 +55,9 @@ def load_mesh(path: Path) -> Mesh:
     extent = used.max(axis=0) - used.min(axis=0)
     if np.sort(extent)[1] <= 1e-12 * max(1.0, float(np.abs(used).max())):
         raise input_error(path, f"degenerate mesh: extent {extent.tolist()} is zero along two or more axes")
-    areas = np.linalg.norm(np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]],
-                                    vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1)
+    areas = np.linalg.norm(
+        np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]]), axis=1
+    )
     if areas.sum() <= 0:
         raise input_error(path, "degenerate mesh: all faces have zero area")
     if np.sort(extent)[0] <= 0:
@@ -66,7 +67,7 @@ def load_mesh(path: Path) -> Mesh:
 
 def _read_image(path: Path) -> np.ndarray:
     _require_file(path)
-    with library_output_captured():         # libpng reports a damaged file on stderr as well
+    with library_output_captured():  # libpng reports a damaged file on stderr as well
         img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise input_error(path, "cannot read image (not a PNG/JPEG or damaged)")
@@ -186,17 +187,23 @@ def load_view(
     depth = load_depth(depth_path, depth_scale, quantisation)
     mask = load_mask(mask_path)
     if mask.shape != depth.shape:
-        raise input_error(mask_path, f"mask is {mask.shape[1]}x{mask.shape[0]} but depth {depth_path} is "
-                                     f"{depth.shape[1]}x{depth.shape[0]}")
+        raise input_error(
+            mask_path,
+            f"mask is {mask.shape[1]}x{mask.shape[0]} but depth {depth_path} is {depth.shape[1]}x{depth.shape[0]}",
+        )
     if (intrinsics.height, intrinsics.width) != depth.shape:
-        raise input_error(intrinsics_path, f"intrinsics are for {intrinsics.width}x{intrinsics.height} but depth "
-                                           f"{depth_path} is {depth.shape[1]}x{depth.shape[0]}")
+        raise input_error(
+            intrinsics_path,
+            f"intrinsics are for {intrinsics.width}x{intrinsics.height} but depth "
+            f"{depth_path} is {depth.shape[1]}x{depth.shape[0]}",
+        )
     if not (mask & (depth > 0)).any():
         raise input_error(depth_path, f"no valid depth inside the mask {mask_path}")
     rgb = None
     if rgb_path is not None:
         rgb = load_rgb(rgb_path)
         if rgb.shape[:2] != depth.shape:
-            raise input_error(rgb_path, f"RGB is {rgb.shape[1]}x{rgb.shape[0]} but depth is "
-                                        f"{depth.shape[1]}x{depth.shape[0]}")
+            raise input_error(
+                rgb_path, f"RGB is {rgb.shape[1]}x{rgb.shape[0]} but depth is {depth.shape[1]}x{depth.shape[0]}"
+            )
     return View(depth_m=depth, mask=mask, intrinsics=intrinsics, rgb=rgb, name=depth_path.name)

@@ -14,9 +14,9 @@ from pipelines.errors import input_error
 from pipelines.geometry.camera import project
 from pipelines.geometry.raycast import render_depth
 
-MASK_BGR = (0, 215, 255)     # yellow: the input mask's outline
-MESH_BGR = (80, 220, 60)     # green: the fitted metric mesh's outline
-POINTS_BGR = (255, 200, 0)   # cyan: points kept for the estimate
+MASK_BGR = (0, 215, 255)  # yellow: the input mask's outline
+MESH_BGR = (80, 220, 60)  # green: the fitted metric mesh's outline
+POINTS_BGR = (255, 200, 0)  # cyan: points kept for the estimate
 
 
 def _outline(img: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> None:
@@ -31,7 +31,7 @@ def view_overlay(calib: Calibration, view: View, index: int) -> np.ndarray:
     else:
         d = view.depth_m
         valid = d > 0
-        lo, hi = (np.percentile(d[valid], [1, 99]) if valid.any() else (0.0, 1.0))
+        lo, hi = np.percentile(d[valid], [1, 99]) if valid.any() else (0.0, 1.0)
         norm = np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1)
         img = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
         img[~valid] = 0

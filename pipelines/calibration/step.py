@@ -86,8 +86,14 @@ def _export_mesh(mesh: Mesh, path: Path, force: bool) -> None:
     replace_atomic(path, lambda tmp: trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(str(tmp)))
 
 
-def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_mesh: Path | None = None,
-                  report: Path | None = None, progress: Progress | None = None) -> StepOutcome:
+def run_calibrate(
+    req: CalibrateRequest,
+    out: Path,
+    force: bool = False,
+    export_mesh: Path | None = None,
+    report: Path | None = None,
+    progress: Progress | None = None,
+) -> StepOutcome:
     """Run the calibrate step; does nothing when ``out`` is up to date (unless ``force``).
 
     ``export_mesh`` also writes the metric mesh as a file; ``report`` writes one overlay PNG per
@@ -95,8 +101,9 @@ def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_
     """
     req.check_shape()
     if export_mesh is not None and export_mesh.suffix.lower() not in EXPORT_SUFFIXES:
-        raise input_error(export_mesh, f"--export-mesh: unsupported format '{export_mesh.suffix}' "
-                                       f"(use {', '.join(EXPORT_SUFFIXES)})")
+        raise input_error(
+            export_mesh, f"--export-mesh: unsupported format '{export_mesh.suffix}' (use {', '.join(EXPORT_SUFFIXES)})"
+        )
     if req.mesh.suffix.lower() not in MESH_SUFFIXES:
         raise input_error(req.mesh, f"unsupported mesh format '{req.mesh.suffix}' (use {', '.join(MESH_SUFFIXES)})")
     inputs = [file_input("mesh", req.mesh)]
@@ -125,8 +132,17 @@ def run_calibrate(req: CalibrateRequest, out: Path, force: bool = False, export_
     views = []
     for i, d in enumerate(req.depth):
         k = i if len(intrinsics) > 1 else 0
-        views.append(load_view(d, req.mask[i], intrinsics[k], req.intrinsics[k], req.rgb[i] if req.rgb else None,
-                               req.depth_scale, req.depth_quantisation))
+        views.append(
+            load_view(
+                d,
+                req.mask[i],
+                intrinsics[k],
+                req.intrinsics[k],
+                req.rgb[i] if req.rgb else None,
+                req.depth_scale,
+                req.depth_quantisation,
+            )
+        )
     calib = calibrate(mesh, views, req.config, progress, [str(d) for d in req.depth])
     if not plan.up_to_date:
         with ArtifactWriter(plan) as w:
@@ -150,15 +166,19 @@ def write_calibration(w: ArtifactWriter, calib: Calibration, view_names: list[st
     removed = [c.removed for c in calib.clouds]
     w.array("views/points_kept", np.concatenate(kept).astype(np.float32), units="m", frame="camera")
     w.array("views/points_kept_view", np.concatenate([np.full(len(p), i, np.uint16) for i, p in enumerate(kept)]))
-    w.array("views/points_removed", np.concatenate(removed).astype(np.float32).reshape(-1, 3), units="m",
-            frame="camera")
-    w.array("views/points_removed_view",
-            np.concatenate([np.full(len(p), i, np.uint16) for i, p in enumerate(removed)]))
+    w.array(
+        "views/points_removed", np.concatenate(removed).astype(np.float32).reshape(-1, 3), units="m", frame="camera"
+    )
+    w.array("views/points_removed_view", np.concatenate([np.full(len(p), i, np.uint16) for i, p in enumerate(removed)]))
     w.array("views/points_removed_reason", np.concatenate([c.removed_reason for c in calib.clouds]))
     if calib.pose_cam_obj is not None:
         w.array("views/pose_cam_obj", calib.pose_cam_obj, units="m", frame="camera")
-    w.group_attrs("views", names=view_names, removal_reasons=list(REMOVAL_REASONS),
-                  masked_pixels=[c.masked_pixels for c in calib.clouds])
+    w.group_attrs(
+        "views",
+        names=view_names,
+        removal_reasons=list(REMOVAL_REASONS),
+        masked_pixels=[c.masked_pixels for c in calib.clouds],
+    )
     attrs: dict[str, Any] = {"kappa": calib.kappa, "method": calib.method}
     if calib.fit is not None:
         attrs["fit_render_score_m"] = calib.fit.render_scores
@@ -200,8 +220,9 @@ class CalibratedObject:
 def load_calibrated_object(path: Path | str) -> CalibratedObject:
     """Open a ``calibrated-object`` artifact (kind and version checked) and read its mesh."""
     art = open_artifact(path, CALIBRATED_OBJECT)
-    mesh = Mesh(vertices=np.asarray(art.array("vertices")[...], np.float64),
-                faces=np.asarray(art.array("faces")[...], np.int64))
+    mesh = Mesh(
+        vertices=np.asarray(art.array("vertices")[...], np.float64), faces=np.asarray(art.array("faces")[...], np.int64)
+    )
     return CalibratedObject(mesh_m=mesh, kappa=float(art.attrs["kappa"]), artifact=art)
 
 

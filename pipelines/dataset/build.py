@@ -52,10 +52,13 @@ def _worker_episode(args: tuple[np.ndarray, np.ndarray, np.ndarray]) -> FrameBlo
 
 def _episode_blocks(scene: Scene, q: np.ndarray, poses: np.ndarray, valid: np.ndarray) -> FrameBlock:
     """One episode's outputs, computed chunk by chunk (in a worker process)."""
-    blocks = [compute_frames(scene, q[s:s + CHUNK_FRAMES], poses[s:s + CHUNK_FRAMES], valid[s:s + CHUNK_FRAMES])
-              for s in range(0, len(q), CHUNK_FRAMES)]
-    return FrameBlock(*(np.concatenate([getattr(b, k) for b in blocks]) for k in
-                        ("point_cloud", "hand_eta", "prox", "valid")))
+    blocks = [
+        compute_frames(scene, q[s : s + CHUNK_FRAMES], poses[s : s + CHUNK_FRAMES], valid[s : s + CHUNK_FRAMES])
+        for s in range(0, len(q), CHUNK_FRAMES)
+    ]
+    return FrameBlock(
+        *(np.concatenate([getattr(b, k) for b in blocks]) for k in ("point_cloud", "hand_eta", "prox", "valid"))
+    )
 
 
 @dataclass(frozen=True)
@@ -71,8 +74,13 @@ class BuildOutcome:
 FramesProgress = Callable[[int, int, int, int, float], None]
 
 
-def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progress: Progress | None = None,
-                      frames_progress: FramesProgress | None = None) -> BuildOutcome:
+def run_build_dataset(
+    req: BuildRequest,
+    out: Path,
+    force: bool = False,
+    progress: Progress | None = None,
+    frames_progress: FramesProgress | None = None,
+) -> BuildOutcome:
     """Run the build-dataset step; does nothing when ``out`` is up to date (unless ``force``).
 
     ``frames_progress(episode, episodes, done, frames, frames_per_s)`` is called after every chunk
@@ -99,8 +107,10 @@ def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progres
     if plan.up_to_date:
         return BuildOutcome(out, True)
     if req.regions is None:
-        say("regions derived from the link tree: " + ", ".join(
-            f"{n} ({c} pts)" for n, c in zip(scene.regions.names, scene.regions.sizes, strict=True)))
+        say(
+            "regions derived from the link tree: "
+            + ", ".join(f"{n} ({c} pts)" for n, c in zip(scene.regions.names, scene.regions.sizes, strict=True))
+        )
 
     ends = episodes_art.array("meta/episode_ends")[...]
     total = int(ends[-1]) if len(ends) else 0
@@ -110,20 +120,27 @@ def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progres
     chunk = min(CHUNK_FRAMES, max(1, total))
     start_time = time.perf_counter()
     with ArtifactWriter(plan, zarr_format=req.zarr_format) as w:
-        cloud = w.create("data/point_cloud", (total, n_points, 3), np.float32, (chunk, n_points, 3), units="m",
-                         frame="base")
+        cloud = w.create(
+            "data/point_cloud", (total, n_points, 3), np.float32, (chunk, n_points, 3), units="m", frame="base"
+        )
         eta_arr = w.create("data/hand_eta", (total, n_hand), np.float32, (chunk, n_hand))
         prox_arr = w.create("data/prox", (total, K), np.float32, (chunk, K))
         traj_arr = w.create("data/traj", (total,), np.uint8, (chunk,))
         valid_arr = w.create("data/valid", (total,), bool, (chunk,), fill_value=False)
-        src = {k: episodes_art.array(f"data/{k}") for k in ("timestamp", "joint_pos", "action", "object_pose",
-                                                              "pose_valid")}
-        for name, key, units in (("data/timestamp", "timestamp", "s"), ("data/state", "joint_pos", None),
-                                 ("data/action", "action", None), ("data/object_pose", "object_pose", "m")):
+        src = {
+            k: episodes_art.array(f"data/{k}")
+            for k in ("timestamp", "joint_pos", "action", "object_pose", "pose_valid")
+        }
+        for name, key, units in (
+            ("data/timestamp", "timestamp", "s"),
+            ("data/state", "joint_pos", None),
+            ("data/action", "action", None),
+            ("data/object_pose", "object_pose", "m"),
+        ):
             a = src[key]
             dst = w.create(name, a.shape, a.dtype, (chunk, *a.shape[1:]), **({"units": units} if units else {}))
             for s in range(0, total, chunk):
-                dst[s:s + chunk] = a[s:s + chunk]
+                dst[s : s + chunk] = a[s : s + chunk]
         bounds = [(0 if e == 0 else int(ends[e - 1]), int(ends[e])) for e in range(len(ends))]
 
         def write_block(start: int, block: FrameBlock) -> None:
@@ -146,8 +163,12 @@ def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progres
 
         if req.workers > 1:  # whole episodes per worker process; each holds one episode's outputs
             # spawn, not fork: torch and open3d hold thread pools that a forked child would inherit locked
-            with ProcessPoolExecutor(req.workers, mp_context=multiprocessing.get_context("spawn"),
-                                     initializer=_worker_init, initargs=(req, joint_names, tracked)) as pool:
+            with ProcessPoolExecutor(
+                req.workers,
+                mp_context=multiprocessing.get_context("spawn"),
+                initializer=_worker_init,
+                initargs=(req, joint_names, tracked),
+            ) as pool:
                 results = pool.map(_worker_episode, (episode_inputs(a, b) for a, b in bounds))
                 for e, ((a, b), block) in enumerate(zip(bounds, results, strict=True)):
                     write_block(a, block)
@@ -166,15 +187,26 @@ def run_build_dataset(req: BuildRequest, out: Path, force: bool = False, progres
         w.array("meta/hand_region", scene.regions.index.astype(np.int32))
         w.array("meta/region_sizes", scene.regions.sizes.astype(np.int64))
         w.array("meta/hand_points_link", scene.samples.points.astype(np.float32), units="m", frame="link")
-        w.group_attrs("meta", region_names=scene.regions.names, joint_names=joint_names,
-                      action_names=list(meta["action_names"]), link_names=scene.links, object_names=tracked,
-                      goal_names=list(req.goals),
-                      episodes=[{"source": e.get("source"), "digest": e.get("digest")} for e in meta["episodes"]])
+        w.group_attrs(
+            "meta",
+            region_names=scene.regions.names,
+            joint_names=joint_names,
+            action_names=list(meta["action_names"]),
+            link_names=scene.links,
+            object_names=tracked,
+            goal_names=list(req.goals),
+            episodes=[{"source": e.get("source"), "digest": e.get("digest")} for e in meta["episodes"]],
+        )
         valid_all = valid_arr[...]
         traj_all = traj_arr[...]
-        w.attrs(sigma=req.sigma_m, tau_palm=req.tau_palm, frames=total, episodes=len(ends),
-                invalid_frames=int(np.sum(~valid_all)),
-                contact_fraction=float(traj_all[valid_all].mean()) if valid_all.any() else 0.0)
+        w.attrs(
+            sigma=req.sigma_m,
+            tau_palm=req.tau_palm,
+            frames=total,
+            episodes=len(ends),
+            invalid_frames=int(np.sum(~valid_all)),
+            contact_fraction=float(traj_all[valid_all].mean()) if valid_all.any() else 0.0,
+        )
     seconds = time.perf_counter() - start_time
     return BuildOutcome(out, False, total, seconds, scene.regions.names, req.regions is None)
 
@@ -198,14 +230,13 @@ def relabel(dataset: Path, tau: float, out: Path, force: bool = False) -> BuildO
             dst = w.create(name, arr.shape, arr.dtype, tuple(arr.chunks), **arr.attrs.asdict())
             step = arr.chunks[0] if arr.ndim else 1
             for s in range(0, arr.shape[0] if arr.ndim else 1, step):
-                block = arr[s:s + step]
+                block = arr[s : s + step]
                 if name == "data/traj":
-                    block = phase_label(art.array("data/prox")[s:s + step], palm, sizes, tau)
-                dst[s:s + step] = block
+                    block = phase_label(art.array("data/prox")[s : s + step], palm, sizes, tau)
+                dst[s : s + step] = block
         for gname in ("meta",):
             w.group_attrs(gname, **art.root[gname].attrs.asdict())
         valid = art.array("data/valid")[...]
         traj = phase_label(art.array("data/prox")[...], palm, sizes, tau)
-        w.attrs(**{**art.attrs, "tau_palm": tau,
-                   "contact_fraction": float(traj[valid].mean()) if valid.any() else 0.0})
+        w.attrs(**{**art.attrs, "tau_palm": tau, "contact_fraction": float(traj[valid].mean()) if valid.any() else 0.0})
     return BuildOutcome(out, False, int(art.array("data/traj").shape[0]), time.perf_counter() - start, names)

@@ -35,7 +35,7 @@ class Scene:
     object_names: list[str]
     joint_names: list[str]
     prox: ProximityConfig
-    contact_objects: np.ndarray     # indices of the tracked objects that proximity measures (not the goals)
+    contact_objects: np.ndarray  # indices of the tracked objects that proximity measures (not the goals)
 
 
 def match_objects(req: BuildRequest, tracked: list[str]) -> list[Path]:
@@ -46,15 +46,17 @@ def match_objects(req: BuildRequest, tracked: list[str]) -> list[Path]:
     if named:
         unknown = sorted(set(named) - set(tracked))
         if unknown:
-            raise PdxError(f"--object: {', '.join(unknown)} not tracked in {req.episodes} (tracked: "
-                           f"{', '.join(tracked)})")
+            raise PdxError(
+                f"--object: {', '.join(unknown)} not tracked in {req.episodes} (tracked: {', '.join(tracked)})"
+            )
         lacking = [n for n in tracked if n not in named]
         if lacking:
             raise PdxError(f"--object: no calibrated object for tracked {', '.join(lacking)}")
         return [named[n] for n in tracked]
     if len(positional) != len(tracked):
-        raise PdxError(f"--object: {len(positional)} given, but {req.episodes} tracks {len(tracked)} "
-                       f"({', '.join(tracked)})")
+        raise PdxError(
+            f"--object: {len(positional)} given, but {req.episodes} tracks {len(tracked)} ({', '.join(tracked)})"
+        )
     return positional
 
 
@@ -80,26 +82,36 @@ def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str], q
     fields = []
     for o, (name, path) in enumerate(zip(tracked, match_objects(req, tracked), strict=True)):
         obj = load_calibrated_object(path)
-        fields.append(ObjectField(obj.mesh_m, req.object_points, req.seed + 1 + o, req.inside_test, name,
-                                  query_threads))
+        fields.append(
+            ObjectField(obj.mesh_m, req.object_points, req.seed + 1 + o, req.inside_test, name, query_threads)
+        )
     contact = np.array([o for o, n in enumerate(tracked) if n not in req.goals], dtype=np.int64)
-    return Scene(hand, links, samples, regions, fields, tracked, joint_names,
-                 ProximityConfig(sigma_m=req.sigma_m, inside_test=req.inside_test), contact)
+    return Scene(
+        hand,
+        links,
+        samples,
+        regions,
+        fields,
+        tracked,
+        joint_names,
+        ProximityConfig(sigma_m=req.sigma_m, inside_test=req.inside_test),
+        contact,
+    )
 
 
 @dataclass
 class FrameBlock:
     """Per-frame outputs for a block of frames."""
 
-    point_cloud: np.ndarray   # (F, N, 3) float32
-    hand_eta: np.ndarray      # (F, N_h) float32
-    prox: np.ndarray          # (F, K) float32
-    valid: np.ndarray         # (F,) bool
+    point_cloud: np.ndarray  # (F, N, 3) float32
+    hand_eta: np.ndarray  # (F, N_h) float32
+    prox: np.ndarray  # (F, K) float32
+    valid: np.ndarray  # (F,) bool
 
 
 def hand_points_base(scene: Scene, joint_pos: np.ndarray) -> np.ndarray:
     """Hand samples (F, N_h, 3) in the base frame, float64, for joint values (F, J)."""
-    link_T = scene.hand.link_poses(scene.joint_names, joint_pos, scene.links)     # (F, L, 4, 4)
+    link_T = scene.hand.link_poses(scene.joint_names, joint_pos, scene.links)  # (F, L, 4, 4)
     out = np.empty((len(joint_pos), len(scene.samples.points), 3))
     for li in np.unique(scene.samples.link):
         sel = scene.samples.link == li
@@ -132,7 +144,7 @@ def scene_of_dataset(dataset: Artifact) -> Scene:
     from its lineage (through ``pdx label``'s relabelled copies) and checked against the stored hand samples;
     a PdxError naming a missing input."""
     roles = {i.role: Path(i.path) for i in dataset.meta.inputs}
-    if "hand" not in roles and "dataset" in roles:       # a relabelled dataset: the scene of its source
+    if "hand" not in roles and "dataset" in roles:  # a relabelled dataset: the scene of its source
         if not roles["dataset"].exists():
             raise input_error(roles["dataset"], f"the source dataset of {dataset.path} is missing")
         return scene_of_dataset(open_artifact(roles["dataset"], DATASET))
@@ -140,25 +152,39 @@ def scene_of_dataset(dataset: Artifact) -> Scene:
         raise input_error(dataset.path, "the dataset's lineage names no hand model")
     for role in ["hand"] + [r for r in roles if r.startswith("object[")]:
         if not roles[role].exists():
-            raise input_error(roles[role], f"the dataset's {role} input is missing (run from the folder "
-                                           "build-dataset ran in)")
+            raise input_error(
+                roles[role], f"the dataset's {role} input is missing (run from the folder build-dataset ran in)"
+            )
     p = dataset.meta.params
-    objects = tuple((r[len("object["):-1], path) for r, path in roles.items() if r.startswith("object["))
-    req = BuildRequest(episodes=roles["episodes"], objects=objects, hand=roles["hand"], regions=roles.get("regions"),
-                       sigma_m=p["sigma_m"], tau_palm=p["tau_palm"], hand_points=p["hand_points"],
-                       object_points=p["object_points"], geometry=p["geometry"], hand_root=p["hand_root"],
-                       inside_test=p["inside_test"], seed=p["seed"], goals=tuple(p.get("goals", ())))
+    objects = tuple((r[len("object[") : -1], path) for r, path in roles.items() if r.startswith("object["))
+    req = BuildRequest(
+        episodes=roles["episodes"],
+        objects=objects,
+        hand=roles["hand"],
+        regions=roles.get("regions"),
+        sigma_m=p["sigma_m"],
+        tau_palm=p["tau_palm"],
+        hand_points=p["hand_points"],
+        object_points=p["object_points"],
+        geometry=p["geometry"],
+        hand_root=p["hand_root"],
+        inside_test=p["inside_test"],
+        seed=p["seed"],
+        goals=tuple(p.get("goals", ())),
+    )
     meta = dataset.root["meta"].attrs
     scene = build_scene(req, list(meta["joint_names"]), list(meta["object_names"]))
     stored = dataset.array("meta/hand_points_link")[...]
     if stored.shape != scene.samples.points.shape or not np.allclose(stored, scene.samples.points, atol=1e-6):
-        raise input_error(roles["hand"], "hand samples differ from the ones the dataset was built with "
-                                         "(the hand model changed since)")
+        raise input_error(
+            roles["hand"], "hand samples differ from the ones the dataset was built with (the hand model changed since)"
+        )
     return scene
 
 
-def end_effector_shift(scene: Scene, joint_pos: np.ndarray, shift_m: float, rng: np.random.Generator,
-                       eps: float = 1e-4) -> tuple[np.ndarray, np.ndarray]:
+def end_effector_shift(
+    scene: Scene, joint_pos: np.ndarray, shift_m: float, rng: np.random.Generator, eps: float = 1e-4
+) -> tuple[np.ndarray, np.ndarray]:
     """Joint values (F, J) that move the palm's centroid by ``shift_m`` metres in a random direction (the
     least-norm joint change through the kinematics' numerical Jacobian) and the moved hand samples
     (F, N_h, 3), base frame: an end-effector deviation as the cloud and the joint state would show it."""
@@ -167,7 +193,7 @@ def end_effector_shift(scene: Scene, joint_pos: np.ndarray, shift_m: float, rng:
     nudged = joint_pos[:, None, :] + eps * np.eye(J)[None]
     both = hand_points_base(scene, np.concatenate([joint_pos, nudged.reshape(F * J, J)]))
     centre = both[:F, palm].mean(1)
-    jac = (both[F:, palm].mean(1).reshape(F, J, 3) - centre[:, None]) / eps        # (F, J, 3)
+    jac = (both[F:, palm].mean(1).reshape(F, J, 3) - centre[:, None]) / eps  # (F, J, 3)
     d = rng.normal(size=(F, 3))
     d *= shift_m / np.linalg.norm(d, axis=1, keepdims=True)
     dq = np.einsum("fji,fi->fj", np.linalg.pinv(np.swapaxes(jac, 1, 2)), d)

@@ -29,14 +29,21 @@ class BuildRequest:
     seed: int = 0
     workers: int = 1
     zarr_format: int = 3
-    goals: tuple[str, ...] = ()     # tracked objects that are goal markers: in the cloud, not in proximity
+    goals: tuple[str, ...] = ()  # tracked objects that are goal markers: in the cloud, not in proximity
 
     def params(self) -> dict[str, Any]:
         return {
-            "sigma_m": self.sigma_m, "tau_palm": self.tau_palm, "hand_points": self.hand_points,
-            "object_points": self.object_points, "geometry": self.geometry, "hand_root": self.hand_root,
-            "inside_test": self.inside_test, "seed": self.seed, "zarr_format": self.zarr_format,
-            "cutoff_sigmas": ProximityConfig().cutoff_sigmas, "goals": list(self.goals),
+            "sigma_m": self.sigma_m,
+            "tau_palm": self.tau_palm,
+            "hand_points": self.hand_points,
+            "object_points": self.object_points,
+            "geometry": self.geometry,
+            "hand_root": self.hand_root,
+            "inside_test": self.inside_test,
+            "seed": self.seed,
+            "zarr_format": self.zarr_format,
+            "cutoff_sigmas": ProximityConfig().cutoff_sigmas,
+            "goals": list(self.goals),
         }
 
     def check(self) -> None:

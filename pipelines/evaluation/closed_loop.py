@@ -61,12 +61,12 @@ class SimEvalConfig:
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     success: str = "steps"
     occlusion_s: list[float] = field(default_factory=lambda: [0.25, 0.5, 0.75])
-    occlusion_episodes: int | None = None     # default: all of the first seed's episodes
+    occlusion_episodes: int | None = None  # default: all of the first seed's episodes
     dream: bool = True
     tau_dyn: float | None = None
-    tau_rule: str = "ee-1cm"                  # as pdx eval's (docs/evaluation.md)
-    frames: int = 2                           # rollouts drawn as frame strips (needs rendering); 0: none
-    threads: int = 1                          # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
+    tau_rule: str = "ee-1cm"  # as pdx eval's (docs/evaluation.md)
+    frames: int = 2  # rollouts drawn as frame strips (needs rendering); 0: none
+    threads: int = 1  # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
@@ -78,8 +78,10 @@ class SimEvalConfig:
             raise PdxError(f"--success must be one of {', '.join(SUCCESS_RULES)}, got '{self.success}'")
         long = [d for d in self.occlusion_s if not 0 < d < spec.episode_steps * 0.01]
         if long:
-            raise PdxError(f"--occlusion {long[0]:g} s: must be positive and shorter than the {spec.name} episode "
-                           f"({spec.episode_steps * 0.01:g} s)")
+            raise PdxError(
+                f"--occlusion {long[0]:g} s: must be positive and shorter than the {spec.name} episode "
+                f"({spec.episode_steps * 0.01:g} s)"
+            )
         return spec
 
 
@@ -105,8 +107,9 @@ def scene_from_dataset(dataset: Artifact, task: str) -> Scene:
     sources = [str(e.get("source", "")) for e in dataset.root["meta"].attrs["episodes"]]
     if not all(s.startswith(f"sim:{task}:") for s in sources):
         other = next(s for s in sources if not s.startswith(f"sim:{task}:"))
-        raise input_error(dataset.path, f"the policy's dataset was not recorded in task {task} (episode source "
-                                        f"'{other}')")
+        raise input_error(
+            dataset.path, f"the policy's dataset was not recorded in task {task} (episode source '{other}')"
+        )
     return scene_of_dataset(dataset)
 
 
@@ -117,7 +120,7 @@ class Environment(Protocol):
     joint_names: list[str]
 
     @property
-    def dt(self) -> float: ...                      # control period, seconds
+    def dt(self) -> float: ...  # control period, seconds
 
     @property
     def episode_steps(self) -> int: ...
@@ -128,7 +131,7 @@ class Environment(Protocol):
 
     def step(self, targets: np.ndarray) -> bool: ...  # one control period towards joint targets; goal achieved?
 
-    def render(self) -> np.ndarray: ...             # RGB frame (H, W, 3)
+    def render(self) -> np.ndarray: ...  # RGB frame (H, W, 3)
 
     def close(self) -> None: ...
 
@@ -136,15 +139,22 @@ class Environment(Protocol):
 @dataclass
 class SimEpisode:
     rollout: Rollout
-    dream: np.ndarray          # (T,) bool
-    e_dyn: np.ndarray          # (T,)
-    onset: int | None          # first frame labelled contact
-    step_s: np.ndarray         # (T,) controller time per step
+    dream: np.ndarray  # (T,) bool
+    e_dyn: np.ndarray  # (T,)
+    onset: int | None  # first frame labelled contact
+    step_s: np.ndarray  # (T,) controller time per step
     images: list[np.ndarray] = field(default_factory=list)
 
 
-def sim_rollout(robot: Environment, scene: Scene, controller: DreamController, seed: int, tau_palm: float,
-                occlusion_frames: int = 0, render_every: int = 0) -> SimEpisode:
+def sim_rollout(
+    robot: Environment,
+    scene: Scene,
+    controller: DreamController,
+    seed: int,
+    tau_palm: float,
+    occlusion_frames: int = 0,
+    render_every: int = 0,
+) -> SimEpisode:
     """One closed-loop episode from ``robot.reset(seed)``; with ``occlusion_frames`` the object points freeze
     for that many frames from contact onset."""
     obs = robot.reset(seed)
@@ -181,9 +191,12 @@ def _check_robot(policy_art: Artifact, dataset: Artifact, robot: SimRobot) -> No
         if names != robot.joint_names:
             extra = sorted(set(names) - set(robot.joint_names))
             missing = sorted(set(robot.joint_names) - set(names))
-            raise input_error(policy_art.path, f"policy was trained on other {what}s than task {robot.spec.name} "
-                                               f"has (policy only: {extra or 'none'}; task only: {missing or 'none'}"
-                                               f"{'; same names, other order' if not extra and not missing else ''})")
+            raise input_error(
+                policy_art.path,
+                f"policy was trained on other {what}s than task {robot.spec.name} "
+                f"has (policy only: {extra or 'none'}; task only: {missing or 'none'}"
+                f"{'; same names, other order' if not extra and not missing else ''})",
+            )
 
 
 @dataclass
@@ -203,9 +216,15 @@ def _tau(policy: Stage2Policy, dataset: Artifact, scene: Scene, cfg: SimEvalConf
     return calibrate_tau_dyn(policy, data, dataset.array("meta/point_part")[...], ecfg, say, scene)
 
 
-def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path: Path | None = None,
-                 force: bool = False, progress: Progress | None = None,
-                 strips_dir: Path | None = None) -> SimEvalOutcome:
+def evaluate_sim(
+    policy_path: Path,
+    out: Path,
+    cfg: SimEvalConfig,
+    dataset_path: Path | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+    strips_dir: Path | None = None,
+) -> SimEvalOutcome:
     """Closed-loop evaluation of ``policy_path`` in ``cfg.task``; writes a ``sim-evaluation`` artifact."""
     say = progress or (lambda _m: None)
     spec = cfg.check()
@@ -216,8 +235,9 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
     dataset = open_artifact(dpath, DATASET)
     check_stage1_fits(pol_art, dataset, "policy")
     params = {"config": dataclasses.asdict(cfg)}
-    plan = plan_output(out, SIM_EVALUATION, params, [artifact_input("policy", pol_art),
-                                                      artifact_input("dataset", dataset)], force)
+    plan = plan_output(
+        out, SIM_EVALUATION, params, [artifact_input("policy", pol_art), artifact_input("dataset", dataset)], force
+    )
     if plan.up_to_date:
         return SimEvalOutcome(out, True, dict(open_artifact(out).attrs))
     scene = scene_from_dataset(dataset, spec.name)
@@ -267,10 +287,16 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
                     ep = sim_rollout(robot, scene, ctrl, env_seed(cfg.seeds[0], k), tau_palm, occlusion_frames=frames)
                     occ[di, mi, k] = ep.rollout.success(cfg.success, spec)
                     if ep.onset is not None:
-                        inside.append(float(ep.dream[ep.onset:ep.onset + frames].mean()))
-                occ_rows.append({"duration_s": d, "dream": dream, "success": float(occ[di, mi].mean()),
-                                 "occluded_episodes": len(inside),
-                                 "dream_fraction_during": float(np.mean(inside)) if inside else None})
+                        inside.append(float(ep.dream[ep.onset : ep.onset + frames].mean()))
+                occ_rows.append(
+                    {
+                        "duration_s": d,
+                        "dream": dream,
+                        "success": float(occ[di, mi].mean()),
+                        "occluded_episodes": len(inside),
+                        "dream_fraction_during": float(np.mean(inside)) if inside else None,
+                    }
+                )
             say(f"occlusion {d:g} s: success {occ[di, 0].mean():.0%} (Dream off) / {occ[di, 1].mean():.0%} (on)")
     finally:
         robot.close()
@@ -278,16 +304,26 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
     per_seed = success.mean(axis=1)
     steps = np.concatenate(step_times)
     headline = {
-        "task": spec.name, "variant": pol_art.attrs["variant"],
+        "task": spec.name,
+        "variant": pol_art.attrs["variant"],
         "label": evaluation_label(pol_art, EvalConfig(dream=cfg.dream)),
-        "success_rule": cfg.success, "episodes": E, "seeds": list(cfg.seeds),
-        "success_mean": float(per_seed.mean()), "success_std": float(per_seed.std()),
+        "success_rule": cfg.success,
+        "episodes": E,
+        "seeds": list(cfg.seeds),
+        "success_mean": float(per_seed.mean()),
+        "success_std": float(per_seed.std()),
         "success_per_seed": [float(x) for x in per_seed],
         f"success_mean_{other_rule}": float(success_other.mean(axis=1).mean()),
-        "goal_steps_mean": float(goal_steps.mean()), "dream_fraction": float(dream_frac.mean()),
-        "tau_dyn": _finite(tau), "tau_dyn_rule": cal.rule, "tau_dyn_percentile": _finite(cal.percentile),
-        "tau_dyn_object_1cm": _finite(cal.object_1cm), "tau_dyn_ee_1cm": _finite(cal.ee_1cm),
-        "occlusion": occ_rows, "wall_s": wall, "wall_s_per_episode": wall / (S * E),
+        "goal_steps_mean": float(goal_steps.mean()),
+        "dream_fraction": float(dream_frac.mean()),
+        "tau_dyn": _finite(tau),
+        "tau_dyn_rule": cal.rule,
+        "tau_dyn_percentile": _finite(cal.percentile),
+        "tau_dyn_object_1cm": _finite(cal.object_1cm),
+        "tau_dyn_ee_1cm": _finite(cal.ee_1cm),
+        "occlusion": occ_rows,
+        "wall_s": wall,
+        "wall_s_per_episode": wall / (S * E),
         "controller_step_ms_median": float(np.median(steps) * 1e3),
     }
     with ArtifactWriter(plan) as w:
@@ -310,10 +346,10 @@ def _write_strips(rollouts: list[tuple[int, bool, list[np.ndarray]]], folder: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for seed, ok, images in rollouts:
+
         def draw(p: Path, images: list[np.ndarray] = images, seed: int = seed, ok: bool = ok) -> None:
             fig, axes = plt.subplots(1, len(images), figsize=(1.3 * len(images), 1.6), layout="constrained")
             for i, (ax, img) in enumerate(zip(np.atleast_1d(axes), images, strict=True)):

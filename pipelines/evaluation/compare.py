@@ -27,9 +27,20 @@ from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim  # noqa
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
 from pipelines.evaluation.offline import EvalConfig, Progress, evaluate_offline  # noqa: E402
 
-COLUMNS = ("action_mse", "action_mse_hold", "action_mse_first", "action_mse_arm", "action_mse_hand", "phase_accuracy",
-           "idm_latent_mse", "fdm_copy_ratio", "latent_probe_rms_m", "occlusion_deviation_dream",
-           "occlusion_deviation_no_dream", "controller_hz")
+COLUMNS = (
+    "action_mse",
+    "action_mse_hold",
+    "action_mse_first",
+    "action_mse_arm",
+    "action_mse_hand",
+    "phase_accuracy",
+    "idm_latent_mse",
+    "fdm_copy_ratio",
+    "latent_probe_rms_m",
+    "occlusion_deviation_dream",
+    "occlusion_deviation_no_dream",
+    "controller_hz",
+)
 
 
 def row_values(attrs: dict[str, Any]) -> dict[str, float]:
@@ -58,8 +69,14 @@ def dataset_of(policies: list[Path]) -> Path:
     return Path(paths.pop())
 
 
-def compare(policies: list[Path], dataset: Path | None, out_dir: Path, cfg: EvalConfig, force: bool = False,
-            progress: Progress | None = None) -> tuple[list[dict[str, Any]], list[Path]]:
+def compare(
+    policies: list[Path],
+    dataset: Path | None,
+    out_dir: Path,
+    cfg: EvalConfig,
+    force: bool = False,
+    progress: Progress | None = None,
+) -> tuple[list[dict[str, Any]], list[Path]]:
     """Evaluate every policy and write the table; returns the rows and the files written."""
     if not policies:
         raise PdxError("--compare: name at least one policy artifact")
@@ -75,9 +92,16 @@ def compare(policies: list[Path], dataset: Path | None, out_dir: Path, cfg: Eval
         outcome = evaluate_offline(policy, dataset, out_dir / f"{name}.zarr", cfg, force=force, progress=progress)
         per_variant.setdefault(str(outcome.headline["label"]), []).append(row_values(outcome.headline))
     rows = _rows(per_variant, COLUMNS)
-    files = [_write_tables(rows, out_dir, COLUMNS),
-             _bar_chart(rows, out_dir / "table.png", "action_mse", "action MSE (chunk, robot units²)",
-                        "policy variants on the same episodes")]
+    files = [
+        _write_tables(rows, out_dir, COLUMNS),
+        _bar_chart(
+            rows,
+            out_dir / "table.png",
+            "action_mse",
+            "action MSE (chunk, robot units²)",
+            "policy variants on the same episodes",
+        ),
+    ]
     return rows, files
 
 
@@ -94,8 +118,14 @@ def _rows(per_variant: dict[str, list[dict[str, float]]], columns: tuple[str, ..
     return rows
 
 
-SIM_COLUMNS = ("success", "success_other_rule", "occlusion_success_dream", "occlusion_success_no_dream",
-               "dream_fraction", "controller_step_ms")
+SIM_COLUMNS = (
+    "success",
+    "success_other_rule",
+    "occlusion_success_dream",
+    "occlusion_success_no_dream",
+    "dream_fraction",
+    "controller_step_ms",
+)
 
 
 def sim_row_values(attrs: dict[str, Any]) -> dict[str, float]:
@@ -107,14 +137,20 @@ def sim_row_values(attrs: dict[str, Any]) -> dict[str, float]:
         return 100.0 * float(np.mean(v)) if v else float("nan")
 
     other = next(k for k in attrs if k.startswith("success_mean_"))
-    return {"success": 100.0 * attrs["success_mean"], "success_seed_std": 100.0 * attrs["success_std"],
-            "success_other_rule": 100.0 * attrs[other], "occlusion_success_dream": occ_mean(True),
-            "occlusion_success_no_dream": occ_mean(False), "dream_fraction": attrs["dream_fraction"],
-            "controller_step_ms": attrs["controller_step_ms_median"]}
+    return {
+        "success": 100.0 * attrs["success_mean"],
+        "success_seed_std": 100.0 * attrs["success_std"],
+        "success_other_rule": 100.0 * attrs[other],
+        "occlusion_success_dream": occ_mean(True),
+        "occlusion_success_no_dream": occ_mean(False),
+        "dream_fraction": attrs["dream_fraction"],
+        "controller_step_ms": attrs["controller_step_ms_median"],
+    }
 
 
-def compare_sim(policies: list[Path], out_dir: Path, cfg: SimEvalConfig, force: bool = False,
-                progress: Progress | None = None) -> tuple[list[dict[str, Any]], list[Path]]:
+def compare_sim(
+    policies: list[Path], out_dir: Path, cfg: SimEvalConfig, force: bool = False, progress: Progress | None = None
+) -> tuple[list[dict[str, Any]], list[Path]]:
     """Closed-loop evaluation of every policy in ``cfg.task`` and one table: success mean ± std over the
     seeds (one policy per label) or over the policies sharing a label; frame strips per policy."""
     if not policies:
@@ -127,21 +163,35 @@ def compare_sim(policies: list[Path], out_dir: Path, cfg: SimEvalConfig, force: 
     for policy, name in zip(policies, names, strict=True):
         if progress:
             progress(f"evaluating {policy} in {cfg.task}")
-        outcome = evaluate_sim(policy, out_dir / f"{name}.zarr", cfg, force=force, progress=progress,
-                               strips_dir=out_dir / f"{name}_frames" if cfg.frames > 0 else None)
+        outcome = evaluate_sim(
+            policy,
+            out_dir / f"{name}.zarr",
+            cfg,
+            force=force,
+            progress=progress,
+            strips_dir=out_dir / f"{name}_frames" if cfg.frames > 0 else None,
+        )
         per_variant.setdefault(str(outcome.headline["label"]), []).append(sim_row_values(outcome.headline))
     rows = _rows(per_variant, SIM_COLUMNS)
     for r, values in zip(rows, per_variant.values(), strict=True):
-        if r["artifacts"] == 1:   # one policy: the spread is over its evaluation seeds
+        if r["artifacts"] == 1:  # one policy: the spread is over its evaluation seeds
             r["success_std"] = values[0]["success_seed_std"]
-    files = [_write_tables(rows, out_dir, SIM_COLUMNS, always_std=("success",)),
-             _bar_chart(rows, out_dir / "table.png", "success", f"success (%), {cfg.task}",
-                        f"closed loop, {cfg.episodes} episodes × {len(cfg.seeds)} seeds")]
+    files = [
+        _write_tables(rows, out_dir, SIM_COLUMNS, always_std=("success",)),
+        _bar_chart(
+            rows,
+            out_dir / "table.png",
+            "success",
+            f"success (%), {cfg.task}",
+            f"closed loop, {cfg.episodes} episodes × {len(cfg.seeds)} seeds",
+        ),
+    ]
     return rows, files
 
 
-def _write_tables(rows: list[dict[str, Any]], out_dir: Path, columns: tuple[str, ...],
-                  always_std: tuple[str, ...] = ()) -> Path:
+def _write_tables(
+    rows: list[dict[str, Any]], out_dir: Path, columns: tuple[str, ...], always_std: tuple[str, ...] = ()
+) -> Path:
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()

@@ -48,12 +48,12 @@ NORMAL, DREAM = "normal", "dream"
 class ControllerStep:
     """What one control frame did (times in seconds)."""
 
-    action: np.ndarray                  # (A,) robot units
-    mode: str                           # "normal" or "dream"
-    e_dyn: float                        # NaN when no prediction existed (first frame, no FDM)
-    p_int: float                        # p^int of this frame's z^in (NaN for variants without the gate)
+    action: np.ndarray  # (A,) robot units
+    mode: str  # "normal" or "dream"
+    e_dyn: float  # NaN when no prediction existed (first frame, no FDM)
+    p_int: float  # p^int of this frame's z^in (NaN for variants without the gate)
     gate: float
-    plan: np.ndarray | None             # (T_a, A) the chunk planned this frame, None when none was planned
+    plan: np.ndarray | None  # (T_a, A) the chunk planned this frame, None when none was planned
     attention_obs: float | None = None
     attention_prox: float | None = None
     timings: dict[str, float] = field(default_factory=dict)
@@ -63,8 +63,15 @@ class DreamController:
     """Algorithm 1 around a trained policy; ``step(cloud, state)`` once per control frame. It is a
     :class:`~pipelines.learning.policy.Policy`: ``select_action(observation)`` is ``step(...).action``."""
 
-    def __init__(self, policy: Stage2Policy, tau_dyn: float, dream: bool = True, device: str = "cpu",
-                 seed: int = 0, attention: bool = False) -> None:
+    def __init__(
+        self,
+        policy: Stage2Policy,
+        tau_dyn: float,
+        dream: bool = True,
+        device: str = "cpu",
+        seed: int = 0,
+        attention: bool = False,
+    ) -> None:
         self.runner = PolicyRunner(policy, device, seed)
         self.policy = self.runner.policy
         self.device = self.runner.device
@@ -102,7 +109,7 @@ class DreamController:
         actions = history.get("action")
         out = None
         for t, (cloud, state) in enumerate(zip(history["point_cloud"], history["state"], strict=True)):
-            self._plan = []         # plan at every frame: the chunk of the last one is returned
+            self._plan = []  # plan at every frame: the chunk of the last one is returned
             out = self.step(cloud, state, None if actions is None or t == 0 else actions[t - 1])
         if out is None:
             raise PdxError("predict_action_chunk: the history holds no frame")
@@ -117,8 +124,7 @@ class DreamController:
     def _fdm(self, z: torch.Tensor, action: np.ndarray) -> torch.Tensor:
         """One-step FDM predictions (B, D) from latents (B, D) under the same executed action."""
         fdm = self.stage1.fdm
-        a = self.stage1.normalizer.normalize("action", torch.as_tensor(action, dtype=torch.float32,
-                                                                       device=self.device))
+        a = self.stage1.normalizer.normalize("action", torch.as_tensor(action, dtype=torch.float32, device=self.device))
         actions = torch.zeros(len(z), fdm.horizon, a.shape[-1], device=self.device)
         actions[:, 0] = a
         return fdm.predict(z, actions, torch.ones(len(z), dtype=torch.long, device=self.device))
@@ -136,8 +142,9 @@ class DreamController:
         if self.has_fdm and self._last_z_in is not None and self._last_action is not None:
             t1 = time.perf_counter()
             if self.mode == DREAM:
-                check, self._predicted = self._fdm(torch.stack([self._last_z_obs, self._last_z_in]),
-                                                   self._last_action).unbind()
+                check, self._predicted = self._fdm(
+                    torch.stack([self._last_z_obs, self._last_z_in]), self._last_action
+                ).unbind()
             else:
                 check = self._predicted = self._fdm(self._last_z_obs[None], self._last_action)[0]
             t["fdm"] = time.perf_counter() - t1
@@ -170,11 +177,16 @@ class DreamController:
         plan = None
         if not self._plan:
             t1 = time.perf_counter()
-            z_prox = self.policy.with_future_proximity(self._history(self._z_prox), z_in[None]) \
-                if self._z_prox else None
-            out = self.runner.act(self._history(self._z_in), z_prox, self.attention,
-                                  self._history(self._states),
-                                  self._history(self._geometry) if self._geometry else None)
+            z_prox = (
+                self.policy.with_future_proximity(self._history(self._z_prox), z_in[None]) if self._z_prox else None
+            )
+            out = self.runner.act(
+                self._history(self._z_in),
+                z_prox,
+                self.attention,
+                self._history(self._states),
+                self._history(self._geometry) if self._geometry else None,
+            )
             t["policy"] = time.perf_counter() - t1
             plan = out.actions
             self._plan = list(out.actions)

@@ -20,7 +20,7 @@ import torch
 
 from pipelines.learning.stage1 import Stage1Model
 
-RIDGE = 1e-3      # ridge strength, relative to the mean eigenvalue of the latents' Gram matrix
+RIDGE = 1e-3  # ridge strength, relative to the mean eigenvalue of the latents' Gram matrix
 
 
 def successor_pairs(frames: np.ndarray, bounds: list[tuple[int, int]], valid: np.ndarray, k: int) -> np.ndarray:
@@ -28,7 +28,7 @@ def successor_pairs(frames: np.ndarray, bounds: list[tuple[int, int]], valid: np
     out = []
     for s, e in bounds:
         for t in frames[(frames >= s) & (frames < e - k)]:
-            if valid[t:t + k + 1].all():
+            if valid[t : t + k + 1].all():
                 out.append(t)
     return np.asarray(out, dtype=np.int64)
 
@@ -42,8 +42,9 @@ def _one_step(stage1: Stage1Model, z: torch.Tensor, actions: torch.Tensor) -> to
 
 
 @torch.no_grad()
-def fdm_copy_ratio(stage1: Stage1Model, z: torch.Tensor, actions: np.ndarray, starts: np.ndarray, k: int
-                   ) -> tuple[float, float]:
+def fdm_copy_ratio(
+    stage1: Stage1Model, z: torch.Tensor, actions: np.ndarray, starts: np.ndarray, k: int
+) -> tuple[float, float]:
     """(mean ||z_{t+k} - FDM^k(z_t, a_t..a_{t+k-1})||², mean ||z_{t+k} - z_t||²) over ``starts``: the FDM
     rolled forward k one-step predictions (the Dream chain) and "nothing changes"."""
     if len(starts) == 0:
@@ -65,16 +66,18 @@ def idm_dream_latents(stage1: Stage1Model, z: torch.Tensor, actions: np.ndarray,
     return stage1.idm(_one_step(stage1, z[idx], a), z[idx])
 
 
-def palm_offsets(clouds: np.ndarray, point_part: np.ndarray, hand_region: np.ndarray, palm_regions: np.ndarray
-                 ) -> np.ndarray:
+def palm_offsets(
+    clouds: np.ndarray, point_part: np.ndarray, hand_region: np.ndarray, palm_regions: np.ndarray
+) -> np.ndarray:
     """The first object's centroid minus the palm points' centroid, (F, 3) metres, base frame."""
     hand = np.flatnonzero(point_part >= 0)
     palm = hand[np.isin(hand_region, palm_regions)]
     return clouds[:, point_part == -1].mean(1) - clouds[:, palm].mean(1)
 
 
-def ridge_probe_rms(x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray
-                    ) -> tuple[float, float]:
+def ridge_probe_rms(
+    x_train: np.ndarray, y_train: np.ndarray, x_test: np.ndarray, y_test: np.ndarray
+) -> tuple[float, float]:
     """(RMS error of a ridge regression x -> y fitted on train, scored on test; RMS of test around the train
     mean, the baseline). Rows with a non-finite value are left out."""
     ok_tr = np.isfinite(x_train).all(1) & np.isfinite(y_train).all(1)

@@ -32,8 +32,12 @@ def binary_scores(pred: np.ndarray, truth: np.ndarray) -> dict[str, float]:
     precision = tp / (tp + fp) if tp + fp else float("nan")
     recall = tp / (tp + fn) if tp + fn else float("nan")
     f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else float("nan")
-    return {"accuracy": float((p == t).mean()) if len(p) else float("nan"), "precision": precision,
-            "recall": recall, "f1": f1}
+    return {
+        "accuracy": float((p == t).mean()) if len(p) else float("nan"),
+        "precision": precision,
+        "recall": recall,
+        "f1": f1,
+    }
 
 
 def onset(flags: np.ndarray) -> int | None:
@@ -63,4 +67,5 @@ def percentiles(values: np.ndarray, qs: tuple[float, ...] = (50, 90, 99)) -> dic
     v = np.asarray(values, np.float64)
     v = v[np.isfinite(v)]
     return {f"p{q:g}": float(np.percentile(v, q)) if len(v) else float("nan") for q in qs} | {
-        "max": float(v.max()) if len(v) else float("nan")}
+        "max": float(v.max()) if len(v) else float("nan")
+    }

@@ -62,16 +62,16 @@ Progress = Callable[[str], None]
 class EvalConfig:
     split: str = "val"
     occlusion_s: list[float] = field(default_factory=lambda: [2.0, 4.0, 6.0])
-    occlusion_mode: str = "freeze"      # freeze: object points keep their last seen pose; remove: NaN, invalid
-    recovery_s: float = 1.0             # window after an occlusion in which recovery is measured
-    deviation_threshold: float = 0.05   # action deviation (robot units, L2 over joints) that counts as "off"
-    tau_rule: str = "ee-1cm"            # how tau_dyn is calibrated (TAU_RULES; docs/evaluation.md)
-    tau_percentile: float = 99.0        # percentile of clean e^dyn (rule "percentile-object")
-    tau_shift_m: float = 0.01           # the deviation the 1 cm rules apply, metres
-    tau_dyn: float | None = None        # fixed threshold instead of the calibration
-    arm_joints: int | None = None       # leading action features of the arm (default: from the action names)
-    dream: bool = True                  # False: the main runs never dream (the seed's "w/o closed-loop")
-    dream_horizon_s: float = 0.25       # the FDM's rolled-forward error is also judged over this horizon
+    occlusion_mode: str = "freeze"  # freeze: object points keep their last seen pose; remove: NaN, invalid
+    recovery_s: float = 1.0  # window after an occlusion in which recovery is measured
+    deviation_threshold: float = 0.05  # action deviation (robot units, L2 over joints) that counts as "off"
+    tau_rule: str = "ee-1cm"  # how tau_dyn is calibrated (TAU_RULES; docs/evaluation.md)
+    tau_percentile: float = 99.0  # percentile of clean e^dyn (rule "percentile-object")
+    tau_shift_m: float = 0.01  # the deviation the 1 cm rules apply, metres
+    tau_dyn: float | None = None  # fixed threshold instead of the calibration
+    arm_joints: int | None = None  # leading action features of the arm (default: from the action names)
+    dream: bool = True  # False: the main runs never dream (the seed's "w/o closed-loop")
+    dream_horizon_s: float = 0.25  # the FDM's rolled-forward error is also judged over this horizon
     seed: int = 0
 
 
@@ -79,11 +79,11 @@ class EvalConfig:
 class EpisodeRun:
     """Per-frame record of one controller pass over one episode."""
 
-    actions: np.ndarray                 # (L, A)
-    e_dyn: np.ndarray                   # (L,)
-    dream: np.ndarray                   # (L,) bool
-    p_int: np.ndarray                   # (L,)
-    attention_prox: np.ndarray          # (L,) share of cross-attention on proximity tokens (NaN when not planned)
+    actions: np.ndarray  # (L, A)
+    e_dyn: np.ndarray  # (L,)
+    dream: np.ndarray  # (L,) bool
+    p_int: np.ndarray  # (L,)
+    attention_prox: np.ndarray  # (L,) share of cross-attention on proximity tokens (NaN when not planned)
     plans: list[tuple[int, np.ndarray]]  # (frame, chunk (T_a, A))
     timings: dict[str, list[float]]
 
@@ -91,8 +91,15 @@ class EpisodeRun:
 def _run(controller: DreamController, clouds: np.ndarray, states: np.ndarray, expert: np.ndarray) -> EpisodeRun:
     controller.reset()
     L = len(clouds)
-    rec = EpisodeRun(np.zeros((L, expert.shape[1]), np.float32), np.full(L, np.nan), np.zeros(L, bool),
-                     np.full(L, np.nan), np.full(L, np.nan), [], {})
+    rec = EpisodeRun(
+        np.zeros((L, expert.shape[1]), np.float32),
+        np.full(L, np.nan),
+        np.zeros(L, bool),
+        np.full(L, np.nan),
+        np.full(L, np.nan),
+        [],
+        {},
+    )
     for t in range(L):
         s = controller.step(clouds[t], states[t], executed=expert[t - 1] if t else None)
         rec.actions[t], rec.e_dyn[t], rec.dream[t], rec.p_int[t] = s.action, s.e_dyn, s.mode == DREAM, s.p_int
@@ -107,8 +114,9 @@ def _run(controller: DreamController, clouds: np.ndarray, states: np.ndarray, ex
     return rec
 
 
-def occlude(clouds: np.ndarray, valid: np.ndarray, point_part: np.ndarray, start: int, stop: int,
-            mode: str) -> tuple[np.ndarray, np.ndarray]:
+def occlude(
+    clouds: np.ndarray, valid: np.ndarray, point_part: np.ndarray, start: int, stop: int, mode: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Clouds and validity with the object points of frames [start, stop) frozen at frame start - 1
     (``freeze``) or removed (``remove``: NaN, frame invalid)."""
     out, ok = clouds.copy(), valid.copy()
@@ -137,9 +145,11 @@ def check_policy_fits(policy_art: Artifact, policy: Stage2Policy, dataset: Artif
     if len(bad):
         names = dataset_names(dataset).get("action_names", [])
         name = names[bad[0]] if bad[0] < len(names) else f"#{bad[0]}"
-        raise PdxError(f"{dataset.path}: action '{name}' spans [{actions[:, bad[0]].min():.3g}, "
-                       f"{actions[:, bad[0]].max():.3g}] but the policy's normaliser was fitted on "
-                       f"[{lo[bad[0]]:.3g}, {hi[bad[0]]:.3g}] (other units or another robot?)")
+        raise PdxError(
+            f"{dataset.path}: action '{name}' spans [{actions[:, bad[0]].min():.3g}, "
+            f"{actions[:, bad[0]].max():.3g}] but the policy's normaliser was fitted on "
+            f"[{lo[bad[0]]:.3g}, {hi[bad[0]]:.3g}] (other units or another robot?)"
+        )
 
 
 def _finite_or_none(value: Any) -> Any:
@@ -181,8 +191,15 @@ class EvalOutcome:
     headline: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
-def _tau_from_shift(policy: Stage2Policy, clouds: np.ndarray, states: np.ndarray, valid: np.ndarray,
-                    point_part: np.ndarray, shift: float, rng: np.random.Generator) -> np.ndarray:
+def _tau_from_shift(
+    policy: Stage2Policy,
+    clouds: np.ndarray,
+    states: np.ndarray,
+    valid: np.ndarray,
+    point_part: np.ndarray,
+    shift: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """||E(P with the object moved by ``shift`` metres) - E(P)|| of valid frames: the latent size of a deviation."""
     idx = np.flatnonzero(valid)
     if len(idx) == 0:
@@ -199,11 +216,18 @@ def _tau_from_shift(policy: Stage2Policy, clouds: np.ndarray, states: np.ndarray
 
 
 TAU_RULES = ("ee-1cm", "percentile-object")
-EE_FRAMES = 64      # frames per episode the end-effector rule perturbs (evenly spaced)
+EE_FRAMES = 64  # frames per episode the end-effector rule perturbs (evenly spaced)
 
 
-def _tau_from_ee_shift(policy: Stage2Policy, scene: Scene, clouds: np.ndarray, states: np.ndarray,
-                       valid: np.ndarray, shift: float, rng: np.random.Generator) -> np.ndarray:
+def _tau_from_ee_shift(
+    policy: Stage2Policy,
+    scene: Scene,
+    clouds: np.ndarray,
+    states: np.ndarray,
+    valid: np.ndarray,
+    shift: float,
+    rng: np.random.Generator,
+) -> np.ndarray:
     """||E(P', q') - E(P, q)|| for the hand moved ``shift`` metres through the kinematics (q' the joints,
     P' the cloud with the hand samples at q'): the latent size of an end-effector deviation."""
     idx = np.flatnonzero(valid)
@@ -212,10 +236,11 @@ def _tau_from_ee_shift(policy: Stage2Policy, scene: Scene, clouds: np.ndarray, s
         return np.zeros(0)
     q, hand = end_effector_shift(scene, states[idx].astype(np.float64), shift, rng)
     moved = clouds[idx].copy()
-    moved[:, :hand.shape[1]] = hand
+    moved[:, : hand.shape[1]] = hand
     with torch.inference_mode():
-        before = policy.encode(torch.as_tensor(clouds[idx], dtype=torch.float32),
-                               torch.as_tensor(states[idx], dtype=torch.float32))
+        before = policy.encode(
+            torch.as_tensor(clouds[idx], dtype=torch.float32), torch.as_tensor(states[idx], dtype=torch.float32)
+        )
         after = policy.encode(torch.as_tensor(moved, dtype=torch.float32), torch.as_tensor(q, dtype=torch.float32))
         return torch.linalg.vector_norm(after - before, dim=-1).numpy()
 
@@ -225,14 +250,20 @@ class TauCalibration:
     """tau_dyn and the figures each rule gives (NaN where not computed)."""
 
     tau: float
-    rule: str                   # the rule that set tau ("fixed" for --tau-dyn, "none" without an FDM)
-    percentile: float           # the tau_percentile percentile of clean e^dyn
-    object_1cm: float           # median latent change of a 1 cm object shift
-    ee_1cm: float               # median latent change of a 1 cm end-effector deviation (the seed's rule)
+    rule: str  # the rule that set tau ("fixed" for --tau-dyn, "none" without an FDM)
+    percentile: float  # the tau_percentile percentile of clean e^dyn
+    object_1cm: float  # median latent change of a 1 cm object shift
+    ee_1cm: float  # median latent change of a 1 cm end-effector deviation (the seed's rule)
 
 
-def calibrate_tau_dyn(policy: Stage2Policy, data: dict[int, dict[str, np.ndarray]], point_part: np.ndarray,
-                      cfg: EvalConfig, say: Progress, scene: Scene | None = None) -> TauCalibration:
+def calibrate_tau_dyn(
+    policy: Stage2Policy,
+    data: dict[int, dict[str, np.ndarray]],
+    point_part: np.ndarray,
+    cfg: EvalConfig,
+    say: Progress,
+    scene: Scene | None = None,
+) -> TauCalibration:
     """tau_dyn from episodes' frames (``point_cloud``, ``state``, ``action``, ``valid``) by ``cfg.tau_rule``:
 
     - ``ee-1cm`` (the seed's): the latent discrepancy of a ``cfg.tau_shift_m`` end-effector deviation,
@@ -271,9 +302,16 @@ def calibrate_tau_dyn(policy: Stage2Policy, data: dict[int, dict[str, np.ndarray
     return TauCalibration(float(np.nanmax([pct, obj])), "percentile-object", pct, obj, ee)
 
 
-def _stage1_diagnostics(policy: Stage2Policy, art: Artifact, lat: dict[str, torch.Tensor], frames: np.ndarray,
-                        bounds: list[tuple[int, int]], valid: np.ndarray, rate: float, cfg: EvalConfig
-                        ) -> dict[str, float]:
+def _stage1_diagnostics(
+    policy: Stage2Policy,
+    art: Artifact,
+    lat: dict[str, torch.Tensor],
+    frames: np.ndarray,
+    bounds: list[tuple[int, int]],
+    valid: np.ndarray,
+    rate: float,
+    cfg: EvalConfig,
+) -> dict[str, float]:
     """fdm_copy_ratio (one step and over ``cfg.dream_horizon_s``), idm_dream_mse and the latent probe
     (pipelines.evaluation.diagnostics) on the evaluated frames."""
     stage1, z = policy.stage1, lat["z_obs"]
@@ -283,7 +321,7 @@ def _stage1_diagnostics(policy: Stage2Policy, art: Artifact, lat: dict[str, torc
     fdm_e, copy_e = fdm_copy_ratio(stage1, z, actions, one, 1)
     out.update(fdm_error=fdm_e, copy_error=copy_e, fdm_copy_ratio=fdm_e / copy_e if copy_e > 0 else float("nan"))
     k = max(1, round(cfg.dream_horizon_s * rate))
-    fdm_k, copy_k = fdm_copy_ratio(stage1, z, actions, successor_pairs(frames, bounds, valid, k)[::max(1, k // 4)], k)
+    fdm_k, copy_k = fdm_copy_ratio(stage1, z, actions, successor_pairs(frames, bounds, valid, k)[:: max(1, k // 4)], k)
     out["fdm_copy_ratio_horizon"] = fdm_k / copy_k if copy_k > 0 else float("nan")
     if len(one):
         dream = idm_dream_latents(stage1, z, actions, one)
@@ -304,8 +342,15 @@ def _stage1_diagnostics(policy: Stage2Policy, art: Artifact, lat: dict[str, torc
     return out
 
 
-def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: EvalConfig, force: bool = False,
-             progress: Progress | None = None, report: Path | None = None) -> EvalOutcome:
+def evaluate_offline(
+    policy_path: Path,
+    dataset_path: Path,
+    out: Path,
+    cfg: EvalConfig,
+    force: bool = False,
+    progress: Progress | None = None,
+    report: Path | None = None,
+) -> EvalOutcome:
     """Evaluate ``policy_path`` on ``dataset_path``'s ``cfg.split`` episodes; writes an ``evaluation`` artifact
     (and, with ``report``, report.md and figures in that folder)."""
     say = progress or (lambda _m: None)
@@ -314,8 +359,9 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
     check_stage1_fits(pol_art, art, "policy")
     episodes = split_episodes(art, cfg.split)
     params = {"config": dataclasses.asdict(cfg)}
-    plan = plan_output(out, EVALUATION, params, [artifact_input("policy", pol_art), artifact_input("dataset", art)],
-                       force)
+    plan = plan_output(
+        out, EVALUATION, params, [artifact_input("policy", pol_art), artifact_input("dataset", art)], force
+    )
     if plan.up_to_date:
         if report is not None and not (report / "report.md").is_file():
             from pipelines.evaluation.report import write_evaluation_report
@@ -337,13 +383,17 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
         s, t = bounds[int(e)]
         f = store.frames(np.arange(s, t))
         data[int(e)] = f
-    scene = scene_of_dataset(art) if cfg.tau_rule == "ee-1cm" and cfg.tau_dyn is None and policy.variant.pretrained \
+    scene = (
+        scene_of_dataset(art)
+        if cfg.tau_rule == "ee-1cm" and cfg.tau_dyn is None and policy.variant.pretrained
         else None
+    )
     cal = calibrate_tau_dyn(policy, data, point_part, cfg, say, scene)
     tau = cal.tau
     # --- clean runs (Dream on), action errors, phase, e_dyn
-    ctrl = DreamController(policy, tau, dream=cfg.dream, seed=cfg.seed,
-                           attention=policy.variant.backbone == "transformer")
+    ctrl = DreamController(
+        policy, tau, dream=cfg.dream, seed=cfg.seed, attention=policy.variant.backbone == "transformer"
+    )
     clean: dict[int, EpisodeRun] = {}
     first_pred, first_true, chunk_pred, chunk_true, chunk_hold = [], [], [], [], []
     for e, f in data.items():
@@ -356,7 +406,7 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
             first_pred.append(chunk[0])
             first_true.append(f["action"][t])
             chunk_pred.append(chunk[:n])
-            chunk_true.append(f["action"][t:t + n])
+            chunk_true.append(f["action"][t : t + n])
             chunk_hold.append(np.repeat(f["action"][max(0, t - 1)][None], n, axis=0))  # repeat the last action
     # constant action features (commanded at their training value) are left out of the errors
     moving = ~policy.action_fixed.numpy()
@@ -369,8 +419,18 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
     idm = {"latent_mse": float("nan"), "prox_mae": float("nan")}
     phase = {"accuracy": float("nan"), "f1": float("nan")}
     lags = []
-    diag = dict.fromkeys(("fdm_copy_ratio", "fdm_copy_ratio_horizon", "fdm_error", "copy_error",
-                          "idm_dream_mse", "latent_probe_rms_m", "latent_probe_baseline_m"), float("nan"))
+    diag = dict.fromkeys(
+        (
+            "fdm_copy_ratio",
+            "fdm_copy_ratio_horizon",
+            "fdm_error",
+            "copy_error",
+            "idm_dream_mse",
+            "latent_probe_rms_m",
+            "latent_probe_baseline_m",
+        ),
+        float("nan"),
+    )
     if policy.stage1 is not None:
         say("diagnostics: FDM against 'nothing changes', IDM on the inference path, latent probe")
         lat = frame_latents(policy.stage1, store, ends, torch.device("cpu"))
@@ -381,8 +441,10 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
         with torch.inference_mode():
             recon = policy.stage1.vae.decoder(z_idm).numpy()
             prox = np.nan_to_num(art.array("data/prox")[...][frames][ok.numpy()])
-            idm = {"latent_mse": float(((z_idm - z_vae) ** 2).sum(-1).mean()),
-                   "prox_mae": float(np.abs(recon - prox).mean())}
+            idm = {
+                "latent_mse": float(((z_idm - z_vae) ** 2).sum(-1).mean()),
+                "prox_mae": float(np.abs(recon - prox).mean()),
+            }
             # the phase head's own decision (logit > 0), whatever the gate schedule's temperature
             p_all = torch.sigmoid(policy.phase(lat["z_obs"][frames])).numpy()
             traj = art.array("data/traj")[...][frames].astype(bool)
@@ -391,7 +453,7 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
             for e in data:
                 s, t = bounds[e]
                 n = t - s
-                a, b = onset(traj[offset:offset + n]), onset(p_all[offset:offset + n] > 0.5)
+                a, b = onset(traj[offset : offset + n]), onset(p_all[offset : offset + n] > 0.5)
                 if a is not None and b is not None:
                     lags.append((b - a) / rate)
                 offset += n
@@ -400,8 +462,8 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
     L_max = max(len(f["action"]) for f in data.values())
     deviation = np.full((len(durations), 2, len(data), L_max), np.nan, np.float32)
     occ_rows = []
-    e_dyn_occ, dream_occ = np.zeros(0, np.float32), np.zeros(0, np.int8)   # stays empty when no episode has an onset
-    references = {cfg.dream: clean}     # the clean run of each Dream setting, computed once
+    e_dyn_occ, dream_occ = np.zeros(0, np.float32), np.zeros(0, np.int8)  # stays empty when no episode has an onset
+    references = {cfg.dream: clean}  # the clean run of each Dream setting, computed once
     other = DreamController(policy, tau, dream=not cfg.dream, seed=cfg.seed)
     references[not cfg.dream] = {e: _run(other, f["point_cloud"], f["state"], f["action"]) for e, f in data.items()}
     for di, d in enumerate(durations):
@@ -419,45 +481,72 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
                 ref = references[dream][e]
                 occ = _run(c, cl, f["state"], f["action"])
                 dev = np.linalg.norm(occ.actions - ref.actions, axis=1)
-                deviation[di, mi, ei, :len(dev)] = dev
+                deviation[di, mi, ei, : len(dev)] = dev
                 inside.append(dev[start:stop].mean())
-                rec = dev[stop:stop + round(cfg.recovery_s * rate)]
+                rec = dev[stop : stop + round(cfg.recovery_s * rate)]
                 after.append(rec.mean() if len(rec) else np.nan)
                 h = first_exceed(dev[start:stop], cfg.deviation_threshold)
                 horizon.append(h / rate if h is not None else np.nan)
                 dream_in.append(occ.dream[start:stop].mean())
-                tail = occ.dream[stop:stop + round(cfg.recovery_s * rate)]
+                tail = occ.dream[stop : stop + round(cfg.recovery_s * rate)]
                 dream_after.append(tail.mean() if len(tail) else np.nan)
                 if dream and di == 0 and not len(e_dyn_occ):
                     e_dyn_occ, dream_occ = occ.e_dyn, occ.dream
-            occ_rows.append({"duration_s": d, "dream": dream, "episodes": len(inside),
-                             "deviation_during": finite_mean(inside), "deviation_after": finite_mean(after),
-                             "exceed_horizon_s": finite_mean(horizon), "dream_fraction_during": finite_mean(dream_in),
-                             "dream_fraction_after": finite_mean(dream_after)})
+            occ_rows.append(
+                {
+                    "duration_s": d,
+                    "dream": dream,
+                    "episodes": len(inside),
+                    "deviation_during": finite_mean(inside),
+                    "deviation_after": finite_mean(after),
+                    "exceed_horizon_s": finite_mean(horizon),
+                    "dream_fraction_during": finite_mean(dream_in),
+                    "dream_fraction_after": finite_mean(dream_after),
+                }
+            )
     # --- runtime
-    timing = {k: np.concatenate([np.asarray(r.timings.get(k, []), np.float64) for r in clean.values()])
-              for k in ("encoder", "idm", "phase", "policy", "fdm", "step", "planning_step")}
+    timing = {
+        k: np.concatenate([np.asarray(r.timings.get(k, []), np.float64) for r in clean.values()])
+        for k in ("encoder", "idm", "phase", "policy", "fdm", "step", "planning_step")
+    }
     med = {k: float(np.median(v)) if len(v) else float("nan") for k, v in timing.items()}
     all_e = np.concatenate([r.e_dyn for r in clean.values()])
     all_dream = np.concatenate([r.dream for r in clean.values()])
     headline = {
-        "variant": pol_art.attrs["variant"], "label": evaluation_label(pol_art, cfg), "split": cfg.split,
-        "episodes": len(data), "frames": int(len(frames)),
-        "rate_hz": rate, "arm_joints": arm,
-        "action_mse": whole["all"], "action_mse_arm": whole["arm"], "action_mse_hand": whole["hand"],
-        "action_mse_first": first["all"], "action_mse_first_arm": first["arm"], "action_mse_first_hand": first["hand"],
-        "action_mse_hold": hold["all"], "action_mse_hold_arm": hold["arm"], "action_mse_hold_hand": hold["hand"],
+        "variant": pol_art.attrs["variant"],
+        "label": evaluation_label(pol_art, cfg),
+        "split": cfg.split,
+        "episodes": len(data),
+        "frames": int(len(frames)),
+        "rate_hz": rate,
+        "arm_joints": arm,
+        "action_mse": whole["all"],
+        "action_mse_arm": whole["arm"],
+        "action_mse_hand": whole["hand"],
+        "action_mse_first": first["all"],
+        "action_mse_first_arm": first["arm"],
+        "action_mse_first_hand": first["hand"],
+        "action_mse_hold": hold["all"],
+        "action_mse_hold_arm": hold["arm"],
+        "action_mse_hold_hand": hold["hand"],
         "action_features_scored": int(moving.sum()),
-        "idm_latent_mse": idm["latent_mse"], "idm_inference_mse": idm["latent_mse"], "prox_mae": idm["prox_mae"],
+        "idm_latent_mse": idm["latent_mse"],
+        "idm_inference_mse": idm["latent_mse"],
+        "prox_mae": idm["prox_mae"],
         **diag,
-        "phase_accuracy": phase["accuracy"], "phase_f1": phase["f1"],
+        "phase_accuracy": phase["accuracy"],
+        "phase_f1": phase["f1"],
         "phase_onset_lag_s": float(np.mean(lags)) if lags else None,
-        "tau_dyn": tau, "tau_dyn_rule": cal.rule, "tau_dyn_percentile": cal.percentile,
-        "tau_dyn_object_1cm": cal.object_1cm, "tau_dyn_ee_1cm": cal.ee_1cm,
+        "tau_dyn": tau,
+        "tau_dyn_rule": cal.rule,
+        "tau_dyn_percentile": cal.percentile,
+        "tau_dyn_object_1cm": cal.object_1cm,
+        "tau_dyn_ee_1cm": cal.ee_1cm,
         **{f"e_dyn_{k}": v for k, v in percentiles(all_e).items()},
         "dream_fraction_clean": float(all_dream.mean()),
         "occlusion": occ_rows,
-        "controller_hz": 1.0 / med["planning_step"], "controller_frame_hz": 1.0 / med["step"],
+        "controller_hz": 1.0 / med["planning_step"],
+        "controller_frame_hz": 1.0 / med["step"],
         "runtime_ms": {k: v * 1e3 for k, v in med.items()},
     }
     headline = _finite_or_none(headline)
@@ -471,9 +560,12 @@ def evaluate_offline(policy_path: Path, dataset_path: Path, out: Path, cfg: Eval
         w.array("frames/episode", owner.astype(np.int32))
         first_err = (np.array(first_pred) - np.array(first_true))[:, moving] ** 2
         w.array("chunks/error_first", first_err.mean(-1).astype(np.float32))
-        w.array("chunks/error_chunk", np.array([((p - t)[:, moving] ** 2).mean() for p, t in zip(chunk_pred, chunk_true,
-                                                                                                  strict=True)],
-                                               np.float32))
+        w.array(
+            "chunks/error_chunk",
+            np.array(
+                [((p - t)[:, moving] ** 2).mean() for p, t in zip(chunk_pred, chunk_true, strict=True)], np.float32
+            ),
+        )
         w.array("occlusion/deviation", deviation)
         w.array("occlusion/durations_s", np.array(durations, np.float64))
         w.array("occlusion/e_dyn_example", np.asarray(e_dyn_occ, np.float32))

@@ -53,9 +53,15 @@ def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> li
         occ_e = art.array("occlusion/e_dyn_example")[...]
         occ_d = art.array("occlusion/dream_example")[...].astype(bool)
         fig, axes = plt.subplots(2, 1, figsize=(9, 5), sharex=True, layout="constrained")
-        for ax, e, d, title in ((axes[0], e_dyn, dream, "clean"),
-                                (axes[1], occ_e, occ_d, f"occluded {art.array('occlusion/durations_s')[0]:g} s "
-                                                        "from contact onset, Dream on")):
+        for ax, e, d, title in (
+            (axes[0], e_dyn, dream, "clean"),
+            (
+                axes[1],
+                occ_e,
+                occ_d,
+                f"occluded {art.array('occlusion/durations_s')[0]:g} s from contact onset, Dream on",
+            ),
+        ):
             tt = np.arange(len(e)) / rate
             if len(e):
                 ax.plot(tt, e, lw=0.9, label="e_dyn")
@@ -69,10 +75,11 @@ def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> li
         plt.close(fig)
 
     def occlusion_png(path: Path) -> None:
-        dev = art.array("occlusion/deviation")[...]          # (durations, dream off/on, episodes, frames)
+        dev = art.array("occlusion/deviation")[...]  # (durations, dream off/on, episodes, frames)
         durations = art.array("occlusion/durations_s")[...]
-        fig, axes = plt.subplots(1, len(durations), figsize=(4 * len(durations), 3.2), squeeze=False,
-                                 layout="constrained", sharey=True)
+        fig, axes = plt.subplots(
+            1, len(durations), figsize=(4 * len(durations), 3.2), squeeze=False, layout="constrained", sharey=True
+        )
         for i, d in enumerate(durations):
             ax = axes[0, i]
             for m, label in ((0, "Dream off"), (1, "Dream on")):
@@ -104,21 +111,29 @@ def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> li
 
     rt = a.get("runtime_ms") or {}
     lines = [
-        f"# Evaluation of `{a['variant']}` on {a['episodes']} {a['split']} episodes ({a['frames']} frames)", "",
-        f"Evaluation artifact: `{evaluation}`; dataset `{dataset}`.", "",
-        "## Actions (robot units², expert = recorded actions)", "",
-        "| | all | arm | hand |", "| --- | --- | --- | --- |",
+        f"# Evaluation of `{a['variant']}` on {a['episodes']} {a['split']} episodes ({a['frames']} frames)",
+        "",
+        f"Evaluation artifact: `{evaluation}`; dataset `{dataset}`.",
+        "",
+        "## Actions (robot units², expert = recorded actions)",
+        "",
+        "| | all | arm | hand |",
+        "| --- | --- | --- | --- |",
         f"| first action of each chunk | {_fmt(a['action_mse_first'])} | {_fmt(a['action_mse_first_arm'])} | "
         f"{_fmt(a['action_mse_first_hand'])} |",
         f"| whole chunk (T_a) | {_fmt(a['action_mse'])} | {_fmt(a['action_mse_arm'])} | {_fmt(a['action_mse_hand'])} |",
         f"| baseline: repeat the last action | {_fmt(a.get('action_mse_hold'))} | "
         f"{_fmt(a.get('action_mse_hold_arm'))} | {_fmt(a.get('action_mse_hold_hand'))} |",
-        "", f"Arm: the first {a['arm_joints']} action features. Every planned chunk of every evaluated episode is "
-            f"scored, over the {a.get('action_features_scored')} action features that move in the training data "
-            "(the constant ones are commanded at their training value). The policy helps only where its error is "
-            "below the baseline's.", "",
-        "## Stage 1 on the inference path", "",
-        "| figure | value | baseline |", "| --- | --- | --- |",
+        "",
+        f"Arm: the first {a['arm_joints']} action features. Every planned chunk of every evaluated episode is "
+        f"scored, over the {a.get('action_features_scored')} action features that move in the training data "
+        "(the constant ones are commanded at their training value). The policy helps only where its error is "
+        "below the baseline's.",
+        "",
+        "## Stage 1 on the inference path",
+        "",
+        "| figure | value | baseline |",
+        "| --- | --- | --- |",
         f"| FDM one-step latent error / 'nothing changes' (`fdm_copy_ratio`, < 1: the FDM helps) | "
         f"{_fmt(a.get('fdm_copy_ratio'))} | 1 |",
         f"| the same over the Dream horizon (`fdm_copy_ratio_horizon`) | {_fmt(a.get('fdm_copy_ratio_horizon'))} | 1 |",
@@ -126,36 +141,58 @@ def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> li
         "| – |",
         f"| IDM latent vs VAE target, from an FDM prediction (`idm_dream_mse`) | {_fmt(a.get('idm_dream_mse'))} | – |",
         f"| ridge probe z_obs -> object relative to the palm, RMS m (`latent_probe_rms_m`) | "
-        f"{_fmt(a.get('latent_probe_rms_m'))} | {_fmt(a.get('latent_probe_baseline_m'))} (the mean offset) |", "",
-        "## Proximity and phase", "",
+        f"{_fmt(a.get('latent_probe_rms_m'))} | {_fmt(a.get('latent_probe_baseline_m'))} (the mean offset) |",
+        "",
+        "## Proximity and phase",
+        "",
         f"- IDM proximity latent vs VAE target (squared error): {_fmt(a['idm_latent_mse'])}",
         f"- reconstructed region proximity, mean absolute error: {_fmt(a['prox_mae'])}",
         f"- phase head: accuracy {_fmt(a['phase_accuracy'])}, F1 {_fmt(a['phase_f1'])}, onset lag "
-        f"{_fmt(a['phase_onset_lag_s'])} s (positive: after the labelled contact onset)", "",
-        "## Dynamics consistency", "",
+        f"{_fmt(a['phase_onset_lag_s'])} s (positive: after the labelled contact onset)",
+        "",
+        "## Dynamics consistency",
+        "",
         f"- tau_dyn {_fmt(a['tau_dyn'])}, set by the rule `{a.get('tau_dyn_rule')}` (1 cm end-effector deviation "
         f"{_fmt(a.get('tau_dyn_ee_1cm'))}, 1 cm object shift {_fmt(a.get('tau_dyn_object_1cm'))}, clean e_dyn "
         f"percentile {_fmt(a.get('tau_dyn_percentile'))})",
         f"- e_dyn on clean data: p50 {_fmt(a['e_dyn_p50'])}, p90 {_fmt(a['e_dyn_p90'])}, p99 {_fmt(a['e_dyn_p99'])}, "
         f"max {_fmt(a['e_dyn_max'])}; Dream mode on {100 * (a['dream_fraction_clean'] or 0):.1f} % of clean frames",
-        "", "![e_dyn](e_dyn.png)", "",
-        "## Occlusion robustness (from contact onset)", "",
+        "",
+        "![e_dyn](e_dyn.png)",
+        "",
+        "## Occlusion robustness (from contact onset)",
+        "",
         "| occlusion (s) | Dream | episodes | deviation during | deviation after | exceeds threshold after (s) | "
         "Dream share during | Dream share after |",
         "| --- | --- | --- | --- | --- | --- | --- | --- |",
-        *[f"| {r['duration_s']:g} | {'on' if r['dream'] else 'off'} | {r.get('episodes', '–')} | "
-          f"{_fmt(r['deviation_during'])} | {_fmt(r['deviation_after'])} | {_fmt(r['exceed_horizon_s'])} | "
-          f"{_fmt(r.get('dream_fraction_during'))} | {_fmt(r.get('dream_fraction_after'))} |" for r in a["occlusion"]],
-        "", "Episodes without a contact onset have no occlusion window and are not counted here." if any(
-            r.get("episodes") == 0 for r in a["occlusion"]) else "",
-        "", "![occlusion](occlusion.png)", "",
-        "## Runtime (batch 1, this machine)", "",
-        "| component | ms |", "| --- | --- |",
+        *[
+            f"| {r['duration_s']:g} | {'on' if r['dream'] else 'off'} | {r.get('episodes', '–')} | "
+            f"{_fmt(r['deviation_during'])} | {_fmt(r['deviation_after'])} | {_fmt(r['exceed_horizon_s'])} | "
+            f"{_fmt(r.get('dream_fraction_during'))} | {_fmt(r.get('dream_fraction_after'))} |"
+            for r in a["occlusion"]
+        ],
+        "",
+        "Episodes without a contact onset have no occlusion window and are not counted here."
+        if any(r.get("episodes") == 0 for r in a["occlusion"])
+        else "",
+        "",
+        "![occlusion](occlusion.png)",
+        "",
+        "## Runtime (batch 1, this machine)",
+        "",
+        "| component | ms |",
+        "| --- | --- |",
         *[f"| {k} | {_fmt(v)} |" for k, v in rt.items()],
-        "", f"Whole Algorithm-1 step (planning frame): **{_fmt(a['controller_hz'])} Hz**; average control frame "
-            f"{_fmt(a['controller_frame_hz'])} Hz.", "",
-        "## Figures", "", "![p_int](p_int_attention.png)", "",
-        *[f"![{f.stem}]({f.name})" for f in files[3:]], "",
+        "",
+        f"Whole Algorithm-1 step (planning frame): **{_fmt(a['controller_hz'])} Hz**; average control frame "
+        f"{_fmt(a['controller_frame_hz'])} Hz.",
+        "",
+        "## Figures",
+        "",
+        "![p_int](p_int_attention.png)",
+        "",
+        *[f"![{f.stem}]({f.name})" for f in files[3:]],
+        "",
     ]
     files.append(replace_atomic(folder / "report.md", lambda p: p.write_text("\n".join(lines))))
     return files

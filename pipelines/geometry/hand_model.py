@@ -86,14 +86,17 @@ def check_urdf_structure(robot: Any, path: Path) -> None:
     if not links:
         raise input_error(path, "URDF has no <link>")
     for joint in robot.iter("joint"):
-        label = f"joint '{joint.get('name')}' (line {joint.sourceline})" if joint.get("name") \
+        label = (
+            f"joint '{joint.get('name')}' (line {joint.sourceline})"
+            if joint.get("name")
             else f"<joint> at line {joint.sourceline}"
+        )
         if not joint.get("name") or not joint.get("type"):
             raise input_error(path, f"{label} needs a name and a type")
         for end in ("parent", "child"):
             el = joint.find(end)
             if el is None or not el.get("link"):
-                raise input_error(path, f"{label} lacks <{end} link=\"…\"/>")
+                raise input_error(path, f'{label} lacks <{end} link="…"/>')
             if el.get("link") not in links:
                 raise input_error(path, f"{label}: {end} link '{el.get('link')}' is not a link of this file")
 
@@ -110,9 +113,10 @@ class UrdfHand:
         check_urdf_structure(parse_xml(path, "robot", "URDF"), path)
         text = path.read_bytes()
         try:
-            with library_output_captured():     # yourdfpy and urdf_parser_py print their fallbacks
-                urdf = yourdfpy.URDF.load(str(path), load_meshes=False, build_scene_graph=False,
-                                          build_collision_scene_graph=False)
+            with library_output_captured():  # yourdfpy and urdf_parser_py print their fallbacks
+                urdf = yourdfpy.URDF.load(
+                    str(path), load_meshes=False, build_scene_graph=False, build_collision_scene_graph=False
+                )
         except Exception as exc:  # yourdfpy/lxml raise many types
             raise input_error(path, f"URDF does not parse ({type(exc).__name__}: {exc})") from None
         self._urdf = urdf
@@ -120,8 +124,11 @@ class UrdfHand:
         self.mesh_files: list[Path] = []
         self.link_names = [link.name for link in urdf.robot.links]
         self.meshes = self._link_meshes(geometry)
-        self.mimics = {j.name: Mimic(j.name, j.mimic.joint, float(j.mimic.multiplier or 1.0),
-                                     float(j.mimic.offset or 0.0)) for j in urdf.robot.joints if j.mimic}
+        self.mimics = {
+            j.name: Mimic(j.name, j.mimic.joint, float(j.mimic.multiplier or 1.0), float(j.mimic.offset or 0.0))
+            for j in urdf.robot.joints
+            if j.mimic
+        }
         self.parent = {j.child: j.parent for j in urdf.robot.joints}
         try:
             with library_output_captured():
@@ -153,12 +160,12 @@ class UrdfHand:
 
     def _resolve(self, filename: str) -> Path:
         if filename.startswith("package://"):
-            package, _, rest = filename[len("package://"):].partition("/")
+            package, _, rest = filename[len("package://") :].partition("/")
             if package not in self.package_dirs:
                 raise input_error(self.path, f"mesh '{filename}' needs --package-dir {package}=DIR")
             return self.package_dirs[package] / rest
         if filename.startswith("file://"):
-            filename = filename[len("file://"):]
+            filename = filename[len("file://") :]
         p = Path(filename)
         return p if p.is_absolute() else self.path.parent / p
 
@@ -166,7 +173,7 @@ class UrdfHand:
         out: dict[str, trimesh.Trimesh] = {}
         for link in self._urdf.robot.links:
             parts = []
-            for element in (link.collisions if geometry == "collision" else link.visuals):
+            for element in link.collisions if geometry == "collision" else link.visuals:
                 g = element.geometry
                 if g.mesh is not None:
                     file = self._resolve(g.mesh.filename)
@@ -246,8 +253,11 @@ def _subtree(link_names: list[str], parent: dict[str, str], root: str, path: Pat
 def _mismatch(path: Path, model: list[str], names: list[str]) -> PdxError:
     missing = [j for j in model if j not in names]
     extra = [n for n in names if n not in model]
-    return input_error(path, f"joint names do not match: model lacks {extra or 'none'}, episodes lack "
-                             f"{missing or 'none'} (model: {', '.join(model)}; episodes: {', '.join(names)})")
+    return input_error(
+        path,
+        f"joint names do not match: model lacks {extra or 'none'}, episodes lack "
+        f"{missing or 'none'} (model: {', '.join(model)}; episodes: {', '.join(names)})",
+    )
 
 
 class MjcfHand:
@@ -276,11 +286,17 @@ class MjcfHand:
         self.mesh_files = sorted({meshdir / mesh.file for mesh in spec.meshes if mesh.file})
         name = lambda kind, i: mujoco.mj_id2name(m, kind, i) or f"{kind.name[6:].lower()}{i}"  # noqa: E731
         self.link_names = [name(mujoco.mjtObj.mjOBJ_BODY, b) for b in range(1, m.nbody)]
-        self.parent = {self.link_names[b - 1]: self.link_names[m.body_parentid[b] - 1]
-                       for b in range(1, m.nbody) if m.body_parentid[b] > 0}
+        self.parent = {
+            self.link_names[b - 1]: self.link_names[m.body_parentid[b] - 1]
+            for b in range(1, m.nbody)
+            if m.body_parentid[b] > 0
+        }
         scalar = (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
-        self._qadr = {name(mujoco.mjtObj.mjOBJ_JOINT, j): int(m.jnt_qposadr[j]) for j in range(m.njnt)
-                      if int(m.jnt_type[j]) in scalar}
+        self._qadr = {
+            name(mujoco.mjtObj.mjOBJ_JOINT, j): int(m.jnt_qposadr[j])
+            for j in range(m.njnt)
+            if int(m.jnt_type[j]) in scalar
+        }
         self.coupled: dict[str, tuple[str, np.ndarray]] = {}
         for e in range(m.neq):
             if int(m.eq_type[e]) == int(mujoco.mjtEq.mjEQ_JOINT) and m.eq_obj2id[e] >= 0:
@@ -338,8 +354,8 @@ def geom_mesh(mujoco: Any, model: Any, g: int) -> trimesh.Trimesh | None:
     kind, size = int(model.geom_type[g]), model.geom_size[g]
     if kind == int(G.mjGEOM_MESH):
         k = model.geom_dataid[g]
-        v = model.mesh_vert[model.mesh_vertadr[k]:model.mesh_vertadr[k] + model.mesh_vertnum[k]]
-        f = model.mesh_face[model.mesh_faceadr[k]:model.mesh_faceadr[k] + model.mesh_facenum[k]]
+        v = model.mesh_vert[model.mesh_vertadr[k] : model.mesh_vertadr[k] + model.mesh_vertnum[k]]
+        f = model.mesh_face[model.mesh_faceadr[k] : model.mesh_faceadr[k] + model.mesh_facenum[k]]
         tm = trimesh.Trimesh(np.asarray(v, np.float64), np.asarray(f, np.int64), process=False)
     elif kind == int(G.mjGEOM_BOX):
         tm = trimesh.creation.box(extents=2 * size)

@@ -36,8 +36,9 @@ class ProximityConfig:
 class ObjectField:
     """A calibrated object prepared for queries: surface samples, KD-tree, occupancy test (object frame)."""
 
-    def __init__(self, mesh_m: Mesh, n_points: int, seed: int, inside_test: bool, name: str = "object",
-                 query_threads: int = -1) -> None:
+    def __init__(
+        self, mesh_m: Mesh, n_points: int, seed: int, inside_test: bool, name: str = "object", query_threads: int = -1
+    ) -> None:
         tm = trimesh.Trimesh(mesh_m.vertices, mesh_m.faces, process=False)
         samples, _ = trimesh.sample.sample_surface(tm, n_points, seed=seed)
         self.samples = np.asarray(samples, np.float64)
@@ -47,11 +48,14 @@ class ObjectField:
         self.scene = None
         if inside_test:
             if not tm.is_watertight:
-                raise PdxError(f"object '{name}': its calibrated mesh is not watertight, so no inside test is "
-                               "reliable; repair the mesh and calibrate again, or pass --no-inside-test")
+                raise PdxError(
+                    f"object '{name}': its calibrated mesh is not watertight, so no inside test is "
+                    "reliable; repair the mesh and calibrate again, or pass --no-inside-test"
+                )
             self.scene = o3d.t.geometry.RaycastingScene()
-            self.scene.add_triangles(o3d.core.Tensor(mesh_m.vertices.astype(np.float32)),
-                                     o3d.core.Tensor(mesh_m.faces.astype(np.uint32)))
+            self.scene.add_triangles(
+                o3d.core.Tensor(mesh_m.vertices.astype(np.float32)), o3d.core.Tensor(mesh_m.faces.astype(np.uint32))
+            )
 
     def distances(self, points: np.ndarray, bound_m: float) -> np.ndarray:
         """Distance (M,) of object-frame points to the surface samples; inf beyond ``bound_m``, 0 inside.
@@ -62,8 +66,7 @@ class ObjectField:
         near = np.flatnonzero(np.einsum("ij,ij->i", gap, gap) <= bound_m * bound_m)
         d = np.full(len(points), np.inf)
         if len(near):
-            d[near], _ = self.tree.query(points[near], k=1, distance_upper_bound=bound_m,
-                                          workers=self.query_threads)
+            d[near], _ = self.tree.query(points[near], k=1, distance_upper_bound=bound_m, workers=self.query_threads)
         if self.scene is not None:
             box = np.all((points >= self.lo) & (points <= self.hi), axis=1)
             if box.any():
@@ -79,8 +82,9 @@ def to_object_frame(points_base: np.ndarray, T_base_obj: np.ndarray) -> np.ndarr
     return np.matmul(points_base - t[:, None, :], R)
 
 
-def hand_distances(hand_base: np.ndarray, poses: np.ndarray, valid: np.ndarray, fields: list[ObjectField],
-                   bound_m: float) -> np.ndarray:
+def hand_distances(
+    hand_base: np.ndarray, poses: np.ndarray, valid: np.ndarray, fields: list[ObjectField], bound_m: float
+) -> np.ndarray:
     """Effective distance (T, N_h) of hand points to the nearest object (inf beyond the bound).
 
     Frames whose pose of any object is invalid get NaN (proximity is unknown there)."""

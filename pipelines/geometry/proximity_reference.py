@@ -15,8 +15,14 @@ from scipy.spatial import cKDTree
 from pipelines.geometry.mesh import Mesh
 
 
-def reference_hand_points(urdf: Path, joint_names: list[str], q: np.ndarray, link_names: list[str],
-                          point_link: np.ndarray, points_link: np.ndarray) -> np.ndarray:
+def reference_hand_points(
+    urdf: Path,
+    joint_names: list[str],
+    q: np.ndarray,
+    link_names: list[str],
+    point_link: np.ndarray,
+    points_link: np.ndarray,
+) -> np.ndarray:
     """Hand points (F, N, 3) in the base frame by yourdfpy FK, one frame and one link at a time."""
     import yourdfpy
 
@@ -32,8 +38,9 @@ def reference_hand_points(urdf: Path, joint_names: list[str], q: np.ndarray, lin
     return out
 
 
-def reference_distances(hand_base: np.ndarray, poses: np.ndarray, meshes: list[Mesh],
-                        samples: list[np.ndarray]) -> np.ndarray:
+def reference_distances(
+    hand_base: np.ndarray, poses: np.ndarray, meshes: list[Mesh], samples: list[np.ndarray]
+) -> np.ndarray:
     """Effective distances (F, N) for object poses (F, O, 4, 4): nearest object sample (unbounded),
     0 inside (trimesh signed distance)."""
     F, N, _ = hand_base.shape

@@ -15,8 +15,9 @@ def mesh_scene(vertices: np.ndarray, faces: np.ndarray) -> o3d.t.geometry.Raycas
     return scene
 
 
-def cast_pixels(scene: o3d.t.geometry.RaycastingScene, K: Intrinsics, u: np.ndarray,
-                v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def cast_pixels(
+    scene: o3d.t.geometry.RaycastingScene, K: Intrinsics, u: np.ndarray, v: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """Depth (N,) along each pixel's centre ray (inf on a miss) and the hit triangles' normals (N, 3)."""
     dirs = pixel_rays(K, np.asarray(u, np.float64), np.asarray(v, np.float64))
     rays = np.concatenate([np.zeros_like(dirs), dirs], axis=1).astype(np.float32)

@@ -61,8 +61,9 @@ def kmeans_patches(points: np.ndarray, n: int, seed: int) -> np.ndarray:
     return np.argmin(np.linalg.norm(points[:, None] - c[None], axis=2), axis=1)
 
 
-def regions_from_file(path: Path, point_link: np.ndarray, link_names: list[str], rest_points: np.ndarray,
-                      seed: int) -> Regions:
+def regions_from_file(
+    path: Path, point_link: np.ndarray, link_names: list[str], rest_points: np.ndarray, seed: int
+) -> Regions:
     """Regions from a YAML file; ``rest_points`` are the samples at the zero joint configuration (root frame)."""
     if not path.is_file():
         raise input_error(path, "no such regions file")
@@ -73,18 +74,29 @@ def regions_from_file(path: Path, point_link: np.ndarray, link_names: list[str],
     index = np.full(len(point_link), -1, np.int64)
     names: list[str] = []
     for region, entry in spec.items():
-        links, patches = (entry, 1) if isinstance(entry, list) else (entry.get("links"), int(entry.get("patches", 1))) \
-            if isinstance(entry, dict) else (None, 1)
+        links, patches = (
+            (entry, 1)
+            if isinstance(entry, list)
+            else (entry.get("links"), int(entry.get("patches", 1)))
+            if isinstance(entry, dict)
+            else (None, 1)
+        )
         if not isinstance(links, list) or not links or patches < 1:
             raise input_error(path, f"region '{region}': expected a list of links or {{links: [...], patches: n}}")
         unknown = [x for x in links if x not in link_names]
         if unknown:
-            raise input_error(path, f"region '{region}' names unknown links {', '.join(map(str, unknown))} "
-                                    f"(links: {', '.join(link_names)})")
+            raise input_error(
+                path,
+                f"region '{region}' names unknown links {', '.join(map(str, unknown))} "
+                f"(links: {', '.join(link_names)})",
+            )
         bare = [x for x in links if x not in sampled]
         if bare:
-            raise input_error(path, f"region '{region}': links {', '.join(bare)} have no sampled surface "
-                                    "(no geometry, or outside --hand-root)")
+            raise input_error(
+                path,
+                f"region '{region}': links {', '.join(bare)} have no sampled surface "
+                "(no geometry, or outside --hand-root)",
+            )
         member = np.flatnonzero(np.isin(point_link, [link_names.index(x) for x in links]))
         if np.any(index[member] >= 0):
             raise input_error(path, f"region '{region}' shares links with an earlier region")
@@ -119,8 +131,10 @@ def derived_regions(point_link: np.ndarray, link_names: list[str], parent: dict[
             break
         lca = level[0]
     if lca is None or lca not in sampled:
-        raise PdxError(f"cannot derive hand regions: the common ancestor of the hand links ({lca}) has no geometry "
-                       "to be the palm; give --regions FILE or --hand-root")
+        raise PdxError(
+            f"cannot derive hand regions: the common ancestor of the hand links ({lca}) has no geometry "
+            "to be the palm; give --regions FILE or --hand-root"
+        )
     others = [x for x in sampled if x != lca]
     names = [PALM] + [x if x != PALM else f"{PALM}_link" for x in others]  # a link named palm below the root
     index = np.array([0 if link_names[i] == lca else 1 + others.index(link_names[i]) for i in point_link], np.int64)

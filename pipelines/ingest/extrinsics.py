@@ -41,6 +41,9 @@ def load_extrinsics(path: Path) -> np.ndarray:
         raise input_error(path, "extrinsics hold non-finite values")
     err = float(rigidity_error(T))
     if err > RIGID_TOL:
-        raise input_error(path, f"extrinsics are not a rigid transform (deviation {err:.2g} > {RIGID_TOL:g}; "
-                                "expected a rotation, a translation in metres and a last row 0 0 0 1)")
+        raise input_error(
+            path,
+            f"extrinsics are not a rigid transform (deviation {err:.2g} > {RIGID_TOL:g}; "
+            "expected a rotation, a translation in metres and a last row 0 0 0 1)",
+        )
     return orthonormalise(T)

@@ -50,8 +50,7 @@ def _timestamps(folder: Path, stems: list[str]) -> dict[str, float]:
     if not found:
         if all(re.fullmatch(r"\d+", s) and int(s) >= _NS_THRESHOLD for s in stems):
             return {s: int(s) * 1e-9 for s in stems}
-        raise input_error(folder, "no timestamps.txt or timestamps.csv, and frame names are not nanosecond "
-                                  "timestamps")
+        raise input_error(folder, "no timestamps.txt or timestamps.csv, and frame names are not nanosecond timestamps")
     path = found[0]
     rows = []
     for lineno, line in enumerate(read_text(path, "timestamps").splitlines(), 1):
@@ -72,8 +71,11 @@ def _timestamps(folder: Path, stems: list[str]) -> dict[str, float]:
     times = {frame: t for frame, t in rows if frame is not None}
     orphans = sorted(set(times) - set(stems))
     if orphans:
-        raise input_error(path, f"names frame(s) {', '.join(orphans[:3])}{' …' if len(orphans) > 3 else ''} "
-                                f"but ob_in_cam/ has no such pose file")
+        raise input_error(
+            path,
+            f"names frame(s) {', '.join(orphans[:3])}{' …' if len(orphans) > 3 else ''} "
+            f"but ob_in_cam/ has no such pose file",
+        )
     lacking = [s for s in stems if s not in times]
     if lacking:
         raise input_error(path, f"no time for pose file(s) {', '.join(lacking[:3])}{' …' if len(lacking) > 3 else ''}")

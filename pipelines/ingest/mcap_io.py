@@ -27,13 +27,25 @@ _HEADER = "MSG: std_msgs/Header\nbuiltin_interfaces/Time stamp\nstring frame_id\
 _SEP = "=" * 80 + "\n"
 MSGDEFS = {
     JOINT_STATE: "std_msgs/Header header\nstring[] name\nfloat64[] position\nfloat64[] velocity\nfloat64[] effort\n"
-    + _SEP + _HEADER + _SEP + _TIME,
-    POSE_STAMPED: "std_msgs/Header header\ngeometry_msgs/Pose pose\n" + _SEP + _HEADER + _SEP + _TIME + _SEP
-    + "MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n" + _SEP
-    + "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n" + _SEP
+    + _SEP
+    + _HEADER
+    + _SEP
+    + _TIME,
+    POSE_STAMPED: "std_msgs/Header header\ngeometry_msgs/Pose pose\n"
+    + _SEP
+    + _HEADER
+    + _SEP
+    + _TIME
+    + _SEP
+    + "MSG: geometry_msgs/Pose\ngeometry_msgs/Point position\ngeometry_msgs/Quaternion orientation\n"
+    + _SEP
+    + "MSG: geometry_msgs/Point\nfloat64 x\nfloat64 y\nfloat64 z\n"
+    + _SEP
     + "MSG: geometry_msgs/Quaternion\nfloat64 x 0\nfloat64 y 0\nfloat64 z 0\nfloat64 w 1\n",
-    FLOAT64_ARRAY: "std_msgs/MultiArrayLayout layout\nfloat64[] data\n" + _SEP
-    + "MSG: std_msgs/MultiArrayLayout\nstd_msgs/MultiArrayDimension[] dim\nuint32 data_offset\n" + _SEP
+    FLOAT64_ARRAY: "std_msgs/MultiArrayLayout layout\nfloat64[] data\n"
+    + _SEP
+    + "MSG: std_msgs/MultiArrayLayout\nstd_msgs/MultiArrayDimension[] dim\nuint32 data_offset\n"
+    + _SEP
     + "MSG: std_msgs/MultiArrayDimension\nstring label\nuint32 size\nuint32 stride\n",
 }
 
@@ -88,8 +100,9 @@ def _iter_raw(path: Path) -> Iterator[tuple[Any, Any, Any]]:
         except PdxError:
             raise
         except Exception as exc:  # mcap raises many types on damaged files
-            raise input_error(path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); "
-                                    f"{n} messages were readable") from None
+            raise input_error(
+                path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); {n} messages were readable"
+            ) from None
 
 
 @dataclass
@@ -128,21 +141,26 @@ def read_streams(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> d
     with _open(path) as f:
         try:
             reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(wanted),
-                                                                                  log_time_order=False):
+            for schema, channel, message, decoded in reader.iter_decoded_messages(
+                topics=list(wanted), log_time_order=False
+            ):
                 n += 1
                 msg_type = normalise_type(schema.name) if schema else "(no schema)"
                 for role, accepted in wanted[channel.topic]:
                     if msg_type not in accepted:
-                        raise input_error(path, f"topic {channel.topic} has type {msg_type}, "
-                                                f"expected {' or '.join(accepted)} for the {role.split(':')[0]}")
+                        raise input_error(
+                            path,
+                            f"topic {channel.topic} has type {msg_type}, "
+                            f"expected {' or '.join(accepted)} for the {role.split(':')[0]}",
+                        )
                     stream = streams.setdefault(role, RawStream(topic=channel.topic, type=msg_type))
                     _append(stream, decoded, message.log_time, path)
         except PdxError:
             raise
         except Exception as exc:  # mcap raises many types on damaged files
-            raise input_error(path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); "
-                                    f"{n} messages were readable") from None
+            raise input_error(
+                path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); {n} messages were readable"
+            ) from None
     missing = [f"{topic} ({role})" for role, (topic, _) in roles.items() if role not in streams]
     if missing:
         present = ", ".join(f"{t.topic} [{t.type}]" for t in list_topics(path)) or "none"
@@ -158,12 +176,16 @@ def _append(stream: RawStream, msg: Any, log_time_ns: int, path: Path) -> None:
         if stream.names is None:
             stream.names = names
         elif names != stream.names:
-            raise input_error(path, f"topic {stream.topic}: joint names change at t={t:.3f}s "
-                                    f"({len(stream.names)} names before, {len(names)} now; first differ: "
-                                    f"{_first_difference(stream.names, names)})")
+            raise input_error(
+                path,
+                f"topic {stream.topic}: joint names change at t={t:.3f}s "
+                f"({len(stream.names)} names before, {len(names)} now; first differ: "
+                f"{_first_difference(stream.names, names)})",
+            )
         if len(values) != len(names):
-            raise input_error(path, f"topic {stream.topic}: {len(values)} positions for {len(names)} names "
-                                    f"at t={t:.3f}s")
+            raise input_error(
+                path, f"topic {stream.topic}: {len(values)} positions for {len(names)} names at t={t:.3f}s"
+            )
     elif stream.type == POSE_STAMPED:
         p, q = msg.pose.position, msg.pose.orientation
         values = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
@@ -172,8 +194,11 @@ def _append(stream: RawStream, msg: Any, log_time_ns: int, path: Path) -> None:
     if not np.isfinite(values).all() or not np.isfinite(t):
         raise input_error(path, f"topic {stream.topic}: non-finite value in message {len(stream.t)} at t={t:.3f}s")
     if stream.values and len(values) != len(stream.values[0]):
-        raise input_error(path, f"topic {stream.topic}: message {len(stream.t)} has {len(values)} values, "
-                                f"earlier ones {len(stream.values[0])}")
+        raise input_error(
+            path,
+            f"topic {stream.topic}: message {len(stream.t)} has {len(values)} values, "
+            f"earlier ones {len(stream.values[0])}",
+        )
     stream.t.append(t)
     stream.values.append(values)
 
@@ -198,21 +223,38 @@ class RecordingWriter:
         sec = int(np.floor(t))
         return {"stamp": {"sec": sec, "nanosec": int(round((t - sec) * 1e9)) % 1_000_000_000}, "frame_id": frame}
 
-    def joint_state(self, topic: str, t: float, names: list[str], position: np.ndarray,
-                    log_time: float | None = None) -> None:
-        msg = {"header": self._header(t, "base"), "name": names, "position": [float(x) for x in position],
-               "velocity": [], "effort": []}
+    def joint_state(
+        self, topic: str, t: float, names: list[str], position: np.ndarray, log_time: float | None = None
+    ) -> None:
+        msg = {
+            "header": self._header(t, "base"),
+            "name": names,
+            "position": [float(x) for x in position],
+            "velocity": [],
+            "effort": [],
+        }
         self._write(topic, JOINT_STATE, msg, log_time if log_time is not None else t)
 
     def float_array(self, topic: str, t: float, data: np.ndarray) -> None:
         msg = {"layout": {"dim": [], "data_offset": 0}, "data": [float(x) for x in data]}
         self._write(topic, FLOAT64_ARRAY, msg, t)
 
-    def pose(self, topic: str, t: float, position: np.ndarray, quat_xyzw: np.ndarray, frame: str = "camera",
-             log_time: float | None = None) -> None:
-        msg = {"header": self._header(t, frame),
-               "pose": {"position": dict(zip("xyz", map(float, position), strict=True)),
-                        "orientation": dict(zip("xyzw", map(float, quat_xyzw), strict=True))}}
+    def pose(
+        self,
+        topic: str,
+        t: float,
+        position: np.ndarray,
+        quat_xyzw: np.ndarray,
+        frame: str = "camera",
+        log_time: float | None = None,
+    ) -> None:
+        msg = {
+            "header": self._header(t, frame),
+            "pose": {
+                "position": dict(zip("xyz", map(float, position), strict=True)),
+                "orientation": dict(zip("xyzw", map(float, quat_xyzw), strict=True)),
+            },
+        }
         self._write(topic, POSE_STAMPED, msg, log_time if log_time is not None else t)
 
     def _write(self, topic: str, type_name: str, msg: dict[str, Any], log_time: float) -> None:

@@ -65,8 +65,10 @@ class IngestRequest:
         return {
             "state_topic": self.state_topic,
             "action_topic": self.action_topic,
-            "objects": {n: (f"folder:{self.pose_folders[n]}" if n in self.pose_folders else self.object_topics[n])
-                        for n in self.object_names},
+            "objects": {
+                n: (f"folder:{self.pose_folders[n]}" if n in self.pose_folders else self.object_topics[n])
+                for n in self.object_names
+            },
             "extrinsics": self.extrinsics is not None,
             "sync": dataclasses.asdict(self.sync),
             "val_fraction": self.val_fraction,
@@ -78,8 +80,10 @@ class IngestRequest:
         if not self.recordings:
             raise PdxError("ingest: give at least one recording")
         if self.pose_folders and len(self.recordings) != 1:
-            raise PdxError("--poses: a pose folder belongs to one recording; ingest one recording per call "
-                           "(add more with --append)")
+            raise PdxError(
+                "--poses: a pose folder belongs to one recording; ingest one recording per call "
+                "(add more with --append)"
+            )
         if not 0.0 <= self.val_fraction < 1.0:
             raise PdxError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
         if self.sync.rate_hz is not None and not self.sync.rate_hz > 0:
@@ -94,11 +98,11 @@ class Episode:
 
     source: str
     digest: str
-    timestamp: np.ndarray      # (T,) s
-    joint_pos: np.ndarray      # (T, J)
-    action: np.ndarray         # (T, A)
-    object_pose: np.ndarray    # (T, O, 4, 4) base frame, NaN where invalid
-    pose_valid: np.ndarray     # (T, O) bool
+    timestamp: np.ndarray  # (T,) s
+    joint_pos: np.ndarray  # (T, J)
+    action: np.ndarray  # (T, A)
+    object_pose: np.ndarray  # (T, O, 4, 4) base frame, NaN where invalid
+    pose_valid: np.ndarray  # (T, O) bool
     joint_names: list[str]
     action_names: list[str]
     summary: dict[str, Any]
@@ -141,8 +145,11 @@ def ingest_recording(path: Path, req: IngestRequest, T_base_cam: np.ndarray | No
     rate = req.sync.rate_hz or median_rate(state.t)
     grid = control_clock(state.t, action.t, rate)
     if len(grid) < req.sync.min_frames:
-        raise input_error(path, f"episode has {len(grid)} control frames at {rate:.1f} Hz, fewer than the minimum "
-                                f"{req.sync.min_frames} (--min-frames)")
+        raise input_error(
+            path,
+            f"episode has {len(grid)} control frames at {rate:.1f} Hz, fewer than the minimum "
+            f"{req.sync.min_frames} (--min-frames)",
+        )
     joint_names = streams["state"].names or []
     action_stream = streams["action"]
     n_action = action.values.shape[1]
@@ -171,11 +178,18 @@ def ingest_recording(path: Path, req: IngestRequest, T_base_cam: np.ndarray | No
         accepted = check.accepted & ~bad_quat
         pose_T, pose_ok = resample_poses(c.t, check.poses, accepted, grid, req.sync.max_pose_gap_s)
         if not pose_ok.any():
-            raise input_error(path, f"object '{name}' has no valid pose frame (all {len(grid)} frames lack an "
-                                    f"accepted pose within {req.sync.max_pose_gap_s} s)")
-        pose_summary[name] = {"samples": int(len(c.t)), "outliers": check.outliers,
-                              "non_rigid": check.non_rigid + int(np.sum(bad_quat & check.accepted)),
-                              "repaired": check.repaired, "invalid_frames": int(np.sum(~pose_ok))}
+            raise input_error(
+                path,
+                f"object '{name}' has no valid pose frame (all {len(grid)} frames lack an "
+                f"accepted pose within {req.sync.max_pose_gap_s} s)",
+            )
+        pose_summary[name] = {
+            "samples": int(len(c.t)),
+            "outliers": check.outliers,
+            "non_rigid": check.non_rigid + int(np.sum(bad_quat & check.accepted)),
+            "repaired": check.repaired,
+            "invalid_frames": int(np.sum(~pose_ok)),
+        }
         poses.append(pose_T)
         valid.append(pose_ok)
     summary.update(frames=len(grid), rate_hz=rate, duration_s=float(grid[-1] - grid[0]), objects=pose_summary)
@@ -251,12 +265,24 @@ def load_episodes(path: Path | str) -> EpisodesData:
 def load_config(path: Path) -> dict[str, Any]:
     """An ingest config file (TOML or YAML): keys as the long options, with underscores."""
     data = read_mapping(path)
-    allowed = {"state_topic", "action_topic", "object_topic", "rate", "max_pose_gap", "max_speed",
-               "max_angular_speed", "rigid_tol", "min_frames", "val_fraction", "split_seed"}
+    allowed = {
+        "state_topic",
+        "action_topic",
+        "object_topic",
+        "rate",
+        "max_pose_gap",
+        "max_speed",
+        "max_angular_speed",
+        "rigid_tol",
+        "min_frames",
+        "val_fraction",
+        "split_seed",
+    }
     unknown = set(data) - allowed
     if unknown:
-        raise input_error(path, f"unknown config keys: {', '.join(sorted(unknown))} "
-                                f"(allowed: {', '.join(sorted(allowed))})")
+        raise input_error(
+            path, f"unknown config keys: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(allowed))})"
+        )
     return data
 
 
@@ -293,8 +319,9 @@ def run_ingest(req: IngestRequest, out: Path, force: bool = False, progress: Pro
         _report(ep, say)
         episodes.append(ep)
     _check_names(episodes, previous, req)
-    flags = split_flags([int(x) for x in previous.split] if previous else [], len(episodes), req.val_fraction,
-                   req.split_seed)
+    flags = split_flags(
+        [int(x) for x in previous.split] if previous else [], len(episodes), req.val_fraction, req.split_seed
+    )
     frame = "base (camera poses mapped by extrinsics)" if T_base_cam is not None else "base (as recorded)"
     with ArtifactWriter(plan) as w:
         write_episodes(w, episodes, flags, req.object_names, frame, previous)
@@ -308,8 +335,10 @@ def _check_names(episodes: list[Episode], previous: EpisodesData | None, req: In
         if ep.joint_names != ref_joints:
             raise input_error(ep.source, f"joint names {ep.joint_names} differ from the other episodes' {ref_joints}")
         if ep.action_names != ref_actions:
-            raise input_error(ep.source, f"action names differ from the other episodes' ({len(ep.action_names)} vs "
-                                         f"{len(ref_actions)})")
+            raise input_error(
+                ep.source,
+                f"action names differ from the other episodes' ({len(ep.action_names)} vs {len(ref_actions)})",
+            )
     if previous and previous.object_names != req.object_names:
         raise input_error(req.append, f"objects {previous.object_names} differ from this call's {req.object_names}")
 
@@ -318,16 +347,28 @@ def _report(ep: Episode, say: Progress) -> None:
     s = ep.summary
     dup = sum(s["duplicates"].values())
     nonmono = sum(s["non_monotonic"].values())
-    objs = "; ".join(f"{n}: {o['invalid_frames']} invalid frames, {o['outliers']} outliers, "
-                     f"{o['non_rigid']} non-rigid, {o['repaired']} repaired" for n, o in s["objects"].items())
-    say(f"{ep.source}: {s['frames']} frames at {s['rate_hz']:.2f} Hz ({s['duration_s']:.1f} s); "
-        f"{dup} duplicate and {nonmono} out-of-order timestamps; {objs}")
+    objs = "; ".join(
+        f"{n}: {o['invalid_frames']} invalid frames, {o['outliers']} outliers, "
+        f"{o['non_rigid']} non-rigid, {o['repaired']} repaired"
+        for n, o in s["objects"].items()
+    )
+    say(
+        f"{ep.source}: {s['frames']} frames at {s['rate_hz']:.2f} Hz ({s['duration_s']:.1f} s); "
+        f"{dup} duplicate and {nonmono} out-of-order timestamps; {objs}"
+    )
 
 
-def write_episodes(w: ArtifactWriter, episodes: list[Episode], flags: list[int], object_names: list[str],
-                   poses_frame: str, previous: EpisodesData | None = None) -> None:
+def write_episodes(
+    w: ArtifactWriter,
+    episodes: list[Episode],
+    flags: list[int],
+    object_names: list[str],
+    poses_frame: str,
+    previous: EpisodesData | None = None,
+) -> None:
     """Fill an ``episodes`` artifact (layout: docs/artifacts.md): ``previous`` episodes first (--append), then
     ``episodes``; ``flags`` the split of all of them; ``poses_frame`` says how poses reached the base frame."""
+
     def cat(attr: str) -> np.ndarray:
         parts = [getattr(previous, attr)] if previous else []
         return np.concatenate(parts + [getattr(e, attr) for e in episodes])
@@ -350,9 +391,15 @@ def write_episodes(w: ArtifactWriter, episodes: list[Episode], flags: list[int],
     w.array("meta/split", np.asarray(flags, np.uint8), values=list(SPLIT_NAMES))
     ref = previous if previous else episodes[0]
     records = (previous.episodes if previous else []) + [
-        {"source": e.source, "digest": e.digest, **e.summary} for e in episodes]
-    w.group_attrs("meta", joint_names=ref.joint_names, action_names=ref.action_names,
-                  object_names=object_names if not previous else previous.object_names, episodes=records)
+        {"source": e.source, "digest": e.digest, **e.summary} for e in episodes
+    ]
+    w.group_attrs(
+        "meta",
+        joint_names=ref.joint_names,
+        action_names=ref.action_names,
+        object_names=object_names if not previous else previous.object_names,
+        episodes=records,
+    )
     frame = poses_frame
     if previous and previous.poses_frame != frame:
         frame = f"mixed: earlier episodes {previous.poses_frame}, appended {frame}"

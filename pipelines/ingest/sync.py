@@ -96,8 +96,8 @@ def resample_linear(t: np.ndarray, values: np.ndarray, grid: np.ndarray) -> np.n
 class PoseCheck:
     """Per-sample verdicts for a pose stream (N samples)."""
 
-    poses: np.ndarray        # (N, 4, 4), re-orthonormalised where repaired
-    accepted: np.ndarray     # (N,) bool
+    poses: np.ndarray  # (N, 4, 4), re-orthonormalised where repaired
+    accepted: np.ndarray  # (N,) bool
     non_rigid: int
     repaired: int
     outliers: int
@@ -140,19 +140,21 @@ def check_poses(t: np.ndarray, poses: np.ndarray, cfg: SyncConfig) -> PoseCheck:
             break
         accepted[idx[spike]] = False
         outliers += int(spike.sum())
-    return PoseCheck(poses=fixed, accepted=accepted, non_rigid=int(np.sum(~rigid)), repaired=repaired,
-                     outliers=outliers)
+    return PoseCheck(
+        poses=fixed, accepted=accepted, non_rigid=int(np.sum(~rigid)), repaired=repaired, outliers=outliers
+    )
 
 
-def resample_poses(t: np.ndarray, poses: np.ndarray, accepted: np.ndarray, grid: np.ndarray,
-                   max_gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+def resample_poses(
+    t: np.ndarray, poses: np.ndarray, accepted: np.ndarray, grid: np.ndarray, max_gap_s: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Poses on the control clock (G, 4, 4) and validity (G,); invalid frames hold NaN."""
     out = np.full((len(grid), 4, 4), np.nan)
     valid = np.zeros(len(grid), bool)
     if len(t) == 0:
         return out, valid
-    hi = np.searchsorted(t, grid, side="left")        # first sample at or after the frame
-    lo = np.searchsorted(t, grid, side="right") - 1   # last sample at or before the frame
+    hi = np.searchsorted(t, grid, side="left")  # first sample at or after the frame
+    lo = np.searchsorted(t, grid, side="right") - 1  # last sample at or before the frame
     inside = (lo >= 0) & (hi < len(t))
     lo_c, hi_c = np.clip(lo, 0, len(t) - 1), np.clip(hi, 0, len(t) - 1)
     valid = inside & accepted[lo_c] & accepted[hi_c] & ((t[hi_c] - t[lo_c]) <= max_gap_s)

@@ -110,8 +110,14 @@ def load_overrides(path: Path) -> dict[str, Any]:
     return _flatten_mapping(read_mapping(path))
 
 
-def resolve_config(presets: Callable[[str], C], preset: str, config_file: Path | None = None,
-                   sets: dict[str, Any] | None = None, source: str = "--set", preset_source: str = "--preset") -> C:
+def resolve_config(
+    presets: Callable[[str], C],
+    preset: str,
+    config_file: Path | None = None,
+    sets: dict[str, Any] | None = None,
+    source: str = "--set",
+    preset_source: str = "--preset",
+) -> C:
     """A preset, then the overrides of ``config_file`` (TOML/YAML), then ``sets`` (dotted keys)."""
     try:
         cfg = presets(preset)

@@ -65,9 +65,11 @@ def split_episodes(art: Artifact, split: str) -> np.ndarray:
     flags = art.array("meta/split")[...]
     episodes = np.flatnonzero(flags == SPLITS[split])
     if len(episodes) == 0:
-        raise PdxError(f"{art.path}: no '{split}' episodes (the dataset's split has "
-                       f"{int((flags == 0).sum())} train, {int((flags == 1).sum())} val); "
-                       "ingest more episodes or change --val-fraction")
+        raise PdxError(
+            f"{art.path}: no '{split}' episodes (the dataset's split has "
+            f"{int((flags == 0).sum())} train, {int((flags == 1).sum())} val); "
+            "ingest more episodes or change --val-fraction"
+        )
     return episodes
 
 
@@ -82,8 +84,7 @@ class WindowDataset(torch.utils.data.Dataset):
     """Windows (``horizon`` frames from t) of one split; items are dicts of tensors plus masks:
     ``valid`` (frame valid and not padding) per window frame."""
 
-    def __init__(self, path: Path | str, split: str, horizon: int, pad_after: int,
-                 cache_bytes: int = 1 << 30) -> None:
+    def __init__(self, path: Path | str, split: str, horizon: int, pad_after: int, cache_bytes: int = 1 << 30) -> None:
         art = open_artifact(path, DATASET)
         episodes = split_episodes(art, split)
         self.path, self.split = Path(path), split

@@ -16,11 +16,14 @@ from torch import nn
 
 def cosine_betas(steps: int, max_beta: float = 0.999) -> torch.Tensor:
     """Betas (steps,) of the squared-cosine schedule: alpha_bar(t) = cos^2(((t + 0.008) / 1.008) pi / 2)."""
+
     def alpha_bar(t: float) -> float:
         return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
 
-    return torch.tensor([min(1 - alpha_bar((i + 1) / steps) / alpha_bar(i / steps), max_beta) for i in range(steps)],
-                        dtype=torch.float64)
+    return torch.tensor(
+        [min(1 - alpha_bar((i + 1) / steps) / alpha_bar(i / steps), max_beta) for i in range(steps)],
+        dtype=torch.float64,
+    )
 
 
 class NoiseSchedule(nn.Module):

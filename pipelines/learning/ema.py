@@ -13,8 +13,9 @@ import torch
 from torch import nn
 
 
-def ema_decay(step: int, power: float = 0.75, inv_gamma: float = 1.0, min_decay: float = 0.0,
-              max_decay: float = 0.9999) -> float:
+def ema_decay(
+    step: int, power: float = 0.75, inv_gamma: float = 1.0, min_decay: float = 0.0, max_decay: float = 0.9999
+) -> float:
     """The averaging weight of the old EMA at optimiser step ``step`` (0-based count of updates so far)."""
     if step <= 0:
         return 0.0

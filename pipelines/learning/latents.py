@@ -47,8 +47,9 @@ def rollout_proximity(stage1: Stage1Model, z: torch.Tensor, steps: int) -> torch
 
 
 @torch.no_grad()
-def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarray, device: torch.device,
-                  chunk: int = 256) -> dict[str, torch.Tensor]:
+def frame_latents(
+    stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarray, device: torch.device, chunk: int = 256
+) -> dict[str, torch.Tensor]:
     """The latent table of every frame (tensors on ``device``)."""
     total = int(episode_ends[-1]) if len(episode_ends) else 0
     z_obs, z_vae, valid, states, geometry = [], [], [], [], []
@@ -72,5 +73,12 @@ def frame_latents(stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarr
     z_idm = stage1.idm(z, before)
     vae = torch.cat(z_vae)
     ok = torch.cat(valid)
-    return {"z_obs": z, "z_vae": vae, "z_idm": z_idm, "z_prox": torch.where(ok[:, None], vae, z_idm), "valid": ok,
-            "state": torch.cat(states), "geometry": torch.cat(geometry)}
+    return {
+        "z_obs": z,
+        "z_vae": vae,
+        "z_idm": z_idm,
+        "z_prox": torch.where(ok[:, None], vae, z_idm),
+        "valid": ok,
+        "state": torch.cat(states),
+        "geometry": torch.cat(geometry),
+    }

@@ -36,28 +36,37 @@ def load_weights(model: torch.nn.Module, weights: dict[str, Any], source: Path |
 def read_weights(art, group: str = "weights") -> dict[str, torch.Tensor]:
     """The tensors stored by :func:`write_weights_and_metrics` under ``group``."""
     prefix = f"{group}/"
-    return {n[len(prefix):]: torch.as_tensor(np.asarray(a[...])) for n, a in art.arrays() if n.startswith(prefix)}
+    return {n[len(prefix) :]: torch.as_tensor(np.asarray(a[...])) for n, a in art.arrays() if n.startswith(prefix)}
 
 
 def check_stage1_fits(stage1: Artifact, dataset: Artifact, what: str = "stage-1 model") -> None:
     """A model (``what``) must have been trained on data of this dataset's dimensions, regions and names."""
     meta = dataset.root["meta"].attrs
-    ours = {"state_dim": dataset.array("data/state").shape[1], "action_dim": dataset.array("data/action").shape[1],
-            "regions": dataset.array("data/prox").shape[1]}
+    ours = {
+        "state_dim": dataset.array("data/state").shape[1],
+        "action_dim": dataset.array("data/action").shape[1],
+        "regions": dataset.array("data/prox").shape[1],
+    }
     for key, value in ours.items():
         if int(stage1.attrs[key]) != int(value):
-            raise PdxError(f"{stage1.path}: {what} was trained with {key} {stage1.attrs[key]}, "
-                           f"{dataset.path} has {value}")
+            raise PdxError(
+                f"{stage1.path}: {what} was trained with {key} {stage1.attrs[key]}, {dataset.path} has {value}"
+            )
     theirs_part = stage1.array("meta/point_part")[...]
     ours_part = dataset.array("meta/point_part")[...]
     if theirs_part.shape != ours_part.shape or not np.array_equal(theirs_part, ours_part):
-        raise PdxError(f"{stage1.path}: {what} was trained on clouds of {len(theirs_part)} points with "
-                       f"another hand/object layout than {dataset.path} ({len(ours_part)} points)")
+        raise PdxError(
+            f"{stage1.path}: {what} was trained on clouds of {len(theirs_part)} points with "
+            f"another hand/object layout than {dataset.path} ({len(ours_part)} points)"
+        )
     s1_meta = stage1.root["meta"].attrs
     for key in ("region_names", "joint_names", "action_names"):
         if key in s1_meta and key in meta and list(s1_meta[key]) != list(meta[key]):
-            diff = next(f"{a!r} vs {b!r}" for a, b in zip(s1_meta[key], meta[key], strict=False) if a != b) \
-                if len(s1_meta[key]) == len(meta[key]) else f"{len(s1_meta[key])} vs {len(meta[key])}"
+            diff = (
+                next(f"{a!r} vs {b!r}" for a, b in zip(s1_meta[key], meta[key], strict=False) if a != b)
+                if len(s1_meta[key]) == len(meta[key])
+                else f"{len(s1_meta[key])} vs {len(meta[key])}"
+            )
             raise PdxError(f"{stage1.path}: {what} {key} differ from {dataset.path}'s ({diff})")
 
 
@@ -68,8 +77,9 @@ def load_stage1(path: Path | str, device: str = "cpu") -> Stage1Model:
     weights = read_weights(art)
     norm = Normalizer.from_weights(dict(art.root["meta"].attrs["normalizer_modes"]), weights, "normalizer.")
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
-    model = Stage1Model(cfg, point_part, int(art.attrs["state_dim"]), int(art.attrs["action_dim"]),
-                        int(art.attrs["regions"]), norm)
+    model = Stage1Model(
+        cfg, point_part, int(art.attrs["state_dim"]), int(art.attrs["action_dim"]), int(art.attrs["regions"]), norm
+    )
     state: dict[str, Any] = dict(weights)
     state["normalizer._extra_state"] = norm.modes
     load_weights(model, state, path)

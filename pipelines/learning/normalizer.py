@@ -90,14 +90,15 @@ class Normalizer(nn.Module):
         self.modes = dict(state)
 
     def _load_from_state_dict(self, state_dict, prefix, *args, **kwargs):  # noqa: ANN001 - torch's signature
-        for name in [k[len(prefix):] for k in state_dict if k.startswith(prefix) and not k.endswith("_extra_state")]:
+        for name in [k[len(prefix) :] for k in state_dict if k.startswith(prefix) and not k.endswith("_extra_state")]:
             if name not in self._buffers:
                 self.register_buffer(name, torch.empty_like(state_dict[prefix + name]))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
 
-def fit_normalizer(arrays: dict[str, object], modes: dict[str, str], frames: np.ndarray,
-                   chunk_frames: int = 4096) -> Normalizer:
+def fit_normalizer(
+    arrays: dict[str, object], modes: dict[str, str], frames: np.ndarray, chunk_frames: int = 4096
+) -> Normalizer:
     """Fit a Normalizer on the frames selected by the boolean mask ``frames`` (T,), reading the arrays
     (zarr or numpy, first axis = frame) ``chunk_frames`` at a time; features are the last axis."""
     norm = Normalizer()
@@ -105,8 +106,8 @@ def fit_normalizer(arrays: dict[str, object], modes: dict[str, str], frames: np.
         arr = arrays[key]
         stats = StreamingStats(int(arr.shape[-1]))
         for start in range(0, len(frames), chunk_frames):
-            sel = frames[start:start + chunk_frames]
+            sel = frames[start : start + chunk_frames]
             if sel.any():
-                stats.update(np.asarray(arr[start:start + chunk_frames])[sel])
+                stats.update(np.asarray(arr[start : start + chunk_frames])[sel])
         norm.fit(key, stats, mode)
     return norm

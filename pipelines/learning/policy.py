@@ -35,19 +35,19 @@ class Policy(Protocol):
 
     def reset(self) -> None: ...
 
-    def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray: ...     # (A,)
+    def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray: ...  # (A,)
 
     def predict_action_chunk(self, history: Mapping[str, np.ndarray]) -> np.ndarray: ...  # (T_a, A)
 
 
 @dataclass
 class PolicyOutput:
-    actions: np.ndarray                 # (T_a, A) robot units
-    sequence: np.ndarray                # (T, A) the whole denoised sequence, robot units
-    p_int: np.ndarray | None            # (T_o,) interaction probability per observation frame
-    gate: np.ndarray | None             # (T_o,) g(p^int)
-    attention_obs: float | None         # share of cross-attention on observation tokens (transformer)
-    attention_prox: float | None        # share on proximity tokens
+    actions: np.ndarray  # (T_a, A) robot units
+    sequence: np.ndarray  # (T, A) the whole denoised sequence, robot units
+    p_int: np.ndarray | None  # (T_o,) interaction probability per observation frame
+    gate: np.ndarray | None  # (T_o,) g(p^int)
+    attention_obs: float | None  # share of cross-attention on observation tokens (transformer)
+    attention_prox: float | None  # share on proximity tokens
 
 
 class PolicyRunner:
@@ -70,7 +70,7 @@ class PolicyRunner:
     def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
         """The action (A,) to execute now: the next of the chunk planned from the last T_o + 1 observations
         (the first frame repeated at an episode's start); a new chunk when the last is used up."""
-        self._frames = [*self._frames, observation][-(self.obs_horizon + 1):]
+        self._frames = [*self._frames, observation][-(self.obs_horizon + 1) :]
         if not self._queue:
             frames = [self._frames[0]] * (self.obs_horizon + 1 - len(self._frames)) + self._frames
             history = {k: np.stack([np.asarray(f[k]) for f in frames]) for k in ("point_cloud", "state")}
@@ -93,8 +93,10 @@ class PolicyRunner:
         state = torch.as_tensor(np.asarray(history["state"], dtype=np.float32), device=self.device)
         n = self.obs_horizon
         if len(cloud) not in (n, n + 1) or len(state) != len(cloud):
-            raise PdxError(f"observation history must hold {n} (or {n + 1}) frames of point_cloud and state, got "
-                           f"{len(cloud)} and {len(state)}")
+            raise PdxError(
+                f"observation history must hold {n} (or {n + 1}) frames of point_cloud and state, got "
+                f"{len(cloud)} and {len(state)}"
+            )
         return cloud, state
 
     @torch.inference_mode()
@@ -111,8 +113,14 @@ class PolicyRunner:
         return z[None], z_prox
 
     @torch.inference_mode()
-    def act(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, attention: bool = False,
-            state: torch.Tensor | None = None, geometry: torch.Tensor | None = None) -> PolicyOutput:
+    def act(
+        self,
+        z_obs: torch.Tensor,
+        z_prox: torch.Tensor | None,
+        attention: bool = False,
+        state: torch.Tensor | None = None,
+        geometry: torch.Tensor | None = None,
+    ) -> PolicyOutput:
         """Actions from latent conditions (1, T_o, D) / (1, T_o, P), the states (1, T_o, S) and the cloud
         geometry (1, T_o, G) (used by policies conditioned on them): the step Algorithm 1 takes."""
         c = self.policy.condition(z_obs, z_prox, state, geometry)
@@ -120,23 +128,30 @@ class PolicyRunner:
         n = self.obs_horizon
         share_obs = share_prox = None
         if weights is not None:
-            mass = weights[0].sum(dim=0)                       # (M,) summed over action steps
+            mass = weights[0].sum(dim=0)  # (M,) summed over action steps
             total = float(mass.sum())
             share_obs = float(mass[:n].sum()) / total
             share_prox = float(mass[n:].sum()) / total if mass.shape[0] > n else 0.0
         seq = self.policy.to_robot(x)[0]
         return PolicyOutput(
-            actions=self.policy.executed(x)[0].cpu().numpy(), sequence=seq.cpu().numpy(),
+            actions=self.policy.executed(x)[0].cpu().numpy(),
+            sequence=seq.cpu().numpy(),
             p_int=c.p_int[0].cpu().numpy() if c.p_int is not None else None,
             gate=c.gate[0].cpu().numpy() if c.gate is not None else None,
-            attention_obs=share_obs, attention_prox=share_prox)
+            attention_obs=share_obs,
+            attention_prox=share_prox,
+        )
 
     def predict_detailed(self, history: Mapping[str, np.ndarray], attention: bool = False) -> PolicyOutput:
         cloud, state = self._check(history)
         n = self.obs_horizon
         geometry = self.policy.observation_geometry(cloud[-n:])
-        return self.act(*self.latent_conditions(cloud, state), attention=attention, state=state[-n:][None],
-                        geometry=geometry[None] if geometry is not None else None)
+        return self.act(
+            *self.latent_conditions(cloud, state),
+            attention=attention,
+            state=state[-n:][None],
+            geometry=geometry[None] if geometry is not None else None,
+        )
 
     def predict_action_chunk(self, history: Mapping[str, np.ndarray]) -> np.ndarray:
         """The T_a actions (T_a, A) to execute next, in robot units."""

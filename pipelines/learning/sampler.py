@@ -31,8 +31,9 @@ def episode_bounds(episode_ends: np.ndarray) -> list[tuple[int, int]]:
     return list(zip(starts.tolist(), ends.tolist(), strict=True))
 
 
-def make_windows(episode_ends: np.ndarray, horizon: int, pad_before: int = 0, pad_after: int = 0,
-                 episodes: np.ndarray | None = None) -> Windows:
+def make_windows(
+    episode_ends: np.ndarray, horizon: int, pad_before: int = 0, pad_after: int = 0, episodes: np.ndarray | None = None
+) -> Windows:
     """All windows of the selected ``episodes`` (indices; default all), edge frames repeated as padding."""
     if horizon < 1 or pad_before < 0 or pad_after < 0:
         raise ValueError("horizon must be >= 1 and padding >= 0")

@@ -73,7 +73,7 @@ class FDMConfig:
     action_embed: int = 16
     horizon: int = 2
     diffusion_steps: int = 100
-    inference_share: float = 0.5   # share of training samples at the last diffusion step, the one inference runs
+    inference_share: float = 0.5  # share of training samples at the last diffusion step, the one inference runs
 
 
 @dataclass
@@ -82,7 +82,7 @@ class LossConfig:
     forward: float = 1.0
     inverse: float = 1.0
     traj: float = 1.0
-    geometry: float = 1.0      # not in the seed: 0 switches the geometry head's loss off
+    geometry: float = 1.0  # not in the seed: 0 switches the geometry head's loss off
 
 
 @dataclass
@@ -90,8 +90,8 @@ class OptimConfig:
     lr: float = 5e-5
     weight_decay: float = 1e-6
     batch_size: int = 64
-    epochs: int = 301          # all of stage 1: VAE pre-training epochs included
-    max_steps: int = 0         # 0: no limit
+    epochs: int = 301  # all of stage 1: VAE pre-training epochs included
+    max_steps: int = 0  # 0: no limit
     seed: int = 0
 
 
@@ -128,26 +128,41 @@ def stage1_preset(name: str) -> Stage1Config:
 class Stage1Model(nn.Module):
     """All stage-1 modules and the normaliser, so one state dict holds everything."""
 
-    def __init__(self, cfg: Stage1Config, point_part: torch.Tensor, state_dim: int, action_dim: int,
-                 regions: int, normalizer: Normalizer) -> None:
+    def __init__(
+        self,
+        cfg: Stage1Config,
+        point_part: torch.Tensor,
+        state_dim: int,
+        action_dim: int,
+        regions: int,
+        normalizer: Normalizer,
+    ) -> None:
         super().__init__()
         e = cfg.encoder
         self.cfg = cfg
         self.normalizer = normalizer
         self.vae = ProximityVAE(regions, cfg.vae.latent, cfg.vae.hidden)
-        self.encoder = ObservationEncoder(point_part, state_dim, e.point_feature, e.state_hidden, e.latent,
-                                          (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden))
+        self.encoder = ObservationEncoder(
+            point_part,
+            state_dim,
+            e.point_feature,
+            e.state_hidden,
+            e.latent,
+            (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden),
+        )
         self.target_encoder = copy.deepcopy(self.encoder).requires_grad_(False)
         f = cfg.fdm
-        self.fdm = ForwardDynamicsModel(e.latent, action_dim, f.horizon, f.hidden, f.depth, f.action_embed,
-                                        f.diffusion_steps)
+        self.fdm = ForwardDynamicsModel(
+            e.latent, action_dim, f.horizon, f.hidden, f.depth, f.action_embed, f.diffusion_steps
+        )
         self.idm = InverseDifferentialModule(e.latent, cfg.vae.latent, cfg.idm_hidden)
         self.phase = PhaseHead(e.latent, max(16, e.latent))
         self.register_buffer("point_part", point_part.clone(), persistent=False)
         self.geometry = GeometryHead(e.latent, max(1, -int(point_part.min())), max(16, e.latent))
 
-    def forward(self, batch: dict[str, torch.Tensor], vae_phase: bool, generator: torch.Generator
-                ) -> tuple[torch.Tensor, dict[str, float]]:
+    def forward(
+        self, batch: dict[str, torch.Tensor], vae_phase: bool, generator: torch.Generator
+    ) -> tuple[torch.Tensor, dict[str, float]]:
         """The training loss of a batch for the current phase (a forward DistributedDataParallel can wrap)."""
         return vae_step_loss(self, batch) if vae_phase else joint_step_loss(self, batch, generator)
 
@@ -168,7 +183,7 @@ def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     return (x * m).sum() / m.sum().clamp(min=1.0)
 
 
-GEOMETRY_UNIT_M = 0.05    # the geometry head's errors are measured in 5 cm units
+GEOMETRY_UNIT_M = 0.05  # the geometry head's errors are measured in 5 cm units
 
 
 def vae_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, dict[str, float]]:
@@ -180,20 +195,21 @@ def vae_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor]) -> tuple[t
     return loss, {"vae": loss.item()}
 
 
-def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generator: torch.Generator
-                    ) -> tuple[torch.Tensor, dict[str, float]]:
+def joint_step_loss(
+    model: Stage1Model, batch: dict[str, torch.Tensor], generator: torch.Generator
+) -> tuple[torch.Tensor, dict[str, float]]:
     """L_for + L_inv + L_traj (+ negative term) with the VAE frozen; windows hold frames t..t+H."""
     cfg = model.cfg
     H = cfg.fdm.horizon
     cloud, state, action = batch["point_cloud"], batch["state"], batch["action"]
-    valid = batch["valid"]                                              # (B, 1 + H)
+    valid = batch["valid"]  # (B, 1 + H)
     B = cloud.shape[0]
     device = cloud.device
     z_both = model.encode(cloud[:, :2].flatten(0, 1), state[:, :2].flatten(0, 1)).view(B, 2, -1)
     z_t, z_next = z_both[:, 0], z_both[:, 1]
     with torch.no_grad():
         seen = model.encode(cloud.flatten(0, 1), state.flatten(0, 1), target=True).view(B, 1 + H, -1)
-        targets = z_t.detach()[:, None] + (seen[:, 1:] - seen[:, :1])      # future in the online space
+        targets = z_t.detach()[:, None] + (seen[:, 1:] - seen[:, :1])  # future in the online space
         mu_prox, _ = model.vae.posterior(batch["prox"][:, 1:].flatten(0, 1))
         mu_prox = mu_prox.view(B, H, -1)
     actions = model.normalizer.normalize("action", action[:, :H])
@@ -212,11 +228,11 @@ def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generato
         eps = torch.randn(targets[:, h - 1].shape, generator=generator, device=device)
         pred = model.fdm(model.fdm.noise(targets[:, h - 1], step, eps), step, z_t, actions, hh)
         loss_for = loss_for + _masked_mean(((pred - targets[:, h - 1]) ** 2).sum(-1), mask)
-        z_dream = model.idm(pred.detach(), previous)          # the Dream path; never shapes the FDM
+        z_dream = model.idm(pred.detach(), previous)  # the Dream path; never shapes the FDM
         loss_dream = loss_dream + _masked_mean(((z_dream - mu_prox[:, h - 1]) ** 2).sum(-1), mask)
         previous = pred.detach()
     loss_for, loss_dream = loss_for / H, loss_dream / H
-    z_real = model.idm(z_next, z_t)                           # the Normal path: real encoder latents
+    z_real = model.idm(z_next, z_t)  # the Normal path: real encoder latents
     loss_real = _masked_mean(((z_real - mu_prox[:, 0]) ** 2).sum(-1), valid[:, 0] & valid[:, 1])
     loss_inv = (loss_real + loss_dream) / 2
 
@@ -238,13 +254,23 @@ def joint_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor], generato
         loss_neg = _masked_mean(F.relu(cfg.negative_margin - err), neg & (perm != torch.arange(B, device=device)))
 
     logit = model.phase(z_t)
-    loss_traj = _masked_mean(F.binary_cross_entropy_with_logits(logit, batch["traj"][:, 0], reduction="none"),
-                             valid[:, 0])
+    loss_traj = _masked_mean(
+        F.binary_cross_entropy_with_logits(logit, batch["traj"][:, 0], reduction="none"), valid[:, 0]
+    )
     w = cfg.loss
     total = w.forward * (loss_for + loss_neg) + w.inverse * loss_inv + w.traj * loss_traj + w.geometry * loss_geo
     with torch.no_grad():
         acc = _masked_mean(((logit > 0).float() == batch["traj"][:, 0]).float(), valid[:, 0])
         z_std = z_t[valid[:, 0]].std(dim=0).mean() if int(valid[:, 0].sum()) > 1 else torch.zeros(())
-    parts = {"forward": loss_for, "inverse": loss_inv, "inverse_real": loss_real, "inverse_dream": loss_dream,
-             "traj": loss_traj, "geometry": loss_geo, "negative": loss_neg, "phase_acc": acc, "z_std": z_std}
+    parts = {
+        "forward": loss_for,
+        "inverse": loss_inv,
+        "inverse_real": loss_real,
+        "inverse_dream": loss_dream,
+        "traj": loss_traj,
+        "geometry": loss_geo,
+        "negative": loss_neg,
+        "phase_acc": acc,
+        "z_std": z_std,
+    }
     return total, {k: v.item() for k, v in parts.items()}

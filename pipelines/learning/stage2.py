@@ -43,21 +43,30 @@ class Variant:
     proximity: bool
     pretrained: bool
     summary: str
-    point_encoder: bool = True      # False: no latent at all, the robot state and the cloud geometry only
+    point_encoder: bool = True  # False: no latent at all, the robot state and the cloud geometry only
 
 
 VARIANTS: dict[str, Variant] = {
-    "proxidex": Variant("transformer", True, True, True, True,
-                        "asymmetric causal transformer with the phase gate (ProxiDex)"),
-    "transformer": Variant("transformer", False, False, True, True,
-                           "standard transformer: no causal proximity mask, no gate (ProxiDex-2)"),
+    "proxidex": Variant(
+        "transformer", True, True, True, True, "asymmetric causal transformer with the phase gate (ProxiDex)"
+    ),
+    "transformer": Variant(
+        "transformer", False, False, True, True, "standard transformer: no causal proximity mask, no gate (ProxiDex-2)"
+    ),
     "unet": Variant("unet", False, True, True, True, "1-D temporal U-Net with FiLM conditioning (ProxiDex-1)"),
     "no-prox": Variant("transformer", True, False, False, True, "proximity tokens removed (w/o Prox)"),
-    "no-pretrain": Variant("unet", False, False, False, False,
-                           "no stage 1: encoder trained end to end with a U-Net policy (DP3-style)"),
-    "lowdim": Variant("transformer", True, False, False, False,
-                      "privileged low-dim sanity row: joint state + object and goal positions (cloud centroids), "
-                      "no point encoder", point_encoder=False),
+    "no-pretrain": Variant(
+        "unet", False, False, False, False, "no stage 1: encoder trained end to end with a U-Net policy (DP3-style)"
+    ),
+    "lowdim": Variant(
+        "transformer",
+        True,
+        False,
+        False,
+        False,
+        "privileged low-dim sanity row: joint state + object and goal positions (cloud centroids), no point encoder",
+        point_encoder=False,
+    ),
 }
 
 
@@ -70,34 +79,34 @@ def variant(name: str) -> Variant:
 @dataclass
 class PolicyConfig:
     variant: str = "proxidex"
-    horizon: int = 16           # T
-    obs_horizon: int = 4        # T_o
-    action_horizon: int = 8     # T_a
-    train_steps: int = 100      # K
+    horizon: int = 16  # T
+    obs_horizon: int = 4  # T_o
+    action_horizon: int = 8  # T_a
+    train_steps: int = 100  # K
     inference_steps: int = 10
     layers: int = 8
     heads: int = 8
     embed: int = 256
-    dropout: float = 0.1        # attention dropout (diffusion_policy uses 0.3 at 256 wide)
-    unet_base: int = 256        # U-Net channels base, 2 base, 4 base (diffusion_policy's 256, 512, 1024)
+    dropout: float = 0.1  # attention dropout (diffusion_policy uses 0.3 at 256 wide)
+    unet_base: int = 256  # U-Net channels base, 2 base, 4 base (diffusion_policy's 256, 512, 1024)
     unet_kernel: int = 5
     unet_groups: int = 8
-    state_condition: bool = False   # also condition the denoiser on the normalised robot state (docs/training.md)
-    proximity_source: str = "idm"   # "idm": train on the IDM estimate the controller computes; "vae": the seed's
+    state_condition: bool = False  # also condition the denoiser on the normalised robot state (docs/training.md)
+    proximity_source: str = "idm"  # "idm": train on the IDM estimate the controller computes; "vae": the seed's
     geometry_condition: bool = False  # also condition on the cloud's part centroids (docs/training.md)
     future_proximity: bool = False  # proximity tokens along the action horizon, FDM-predicted (docs/training.md)
 
 
 @dataclass
 class GateConfig:
-    warmup_steps: int = 2000    # p^int = 0.5 before this step
+    warmup_steps: int = 2000  # p^int = 0.5 before this step
     tau_start: float = 2.0
     tau_end: float = 0.7
-    tau_steps: int = 50000      # linear anneal after the warm-up
-    alpha_steps: int = 20000    # alpha 0 -> 1, linear, after the warm-up
-    weight: float = 1e-3        # lambda_gate
+    tau_steps: int = 50000  # linear anneal after the warm-up
+    alpha_steps: int = 20000  # alpha 0 -> 1, linear, after the warm-up
+    weight: float = 1e-3  # lambda_gate
     eps: float = 1e-6
-    train_phase_head: bool = False   # True: fine-tune the phase head through the gate (may drift from o^traj)
+    train_phase_head: bool = False  # True: fine-tune the phase head through the gate (may drift from o^traj)
 
 
 @dataclass
@@ -108,7 +117,7 @@ class PolicyOptimConfig(OptimConfig):
     epochs: int = 301
     lr_warmup_steps: int = 500  # linear warm-up, then cosine decay (diffusion_policy)
     ema_power: float = 0.75
-    top_k: int = 3              # checkpoints kept by validation loss
+    top_k: int = 3  # checkpoints kept by validation loss
     episode_fraction: float = 1.0  # share of the training episodes used (data-scalability sweeps)
 
 
@@ -116,7 +125,7 @@ class PolicyOptimConfig(OptimConfig):
 class Stage2Config:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     gate: GateConfig = field(default_factory=GateConfig)
-    encoder: EncoderConfig = field(default_factory=EncoderConfig)   # only the no-pretrain variant trains one
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)  # only the no-pretrain variant trains one
     optim: PolicyOptimConfig = field(default_factory=PolicyOptimConfig)
 
 
@@ -155,22 +164,31 @@ def gate_entropy_loss(p: torch.Tensor, eps: float) -> torch.Tensor:
 class Conditioning:
     """What the denoiser is conditioned on for one policy step, and the gate that produced it."""
 
-    cond: object                       # the backbone's prepared memory / global vector
-    p_int: torch.Tensor | None         # (B, T_o)
-    gate: torch.Tensor | None          # (B, T_o)
+    cond: object  # the backbone's prepared memory / global vector
+    p_int: torch.Tensor | None  # (B, T_o)
+    gate: torch.Tensor | None  # (B, T_o)
 
 
 class Stage2Policy(nn.Module):
     """The policy of one variant with everything inference needs (frozen stage 1, normaliser, gate state)."""
 
-    def __init__(self, cfg: Stage2Config, action_dim: int, normalizer: Normalizer, stage1: Stage1Model | None = None,
-                 point_part: torch.Tensor | None = None, state_dim: int = 0) -> None:
+    def __init__(
+        self,
+        cfg: Stage2Config,
+        action_dim: int,
+        normalizer: Normalizer,
+        stage1: Stage1Model | None = None,
+        point_part: torch.Tensor | None = None,
+        state_dim: int = 0,
+    ) -> None:
         super().__init__()
         self.cfg, self.variant = cfg, variant(cfg.policy.variant)
         p = cfg.policy
         if not 1 <= p.action_horizon <= p.horizon - p.obs_horizon + 1:
-            raise PdxError(f"policy.action_horizon must lie in 1..{p.horizon - p.obs_horizon + 1} "
-                           f"(horizon {p.horizon}, obs_horizon {p.obs_horizon})")
+            raise PdxError(
+                f"policy.action_horizon must lie in 1..{p.horizon - p.obs_horizon + 1} "
+                f"(horizon {p.horizon}, obs_horizon {p.obs_horizon})"
+            )
         if p.proximity_source not in ("idm", "vae"):
             raise PdxError(f"policy.proximity_source must be 'idm' or 'vae', got '{p.proximity_source}'")
         self.normalizer = normalizer
@@ -184,18 +202,26 @@ class Stage2Policy(nn.Module):
         elif self.variant.point_encoder:
             e = cfg.encoder
             self.stage1 = None
-            self.encoder = ObservationEncoder(point_part, state_dim, e.point_feature, e.state_hidden, e.latent,
-                                              (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden))
+            self.encoder = ObservationEncoder(
+                point_part,
+                state_dim,
+                e.point_feature,
+                e.state_hidden,
+                e.latent,
+                (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden),
+            )
             obs_dim, prox_dim = e.latent, 0
-        else:                       # lowdim: conditioned on the state and the cloud geometry alone
+        else:  # lowdim: conditioned on the state and the cloud geometry alone
             if not (p.state_condition and p.geometry_condition):
-                raise PdxError(f"variant '{p.variant}' is conditioned on the state and the cloud geometry: set "
-                               "policy.state_condition and policy.geometry_condition (pdx train stage2 does)")
+                raise PdxError(
+                    f"variant '{p.variant}' is conditioned on the state and the cloud geometry: set "
+                    "policy.state_condition and policy.geometry_condition (pdx train stage2 does)"
+                )
             self.stage1 = None
             obs_dim, prox_dim = 0, 0
         if p.state_condition:
             obs_dim += state_dim
-        layout = torch.zeros(0, dtype=torch.long)       # the point parts the cloud geometry is computed over
+        layout = torch.zeros(0, dtype=torch.long)  # the point parts the cloud geometry is computed over
         if p.geometry_condition:
             layout = (stage1.point_part if stage1 is not None else point_part).clone()
             obs_dim += geometry_dim(layout)
@@ -204,12 +230,23 @@ class Stage2Policy(nn.Module):
         self.future_steps = p.horizon - p.obs_horizon if p.future_proximity and self.variant.proximity else 0
         prox_tokens = p.obs_horizon + self.future_steps
         if self.variant.backbone == "transformer":
-            self.denoiser: nn.Module = TransformerDenoiser(action_dim, obs_dim, prox_dim, p.horizon, p.obs_horizon,
-                                                           p.layers, p.heads, p.embed, p.dropout, self.variant.causal,
-                                                           prox_tokens)
+            self.denoiser: nn.Module = TransformerDenoiser(
+                action_dim,
+                obs_dim,
+                prox_dim,
+                p.horizon,
+                p.obs_horizon,
+                p.layers,
+                p.heads,
+                p.embed,
+                p.dropout,
+                self.variant.causal,
+                prox_tokens,
+            )
         else:
-            self.denoiser = UnetDenoiser(action_dim, obs_dim, prox_dim, p.obs_horizon, prox_tokens, p.unet_base, 3,
-                                         p.unet_kernel, p.unet_groups)
+            self.denoiser = UnetDenoiser(
+                action_dim, obs_dim, prox_dim, p.obs_horizon, prox_tokens, p.unet_base, 3, p.unet_kernel, p.unet_groups
+            )
         self.action_dim = action_dim
         # alpha, tau, warm (1/0) of the gate schedule at the last training step: used at inference
         self.register_buffer("gate_state", torch.tensor([0.0, cfg.gate.tau_start, 1.0]))
@@ -219,7 +256,7 @@ class Stage2Policy(nn.Module):
     def train(self, mode: bool = True) -> Stage2Policy:
         super().train(mode)
         if self.stage1 is not None:
-            self.stage1.eval()      # frozen: never in training mode
+            self.stage1.eval()  # frozen: never in training mode
         return self
 
     def set_schedule(self, step: int) -> tuple[float, float, bool]:
@@ -268,15 +305,20 @@ class Stage2Policy(nn.Module):
         p_int = torch.full_like(logit, 0.5) if bool(warm > 0.5) else torch.sigmoid(logit / tau)
         return p_int, 1 - alpha + alpha * p_int
 
-    def condition(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, state: torch.Tensor | None = None,
-                  geometry: torch.Tensor | None = None) -> Conditioning:
+    def condition(
+        self,
+        z_obs: torch.Tensor,
+        z_prox: torch.Tensor | None,
+        state: torch.Tensor | None = None,
+        geometry: torch.Tensor | None = None,
+    ) -> Conditioning:
         """Gate the proximity tokens and build the backbone's condition. z_obs (B, T_o, D), z_prox (B, T_o, P);
         ``state`` (B, T_o, S) radians, raw: needed (and only used) with ``policy.state_condition``;
         ``geometry`` (B, T_o, G) metres, raw (``observation_geometry``): with ``policy.geometry_condition``."""
         p_int = gate = None
         if self.variant.proximity and self.variant.gate:
             p_int, gate = self.interaction_gate(z_obs)
-            future = z_prox.shape[1] - gate.shape[1]       # predicted frames take the current frame's gate
+            future = z_prox.shape[1] - gate.shape[1]  # predicted frames take the current frame's gate
             z_prox = torch.cat([gate, gate[:, -1:].expand(-1, future)], dim=1)[..., None] * z_prox
         obs = z_obs
         if self.cfg.policy.state_condition:
@@ -291,9 +333,15 @@ class Stage2Policy(nn.Module):
 
     # ------------------------------------------------------------------ diffusion
 
-    def loss(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None, action: torch.Tensor,
-             generator: torch.Generator | None, state: torch.Tensor | None = None,
-             geometry: torch.Tensor | None = None) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def loss(
+        self,
+        z_obs: torch.Tensor,
+        z_prox: torch.Tensor | None,
+        action: torch.Tensor,
+        generator: torch.Generator | None,
+        state: torch.Tensor | None = None,
+        geometry: torch.Tensor | None = None,
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """L_diff + lambda_gate L_gate for raw actions (B, T, A); ``state`` as in ``condition``."""
         x0 = self.normalizer.normalize("action", action)
         B = len(x0)
@@ -308,8 +356,9 @@ class Stage2Policy(nn.Module):
             parts["p_int"] = c.p_int.mean()
         return diff + self.cfg.gate.weight * gate_loss, parts
 
-    def sample(self, c: Conditioning, generator: torch.Generator | None = None, batch: int = 1,
-               want_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def sample(
+        self, c: Conditioning, generator: torch.Generator | None = None, batch: int = 1, want_weights: bool = False
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """DDIM: normalised action sequences (B, T, A) for a prepared condition; with ``want_weights``
         the last denoising step's cross-attention weights (B, T, M) (transformer backbones)."""
         p = self.cfg.policy
@@ -318,8 +367,9 @@ class Stage2Policy(nn.Module):
         weights = None
         for i, k in enumerate(self.noise.timesteps.tolist()):
             last = i == len(self.noise.timesteps) - 1
-            eps, w = self.denoiser(x, torch.full((batch,), k, device=device, dtype=torch.long), c.cond,
-                                   want_weights and last)
+            eps, w = self.denoiser(
+                x, torch.full((batch,), k, device=device, dtype=torch.long), c.cond, want_weights and last
+            )
             weights = w if w is not None else weights
             x = self.noise.ddim_step(x, eps, i)
         return x, weights
@@ -333,4 +383,4 @@ class Stage2Policy(nn.Module):
         """The T_a executed actions (B, T_a, A) in robot units: steps T_o - 1 .. T_o - 2 + T_a of a sequence."""
         p = self.cfg.policy
         start = p.obs_horizon - 1
-        return self.to_robot(x[:, start:start + p.action_horizon])
+        return self.to_robot(x[:, start : start + p.action_horizon])

@@ -51,9 +51,18 @@ from pipelines.learning.training import (
 )
 
 
-def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str = "auto", resume: bool = False,
-                 force: bool = False, checkpoint_every: int = 5, progress: Progress | None = None,
-                 step_progress: StepProgress | None = None, tensorboard: Path | None = None) -> TrainOutcome:
+def train_stage1(
+    dataset: Path,
+    out: Path,
+    cfg: Stage1Config,
+    device_name: str = "auto",
+    resume: bool = False,
+    force: bool = False,
+    checkpoint_every: int = 5,
+    progress: Progress | None = None,
+    step_progress: StepProgress | None = None,
+    tensorboard: Path | None = None,
+) -> TrainOutcome:
     """Train stage 1 on a dataset artifact and write a ``stage1-model`` artifact.
 
     ``step_progress(epoch, epochs, step_in_epoch, steps_per_epoch, running_losses)`` is called
@@ -103,10 +112,18 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
 
     def save_checkpoint() -> None:
         if dist_info.main:
-            state = {"model": model.state_dict(), "vae_opt": vae_opt.state_dict(),
-                     "joint_opt": joint_opt.state_dict(), "vae_sched": vae_sched.state_dict(),
-                     "joint_sched": joint_sched.state_dict(), "generator": generator.get_state(),
-                     "epoch": epoch, "step": step, "metrics": metrics, "config": flatten(cfg)}
+            state = {
+                "model": model.state_dict(),
+                "vae_opt": vae_opt.state_dict(),
+                "joint_opt": joint_opt.state_dict(),
+                "vae_sched": vae_sched.state_dict(),
+                "joint_sched": joint_sched.state_dict(),
+                "generator": generator.get_state(),
+                "epoch": epoch,
+                "step": step,
+                "metrics": metrics,
+                "config": flatten(cfg),
+            }
             replace_atomic(ckpt, lambda tmp: torch.save(state, tmp))
 
     writer = tensorboard_writer(tensorboard) if tensorboard is not None and dist_info.main else None
@@ -156,9 +173,15 @@ def train_stage1(dataset: Path, out: Path, cfg: Stage1Config, device_name: str =
     except KeyboardInterrupt:
         save_checkpoint()
         raise
-    return finish_run(out, metrics, writer, seen / max(1e-9, time.perf_counter() - started), dist_info,
-                      save_checkpoint,
-                      lambda: write_stage1(plan, model, cfg, metrics, state_dim, action_dim, regions, point_part, art))
+    return finish_run(
+        out,
+        metrics,
+        writer,
+        seen / max(1e-9, time.perf_counter() - started),
+        dist_info,
+        save_checkpoint,
+        lambda: write_stage1(plan, model, cfg, metrics, state_dim, action_dim, regions, point_part, art),
+    )
 
 
 @torch.no_grad()
@@ -178,15 +201,28 @@ def validate(model: Stage1Model, data: WindowDataset, device: torch.device, vae_
     return {k: v / max(1, n) for k, v in sums.items()}
 
 
-def write_stage1(plan, model: Stage1Model, cfg: Stage1Config, metrics: list[dict[str, float]], state_dim: int,
-                 action_dim: int, regions: int, point_part: torch.Tensor, dataset) -> None:
+def write_stage1(
+    plan,
+    model: Stage1Model,
+    cfg: Stage1Config,
+    metrics: list[dict[str, float]],
+    state_dim: int,
+    action_dim: int,
+    regions: int,
+    point_part: torch.Tensor,
+    dataset,
+) -> None:
     """Weights as one Zarr array per state-dict entry (group ``weights``), config, metrics."""
     with ArtifactWriter(plan) as w:
         write_weights_and_metrics(w, model.state_dict(), metrics)
         w.array("meta/point_part", point_part.numpy().astype(np.int32))
         w.group_attrs("meta", normalizer_modes=model.normalizer.modes, **dataset_names(dataset))
         last = metrics[-1] if metrics else {}
-        w.attrs(config=flatten(cfg), state_dim=state_dim, action_dim=action_dim, regions=regions,
-                epochs=len(metrics), **{k: float(v) for k, v in last.items() if k.startswith("val_")})
-
-
+        w.attrs(
+            config=flatten(cfg),
+            state_dim=state_dim,
+            action_dim=action_dim,
+            regions=regions,
+            epochs=len(metrics),
+            **{k: float(v) for k, v in last.items() if k.startswith("val_")},
+        )

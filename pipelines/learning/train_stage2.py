@@ -66,18 +66,28 @@ class PolicyWindows(torch.utils.data.Dataset):
     (diffusion_policy's convention). Items: ``frames`` (T,) global frame indices and ``action`` (T, A);
     with ``clouds`` also ``point_cloud`` (T_o, N, 3) and ``state`` (T_o, S) of the observation frames."""
 
-    def __init__(self, art: Artifact, split: str, horizon: int, obs_horizon: int, action_horizon: int,
-                 clouds: bool, fraction: float = 1.0, seed: int = 0) -> None:
+    def __init__(
+        self,
+        art: Artifact,
+        split: str,
+        horizon: int,
+        obs_horizon: int,
+        action_horizon: int,
+        clouds: bool,
+        fraction: float = 1.0,
+        seed: int = 0,
+    ) -> None:
         episodes = split_episodes(art, split)
         if not 0 < fraction <= 1:
             raise PdxError(f"optim.episode_fraction must lie in (0, 1], got {fraction}")
-        if fraction < 1:    # the first ceil(f n) episodes of a seeded shuffle: nested as f grows
-            keep = np.random.default_rng(seed).permutation(len(episodes))[:math.ceil(fraction * len(episodes))]
+        if fraction < 1:  # the first ceil(f n) episodes of a seeded shuffle: nested as f grows
+            keep = np.random.default_rng(seed).permutation(len(episodes))[: math.ceil(fraction * len(episodes))]
             episodes = np.sort(episodes[keep])
         self.episodes = episodes
-        self.windows = make_windows(art.array("meta/episode_ends")[...], horizon, obs_horizon - 1,
-                                    action_horizon - 1, episodes)
-        self.actions = np.asarray(art.array("data/action")[...], dtype=np.float32)   # (T, A): small
+        self.windows = make_windows(
+            art.array("meta/episode_ends")[...], horizon, obs_horizon - 1, action_horizon - 1, episodes
+        )
+        self.actions = np.asarray(art.array("data/action")[...], dtype=np.float32)  # (T, A): small
         self.obs_horizon = obs_horizon
         self.store = FrameStore(art) if clouds else None
         self.artifact = art
@@ -89,17 +99,18 @@ class PolicyWindows(torch.utils.data.Dataset):
         frames = self.windows.frames[i]
         item = {"frames": torch.from_numpy(frames), "action": torch.from_numpy(self.actions[frames])}
         if self.store is not None:
-            f = self.store.frames(frames[:self.obs_horizon])
+            f = self.store.frames(frames[: self.obs_horizon])
             item["point_cloud"] = torch.from_numpy(f["point_cloud"].astype(np.float32))
             item["state"] = torch.from_numpy(f["state"].astype(np.float32))
         return item
 
 
-def window_conditions(policy: Stage2Policy, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None
-                      ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
+def window_conditions(
+    policy: Stage2Policy, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor, torch.Tensor | None]:
     """z^obs (B, T_o, D), z^prox (B, T_o, P) (None without proximity), the raw states (B, T_o, S) and the
     raw cloud geometry (B, T_o, G) (None unless ``policy.geometry_condition``) of a batch of windows."""
-    obs = batch["frames"][:, :policy.cfg.policy.obs_horizon]
+    obs = batch["frames"][:, : policy.cfg.policy.obs_horizon]
     if latents is None:
         cloud = batch["point_cloud"]
         return policy.encode(cloud, batch["state"]), None, batch["state"], policy.observation_geometry(cloud)
@@ -118,29 +129,41 @@ class _Step(torch.nn.Module):
         super().__init__()
         self.policy = policy
 
-    def forward(self, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None,
-                generator: torch.Generator) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    def forward(
+        self, batch: dict[str, torch.Tensor], latents: dict[str, torch.Tensor] | None, generator: torch.Generator
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         z_obs, z_prox, state, geometry = window_conditions(self.policy, batch, latents)
         return self.policy.loss(z_obs, z_prox, batch["action"], generator, state, geometry)
 
 
-def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path | None = None,
-                 device_name: str = "auto", resume: bool = False, force: bool = False, checkpoint_every: int = 5,
-                 progress: Progress | None = None, step_progress: StepProgress | None = None,
-                 tensorboard: Path | None = None) -> TrainOutcome:
+def train_stage2(
+    dataset: Path,
+    out: Path,
+    cfg: Stage2Config,
+    stage1_path: Path | None = None,
+    device_name: str = "auto",
+    resume: bool = False,
+    force: bool = False,
+    checkpoint_every: int = 5,
+    progress: Progress | None = None,
+    step_progress: StepProgress | None = None,
+    tensorboard: Path | None = None,
+) -> TrainOutcome:
     """Train the stage-2 policy of ``cfg.policy.variant`` on a dataset and write a ``policy`` artifact."""
     say = progress or (lambda _m: None)
     var = variant(cfg.policy.variant)
-    if not var.point_encoder:   # lowdim: its only conditions
-        cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, state_condition=True,
-                                                                  geometry_condition=True))
+    if not var.point_encoder:  # lowdim: its only conditions
+        cfg = dataclasses.replace(
+            cfg, policy=dataclasses.replace(cfg.policy, state_condition=True, geometry_condition=True)
+        )
     art = open_artifact(dataset, DATASET)
     inputs = [artifact_input("dataset", art)]
     s1_art = None
     if var.pretrained:
         if stage1_path is None:
-            raise PdxError(f"variant '{cfg.policy.variant}' needs a stage-1 model: --stage1 S1.zarr "
-                           "(or --variant no-pretrain)")
+            raise PdxError(
+                f"variant '{cfg.policy.variant}' needs a stage-1 model: --stage1 S1.zarr (or --variant no-pretrain)"
+            )
         s1_art = open_artifact(stage1_path, STAGE1_MODEL)
         check_stage1_fits(s1_art, art)
         inputs.append(artifact_input("stage1", s1_art))
@@ -152,8 +175,16 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     p = cfg.policy
-    train = PolicyWindows(art, "train", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained,
-                          cfg.optim.episode_fraction, cfg.optim.seed)
+    train = PolicyWindows(
+        art,
+        "train",
+        p.horizon,
+        p.obs_horizon,
+        p.action_horizon,
+        not var.pretrained,
+        cfg.optim.episode_fraction,
+        cfg.optim.seed,
+    )
     val = PolicyWindows(art, "val", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained)
     torch.manual_seed(cfg.optim.seed)
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
@@ -168,7 +199,7 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
     latents = None
     if stage1 is not None:
         latents = frame_latents(stage1, store, art.array("meta/episode_ends")[...], device)
-        if policy.future_steps:     # the FDM-predicted proximity after each frame, once (stage 1 is frozen)
+        if policy.future_steps:  # the FDM-predicted proximity after each frame, once (stage 1 is frozen)
             latents["z_future"] = rollout_proximity(stage1, latents["z_obs"], policy.future_steps)
     step_model, sampler = wrap_distributed(_Step(policy), train, dist_info, cfg.optim.seed)
     ema = EMA(policy, cfg.optim.ema_power)
@@ -185,16 +216,26 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
         opt.load_state_dict(state["opt"])
         sched.load_state_dict(state["sched"])
         generator.set_state(state["generator"])
-        torch.set_rng_state(state["torch_rng"])      # attention dropout draws from the global generator
+        torch.set_rng_state(state["torch_rng"])  # attention dropout draws from the global generator
         epoch, step, metrics = state["epoch"], state["step"], state["metrics"]
         top = TopK(top.folder, top.k, [tuple(t) for t in state["top_k"]])
         say(f"resumed from {ckpt} at epoch {epoch}")
 
     def checkpoint_state() -> dict[str, Any]:
-        return {"model": policy.state_dict(), "ema": ema.state_dict(), "opt": opt.state_dict(),
-                "sched": sched.state_dict(), "generator": generator.get_state(),
-                "torch_rng": torch.get_rng_state(), "epoch": epoch, "step": step,
-                "metrics": metrics, "config": flatten(cfg), "variant": cfg.policy.variant, "top_k": top.kept}
+        return {
+            "model": policy.state_dict(),
+            "ema": ema.state_dict(),
+            "opt": opt.state_dict(),
+            "sched": sched.state_dict(),
+            "generator": generator.get_state(),
+            "torch_rng": torch.get_rng_state(),
+            "epoch": epoch,
+            "step": step,
+            "metrics": metrics,
+            "config": flatten(cfg),
+            "variant": cfg.policy.variant,
+            "top_k": top.kept,
+        }
 
     def save_checkpoint() -> None:
         if dist_info.main:
@@ -229,8 +270,14 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
                     break
             alpha, tau, warm = policy.set_schedule(step)
             ema.model.gate_state.copy_(policy.gate_state)
-            row = {"epoch": float(epoch), "step": float(step), "sched_alpha": alpha, "sched_tau": tau,
-                   "sched_warmup": float(warm), "sched_lr": sched.get_last_lr()[0]}
+            row = {
+                "epoch": float(epoch),
+                "step": float(step),
+                "sched_alpha": alpha,
+                "sched_tau": tau,
+                "sched_warmup": float(warm),
+                "sched_lr": sched.get_last_lr()[0],
+            }
             row.update({f"train_{k}": v for k, v in means.means().items()})
             if dist_info.main:
                 row.update({f"val_{k}": v for k, v in validate(ema.model, val, latents, device).items()})
@@ -246,14 +293,25 @@ def train_stage2(dataset: Path, out: Path, cfg: Stage2Config, stage1_path: Path 
         save_checkpoint()
         raise
     n_train = len(train.episodes)
-    return finish_run(out, metrics, writer, seen / max(1e-9, time.perf_counter() - started), dist_info,
-                      save_checkpoint,
-                      lambda: write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art, n_train))
+    return finish_run(
+        out,
+        metrics,
+        writer,
+        seen / max(1e-9, time.perf_counter() - started),
+        dist_info,
+        save_checkpoint,
+        lambda: write_policy(plan, policy, ema, cfg, metrics, step, top, art, s1_art, n_train),
+    )
 
 
 @torch.no_grad()
-def validate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch.Tensor] | None,
-             device: torch.device, sampled: int = 256) -> dict[str, float]:
+def validate(
+    policy: Stage2Policy,
+    data: PolicyWindows,
+    latents: dict[str, torch.Tensor] | None,
+    device: torch.device,
+    sampled: int = 256,
+) -> dict[str, float]:
     """Validation denoising loss (fixed noise) and the executed-action MSE of DDIM samples (first ``sampled``
     windows), both with ``policy`` (the EMA weights) in eval mode."""
     policy.eval()
@@ -270,14 +328,24 @@ def validate(policy: Stage2Policy, data: PolicyWindows, latents: dict[str, torch
         if m < sampled:
             x, _ = policy.sample(policy.condition(z_obs, z_prox, state, geometry), g, B)
             start = p.obs_horizon - 1
-            target = policy.normalizer.normalize("action", batch["action"])[:, start:start + p.action_horizon]
-            mse_sum += float(((x[:, start:start + p.action_horizon] - target) ** 2).mean()) * B
+            target = policy.normalizer.normalize("action", batch["action"])[:, start : start + p.action_horizon]
+            mse_sum += float(((x[:, start : start + p.action_horizon] - target) ** 2).mean()) * B
             m += B
     return {"loss": loss_sum / max(1, n), "action_mse": mse_sum / max(1, m)}
 
 
-def write_policy(plan, policy: Stage2Policy, ema: EMA, cfg: Stage2Config, metrics: list[dict[str, float]],
-                 step: int, top: TopK, dataset: Artifact, stage1: Artifact | None, train_episodes: int) -> None:
+def write_policy(
+    plan,
+    policy: Stage2Policy,
+    ema: EMA,
+    cfg: Stage2Config,
+    metrics: list[dict[str, float]],
+    step: int,
+    top: TopK,
+    dataset: Artifact,
+    stage1: Artifact | None,
+    train_episodes: int,
+) -> None:
     """Weights and EMA weights (one Zarr array per tensor), config, variant, gate schedule, metrics."""
     alpha, tau, warm = (float(v) for v in policy.gate_state.tolist())
     best = top.best
@@ -289,17 +357,22 @@ def write_policy(plan, policy: Stage2Policy, ema: EMA, cfg: Stage2Config, metric
                 w.array(f"ema/{name}", tensor.detach().cpu().numpy())
         w.array("meta/point_part", dataset.array("meta/point_part")[...].astype(np.int32))
         s1_modes = policy.stage1.normalizer.modes if policy.stage1 is not None else {}
-        w.group_attrs("meta", normalizer_modes=policy.normalizer.modes, stage1_normalizer_modes=s1_modes,
-                      **dataset_names(dataset))
+        w.group_attrs(
+            "meta", normalizer_modes=policy.normalizer.modes, stage1_normalizer_modes=s1_modes, **dataset_names(dataset)
+        )
         last = metrics[-1] if metrics else {}
-        w.attrs(config=flatten(cfg), variant=cfg.policy.variant, variant_flags=dataclasses.asdict(var),
-                stage1_config=flatten(policy.stage1.cfg) if policy.stage1 is not None else None,
-                state_dim=int(dataset.array("data/state").shape[1]),
-                action_dim=int(dataset.array("data/action").shape[1]),
-                regions=int(dataset.array("data/prox").shape[1]),
-                schedule={"step": step, "alpha": alpha, "tau": tau, "warmup": bool(warm > 0.5)},
-                top_k=[{"val_loss": v, "epoch": e, "file": f} for v, e, f in top.kept],
-                best_epoch=best[1] if best else None, epochs=len(metrics), train_episodes=train_episodes,
-                **{k: float(v) for k, v in last.items() if k.startswith("val_")})
-
-
+        w.attrs(
+            config=flatten(cfg),
+            variant=cfg.policy.variant,
+            variant_flags=dataclasses.asdict(var),
+            stage1_config=flatten(policy.stage1.cfg) if policy.stage1 is not None else None,
+            state_dim=int(dataset.array("data/state").shape[1]),
+            action_dim=int(dataset.array("data/action").shape[1]),
+            regions=int(dataset.array("data/prox").shape[1]),
+            schedule={"step": step, "alpha": alpha, "tau": tau, "warmup": bool(warm > 0.5)},
+            top_k=[{"val_loss": v, "epoch": e, "file": f} for v, e, f in top.kept],
+            best_epoch=best[1] if best else None,
+            epochs=len(metrics),
+            train_episodes=train_episodes,
+            **{k: float(v) for k, v in last.items() if k.startswith("val_")},
+        )

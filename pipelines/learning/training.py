@@ -38,8 +38,15 @@ class TrainOutcome:
     main_process: bool = True  # False on the other ranks of a torchrun job
 
 
-def finish_run(out: Path, metrics: list[dict[str, float]], writer, samples_per_s: float, d: Distributed,
-               save_checkpoint: Callable[[], None], write_artifact: Callable[[], None]) -> TrainOutcome:
+def finish_run(
+    out: Path,
+    metrics: list[dict[str, float]],
+    writer,
+    samples_per_s: float,
+    d: Distributed,
+    save_checkpoint: Callable[[], None],
+    write_artifact: Callable[[], None],
+) -> TrainOutcome:
     """End of a training run: close the TensorBoard writer, write the last checkpoint, and on rank 0 the
     artifact and ``OUT.metrics.csv``; all ranks meet before returning. ``samples_per_s``: this rank's."""
     if writer is not None:
@@ -97,8 +104,9 @@ def barrier(d: Distributed) -> None:
         dist.barrier()
 
 
-def wrap_distributed(model: torch.nn.Module, data: torch.utils.data.Dataset, d: Distributed, seed: int
-                     ) -> tuple[torch.nn.Module, torch.utils.data.Sampler | None]:
+def wrap_distributed(
+    model: torch.nn.Module, data: torch.utils.data.Dataset, d: Distributed, seed: int
+) -> tuple[torch.nn.Module, torch.utils.data.Sampler | None]:
     """DistributedDataParallel and a DistributedSampler in a torchrun job; the model itself otherwise."""
     if d.world <= 1:
         return model, None
@@ -108,32 +116,48 @@ def wrap_distributed(model: torch.nn.Module, data: torch.utils.data.Dataset, d: 
     return DistributedDataParallel(model, find_unused_parameters=True), sampler
 
 
-def loader(data: torch.utils.data.Dataset, batch: int, shuffle: bool, generator: torch.Generator,
-           sampler: torch.utils.data.Sampler | None = None) -> torch.utils.data.DataLoader:
-    return torch.utils.data.DataLoader(data, batch_size=batch, shuffle=shuffle and sampler is None,
-                                       generator=generator, sampler=sampler, drop_last=False, num_workers=0)
+def loader(
+    data: torch.utils.data.Dataset,
+    batch: int,
+    shuffle: bool,
+    generator: torch.Generator,
+    sampler: torch.utils.data.Sampler | None = None,
+) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader(
+        data,
+        batch_size=batch,
+        shuffle=shuffle and sampler is None,
+        generator=generator,
+        sampler=sampler,
+        drop_last=False,
+        num_workers=0,
+    )
 
 
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device) for k, v in batch.items()}
 
 
-STATE_MIN_HALF_RANGE = 0.05   # rad or m: the state normaliser's smallest half-range (docs/training.md)
+STATE_MIN_HALF_RANGE = 0.05  # rad or m: the state normaliser's smallest half-range (docs/training.md)
 
 
-def fit_dataset_normalizer(store: FrameStore, frames: np.ndarray, chunk: int = 256,
-                           point_part: torch.Tensor | None = None) -> Normalizer:
+def fit_dataset_normalizer(
+    store: FrameStore, frames: np.ndarray, chunk: int = 256, point_part: torch.Tensor | None = None
+) -> Normalizer:
     """Point clouds: gaussian per coordinate over all points; state and action: limits -> [-1, 1] (the
     state's half-ranges at least ``STATE_MIN_HALF_RANGE``);
     with ``point_part`` also the cloud geometry (stage1.cloud_geometry): gaussian per feature.
     ``frames``: boolean mask (T,) of the frames to fit on (the valid training frames)."""
     index = np.flatnonzero(frames)
-    stats = {"point_cloud": StreamingStats(3), "state": StreamingStats(store.arrays["state"].shape[1]),
-             "action": StreamingStats(store.arrays["action"].shape[1])}
+    stats = {
+        "point_cloud": StreamingStats(3),
+        "state": StreamingStats(store.arrays["state"].shape[1]),
+        "action": StreamingStats(store.arrays["action"].shape[1]),
+    }
     if point_part is not None:
         stats["geometry"] = StreamingStats(geometry_dim(point_part))
     for s in range(0, len(index), chunk):
-        f = store.frames(index[s:s + chunk])
+        f = store.frames(index[s : s + chunk])
         if point_part is not None:
             f["geometry"] = cloud_geometry(torch.from_numpy(f["point_cloud"].astype(np.float32)), point_part).numpy()
         for key, st in stats.items():
@@ -155,7 +179,7 @@ def run_independent(config: dict[str, Any]) -> dict[str, Any]:
 def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] | None = None) -> dict[str, Any]:
     """The checkpoint at ``ckpt`` for ``--resume``, refused when one of its ``expect`` entries (e.g. the
     variant) differs or when it was trained with another config."""
-    recover_leftovers(ckpt)         # a run killed while it saved leaves a temporary file beside it
+    recover_leftovers(ckpt)  # a run killed while it saved leaves a temporary file beside it
     if not ckpt.is_file():
         raise PdxError(f"--resume: no checkpoint at {ckpt}")
     state = torch.load(ckpt, weights_only=False)
@@ -174,8 +198,10 @@ def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] |
 def check_finite(loss: torch.Tensor, step: int, epoch: int, ckpt: Path) -> None:
     """Stop on a non-finite loss, naming the step and the last good checkpoint."""
     if not torch.isfinite(loss):
-        raise PdxError(f"loss is {loss.item()} at step {step} (epoch {epoch}); training stopped, the "
-                       f"last good checkpoint is {ckpt if ckpt.exists() else 'not written yet'}")
+        raise PdxError(
+            f"loss is {loss.item()} at step {step} (epoch {epoch}); training stopped, the "
+            f"last good checkpoint is {ckpt if ckpt.exists() else 'not written yet'}"
+        )
 
 
 def tensorboard_writer(folder: Path):
@@ -198,7 +224,8 @@ def log_epoch(writer, row: dict[str, float], epoch: int) -> None:
 
 def epoch_line(epoch: int, epochs: int, label: str, row: dict[str, float]) -> str:
     return f"epoch {epoch + 1}/{epochs} ({label}): " + ", ".join(
-        f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_")))
+        f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_"))
+    )
 
 
 def write_metrics_csv(path: Path, metrics: list[dict[str, float]]) -> None:
@@ -213,8 +240,9 @@ def write_metrics_csv(path: Path, metrics: list[dict[str, float]]) -> None:
     replace_atomic(path, write)
 
 
-def write_weights_and_metrics(w, state_dict: dict[str, Any], metrics: list[dict[str, float]],
-                              group: str = "weights") -> None:
+def write_weights_and_metrics(
+    w, state_dict: dict[str, Any], metrics: list[dict[str, float]], group: str = "weights"
+) -> None:
     """One Zarr array per state-dict tensor (under ``group``) and one per metric (``metrics/KEY``, per epoch)."""
     for name, tensor in state_dict.items():
         if isinstance(tensor, torch.Tensor):

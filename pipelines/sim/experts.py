@@ -90,15 +90,15 @@ class DoorExpert:
     hinge towards the free edge, ``n`` metres off its plane (negative: the robot's side, where the
     lever is), ``z`` metres above the hinge's anchor."""
 
-    REACH_STEPS, GRIP_STEPS, TURN_STEPS, PULL_UNTIL = 30, 45, 65, 150   # phase ends, control steps
-    APPROACH_M = np.array([0.0, -0.06, 0.03])   # start of the reach, relative to the grip point
+    REACH_STEPS, GRIP_STEPS, TURN_STEPS, PULL_UNTIL = 30, 45, 65, 150  # phase ends, control steps
+    APPROACH_M = np.array([0.0, -0.06, 0.03])  # start of the reach, relative to the grip point
     GRIP_OFFSET_M = np.array([0.0, -0.02, 0.02])  # grip point relative to the lever's site
-    LATCH_TURN = 1.6        # rad; the latch frees past about 1.2
-    PULL_LEAD = 0.3         # rad the pull target leads the measured hinge angle
-    RELEASE_AT = 0.8        # rad of the hinge where the fingers open
+    LATCH_TURN = 1.6  # rad; the latch frees past about 1.2
+    PULL_LEAD = 0.3  # rad the pull target leads the measured hinge angle
+    RELEASE_AT = 0.8  # rad of the hinge where the fingers open
     EDGE_U_M, BEHIND_N_M, PUSH_U_M = 0.62, 0.16, 0.45  # past the edge (0.5 m), behind the panel, push point
     AROUND_STEPS = (8, 10, 10)  # release point → past the edge → behind it → onto the push point
-    LIFT_M = 0.3            # the release point is raised by this much, metres
+    LIFT_M = 0.3  # the release point is raised by this much, metres
     PUSH_LEAD, PUSH_STEPS, HINGE_MAX = 0.2, 10, 1.6
 
     def reset(self, robot: SimRobot) -> None:

@@ -24,7 +24,7 @@ from pipelines.sim.robot import SimRobot
 
 HAND_ROOT_BODY = "forearm"
 HAND_FILE = "hand.xml"
-SAMPLE_ROOT = "palm"    # build-dataset samples the hand from the palm down (forearm and wrist are the arm)
+SAMPLE_ROOT = "palm"  # build-dataset samples the hand from the palm down (forearm and wrist are the arm)
 
 
 def _visual(geom: Any) -> bool:
@@ -85,10 +85,14 @@ def export_assets(robot: SimRobot, out: Path, force: bool = False) -> dict[str, 
         tmp.write_text(text)
         tmp.replace(hand)
     paths = {"hand": hand}
-    meshes = [(name, body_mesh(mj, robot.model, body), "body")
-              for name, body in zip(robot.spec.objects, robot.object_ids, strict=True)]
-    meshes += [(name, site_mesh(robot.model, site), "site")
-               for name, site in zip(robot.spec.goals, robot.goal_ids, strict=True)]
+    meshes = [
+        (name, body_mesh(mj, robot.model, body), "body")
+        for name, body in zip(robot.spec.objects, robot.object_ids, strict=True)
+    ]
+    meshes += [
+        (name, site_mesh(robot.model, site), "site")
+        for name, site in zip(robot.spec.goals, robot.goal_ids, strict=True)
+    ]
     for name, mesh, element in meshes:
         path = out / f"{name}.zarr"
         params = {"task": robot.spec.name, element: name, "mujoco": mj.__version__}

@@ -33,7 +33,7 @@ from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
 
 Progress = Callable[[str], None]
 POSES_FRAME = "base (simulator world)"
-NOISE_CORRELATION = 0.9     # AR(1) coefficient of the executed-action noise per control step (~0.1 s)
+NOISE_CORRELATION = 0.9  # AR(1) coefficient of the executed-action noise per control step (~0.1 s)
 
 
 @dataclass(frozen=True)
@@ -43,7 +43,7 @@ class RecordRequest:
     seed: int = 0
     val_fraction: float = 0.2
     split_seed: int = 0
-    noise: float = 0.0          # rad or m: std of the noise on executed arm targets (0: none)
+    noise: float = 0.0  # rad or m: std of the noise on executed arm targets (0: none)
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
@@ -61,20 +61,26 @@ class RecordRequest:
         mujoco, _ = simulator()
         import gymnasium_robotics
 
-        return {"task": self.task, "episodes": self.episodes, "seed": self.seed, "val_fraction": self.val_fraction,
-                "split_seed": self.split_seed, "mujoco": mujoco.__version__,
-                **({"noise": self.noise, "noise_correlation": NOISE_CORRELATION} if self.noise else {}),
-                "gymnasium_robotics": gymnasium_robotics.__version__}
+        return {
+            "task": self.task,
+            "episodes": self.episodes,
+            "seed": self.seed,
+            "val_fraction": self.val_fraction,
+            "split_seed": self.split_seed,
+            "mujoco": mujoco.__version__,
+            **({"noise": self.noise, "noise_correlation": NOISE_CORRELATION} if self.noise else {}),
+            "gymnasium_robotics": gymnasium_robotics.__version__,
+        }
 
 
 @dataclass
 class Rollout:
     """One simulated episode: per-step arrays and how often the goal was achieved."""
 
-    joint_pos: np.ndarray      # (T, J)
-    action: np.ndarray         # (T, A)
-    object_pose: np.ndarray    # (T, O, 4, 4)
-    achieved: np.ndarray       # (T,) bool, goal achieved after that step
+    joint_pos: np.ndarray  # (T, J)
+    action: np.ndarray  # (T, A)
+    object_pose: np.ndarray  # (T, O, 4, 4)
+    achieved: np.ndarray  # (T,) bool, goal achieved after that step
 
     def success(self, rule: str, spec: TaskSpec) -> bool:
         """``steps``: goal achieved on more than ``spec.success_steps`` steps (mj_envs / VRL3);
@@ -100,7 +106,8 @@ def expert_rollout(robot: SimRobot, expert: Any, seed: int, noise: float = 0.0) 
         executed = target
         if noise:
             drift = NOISE_CORRELATION * drift + np.sqrt(1 - NOISE_CORRELATION**2) * noise * rng.standard_normal(
-                len(drift))
+                len(drift)
+            )
             executed = target.copy()
             executed[robot.arm] += drift
         ok.append(robot.step(executed))
@@ -113,14 +120,30 @@ def _episode(spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list
     h = hashlib.sha256()
     for arr in (r.joint_pos, r.action, r.object_pose):
         h.update(np.ascontiguousarray(arr).tobytes())
-    summary = {"frames": T, "rate_hz": 1.0 / dt, "duration_s": (T - 1) * dt, "duplicates": {}, "non_monotonic": {},
-               "seed": seed, "goal_steps": int(r.achieved.sum()),
-               "objects": {n: {"samples": T, "outliers": 0, "non_rigid": 0, "repaired": 0, "invalid_frames": 0}
-                           for n in spec.tracked}}
-    return Episode(source=f"sim:{spec.name}:seed={seed}", digest="sha256:" + h.hexdigest(),
-                   timestamp=np.arange(T) * dt, joint_pos=r.joint_pos, action=r.action, object_pose=r.object_pose,
-                   pose_valid=np.ones((T, len(spec.tracked)), bool), joint_names=list(joint_names),
-                   action_names=list(joint_names), summary=summary)
+    summary = {
+        "frames": T,
+        "rate_hz": 1.0 / dt,
+        "duration_s": (T - 1) * dt,
+        "duplicates": {},
+        "non_monotonic": {},
+        "seed": seed,
+        "goal_steps": int(r.achieved.sum()),
+        "objects": {
+            n: {"samples": T, "outliers": 0, "non_rigid": 0, "repaired": 0, "invalid_frames": 0} for n in spec.tracked
+        },
+    }
+    return Episode(
+        source=f"sim:{spec.name}:seed={seed}",
+        digest="sha256:" + h.hexdigest(),
+        timestamp=np.arange(T) * dt,
+        joint_pos=r.joint_pos,
+        action=r.action,
+        object_pose=r.object_pose,
+        pose_valid=np.ones((T, len(spec.tracked)), bool),
+        joint_names=list(joint_names),
+        action_names=list(joint_names),
+        summary=summary,
+    )
 
 
 @dataclass(frozen=True)
@@ -132,8 +155,9 @@ class RecordOutcome:
     kept: int = 0
 
 
-def run_record(req: RecordRequest, out: Path, assets: Path, force: bool = False,
-               progress: Progress | None = None) -> RecordOutcome:
+def run_record(
+    req: RecordRequest, out: Path, assets: Path, force: bool = False, progress: Progress | None = None
+) -> RecordOutcome:
     """Record ``req.episodes`` successful expert episodes into ``out``; export hand and objects into ``assets``."""
     spec = req.check()
     say = progress or (lambda _m: None)
@@ -157,8 +181,10 @@ def run_record(req: RecordRequest, out: Path, assets: Path, force: bool = False,
             seed += 1
             tries = seed - req.seed
             if tries >= 4 and len(kept) < tries / 2:
-                raise PdxError(f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes; "
-                               "not recording (see docs/sim.md)")
+                raise PdxError(
+                    f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes; "
+                    "not recording (see docs/sim.md)"
+                )
         tries = seed - req.seed
         flags = split_flags([], len(kept), req.val_fraction, req.split_seed)
         with ArtifactWriter(plan) as w:
@@ -173,5 +199,7 @@ def build_dataset_hint(out: Path, paths: dict[str, Path], tau: float, goals: tup
     """The ``pdx build-dataset`` command that turns the recording into a dataset."""
     objects = " ".join(f"--object {name}={p}" for name, p in paths.items() if name != "hand")
     goal = "".join(f" --goal {g}" for g in goals)
-    return (f"pdx build-dataset {out} {objects}{goal} --hand {paths['hand']} --hand-root {SAMPLE_ROOT} "
-            f"--tau {tau:g} -o {out.with_name(out.stem + '-dataset.zarr')}")
+    return (
+        f"pdx build-dataset {out} {objects}{goal} --hand {paths['hand']} --hand-root {SAMPLE_ROOT} "
+        f"--tau {tau:g} -o {out.with_name(out.stem + '-dataset.zarr')}"
+    )

@@ -22,8 +22,8 @@ from pipelines.sim.tasks import TaskSpec, make_env, simulator
 
 @dataclass(frozen=True)
 class Observation:
-    joint_pos: np.ndarray     # (J,) rad or m
-    object_pose: np.ndarray   # (O, 4, 4) T_base_obj, metres
+    joint_pos: np.ndarray  # (J,) rad or m
+    object_pose: np.ndarray  # (O, 4, 4) T_base_obj, metres
 
 
 class SimRobot:
@@ -102,14 +102,23 @@ class SimRobot:
         """Drive towards joint ``targets`` (J,) for one control period; True when the task's goal is achieved."""
         targets = np.asarray(targets, dtype=np.float64)
         if targets.shape != (len(self.joint_names),) or not np.all(np.isfinite(targets)):
-            raise PdxError(f"task {self.spec.name}: action must be {len(self.joint_names)} finite joint targets, "
-                           f"got shape {targets.shape}")
+            raise PdxError(
+                f"task {self.spec.name}: action must be {len(self.joint_names)} finite joint targets, "
+                f"got shape {targets.shape}"
+            )
         m, d = self.model, self.data
         ctrl = targets.copy()
         arm_act = self.arm
-        ctrl[arm_act] = servo_ctrl(targets[arm_act], d.qpos[self.qadr[arm_act]], d.qvel[self.dofadr[arm_act]],
-                                   d.qfrc_bias[self.dofadr[arm_act]], m.actuator_gainprm[arm_act, 0],
-                                   m.actuator_biasprm[arm_act, 1], self.kp, self.kd)
+        ctrl[arm_act] = servo_ctrl(
+            targets[arm_act],
+            d.qpos[self.qadr[arm_act]],
+            d.qvel[self.dofadr[arm_act]],
+            d.qfrc_bias[self.dofadr[arm_act]],
+            m.actuator_gainprm[arm_act, 0],
+            m.actuator_biasprm[arm_act, 1],
+            self.kp,
+            self.kd,
+        )
         lo, hi = m.actuator_ctrlrange.T
         action = np.clip((ctrl - (lo + hi) / 2) / ((hi - lo) / 2), -1.0, 1.0)
         _, _, _, _, info = self.env.step(action)
@@ -123,8 +132,18 @@ class SimRobot:
         """Joint targets that bring ``site`` to ``target`` (3,) metres (position IK): one per arm joint
         (n_arm,), or one per name in ``joints`` (the others stay where they are)."""
         idx = self.arm if joints is None else np.array([self.joint_names.index(j) for j in joints])
-        return position_ik(self.mujoco, self.model, self.scratch, self.data.qpos.copy(), site, target,
-                           self.qadr[idx], self.dofadr[idx], self.lo[idx], self.hi[idx])
+        return position_ik(
+            self.mujoco,
+            self.model,
+            self.scratch,
+            self.data.qpos.copy(),
+            site,
+            target,
+            self.qadr[idx],
+            self.dofadr[idx],
+            self.lo[idx],
+            self.hi[idx],
+        )
 
     def close(self) -> None:
         self.env.close()

@@ -12,8 +12,16 @@ from typing import Any
 import numpy as np
 
 
-def servo_ctrl(q_des: np.ndarray, q: np.ndarray, qdot: np.ndarray, qfrc_bias: np.ndarray, gain: np.ndarray,
-               bias: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> np.ndarray:
+def servo_ctrl(
+    q_des: np.ndarray,
+    q: np.ndarray,
+    qdot: np.ndarray,
+    qfrc_bias: np.ndarray,
+    gain: np.ndarray,
+    bias: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+) -> np.ndarray:
     """Actuator controls that make ``gain·ctrl + bias·q`` the gravity-compensated PD force towards ``q_des``.
 
     All arrays (n,): joint targets and positions (rad or m), velocities, MuJoCo's bias forces (gravity,
@@ -21,9 +29,21 @@ def servo_ctrl(q_des: np.ndarray, q: np.ndarray, qdot: np.ndarray, qfrc_bias: np
     return (-bias * q_des + kp * (q_des - q) - kd * qdot + qfrc_bias) / gain
 
 
-def position_ik(mujoco: Any, model: Any, scratch: Any, qpos: np.ndarray, site: int, target: np.ndarray,
-                qadr: np.ndarray, dofadr: np.ndarray, lo: np.ndarray, hi: np.ndarray, iters: int = 20,
-                damping: float = 0.05, tol_m: float = 1e-4) -> np.ndarray:
+def position_ik(
+    mujoco: Any,
+    model: Any,
+    scratch: Any,
+    qpos: np.ndarray,
+    site: int,
+    target: np.ndarray,
+    qadr: np.ndarray,
+    dofadr: np.ndarray,
+    lo: np.ndarray,
+    hi: np.ndarray,
+    iters: int = 20,
+    damping: float = 0.05,
+    tol_m: float = 1e-4,
+) -> np.ndarray:
     """Damped-least-squares IK: joint values (n,) of the joints at ``qadr`` / ``dofadr`` that bring ``site``
     to ``target`` (3,) metres, world frame, starting from ``qpos``; position only, within [lo, hi].
     Works on ``scratch`` (an MjData of ``model``), never on the simulation's own data."""

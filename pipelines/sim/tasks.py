@@ -21,12 +21,12 @@ class TaskSpec:
 
     name: str
     env_id: str
-    objects: tuple[str, ...]                     # MuJoCo bodies tracked as objects, in episodes' order
-    arm_gains: dict[str, tuple[float, float]]    # joints driven by the gravity-compensated PD servo
-    success_steps: int = 25                      # "steps" rule: goal achieved on more than this many steps
-    episode_steps: int = 200                     # env steps (100 Hz)
-    tau_palm: float = 0.05                       # phase threshold suggested for build-dataset (docs/sim.md)
-    goals: tuple[str, ...] = ()                  # MuJoCo sites tracked as goal markers, after the objects
+    objects: tuple[str, ...]  # MuJoCo bodies tracked as objects, in episodes' order
+    arm_gains: dict[str, tuple[float, float]]  # joints driven by the gravity-compensated PD servo
+    success_steps: int = 25  # "steps" rule: goal achieved on more than this many steps
+    episode_steps: int = 200  # env steps (100 Hz)
+    tau_palm: float = 0.05  # phase threshold suggested for build-dataset (docs/sim.md)
+    goals: tuple[str, ...] = ()  # MuJoCo sites tracked as goal markers, after the objects
 
     @property
     def tracked(self) -> tuple[str, ...]:
@@ -40,12 +40,19 @@ _SLIDE, _HINGE, _ROLL = (800.0, 80.0), (800.0, 10.0), (200.0, 10.0)
 
 TASKS: dict[str, TaskSpec] = {
     "relocate": TaskSpec(
-        "relocate", "AdroitHandRelocate-v1", ("Object",),
+        "relocate",
+        "AdroitHandRelocate-v1",
+        ("Object",),
         {"ARTx": _SLIDE, "ARTy": _SLIDE, "ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL},
-        goals=("target",)),
+        goals=("target",),
+    ),
     "door": TaskSpec(
-        "door", "AdroitHandDoor-v1", ("door", "latch"),
-        {"ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL}, tau_palm=0.01),
+        "door",
+        "AdroitHandDoor-v1",
+        ("door", "latch"),
+        {"ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL},
+        tau_palm=0.01,
+    ),
 }
 
 
@@ -76,8 +83,10 @@ RENDER_PX = 128
 def rendering_error(exc: Exception) -> PdxError:
     """The one-line error for a GL back-end that does not work here, naming the MUJOCO_GL tried."""
     message = str(exc).splitlines()[0] if str(exc) else "no message"
-    return PdxError(f"rendering is unavailable with MUJOCO_GL={os.environ.get('MUJOCO_GL', '(unset)')} "
-                    f"({type(exc).__name__}: {message}); try MUJOCO_GL=egl or osmesa, or --frames 0")
+    return PdxError(
+        f"rendering is unavailable with MUJOCO_GL={os.environ.get('MUJOCO_GL', '(unset)')} "
+        f"({type(exc).__name__}: {message}); try MUJOCO_GL=egl or osmesa, or --frames 0"
+    )
 
 
 def gl_backend_problem() -> str | None:

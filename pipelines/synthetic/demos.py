@@ -10,8 +10,13 @@ import trimesh
 from pipelines.geometry.mesh import Mesh
 
 SAMPLE_JOINT_NAMES = [f"joint_{i}" for i in range(1, 8)] + [
-    "thumb_proximal_yaw_joint", "thumb_proximal_pitch_joint", "index_proximal_joint", "middle_proximal_joint",
-    "ring_proximal_joint", "pinky_proximal_joint"]
+    "thumb_proximal_yaw_joint",
+    "thumb_proximal_pitch_joint",
+    "index_proximal_joint",
+    "middle_proximal_joint",
+    "ring_proximal_joint",
+    "pinky_proximal_joint",
+]
 # The sample robot is a gantry: joint_1..3 move the hand along base x, y, z (metres), joint_4..7 turn it
 # (yaw about z, pitch about y, roll about x, wrist about z; radians); then six actuated hand joints.
 SAMPLE_JOINT_LOWER = np.array([-1.5, -1.5, -1.5, -np.pi, -np.pi, -np.pi, -np.pi, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0])
@@ -105,9 +110,15 @@ class Demonstration:
         approach = _min_jerk(tc / PHASE_TIMES_S[1])[:, None]
         close = _min_jerk((tc - PHASE_TIMES_S[1]) / (PHASE_TIMES_S[2] - PHASE_TIMES_S[1]))[:, None]
         retreat = _min_jerk((tc - PHASE_TIMES_S[5]) / (PHASE_TIMES_S[6] - PHASE_TIMES_S[5]))[:, None]
-        offset = np.where(tc[:, None] < PHASE_TIMES_S[1], home + approach * (pre - home),
-                          np.where(tc[:, None] < PHASE_TIMES_S[2], pre + close * (grasp_offset - pre),
-                                   grasp_offset + retreat * (home - grasp_offset)))
+        offset = np.where(
+            tc[:, None] < PHASE_TIMES_S[1],
+            home + approach * (pre - home),
+            np.where(
+                tc[:, None] < PHASE_TIMES_S[2],
+                pre + close * (grasp_offset - pre),
+                grasp_offset + retreat * (home - grasp_offset),
+            ),
+        )
         palm = pos + np.einsum("nij,nj->ni", _rot_z(yaw), offset)
         opening = _min_jerk((tc - PHASE_TIMES_S[4]) / (PHASE_TIMES_S[5] - PHASE_TIMES_S[4]))[:, None]
         grip = np.clip(close - opening, 0.0, 1.0)

@@ -12,14 +12,27 @@ _FINGERS = (("index", 0.03), ("middle", 0.01), ("ring", -0.01), ("pinky", -0.03)
 def _link(name: str, geometry: str = "", origin: str = "0 0 0") -> str:
     if not geometry:
         return f'  <link name="{name}"/>\n'
-    return (f'  <link name="{name}">\n    <collision>\n      <origin xyz="{origin}" rpy="0 0 0"/>\n'
-            f'      <geometry>{geometry}</geometry>\n    </collision>\n  </link>\n')
+    return (
+        f'  <link name="{name}">\n    <collision>\n      <origin xyz="{origin}" rpy="0 0 0"/>\n'
+        f"      <geometry>{geometry}</geometry>\n    </collision>\n  </link>\n"
+    )
 
 
-def _joint(name: str, kind: str, parent: str, child: str, xyz: str = "0 0 0", rpy: str = "0 0 0",
-           axis: str = "0 0 1", limits: tuple[float, float] | None = None, mimic: str | None = None) -> str:
-    out = (f'  <joint name="{name}" type="{kind}">\n    <parent link="{parent}"/>\n    <child link="{child}"/>\n'
-           f'    <origin xyz="{xyz}" rpy="{rpy}"/>\n')
+def _joint(
+    name: str,
+    kind: str,
+    parent: str,
+    child: str,
+    xyz: str = "0 0 0",
+    rpy: str = "0 0 0",
+    axis: str = "0 0 1",
+    limits: tuple[float, float] | None = None,
+    mimic: str | None = None,
+) -> str:
+    out = (
+        f'  <joint name="{name}" type="{kind}">\n    <parent link="{parent}"/>\n    <child link="{child}"/>\n'
+        f'    <origin xyz="{xyz}" rpy="{rpy}"/>\n'
+    )
     if kind != "fixed":
         out += f'    <axis xyz="{axis}"/>\n'
         lo, hi = limits or (-3.1416, 3.1416)
@@ -54,19 +67,65 @@ def sample_hand_urdf(palm_mesh: str) -> str:
         prox, inter = f"{finger}_proximal", f"{finger}_intermediate"
         parts.append(_link(prox, '<cylinder radius="0.008" length="0.045"/>', "0 0 0.0225"))
         parts.append(_link(inter, '<cylinder radius="0.007" length="0.035"/>', "0 0 0.0175"))
-        parts.append(_joint(f"{prox}_joint", "revolute", "hand_base_link", prox, f"{x} 0 0.045", axis="-1 0 0",
-                            limits=(lo[9 + k], hi[9 + k])))
-        parts.append(_joint(f"{inter}_joint", "revolute", prox, inter, "0 0 0.045", axis="-1 0 0",
-                            limits=(lo[9 + k], hi[9 + k]), mimic=f"{prox}_joint"))
+        parts.append(
+            _joint(
+                f"{prox}_joint",
+                "revolute",
+                "hand_base_link",
+                prox,
+                f"{x} 0 0.045",
+                axis="-1 0 0",
+                limits=(lo[9 + k], hi[9 + k]),
+            )
+        )
+        parts.append(
+            _joint(
+                f"{inter}_joint",
+                "revolute",
+                prox,
+                inter,
+                "0 0 0.045",
+                axis="-1 0 0",
+                limits=(lo[9 + k], hi[9 + k]),
+                mimic=f"{prox}_joint",
+            )
+        )
     parts.append(_link("thumb_proximal_base", '<sphere radius="0.01"/>'))
     parts.append(_link("thumb_proximal", '<cylinder radius="0.009" length="0.04"/>', "0 0 0.02"))
     parts.append(_link("thumb_intermediate", '<cylinder radius="0.008" length="0.03"/>', "0 0 0.015"))
-    parts.append(_joint("thumb_proximal_yaw_joint", "revolute", "hand_base_link", "thumb_proximal_base",
-                        "0.045 0 -0.02", limits=(lo[7], hi[7])))
-    parts.append(_joint("thumb_proximal_pitch_joint", "revolute", "thumb_proximal_base", "thumb_proximal",
-                        rpy="-1.5707963 0 0", axis="-1 0 0", limits=(lo[8], hi[8])))
-    parts.append(_joint("thumb_intermediate_joint", "revolute", "thumb_proximal", "thumb_intermediate",
-                        "0 0 0.04", axis="-1 0 0", limits=(lo[8], hi[8]), mimic="thumb_proximal_pitch_joint"))
+    parts.append(
+        _joint(
+            "thumb_proximal_yaw_joint",
+            "revolute",
+            "hand_base_link",
+            "thumb_proximal_base",
+            "0.045 0 -0.02",
+            limits=(lo[7], hi[7]),
+        )
+    )
+    parts.append(
+        _joint(
+            "thumb_proximal_pitch_joint",
+            "revolute",
+            "thumb_proximal_base",
+            "thumb_proximal",
+            rpy="-1.5707963 0 0",
+            axis="-1 0 0",
+            limits=(lo[8], hi[8]),
+        )
+    )
+    parts.append(
+        _joint(
+            "thumb_intermediate_joint",
+            "revolute",
+            "thumb_proximal",
+            "thumb_intermediate",
+            "0 0 0.04",
+            axis="-1 0 0",
+            limits=(lo[8], hi[8]),
+            mimic="thumb_proximal_pitch_joint",
+        )
+    )
     parts.append("</robot>\n")
     return "".join(parts)
 
@@ -100,20 +159,24 @@ def sample_hand_mjcf(palm_mesh: str) -> str:
             f'<body name="{prox}" pos="{x} 0 0.045">{inertial}{joint(prox + "_joint", "hinge", "-1 0 0", 9 + k)}'
             f'<geom type="cylinder" size="0.008 0.0225" pos="0 0 0.0225"/>'
             f'<body name="{inter}" pos="0 0 0.045">{inertial}{joint(inter + "_joint", "hinge", "-1 0 0", 9 + k)}'
-            f'<geom type="cylinder" size="0.007 0.0175" pos="0 0 0.0175"/></body></body>')
+            f'<geom type="cylinder" size="0.007 0.0175" pos="0 0 0.0175"/></body></body>'
+        )
     hand.append(
         f'<body name="thumb_proximal_base" pos="0.045 0 -0.02">{inertial}'
         f'{joint("thumb_proximal_yaw_joint", "hinge", "0 0 1", 7)}<geom type="sphere" size="0.01"/>'
         f'<body name="thumb_proximal" euler="-1.5707963 0 0">{inertial}'
-        f'{joint("thumb_proximal_pitch_joint", "hinge", "-1 0 0", 8)}'
+        f"{joint('thumb_proximal_pitch_joint', 'hinge', '-1 0 0', 8)}"
         f'<geom type="cylinder" size="0.009 0.02" pos="0 0 0.02"/>'
         f'<body name="thumb_intermediate" pos="0 0 0.04">{inertial}'
-        f'{joint("thumb_intermediate_joint", "hinge", "-1 0 0", 8)}'
-        f'<geom type="cylinder" size="0.008 0.015" pos="0 0 0.015"/></body></body></body>')
+        f"{joint('thumb_intermediate_joint', 'hinge', '-1 0 0', 8)}"
+        f'<geom type="cylinder" size="0.008 0.015" pos="0 0 0.015"/></body></body></body>'
+    )
     couplings = [(f"{f}_intermediate_joint", f"{f}_proximal_joint") for f, _ in _FINGERS]
     couplings.append(("thumb_intermediate_joint", "thumb_proximal_pitch_joint"))
     equality = "".join(f'<joint joint1="{a}" joint2="{b}" polycoef="0 1 0 0 0"/>' for a, b in couplings)
-    return (f'<mujoco model="pdx_sample_hand">\n  <compiler angle="radian"/>\n'
-            f'  <asset><mesh name="palm" file="{palm_mesh}" scale="0.1 0.1 0.1"/></asset>\n'
-            f'  <worldbody>\n    {"".join(body_open)}{"".join(hand)}{"</body>" * len(body_open)}\n  </worldbody>\n'
-            f'  <equality>{equality}</equality>\n</mujoco>\n')
+    return (
+        f'<mujoco model="pdx_sample_hand">\n  <compiler angle="radian"/>\n'
+        f'  <asset><mesh name="palm" file="{palm_mesh}" scale="0.1 0.1 0.1"/></asset>\n'
+        f"  <worldbody>\n    {''.join(body_open)}{''.join(hand)}{'</body>' * len(body_open)}\n  </worldbody>\n"
+        f"  <equality>{equality}</equality>\n</mujoco>\n"
+    )

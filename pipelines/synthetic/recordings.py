@@ -28,9 +28,15 @@ def demo_times(duration_s: float, rate_hz: float, jitter_s: float, rng: np.rando
     return np.maximum.accumulate(np.clip(t, 0.0, duration_s))
 
 
-def write_demo_recording(path, demo: Demonstration, T_base_cam: np.ndarray, rng: np.random.Generator,
-                         faults: StreamFaults = StreamFaults(), state_hz: float = 30.0,
-                         pose_hz: float = 10.0) -> dict[str, np.ndarray]:
+def write_demo_recording(
+    path,
+    demo: Demonstration,
+    T_base_cam: np.ndarray,
+    rng: np.random.Generator,
+    faults: StreamFaults = StreamFaults(),
+    state_hz: float = 30.0,
+    pose_hz: float = 10.0,
+) -> dict[str, np.ndarray]:
     """Write a demonstration as ROS 2 MCAP: /joint_states and /joint_commands (JointState, 30 Hz),
     /object_pose (PoseStamped, camera frame, 10 Hz). Returns the pose sample times and which were
     written as outliers, relative to ``demo.start_s``."""

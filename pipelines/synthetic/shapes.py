@@ -21,8 +21,7 @@ def shape_mesh(name: str, size_m: float = 0.1) -> Mesh:
         tm = trimesh.creation.cone(radius=0.4 * s, height=0.8 * s, sections=64)
         tm.apply_translation((0, 0, -0.4 * s))
     elif name == "torus":
-        tm = trimesh.creation.torus(major_radius=0.35 * s, minor_radius=0.15 * s, major_sections=64,
-                                    minor_sections=32)
+        tm = trimesh.creation.torus(major_radius=0.35 * s, minor_radius=0.15 * s, major_sections=64, minor_sections=32)
     elif name == "capsule":
         tm = trimesh.creation.capsule(height=0.6 * s, radius=0.2 * s, count=(32, 32))
     elif name == "ellipsoid":

@@ -49,8 +49,14 @@ def random_object_pose(rng: np.random.Generator, distance_m: float = 0.5) -> np.
     return T
 
 
-def render_view(mesh_m: Mesh, pose_cam_obj: np.ndarray, K: Intrinsics, sensor: SensorModel,
-                rng: np.random.Generator, wall_behind_m: float = 0.3) -> SyntheticView:
+def render_view(
+    mesh_m: Mesh,
+    pose_cam_obj: np.ndarray,
+    K: Intrinsics,
+    sensor: SensorModel,
+    rng: np.random.Generator,
+    wall_behind_m: float = 0.3,
+) -> SyntheticView:
     """Ray-cast a view of ``mesh_m`` (metres, own frame) posed by ``pose_cam_obj`` in the camera frame."""
     v = mesh_m.vertices @ pose_cam_obj[:3, :3].T + pose_cam_obj[:3, 3]
     t, normals = render_depth(v, mesh_m.faces, K)

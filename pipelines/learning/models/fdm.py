@@ -45,30 +45,41 @@ class AdaLNBlock(nn.Module):
 class ForwardDynamicsModel(nn.Module):
     """x0-predicting denoiser f(z~_{t+h}, l | z_t, a_{t:t+h-1}) for h = 1..horizon."""
 
-    def __init__(self, latent: int, action_dim: int, horizon: int = 2, hidden: int = 256, depth: int = 3,
-                 action_embed: int = 16, diffusion_steps: int = 100) -> None:
+    def __init__(
+        self,
+        latent: int,
+        action_dim: int,
+        horizon: int = 2,
+        hidden: int = 256,
+        depth: int = 3,
+        action_embed: int = 16,
+        diffusion_steps: int = 100,
+    ) -> None:
         super().__init__()
         self.horizon, self.steps, self.hidden = horizon, diffusion_steps, hidden
         self.action = nn.Linear(action_dim, action_embed)
-        self.cond = nn.Sequential(nn.Linear(latent + horizon * action_embed + 2 * hidden, hidden), nn.SiLU(),
-                                  nn.Linear(hidden, hidden))
+        self.cond = nn.Sequential(
+            nn.Linear(latent + horizon * action_embed + 2 * hidden, hidden), nn.SiLU(), nn.Linear(hidden, hidden)
+        )
         self.inp = nn.Linear(latent, hidden)
         self.blocks = nn.ModuleList(AdaLNBlock(hidden) for _ in range(depth))
         self.out_norm = nn.LayerNorm(hidden, elementwise_affine=False)
         self.out = nn.Linear(hidden, latent)
-        nn.init.zeros_(self.out.weight)     # starts as "no change": z_{t+h} = z_t
+        nn.init.zeros_(self.out.weight)  # starts as "no change": z_{t+h} = z_t
         nn.init.zeros_(self.out.bias)
         # squared-cosine schedule: at the last step the input is (almost) pure noise, so the one-step
         # prediction from the noise mean at that step is in the training distribution
         self.register_buffer("alpha_bar", torch.cumprod(1.0 - cosine_betas(diffusion_steps), dim=0).float())
 
-    def forward(self, noisy: torch.Tensor, step: torch.Tensor, z_t: torch.Tensor, actions: torch.Tensor,
-                h: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, noisy: torch.Tensor, step: torch.Tensor, z_t: torch.Tensor, actions: torch.Tensor, h: torch.Tensor
+    ) -> torch.Tensor:
         """noisy (B, D), step (B,), z_t (B, D), actions (B, horizon, A), h (B,) in 1..horizon -> x0 (B, D)."""
         keep = (torch.arange(self.horizon, device=actions.device)[None] < h[:, None]).float()[..., None]
         a = (self.action(actions) * keep).flatten(1)
-        c = self.cond(torch.cat([z_t, a, timestep_embedding(step, self.hidden),
-                                 timestep_embedding(h, self.hidden)], dim=-1))
+        c = self.cond(
+            torch.cat([z_t, a, timestep_embedding(step, self.hidden), timestep_embedding(h, self.hidden)], dim=-1)
+        )
         x = self.inp(noisy)
         for block in self.blocks:
             x = block(x, c)

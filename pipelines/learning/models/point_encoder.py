@@ -36,28 +36,36 @@ class PointEncoder(nn.Module):
         self.register_buffer("codes", part_codes(point_part))
         self.xyz = nn.Linear(3, hidden[0])
         self.code = nn.Linear(self.codes.shape[1], hidden[0], bias=False)
-        self.point_mlp = nn.Sequential(nn.LayerNorm(hidden[0]), nn.ReLU(),
-                                       *mlp(list(hidden), activation=nn.ReLU))  # DP3's per-point MLP
+        self.point_mlp = nn.Sequential(
+            nn.LayerNorm(hidden[0]), nn.ReLU(), *mlp(list(hidden), activation=nn.ReLU)
+        )  # DP3's per-point MLP
         self.final = nn.Sequential(nn.LayerNorm(hidden[-1]), nn.ReLU())
         self.project = nn.Sequential(nn.Linear(hidden[-1], feature), nn.LayerNorm(feature))
 
     def forward(self, cloud: torch.Tensor) -> torch.Tensor:
-        present = torch.isfinite(cloud).all(dim=-1)                       # (B, N)
+        present = torch.isfinite(cloud).all(dim=-1)  # (B, N)
         complete = bool(present.all())
         x = cloud if complete else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
         h = self.final(self.point_mlp(self.xyz(x) + self.code(self.codes)))  # (B, N, H)
         if complete:
             return self.project(h.amax(dim=1))
         h = h.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
-        h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))         # a frame with no point at all
+        h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))  # a frame with no point at all
         return self.project(h)
 
 
 class ObservationEncoder(nn.Module):
     """z^obs = fuse(point feature, state MLP); ``latent`` = output size."""
 
-    def __init__(self, point_part: torch.Tensor, state_dim: int, feature: int = 128, state_hidden: int = 64,
-                 latent: int = 128, hidden: tuple[int, ...] = (64, 128, 256)) -> None:
+    def __init__(
+        self,
+        point_part: torch.Tensor,
+        state_dim: int,
+        feature: int = 128,
+        state_hidden: int = 64,
+        latent: int = 128,
+        hidden: tuple[int, ...] = (64, 128, 256),
+    ) -> None:
         super().__init__()
         self.points = PointEncoder(point_part, feature, hidden)
         self.state = mlp([state_dim, state_hidden, state_hidden])

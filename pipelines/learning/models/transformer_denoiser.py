@@ -26,8 +26,9 @@ from torch import nn
 from pipelines.learning.models.fdm import timestep_embedding
 
 
-def memory_mask(horizon: int, obs_horizon: int, proximity: bool, causal: bool, prox_tokens: int | None = None
-                ) -> torch.Tensor:
+def memory_mask(
+    horizon: int, obs_horizon: int, proximity: bool, causal: bool, prox_tokens: int | None = None
+) -> torch.Tensor:
     """(T, M) allowed-mask: observation columns always; proximity column j (of ``prox_tokens``, default
     T_o) iff j <= s (when causal)."""
     obs = torch.ones(horizon, obs_horizon, dtype=torch.bool)
@@ -69,8 +70,14 @@ class DecoderLayer(nn.Module):
         k, v = self.kv(memory).chunk(2, dim=-1)
         return self._split(k), self._split(v)
 
-    def forward(self, x: torch.Tensor, kv: tuple[torch.Tensor, torch.Tensor], self_allowed: torch.Tensor,
-                memory_allowed: torch.Tensor, want_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self,
+        x: torch.Tensor,
+        kv: tuple[torch.Tensor, torch.Tensor],
+        self_allowed: torch.Tensor,
+        memory_allowed: torch.Tensor,
+        want_weights: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         B, T, D = x.shape
         p = self.dropout if self.training else 0.0
         q, k, v = (self._split(t) for t in self.qkv(self.norm1(x)).chunk(3, dim=-1))
@@ -81,7 +88,7 @@ class DecoderLayer(nn.Module):
         weights = None
         if want_weights:
             scores = (q @ mk.transpose(-1, -2)) / math.sqrt(q.shape[-1])
-            weights = scores.masked_fill(~memory_allowed, float("-inf")).softmax(dim=-1)   # (B, H, T, M)
+            weights = scores.masked_fill(~memory_allowed, float("-inf")).softmax(dim=-1)  # (B, H, T, M)
             h = weights @ mv
         else:
             h = F.scaled_dot_product_attention(q, mk, mv, attn_mask=memory_allowed, dropout_p=p)
@@ -92,9 +99,20 @@ class DecoderLayer(nn.Module):
 class TransformerDenoiser(nn.Module):
     """epsilon_theta(A_k, k | z^obs, z^prox): ``prepare`` builds the memory, ``forward`` denoises."""
 
-    def __init__(self, action_dim: int, obs_dim: int, prox_dim: int, horizon: int, obs_horizon: int, layers: int = 8,
-                 heads: int = 8, dim: int = 256, dropout: float = 0.1, causal: bool = True,
-                 prox_tokens: int | None = None) -> None:
+    def __init__(
+        self,
+        action_dim: int,
+        obs_dim: int,
+        prox_dim: int,
+        horizon: int,
+        obs_horizon: int,
+        layers: int = 8,
+        heads: int = 8,
+        dim: int = 256,
+        dropout: float = 0.1,
+        causal: bool = True,
+        prox_tokens: int | None = None,
+    ) -> None:
         super().__init__()
         if dim % heads:
             raise ValueError(f"embedding {dim} is not divisible by {heads} heads")
@@ -125,8 +143,13 @@ class TransformerDenoiser(nn.Module):
         memory = memory + self.memory_mlp(memory)
         return [layer.memory_kv(memory) for layer in self.layers]
 
-    def forward(self, x: torch.Tensor, k: torch.Tensor, cond: list[tuple[torch.Tensor, torch.Tensor]],
-                want_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
+    def forward(
+        self,
+        x: torch.Tensor,
+        k: torch.Tensor,
+        cond: list[tuple[torch.Tensor, torch.Tensor]],
+        want_weights: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """Noise estimate (B, T, A) of noised actions x (B, T, A) at steps k (B,); with ``want_weights``
         also the cross-attention weights averaged over layers and heads (B, T, M)."""
         h = self.action_in(x) + self.position + self.time(timestep_embedding(k, self.dim))[:, None]

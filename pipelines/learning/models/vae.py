@@ -38,8 +38,15 @@ class ProximityVAE(nn.Module):
         return self.decoder(z), mu, log_var
 
 
-def vae_loss(recon: torch.Tensor, target: torch.Tensor, mu: torch.Tensor, log_var: torch.Tensor,
-             weight: torch.Tensor, lambda_rec: float = 1.0, lambda_kl: float = 0.01) -> torch.Tensor:
+def vae_loss(
+    recon: torch.Tensor,
+    target: torch.Tensor,
+    mu: torch.Tensor,
+    log_var: torch.Tensor,
+    weight: torch.Tensor,
+    lambda_rec: float = 1.0,
+    lambda_kl: float = 0.01,
+) -> torch.Tensor:
     """lambda_rec ||o_hat - o||^2 + lambda_kl KL(q || N(0, I)), averaged over frames with ``weight`` (0/1)."""
     rec = ((recon - target) ** 2).sum(dim=-1)
     kl = -0.5 * (1 + log_var - mu**2 - log_var.exp()).sum(dim=-1)
