@@ -1,4 +1,8 @@
-"""``pdx eval``: offline evaluation of a policy (Algorithm-1 controller) and comparison of several."""
+"""``pdx eval offline | sim | compare``: a policy on held-out episodes, in the loop of a simulated task,
+or several policies side by side in one table.
+
+The spelling of pdx 0.1 (``pdx eval POLICY DATASET``, ``--sim TASK``, ``--compare``) still works for
+this release: :func:`legacy_argv` rewrites it and says the new form."""
 
 from __future__ import annotations
 
@@ -8,91 +12,58 @@ import typer
 
 from pdx_cli.common import guarded, say
 from pipelines.errors import PdxError
-from pipelines.evaluation.compare import compare
+from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim
+from pipelines.evaluation.compare import compare, compare_sim
 from pipelines.evaluation.offline import EvalConfig, evaluate_offline
 from pipelines.sim.tasks import TASKS
 
+app = typer.Typer(
+    help="Evaluate policies: offline on a dataset, in the loop of a simulated task, or side by side.",
+    no_args_is_help=True,
+)
 
-@guarded
-def eval_command(
-    targets: list[Path] = typer.Argument(
-        ..., help="POLICY DATASET; with --sim: POLICY; with --compare: POLICY [POLICY ...]."
-    ),
-    output: Path = typer.Option(
-        ..., "-o", "--output", help="Evaluation artifact (.zarr), or the table folder with --compare."
-    ),
-    compare_: bool = typer.Option(False, "--compare", help="Evaluate several policies and write one table."),
-    dataset: Path | None = typer.Option(None, help="With --compare: the dataset (default: the policies' own)."),
-    split: str = typer.Option("val", help="Episodes to evaluate on: val or train."),
-    occlusion: list[float] | None = typer.Option(
-        None,
-        help="Occlusion window lengths in seconds, from contact "
-        "onset (repeatable; default 2 4 6, with --sim 0.25 0.5 0.75).",
-    ),
-    occlusion_mode: str = typer.Option("freeze", help="freeze (object points keep their last pose) or remove."),
-    tau_dyn: float | None = typer.Option(None, help="Fixed dynamics threshold instead of the calibration."),
-    tau_rule: str = typer.Option(
-        "ee-1cm",
-        help="How tau_dyn is calibrated: ee-1cm (the seed's: the latent change "
-        "of a 1 cm end-effector deviation) or percentile-object (docs/evaluation.md).",
-    ),
-    arm_joints: int | None = typer.Option(None, help="Leading action features of the arm (default: from names)."),
-    report: Path | None = typer.Option(None, help="Report folder (default: OUTPUT without .zarr + _report)."),
-    seed: int = typer.Option(0, help="Noise seed of the policy's sampler."),
-    dream: bool = typer.Option(
-        True, "--dream/--no-dream", help="--no-dream: never switch to Dream mode (the seed's w/o closed-loop ablation)."
-    ),
-    sim: str | None = typer.Option(
-        None, "--sim", help=f"Closed loop in this simulated task ({', '.join(TASKS)}) instead of offline on a dataset."
-    ),
-    episodes: int = typer.Option(20, help="With --sim: rollouts per seed."),
-    seeds: list[int] = typer.Option([0, 1, 2], "--seeds", help="With --sim: evaluation seeds (repeatable)."),
-    success: str = typer.Option(
-        "steps", help="With --sim: steps (goal held > 25 steps, mj_envs) or end (goal at the last step, DP3)."
-    ),
-    occlusion_episodes: int | None = typer.Option(
-        None, help="With --sim: rollouts per occlusion setting (default: --episodes)."
-    ),
-    frames: int = typer.Option(2, help="With --sim: rollouts drawn as frame strips in the report folder (0: none)."),
-    threads: int = typer.Option(1, help="With --sim: torch threads for the batch-1 policy steps."),
-    force: bool = typer.Option(False, "--force", help="Replace existing outputs."),
-) -> None:
-    """Evaluate a policy on held-out episodes with the dynamics-consistency guided controller.
+SUBCOMMANDS = ("offline", "sim", "compare")
 
-    Examples:
+# options shared by the subcommands, declared once
+OUTPUT = typer.Option(..., "-o", "--output", help="Evaluation artifact (.zarr); with compare: the table folder.")
+OCCLUSION = typer.Option(
+    None,
+    help="Occlusion windows, seconds from contact onset (repeatable; default offline 2 4 6, sim 0.25 0.5 0.75).",
+)
+TAU_DYN = typer.Option(None, help="Fixed dynamics threshold instead of the calibration.")
+TAU_RULE = typer.Option(
+    "ee-1cm",
+    help="How tau_dyn is calibrated: ee-1cm (the seed's: the latent change of a 1 cm end-effector deviation) "
+    "or percentile-object (docs/evaluation.md).",
+)
+DREAM = typer.Option(
+    True, "--dream/--no-dream", help="--no-dream: never switch to Dream mode (the seed's w/o closed-loop ablation)."
+)
+SEED = typer.Option(0, help="Noise seed of the policy's sampler (offline).")
+SPLIT = typer.Option("val", help="Offline: episodes to evaluate on, val or train.")
+OCCLUSION_MODE = typer.Option("freeze", help="Offline: freeze (object points keep their last pose) or remove.")
+ARM_JOINTS = typer.Option(None, help="Offline: leading action features of the arm (default: from names).")
+REPORT = typer.Option(None, help="Report folder (default: OUTPUT without .zarr + _report).")
+EPISODES = typer.Option(20, help="Sim: rollouts per seed.")
+SEEDS = typer.Option([0, 1, 2], "--seeds", help="Sim: evaluation seeds (repeatable).")
+SUCCESS = typer.Option("steps", help="Sim: steps (goal held > 25 steps, mj_envs) or end (goal at the last step, DP3).")
+OCCLUSION_EPISODES = typer.Option(None, help="Sim: rollouts per occlusion setting (default: --episodes).")
+FRAMES = typer.Option(2, help="Sim: rollouts drawn as frame strips in the report folder (0: none).")
+THREADS = typer.Option(1, help="Sim: torch threads for the batch-1 policy steps.")
+FORCE = typer.Option(False, "--force", help="Replace existing outputs.")
 
-      pdx eval runs/sample/policy.zarr runs/sample/dataset.zarr -o runs/sample/eval.zarr --occlusion 1 --occlusion 2
 
-      pdx eval --compare runs/a/policy.zarr runs/b/policy.zarr -o runs/table --occlusion 1
-
-      pdx eval runs/sim/relocate-policy.zarr --sim relocate -o runs/sim/relocate-eval.zarr
-
-      pdx eval --compare runs/sim/relocate-*policy.zarr --sim relocate -o runs/sim/table
-
-      pdx inspect runs/sample/eval.zarr --json
-    """
-    if sim is not None:
-        _sim(
-            targets,
-            output,
-            compare_,
-            dataset,
-            sim,
-            episodes,
-            seeds,
-            success,
-            occlusion,
-            occlusion_episodes,
-            dream,
-            tau_dyn,
-            tau_rule,
-            frames,
-            threads,
-            report,
-            force,
-        )
-        return
-    cfg = EvalConfig(
+def offline_config(
+    split: str,
+    occlusion: list[float] | None,
+    occlusion_mode: str,
+    tau_dyn: float | None,
+    tau_rule: str,
+    arm_joints: int | None,
+    seed: int,
+    dream: bool,
+) -> EvalConfig:
+    return EvalConfig(
         split=split,
         occlusion_s=list(occlusion or [2.0, 4.0, 6.0]),
         occlusion_mode=occlusion_mode,
@@ -102,14 +73,70 @@ def eval_command(
         seed=seed,
         dream=dream,
     )
-    if compare_:
-        rows, files = compare(list(targets), dataset, output, cfg, force=force, progress=say)
-        say(f"compared {sum(r['artifacts'] for r in rows)} policies in {len(rows)} variants -> {files[0]}")
-        return
-    if len(targets) != 2:
-        raise PdxError(f"pdx eval: expected POLICY DATASET, got {len(targets)} paths (several policies: --compare)")
-    folder = report or output.with_name(output.name.removesuffix(".zarr") + "_report")
-    outcome = evaluate_offline(targets[0], targets[1], output, cfg, force=force, progress=say, report=folder)
+
+
+def sim_config(
+    task: str,
+    episodes: int,
+    seeds: list[int],
+    success: str,
+    occlusion: list[float] | None,
+    occlusion_episodes: int | None,
+    dream: bool,
+    tau_dyn: float | None,
+    tau_rule: str,
+    frames: int,
+    threads: int,
+) -> SimEvalConfig:
+    return SimEvalConfig(
+        task=task,
+        episodes=episodes,
+        seeds=list(seeds),
+        success=success,
+        dream=dream,
+        tau_dyn=tau_dyn,
+        tau_rule=tau_rule,
+        occlusion_episodes=occlusion_episodes,
+        frames=frames,
+        threads=threads,
+        **({"occlusion_s": list(occlusion)} if occlusion else {}),
+    )
+
+
+def report_folder(report: Path | None, output: Path) -> Path:
+    return report or output.with_name(output.name.removesuffix(".zarr") + "_report")
+
+
+@app.command("offline", no_args_is_help=True)
+@guarded
+def offline(
+    policy: Path = typer.Argument(..., help="The policy artifact."),
+    dataset: Path | None = typer.Argument(None, help="The dataset artifact whose episodes it is evaluated on."),
+    output: Path = OUTPUT,
+    split: str = SPLIT,
+    occlusion: list[float] | None = OCCLUSION,
+    occlusion_mode: str = OCCLUSION_MODE,
+    tau_dyn: float | None = TAU_DYN,
+    tau_rule: str = TAU_RULE,
+    arm_joints: int | None = ARM_JOINTS,
+    report: Path | None = REPORT,
+    seed: int = SEED,
+    dream: bool = DREAM,
+    force: bool = FORCE,
+) -> None:
+    """A policy on a dataset's held-out episodes through the dynamics-consistency guided controller.
+
+    Examples:
+
+      pdx eval offline runs/sample/policy.zarr runs/sample/dataset.zarr -o runs/sample/eval.zarr --occlusion 1
+
+      pdx inspect runs/sample/eval.zarr --json
+    """
+    if dataset is None:
+        raise PdxError("pdx eval offline: expected POLICY DATASET (several policies: pdx eval compare)")
+    cfg = offline_config(split, occlusion, occlusion_mode, tau_dyn, tau_rule, arm_joints, seed, dream)
+    folder = report_folder(report, output)
+    outcome = evaluate_offline(policy, dataset, output, cfg, force=force, progress=say, report=folder)
     if outcome.up_to_date:
         say(f"{output}: up to date (same policy, dataset and settings); use --force to re-evaluate")
         return
@@ -127,57 +154,40 @@ def eval_command(
     )
 
 
-def _sim(
-    targets: list[Path],
-    output: Path,
-    compare_: bool,
-    dataset: Path | None,
-    task: str,
-    episodes: int,
-    seeds: list[int],
-    success: str,
-    occlusion: list[float] | None,
-    occlusion_episodes: int | None,
-    dream: bool,
-    tau_dyn: float | None,
-    tau_rule: str,
-    frames: int,
-    threads: int,
-    report: Path | None,
-    force: bool,
+@app.command("sim", no_args_is_help=True)
+@guarded
+def sim(
+    policy: Path = typer.Argument(..., help="The policy artifact."),
+    task: str = typer.Option(..., "--task", help=f"The simulated task: {', '.join(TASKS)}."),
+    output: Path = OUTPUT,
+    dataset: Path | None = typer.Option(None, help="The policy's dataset (default: found through its lineage)."),
+    episodes: int = EPISODES,
+    seeds: list[int] = SEEDS,
+    success: str = SUCCESS,
+    occlusion: list[float] | None = OCCLUSION,
+    occlusion_episodes: int | None = OCCLUSION_EPISODES,
+    dream: bool = DREAM,
+    tau_dyn: float | None = TAU_DYN,
+    tau_rule: str = TAU_RULE,
+    frames: int = FRAMES,
+    threads: int = THREADS,
+    report: Path | None = REPORT,
+    force: bool = FORCE,
 ) -> None:
-    from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim
+    """A policy in the loop of a simulated task: success rates, occlusion with Dream mode on and off.
 
-    cfg = SimEvalConfig(
-        task=task,
-        episodes=episodes,
-        seeds=list(seeds),
-        success=success,
-        dream=dream,
-        tau_dyn=tau_dyn,
-        tau_rule=tau_rule,
-        occlusion_episodes=occlusion_episodes,
-        frames=frames,
-        threads=threads,
-        **({"occlusion_s": list(occlusion)} if occlusion else {}),
+    Examples:
+
+      pdx eval sim runs/sim/relocate-policy.zarr --task relocate -o runs/sim/relocate-eval.zarr
+
+      pdx eval sim runs/sim/relocate-policy.zarr --task relocate --episodes 5 --seeds 0 -o runs/sim/quick.zarr
+    """
+    cfg = sim_config(
+        task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads
     )
-    if compare_:
-        from pipelines.evaluation.compare import compare_sim
-
-        rows, files = compare_sim(list(targets), output, cfg, force=force, progress=say)
-        say(f"compared {sum(r['artifacts'] for r in rows)} policies in {len(rows)} variants -> {files[0]}")
-        return
-    if len(targets) != 1:
-        raise PdxError(f"pdx eval --sim: expected one POLICY, got {len(targets)} paths (several policies: --compare)")
-    folder = report or output.with_name(output.name.removesuffix(".zarr") + "_report")
+    folder = report_folder(report, output)
     outcome = evaluate_sim(
-        targets[0],
-        output,
-        cfg,
-        dataset_path=dataset,
-        force=force,
-        progress=say,
-        strips_dir=folder if frames > 0 else None,
+        policy, output, cfg, dataset_path=dataset, force=force, progress=say, strips_dir=folder if frames > 0 else None
     )
     if outcome.up_to_date:
         say(f"{output}: up to date (same policy and settings); use --force to re-evaluate")
@@ -189,3 +199,66 @@ def _sim(
         f"({h['episodes']} episodes each, rule '{h['success_rule']}'); occlusion (Dream): {occ}; "
         f"{h['wall_s']:.0f} s -> {output}" + (f"; frames {folder}" if outcome.strips else "")
     )
+
+
+@app.command("compare", no_args_is_help=True)
+@guarded
+def compare_command(
+    policies: list[Path] = typer.Argument(..., help="The policy artifacts (one row per variant)."),
+    output: Path = OUTPUT,
+    task: str | None = typer.Option(None, "--task", help=f"Compare in the loop of this task ({', '.join(TASKS)})."),
+    dataset: Path | None = typer.Option(None, help="Offline: the dataset (default: the policies' own)."),
+    split: str = SPLIT,
+    occlusion: list[float] | None = OCCLUSION,
+    occlusion_mode: str = OCCLUSION_MODE,
+    tau_dyn: float | None = TAU_DYN,
+    tau_rule: str = TAU_RULE,
+    arm_joints: int | None = ARM_JOINTS,
+    seed: int = SEED,
+    dream: bool = DREAM,
+    episodes: int = EPISODES,
+    seeds: list[int] = SEEDS,
+    success: str = SUCCESS,
+    occlusion_episodes: int | None = OCCLUSION_EPISODES,
+    frames: int = FRAMES,
+    threads: int = THREADS,
+    force: bool = FORCE,
+) -> None:
+    """Several policies in one table (table.md, .csv, .png): offline, or with --task in the loop of a task.
+
+    Examples:
+
+      pdx eval compare runs/a/policy.zarr runs/b/policy.zarr -o runs/table --occlusion 1
+
+      pdx eval compare runs/sim/relocate-*.zarr --task relocate -o runs/sim/table
+    """
+    if task is not None:
+        cfg = sim_config(
+            task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads
+        )
+        rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say)
+    else:
+        cfg_offline = offline_config(split, occlusion, occlusion_mode, tau_dyn, tau_rule, arm_joints, seed, dream)
+        rows, files = compare(list(policies), dataset, output, cfg_offline, force=force, progress=say)
+    say(f"compared {sum(r['artifacts'] for r in rows)} policies in {len(rows)} variants -> {files[0]}")
+
+
+def legacy_argv(args: list[str]) -> tuple[list[str], str | None]:
+    """Rewrite pdx 0.1's ``eval`` spelling (``eval POLICY DATASET``, ``eval POLICY --sim T``, ``eval --compare
+    P... [--sim T]``) to the subcommands. ``args`` are the command line after ``pdx`` (root options such as
+    ``--debug`` may come first); returns them rewritten and a note on the new form (None: unchanged)."""
+    at = next((k for k, a in enumerate(args) if not a.startswith("-")), None)
+    if at is None or args[at] != "eval" or len(args) == at + 1 or args[at + 1] in (*SUBCOMMANDS, "--help", "-h"):
+        return args, None
+    rest = [a for a in args[at + 1 :] if a != "--compare"]
+    is_compare, has_sim = len(rest) < len(args) - at - 1, "--sim" in rest
+    if has_sim:
+        rest[rest.index("--sim")] = "--task"
+    sub = "compare" if is_compare else "sim" if has_sim else "offline"
+    old = "pdx eval " + ("--compare " if is_compare else "") + ("... --sim TASK" if has_sim else "...")
+    return [
+        *args[:at],
+        "eval",
+        sub,
+        *rest,
+    ], f"pdx: note: '{old}' is now 'pdx eval {sub} ...' (--sim: --task); the old spelling goes in pdx 0.3"

@@ -12,6 +12,10 @@ def main() -> None:
     if problem is not None:
         sys.stderr.write(f"pdx: error: {problem}\n")
         sys.exit(2)
+    from pdx_cli.evaluate import legacy_argv
     from pdx_cli.main import app
 
-    app()
+    args, note = legacy_argv(sys.argv[1:])
+    if note is not None:
+        sys.stderr.write(note + "\n")
+    app(args=args, prog_name="pdx")

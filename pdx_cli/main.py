@@ -19,7 +19,7 @@ app = typer.Typer(
         "  pdx build-dataset episodes.zarr --object object.zarr --hand hand.urdf -o dataset.zarr\n\n"
         "  pdx train stage1 dataset.zarr --preset tiny -o stage1.zarr\n\n"
         "  pdx train stage2 dataset.zarr --stage1 stage1.zarr --preset tiny -o policy.zarr\n\n"
-        "  pdx eval policy.zarr dataset.zarr -o eval.zarr\n\n"
+        "  pdx eval offline policy.zarr dataset.zarr -o eval.zarr\n\n"
         "  pdx sim record relocate -n 30 -o relocate.zarr\n\n"
         "  pdx inspect object.zarr --json"
     ),
@@ -51,5 +51,5 @@ app.command("viz", no_args_is_help=True)(dataset.viz)
 app.command("inspect", no_args_is_help=True)(inspection.inspect)
 app.add_typer(train.app, name="train")
 app.add_typer(sim.app, name="sim")
-app.command("eval", no_args_is_help=True)(evaluate.eval_command)
+app.add_typer(evaluate.app, name="eval")
 app.command("run", no_args_is_help=True)(run.run)

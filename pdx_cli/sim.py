@@ -1,4 +1,4 @@
-"""``pdx sim``: the MuJoCo closed-loop benchmark (expert demonstrations; policies are run by ``pdx eval --sim``)."""
+"""``pdx sim``: the MuJoCo closed-loop benchmark (expert demonstrations; policies are run by ``pdx eval sim``)."""
 
 from __future__ import annotations
 

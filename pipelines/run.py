@@ -353,7 +353,7 @@ _COMPARE_SIM_KEYS = {
 def _compare_sim(
     table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
 ) -> StepResult:
-    """``pdx eval --compare POLICIES --sim TASK``: closed loop for each policy, one table (``output`` folder)."""
+    """``pdx eval compare POLICIES --task TASK``: closed loop for each policy, one table (``output`` folder)."""
     from pipelines.evaluation.closed_loop import SimEvalConfig
     from pipelines.evaluation.compare import compare_sim
 

@@ -43,10 +43,10 @@ fi
 # --dev installs the simulator extra; its frame strips render offscreen through EGL (Mesa).
 if [[ -n "$extras" ]] && ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
   if [[ "$(id -u)" == 0 ]] && command -v apt-get >/dev/null; then
-    echo "setup: installing libegl1 libgl1-mesa-dri (offscreen rendering for pdx eval --sim)" >&2
+    echo "setup: installing libegl1 libgl1-mesa-dri (offscreen rendering for pdx eval sim)" >&2
     apt-get update -qq && apt-get install -y -qq libegl1 libgl1-mesa-dri >/dev/null
   else
-    echo "setup: note: without libEGL (sudo apt-get install -y libegl1 libgl1-mesa-dri) pdx eval --sim needs --frames 0" >&2
+    echo "setup: note: without libEGL (sudo apt-get install -y libegl1 libgl1-mesa-dri) pdx eval sim needs --frames 0" >&2
   fi
 fi
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -12,6 +14,7 @@ import pytest
 import torch
 from test_cli_calibrate import _one_line_error
 
+from pdx_cli.evaluate import legacy_argv
 from pipelines.artifacts import open_artifact
 from pipelines.dataset.build import relabel
 from pipelines.dataset.interaction import end_effector_shift, hand_points_base, scene_of_dataset
@@ -243,24 +246,66 @@ def test_compare_table_equals_single_evaluations(evaluated, chain_outputs: Path,
 def test_eval_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
     pol, ds = str(chain_outputs / "policy.zarr"), str(chain_outputs / "dataset.zarr")
     out = tmp_path / "e.zarr"
-    r = cli("eval", pol, ds, "-o", str(out), "--occlusion", "1")
+    r = cli("eval", "offline", pol, ds, "-o", str(out), "--occlusion", "1")
     assert r.exit_code == 0, r.output
     assert "controller" in r.stderr and (tmp_path / "e_report" / "report.md").is_file()
     info = json.loads(cli("inspect", str(out), "--json").stdout)
     assert {"controller_hz", "action_mse", "phase_accuracy", "tau_dyn"} <= set(info["attrs"])
     bad = str(tmp_path / "x.zarr")
-    _one_line_error(cli("eval", ds, ds, "-o", bad), "expected a 'policy' artifact")
-    _one_line_error(cli("eval", pol, str(chain_outputs / "stage1.zarr"), "-o", bad), "dataset")
-    _one_line_error(cli("eval", pol, ds, "-o", bad, "--split", "test"), "unknown split 'test'")
-    _one_line_error(cli("eval", pol, "-o", bad), "expected POLICY DATASET")
-    _one_line_error(cli("eval", pol, ds, "-o", bad, "--tau-rule", "median"), "tau rule must be one of ee-1cm")
+    _one_line_error(cli("eval", "offline", ds, ds, "-o", bad), "expected a 'policy' artifact")
+    _one_line_error(cli("eval", "offline", pol, str(chain_outputs / "stage1.zarr"), "-o", bad), "dataset")
+    _one_line_error(cli("eval", "offline", pol, ds, "-o", bad, "--split", "test"), "unknown split 'test'")
+    _one_line_error(cli("eval", "offline", pol, "-o", bad), "expected POLICY DATASET")
+    _one_line_error(
+        cli("eval", "offline", pol, ds, "-o", bad, "--tau-rule", "median"), "tau rule must be one of ee-1cm"
+    )
     other = tmp_path / "other_policy.zarr"
     shutil.copytree(pol, other)
     meta = json.loads((other / "zarr.json").read_text())
     meta["attributes"]["action_dim"] = 7
     (other / "zarr.json").write_text(json.dumps(meta))
-    _one_line_error(cli("eval", str(other), ds, "-o", bad), "policy was trained with action_dim 7", "has 13")
+    _one_line_error(cli("eval", "offline", str(other), ds, "-o", bad), "policy was trained with action_dim 7", "has 13")
     assert not Path(bad).exists()
+
+
+def test_the_old_eval_spelling_still_works(chain_outputs: Path, tmp_path: Path) -> None:
+    assert legacy_argv(["eval", "p.zarr", "d.zarr", "-o", "e.zarr"])[0] == [
+        "eval",
+        "offline",
+        "p.zarr",
+        "d.zarr",
+        "-o",
+        "e.zarr",
+    ]
+    assert legacy_argv(["--debug", "eval", "p.zarr", "--sim", "door", "-o", "e.zarr"])[0] == [
+        "--debug",
+        "eval",
+        "sim",
+        "p.zarr",
+        "--task",
+        "door",
+        "-o",
+        "e.zarr",
+    ]
+    assert legacy_argv(["eval", "--compare", "a.zarr", "b.zarr", "--sim", "relocate", "-o", "t"])[0] == [
+        "eval",
+        "compare",
+        "a.zarr",
+        "b.zarr",
+        "--task",
+        "relocate",
+        "-o",
+        "t",
+    ]
+    for unchanged in (["eval", "offline", "p", "d"], ["eval", "--help"], ["eval"], ["train", "stage1"]):
+        assert legacy_argv(unchanged) == (unchanged, None)
+    ds, bad = str(chain_outputs / "dataset.zarr"), tmp_path / "x.zarr"
+    pdx = Path(sys.executable).parent / "pdx"
+    r = subprocess.run([str(pdx), "eval", ds, ds, "-o", str(bad)], capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 2, r.stderr
+    assert "is now 'pdx eval offline ...'" in lines[0] and "expected a 'policy' artifact" in lines[1]
+    assert not bad.exists()
 
 
 def test_eval_refuses_actions_in_other_units(cli, chain_outputs: Path, tmp_path: Path) -> None:
@@ -272,7 +317,14 @@ def test_eval_refuses_actions_in_other_units(cli, chain_outputs: Path, tmp_path:
     actions[...] = np.degrees(actions[...])
     _one_line_error(
         cli(
-            "eval", str(chain_outputs / "policy.zarr"), str(degrees), "-o", str(tmp_path / "x.zarr"), "--occlusion", "1"
+            "eval",
+            "offline",
+            str(chain_outputs / "policy.zarr"),
+            str(degrees),
+            "-o",
+            str(tmp_path / "x.zarr"),
+            "--occlusion",
+            "1",
         ),
         "action 'joint_",
         "other units",

@@ -257,9 +257,19 @@ def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch
     r = cli("sim", "record", "juggle", "-n", "1", "-o", str(tmp_path / "x.zarr"))
     assert r.exit_code == 2 and "unknown task 'juggle' (tasks: door, relocate)" in r.stderr
     assert not (tmp_path / "x.zarr").exists()
-    r = cli("eval", str(sim_chain["policy"]), "--sim", "juggle", "-o", str(tmp_path / "e.zarr"))
+    r = cli("eval", "sim", str(sim_chain["policy"]), "--task", "juggle", "-o", str(tmp_path / "e.zarr"))
     assert r.exit_code == 2 and "unknown task 'juggle'" in r.stderr
-    r = cli("eval", str(sim_chain["policy"]), "--sim", "relocate", "--occlusion", "3", "-o", str(tmp_path / "e.zarr"))
+    r = cli(
+        "eval",
+        "sim",
+        str(sim_chain["policy"]),
+        "--task",
+        "relocate",
+        "--occlusion",
+        "3",
+        "-o",
+        str(tmp_path / "e.zarr"),
+    )
     assert r.exit_code == 2 and "shorter than the relocate episode (2 s)" in r.stderr
     assert not (tmp_path / "e.zarr").exists()
     # a policy trained on another robot's joints

@@ -1,4 +1,4 @@
-"""``pdx eval POLICY --sim TASK``: the policy in the loop of an environment (the simulator), success rates.
+"""``pdx eval sim POLICY --task TASK``: the policy in the loop of an environment (the simulator), success rates.
 
 Per control step (100 Hz) the interaction cloud is rebuilt from simulator state with the same
 code and the same samples as ``pdx build-dataset`` (``dataset.interaction.compute_frames`` on a scene rebuilt

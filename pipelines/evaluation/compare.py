@@ -1,4 +1,4 @@
-"""``pdx eval --compare``: several policy artifacts evaluated on the same episodes, one seed-style table.
+"""``pdx eval compare``: several policy artifacts evaluated on the same episodes, one seed-style table.
 
 Offline (``compare``) or closed loop in a simulated task (``compare_sim``: success rates).
 
