@@ -7,69 +7,34 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import frames_bar, guarded, say
+from pdx_cli.options import command, option_parameter
 from pipelines.dataset.build import relabel, run_build_dataset
 from pipelines.dataset.request import BuildRequest
-from pipelines.errors import PdxError
-
-_D = BuildRequest(episodes=Path(), objects=(), hand=Path())
 
 
-def _objects(values: list[str]) -> tuple[tuple[str | None, Path], ...]:
-    out = []
-    for v in values:
-        name, sep, path = v.partition("=")
-        out.append((name, Path(path)) if sep and not Path(v).exists() else (None, Path(v)))
-    return tuple(out)
+def _build(request: BuildRequest, output: Path, force: bool) -> None:
+    outcome = run_build_dataset(request, output, force=force, progress=say, frames_progress=frames_bar)
+    if outcome.up_to_date:
+        say(f"{output}: up to date (same inputs and parameters); use --force to rebuild")
+        return
+    say(
+        f"{outcome.frames} frames in {outcome.seconds:.1f} s ({outcome.frames / max(outcome.seconds, 1e-9):,.0f} "
+        f"frames/s), {len(outcome.regions)} regions -> {output}"
+    )
 
 
-def _package_dirs(values: list[str]) -> dict[str, Path]:
-    out = {}
-    for v in values:
-        name, sep, path = v.partition("=")
-        if not sep or not name or not path:
-            raise PdxError(f"--package-dir '{v}': expected NAME=DIR")
-        out[name] = Path(path)
-    return out
-
-
-@guarded
-def build_dataset(
-    episodes: Path = typer.Argument(..., help="Episodes artifact (from pdx ingest)."),
-    object_: list[str] = typer.Option(
-        ..., "--object", help="Calibrated-object artifact per tracked object, in the episodes' order or as NAME=PATH."
-    ),
-    hand: Path = typer.Option(..., "--hand", help="Hand model (URDF)."),
-    output: Path = typer.Option(..., "-o", "--output", help="Output dataset artifact (.zarr)."),
-    regions: Path | None = typer.Option(
-        None,
-        help="Regions file (YAML: region -> links); default: derived from the link tree (palm + one region per link).",
-    ),
-    sigma: float = typer.Option(_D.sigma_m, help="Proximity kernel width sigma, metres."),
-    tau: float = typer.Option(_D.tau_palm, help="Phase threshold on the palm proximity."),
-    hand_points: int = typer.Option(_D.hand_points, help="Surface samples on the hand."),
-    object_points: int = typer.Option(_D.object_points, help="Surface samples per object."),
-    geometry: str = typer.Option(_D.geometry, help="Hand link geometry to sample: collision or visual."),
-    package_dir: list[str] = typer.Option([], help="NAME=DIR for package://NAME/ mesh paths."),
-    hand_root: str | None = typer.Option(
-        None, help="Sample only links at or below this link (e.g. the hand of an arm + hand model)."
-    ),
-    inside_test: bool = typer.Option(
-        True,
-        help="Clip hand points inside objects to distance 0 (needs "
-        "watertight object meshes; --no-inside-test skips it).",
-    ),
-    seed: int = typer.Option(_D.seed, help="Seed of the surface samples."),
-    workers: int = typer.Option(_D.workers, help="Episodes processed in parallel (same output)."),
-    zarr_format: int = typer.Option(_D.zarr_format, help="3, or 2 for readers on zarr 2."),
-    goal: list[str] = typer.Option(
-        [],
-        "--goal",
-        help="A tracked object that is a goal marker (e.g. a target "
-        "pose): its points enter the cloud, not the proximity. Repeatable.",
-    ),
-    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
-) -> None:
-    """Build interaction clouds, region proximity and phase labels for every frame.
+# the options come from BuildRequest's declared fields (pipelines/step_params.py), then -o and --force
+build_dataset = guarded(
+    command(
+        BuildRequest,
+        [
+            option_parameter(
+                "output", Path, typer.Option(..., "-o", "--output", help="Output dataset artifact (.zarr).")
+            ),
+            option_parameter("force", bool, typer.Option(False, "--force", help="Replace an existing output.")),
+        ],
+        _build,
+        """Build interaction clouds, region proximity and phase labels for every frame.
 
     Examples:
 
@@ -78,33 +43,9 @@ def build_dataset(
 
       pdx build-dataset episodes.zarr --object can=can.zarr --object tool=tool.zarr --hand hand.urdf
       --regions regions.yaml --sigma 0.015 --workers 2 -o dataset.zarr
-    """
-    req = BuildRequest(
-        episodes=episodes,
-        objects=_objects(object_),
-        hand=hand,
-        regions=regions,
-        sigma_m=sigma,
-        tau_palm=tau,
-        hand_points=hand_points,
-        object_points=object_points,
-        geometry=geometry,
-        package_dirs=_package_dirs(package_dir),
-        hand_root=hand_root,
-        inside_test=inside_test,
-        seed=seed,
-        workers=workers,
-        zarr_format=zarr_format,
-        goals=tuple(goal),
+    """,
     )
-    outcome = run_build_dataset(req, output, force=force, progress=say, frames_progress=frames_bar)
-    if outcome.up_to_date:
-        say(f"{output}: up to date (same inputs and parameters); use --force to rebuild")
-        return
-    say(
-        f"{outcome.frames} frames in {outcome.seconds:.1f} s ({outcome.frames / max(outcome.seconds, 1e-9):,.0f} "
-        f"frames/s), {len(outcome.regions)} regions -> {output}"
-    )
+)
 
 
 @guarded

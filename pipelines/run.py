@@ -22,6 +22,7 @@ from pipelines.errors import PdxError, StaleArtifact, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.ingest.sync import SyncConfig
 from pipelines.parsing import parse_toml
+from pipelines.step_params import file_keys, request_from_table
 
 STEP_ORDER = (
     "calibrate",
@@ -157,62 +158,20 @@ def _ingest(
     return StepResult("ingest", out, outcome.up_to_date)
 
 
-_BUILD_KEYS = {
-    "output",
-    "episodes",
-    "objects",
-    "hand",
-    "hand_output",
-    "regions",
-    "sigma",
-    "tau",
-    "hand_points",
-    "object_points",
-    "geometry",
-    "hand_root",
-    "inside_test",
-    "seed",
-    "workers",
-    "zarr_format",
-    "goals",
-}
-
-
 def _build_dataset(
     table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
 ) -> StepResult:
-    _check_keys(table, "build-dataset", _BUILD_KEYS, ("output", "episodes", "objects"), file)
+    """The keys are BuildRequest's declared fields (pipelines/step_params.py), plus ``output`` and
+    ``hand_output`` (the hand model as a file an earlier step wrote)."""
+    _check_keys(table, "build-dataset", file_keys(BuildRequest) | {"output", "hand_output"}, ("output",), file)
     if ("hand" in table) == ("hand_output" in table):
         raise input_error(
             file,
             "[build-dataset] needs one of 'hand' (a file beside the pipeline file) or "
             "'hand_output' (one an earlier step wrote, e.g. sim-record's assets)",
         )
-    hand = base / table["hand"] if "hand" in table else out_dir / table["hand_output"]
-    d = BuildRequest(episodes=Path(), objects=(), hand=Path())
-    objects = table["objects"]
-    pairs = (
-        tuple((n, out_dir / p) for n, p in objects.items())
-        if isinstance(objects, dict)
-        else tuple((None, out_dir / p) for p in objects)
-    )
-    req = BuildRequest(
-        episodes=out_dir / table["episodes"],
-        objects=pairs,
-        hand=hand,
-        regions=base / table["regions"] if "regions" in table else None,
-        sigma_m=float(table.get("sigma", d.sigma_m)),
-        tau_palm=float(table.get("tau", d.tau_palm)),
-        hand_points=int(table.get("hand_points", d.hand_points)),
-        object_points=int(table.get("object_points", d.object_points)),
-        geometry=str(table.get("geometry", d.geometry)),
-        hand_root=table.get("hand_root"),
-        inside_test=bool(table.get("inside_test", True)),
-        seed=int(table.get("seed", 0)),
-        workers=int(table.get("workers", 1)),
-        zarr_format=int(table.get("zarr_format", 3)),
-        goals=tuple(str(g) for g in table.get("goals", [])),
-    )
+    given = {"hand": out_dir / table["hand_output"]} if "hand_output" in table else {}
+    req = request_from_table(BuildRequest, table, base, out_dir, file, "build-dataset", **given)
     out = out_dir / table["output"]
     outcome = run_build_dataset(req, out, force=force, progress=progress)
     return StepResult("build-dataset", out, outcome.up_to_date)

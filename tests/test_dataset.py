@@ -414,3 +414,21 @@ def test_package_paths_need_package_dirs(cli, chain_outputs: Path, tmp_path: Pat
     assert "episode 4/4" in r.stderr and "frames/s" in r.stderr
     a, b = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
     np.testing.assert_array_equal(a.array("data/prox")[...], b.array("data/prox")[...])
+    # the same from a pipeline file: package_dirs is a table, relative to the file's folder
+    run_dir = tmp_path / "run"
+    run_dir.mkdir()
+    for name in ("episodes.zarr", "object.zarr"):
+        shutil.copytree(chain_outputs / name, run_dir / name)
+    (tmp_path / "meshes").symlink_to(HAND.parent / "meshes")
+    pipeline = tmp_path / "p.toml"
+    pipeline.write_text(
+        '[build-dataset]\noutput = "d.zarr"\nepisodes = "episodes.zarr"\nobjects = ["object.zarr"]\n'
+        'hand = "pkg.urdf"\npackage_dirs = { samplehand = "." }\n'
+    )
+    r = cli("run", str(pipeline), "--out", str(run_dir))
+    assert r.exit_code == 0, r.output
+    np.testing.assert_array_equal(open_artifact(run_dir / "d.zarr").array("data/prox")[...], b.array("data/prox")[...])
+    pipeline.write_text(pipeline.read_text().replace('{ samplehand = "." }', '"."'))
+    _one_line_error(
+        cli("run", str(pipeline), "--out", str(run_dir), "--force"), "[build-dataset] package_dirs must be a table"
+    )

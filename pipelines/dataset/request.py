@@ -1,50 +1,117 @@
-"""What ``pdx build-dataset`` builds: the inputs and parameters of the dataset step."""
+"""What ``pdx build-dataset`` builds: the inputs and parameters of the dataset step, declared once
+(:mod:`pipelines.step_params`: the CLI options, the pipeline-file keys and the recipe come from here)."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pipelines.errors import PdxError
 from pipelines.geometry.proximity import ProximityConfig
+from pipelines.step_params import INPUT, OUTPUT, param, recipe_params
+
+Objects = tuple[tuple[str | None, Path], ...]
+
+
+def objects_from_cli(values: list[str]) -> Objects:
+    """``--object PATH`` (by position) or ``--object NAME=PATH`` (a path that exists is taken whole)."""
+    out = []
+    for v in values:
+        name, sep, path = v.partition("=")
+        out.append((name, Path(path)) if sep and not Path(v).exists() else (None, Path(v)))
+    return tuple(out)
+
+
+def objects_from_file(value: Any, resolve: Callable[[str], Path]) -> Objects:
+    """A list of artifacts (by position) or a table NAME = artifact."""
+    if isinstance(value, dict) and all(isinstance(v, str) for v in value.values()):
+        return tuple((str(n), resolve(p)) for n, p in value.items())
+    if isinstance(value, list) and all(isinstance(v, str) for v in value):
+        return tuple((None, resolve(p)) for p in value)
+    raise TypeError("a list of paths or a table NAME = path")
+
+
+def package_dirs_from_cli(values: list[str]) -> dict[str, Path]:
+    out = {}
+    for v in values:
+        name, sep, path = v.partition("=")
+        if not sep or not name or not path:
+            raise PdxError(f"--package-dir '{v}': expected NAME=DIR")
+        out[name] = Path(path)
+    return out
+
+
+def package_dirs_from_file(value: Any, resolve: Callable[[str], Path]) -> dict[str, Path]:
+    if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
+        raise TypeError("a table NAME = folder")
+    return {str(n): resolve(p) for n, p in value.items()}
 
 
 @dataclass(frozen=True)
 class BuildRequest:
     """What to build. ``objects`` pairs each tracked object name (None: by position) with its artifact."""
 
-    episodes: Path
-    objects: tuple[tuple[str | None, Path], ...]
-    hand: Path
-    regions: Path | None = None
-    sigma_m: float = 0.01
-    tau_palm: float = 0.1
-    hand_points: int = 512
-    object_points: int = 512
-    geometry: str = "collision"
-    package_dirs: dict[str, Path] = field(default_factory=dict)
-    hand_root: str | None = None
-    inside_test: bool = True
-    seed: int = 0
-    workers: int = 1
-    zarr_format: int = 3
-    goals: tuple[str, ...] = ()  # tracked objects that are goal markers: in the cloud, not in proximity
+    episodes: Path = param(help="Episodes artifact (from pdx ingest).", flag="", relative_to=OUTPUT, recipe=False)
+    objects: Objects = param(
+        help="Calibrated-object artifact per tracked object, in the episodes' order or as NAME=PATH "
+        "(pipeline files: a list, or a table NAME = artifact).",
+        flag="--object",
+        key="objects",
+        relative_to=OUTPUT,
+        recipe=False,
+        cli=objects_from_cli,
+        cli_type=list[str],
+        file=objects_from_file,
+    )
+    hand: Path = param(help="Hand model (URDF or MJCF).", relative_to=INPUT, recipe=False)
+    regions: Path | None = param(
+        None,
+        help="Regions file (YAML: region -> links); default: derived from the link tree (palm + one region per link).",
+        relative_to=INPUT,
+        recipe=False,
+    )
+    sigma_m: float = param(0.01, help="Proximity kernel width sigma, metres.", flag="--sigma")
+    tau_palm: float = param(0.1, help="Phase threshold on the palm proximity.", flag="--tau")
+    hand_points: int = param(512, help="Surface samples on the hand.")
+    object_points: int = param(512, help="Surface samples per object.")
+    geometry: str = param("collision", help="Hand link geometry to sample: collision or visual.")
+    package_dirs: dict[str, Path] = param(
+        default_factory=dict,
+        help="NAME=DIR for package://NAME/ mesh paths, repeatable (pipeline files: a table NAME = folder).",
+        flag="--package-dir",
+        key="package_dirs",
+        relative_to=INPUT,
+        recipe=False,
+        cli=package_dirs_from_cli,
+        cli_type=list[str],
+        file=package_dirs_from_file,
+    )
+    hand_root: str | None = param(
+        None, help="Sample only links at or below this link (e.g. the hand of an arm + hand model)."
+    )
+    inside_test: bool = param(
+        True,
+        help="Clip hand points inside objects to distance 0 (needs watertight object meshes; "
+        "--no-inside-test skips it).",
+    )
+    seed: int = param(0, help="Seed of the surface samples.")
+    workers: int = param(1, help="Episodes processed in parallel (same output).", recipe=False)
+    zarr_format: int = param(3, help="3, or 2 for readers on zarr 2.")
+    goals: tuple[str, ...] = param(
+        (),
+        help="A tracked object that is a goal marker (e.g. a target pose): its points enter the cloud, not the "
+        "proximity. Repeatable (pipeline files: a list).",
+        flag="--goal",
+        key="goals",
+        cli=tuple,
+        cli_type=list[str],
+    )
 
     def params(self) -> dict[str, Any]:
-        return {
-            "sigma_m": self.sigma_m,
-            "tau_palm": self.tau_palm,
-            "hand_points": self.hand_points,
-            "object_points": self.object_points,
-            "geometry": self.geometry,
-            "hand_root": self.hand_root,
-            "inside_test": self.inside_test,
-            "seed": self.seed,
-            "zarr_format": self.zarr_format,
-            "cutoff_sigmas": ProximityConfig().cutoff_sigmas,
-            "goals": list(self.goals),
-        }
+        """The recipe: the declared recipe fields and the proximity cut-off."""
+        return {**recipe_params(self), "cutoff_sigmas": ProximityConfig().cutoff_sigmas}
 
     def check(self) -> None:
         if not 0 < self.sigma_m <= 1.0:
