@@ -13,9 +13,10 @@ import hashlib
 import json
 import logging
 import os
+import re
 import shutil
 import uuid
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -49,16 +50,36 @@ CALIBRATED_OBJECT = ArtifactKind(
 EPISODES = ArtifactKind(
     "episodes",
     1,
-    ("data/timestamp", "data/joint_pos", "data/action", "data/object_pose", "data/pose_valid", "meta/episode_ends",
-     "meta/split"),
+    (
+        "data/timestamp",
+        "data/joint_pos",
+        "data/action",
+        "data/object_pose",
+        "data/pose_valid",
+        "meta/episode_ends",
+        "meta/split",
+    ),
 )
 
 DATASET = ArtifactKind(
     "dataset",
     1,
-    ("data/point_cloud", "data/state", "data/action", "data/object_pose", "data/prox", "data/hand_eta", "data/traj",
-     "data/valid", "data/timestamp", "meta/episode_ends", "meta/split", "meta/point_part", "meta/hand_region",
-     "meta/region_sizes"),
+    (
+        "data/point_cloud",
+        "data/state",
+        "data/action",
+        "data/object_pose",
+        "data/prox",
+        "data/hand_eta",
+        "data/traj",
+        "data/valid",
+        "data/timestamp",
+        "meta/episode_ends",
+        "meta/split",
+        "meta/point_part",
+        "meta/hand_region",
+        "meta/region_sizes",
+    ),
 )
 
 STAGE1_MODEL = ArtifactKind("stage1-model", 2, ("meta/point_part", "metrics/epoch"))
@@ -67,11 +88,13 @@ POLICY = ArtifactKind("policy", 2, ("meta/point_part", "metrics/epoch", "metrics
 
 EVALUATION = ArtifactKind("evaluation", 1, ("frames/e_dyn", "frames/mode", "chunks/error_first", "occlusion/deviation"))
 
-SIM_EVALUATION = ArtifactKind("sim-evaluation", 1, ("episodes/success", "episodes/goal_steps", "episodes/env_seed",
-                                                    "occlusion/success"))
+SIM_EVALUATION = ArtifactKind(
+    "sim-evaluation", 1, ("episodes/success", "episodes/goal_steps", "episodes/env_seed", "occlusion/success")
+)
 
-KINDS: dict[str, ArtifactKind] = {k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY,
-                                                      EVALUATION, SIM_EVALUATION)}
+KINDS: dict[str, ArtifactKind] = {
+    k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY, EVALUATION, SIM_EVALUATION)
+}
 
 
 # --------------------------------------------------------------------------- digests
@@ -204,7 +227,7 @@ class ArtifactMeta:
     inputs: tuple[InputRecord, ...]
     recipe: str
     digest: str
-    code: str = ""              # code_digest() of the library that wrote it ("" before it was recorded)
+    code: str = ""  # code_digest() of the library that wrote it ("" before it was recorded)
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -349,8 +372,9 @@ def _flat(params: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str, Any],
-                 inputs: Sequence[InputRecord], recipe: str) -> str | None:
+def stale_reason(
+    existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str, Any], inputs: Sequence[InputRecord], recipe: str
+) -> str | None:
     """Why an artifact of ``kind`` is not what this step would write now (None: up to date).
 
     The first difference found, in order: pdx version, code, schema version, parameters, inputs;
@@ -358,8 +382,10 @@ def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str
     if existing.pdx_version != __version__:
         return f"made by pdx {existing.pdx_version or '(unknown)'}, this is pdx {__version__}"
     if existing.code != code_digest():
-        return (f"made by other pdx code (code digest {existing.code[len(DIGEST_PREFIX):][:12] or '(none)'}, "
-                f"this code {code_digest()[len(DIGEST_PREFIX):][:12]})")
+        return (
+            f"made by other pdx code (code digest {existing.code[len(DIGEST_PREFIX) :][:12] or '(none)'}, "
+            f"this code {code_digest()[len(DIGEST_PREFIX) :][:12]})"
+        )
     if existing.schema_version != kind.schema_version:
         return f"schema version {existing.schema_version}, this pdx writes {kind.schema_version}"
     old, new = _flat(existing.params), _flat(params)
@@ -378,12 +404,51 @@ def stale_reason(existing: ArtifactMeta, kind: ArtifactKind, params: Mapping[str
 _log = logging.getLogger(__name__)
 
 
-def _writer_alive(leftover: Path) -> bool:
-    """Whether the process named in a ``.NAME.tmp-PID-…`` / ``.NAME.old-PID-…`` folder still runs."""
+def sibling(path: Path, role: str) -> Path:
+    """A hidden sibling ``.NAME.ROLE-PID-RANDOM[SUFFIX]`` of ``path``, ``role`` ``tmp`` (being written) or
+    ``old`` (moved aside): the names :func:`recover_leftovers` knows. The suffix is kept, since writers
+    (images, meshes) choose the format by it."""
+    return path.parent / f".{path.name}.{role}-{os.getpid()}-{uuid.uuid4().hex[:8]}{path.suffix}"
+
+
+def move_into_place(tmp: Path, path: Path) -> None:
+    """Rename a finished file or folder ``tmp`` to ``path``. An existing ``path`` is moved aside first and
+    removed after, so ``path`` always holds the old or the new version, never half of one."""
+    old = None
+    if path.exists() or path.is_symlink():
+        old = sibling(path, "old")
+        os.replace(path, old)
     try:
-        pid = int(leftover.name.rsplit(".", 1)[1].split("-")[1])
-    except (IndexError, ValueError):
+        os.replace(tmp, path)
+    except BaseException:
+        if old is not None:
+            os.replace(old, path)
+        raise
+    if old is not None:
+        _remove(old)
+
+
+def replace_atomic(path: Path, write: Callable[[Path], object]) -> Path:
+    """Write the file or folder ``path`` through a temporary sibling: ``write(tmp)`` builds it there, then
+    :func:`move_into_place`. Whatever fails on the way, the temporary is removed and ``path`` untouched."""
+    tmp = sibling(path, "tmp")
+    try:
+        write(tmp)
+        move_into_place(tmp, path)
+    finally:
+        _remove(tmp)
+    return path
+
+
+_LEFTOVER = re.compile(r"\.(?:tmp|old)-(\d+)-")
+
+
+def _writer_alive(leftover: Path) -> bool:
+    """Whether the process named in a ``.NAME.tmp-PID-…`` / ``.NAME.old-PID-…`` leftover still runs."""
+    found = _LEFTOVER.search(leftover.name)
+    if found is None:
         return False
+    pid = int(found.group(1))
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -455,8 +520,11 @@ def plan_output(
             raise input_error(p, "output path exists and is not a pdx artifact; choose another path")
         if not force:
             if existing.kind != kind.name:
-                raise input_error(p, f"output holds a '{existing.kind}' artifact, not '{kind.name}'; "
-                                     "choose another path or use --force to replace it")
+                raise input_error(
+                    p,
+                    f"output holds a '{existing.kind}' artifact, not '{kind.name}'; "
+                    "choose another path or use --force to replace it",
+                )
             reason = stale_reason(existing, kind, params, inputs, recipe)
             if reason is not None:
                 raise StaleArtifact(p, reason)
@@ -478,7 +546,7 @@ class ArtifactWriter:
 
     def __init__(self, plan: OutputPlan, zarr_format: int = 3) -> None:
         self.plan = plan
-        self._tmp = plan.path.parent / f".{plan.path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+        self._tmp = sibling(plan.path, "tmp")
         self._zarr_format = zarr_format
         self.root: zarr.Group | None = None
 
@@ -503,8 +571,9 @@ class ArtifactWriter:
         if attrs:
             arr.attrs.update(attrs)
 
-    def create(self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...],
-               fill_value: Any = 0, **attrs: Any) -> zarr.Array:
+    def create(
+        self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...], fill_value: Any = 0, **attrs: Any
+    ) -> zarr.Array:
         """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory)."""
         group, leaf = self._parent(name, np.dtype(dtype))
         arr = group.create_array(leaf, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value)
@@ -549,24 +618,5 @@ class ArtifactWriter:
         }
         meta["digest"] = _content_digest(self.root, meta)
         self.root.attrs[META_KEY] = meta
-        self._replace_into_place()
-
-    def _replace_into_place(self) -> None:
-        out = self.plan.path
-        old = None
-        if out.exists() or out.is_symlink():
-            # Only reached with --force on a checked pdx artifact (plan_output).
-            old = out.parent / f".{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}"
-            os.replace(out, old)
-        try:
-            os.replace(self._tmp, out)
-        except BaseException:
-            if old is not None:
-                os.replace(old, out)
-            raise
-        if old is not None:
-            if old.is_dir() and not old.is_symlink():
-                shutil.rmtree(old)
-            else:
-                old.unlink()
-
+        # an existing artifact is only replaced with --force on a checked pdx artifact (plan_output)
+        move_into_place(self._tmp, self.plan.path)

@@ -27,10 +27,10 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from pipelines.artifacts import open_artifact  # noqa: E402
 from pipelines.evaluation.compare import compare  # noqa: E402
-from pipelines.evaluation.offline import EvalConfig, evaluate  # noqa: E402
+from pipelines.evaluation.offline import EvalConfig, evaluate_offline  # noqa: E402
 from pipelines.learning.config import override  # noqa: E402
-from pipelines.learning.stage1 import preset as stage1_preset  # noqa: E402
-from pipelines.learning.stage2 import preset as stage2_preset  # noqa: E402
+from pipelines.learning.stage1 import stage1_preset  # noqa: E402
+from pipelines.learning.stage2 import stage2_preset  # noqa: E402
 from pipelines.learning.train_stage1 import train_stage1  # noqa: E402
 from pipelines.learning.train_stage2 import train_stage2  # noqa: E402
 from pipelines.run import run_pipeline  # noqa: E402
@@ -45,10 +45,13 @@ def chain(out: Path) -> Path:
     return out / "chain"
 
 
-def policy(dataset: Path, stage1: Path | None, out: Path, variant: str, epochs: int, seed: int,
-           fraction: float = 1.0) -> Path:
-    cfg = override(stage2_preset("tiny"), {"policy.variant": variant, "optim.epochs": epochs, "optim.seed": seed,
-                                           "optim.episode_fraction": fraction})
+def policy(
+    dataset: Path, stage1: Path | None, out: Path, variant: str, epochs: int, seed: int, fraction: float = 1.0
+) -> Path:
+    cfg = override(
+        stage2_preset("tiny"),
+        {"policy.variant": variant, "optim.epochs": epochs, "optim.seed": seed, "optim.episode_fraction": fraction},
+    )
     train_stage2(dataset, out, cfg, stage1, "auto", progress=None)
     return out
 
@@ -66,12 +69,18 @@ def ablation(out: Path, epochs: int, seeds: list[int]) -> None:
             s1 = None if variant == "no-pretrain" else stage1["full"]
             policies.append(policy(dataset, s1, out / f"{variant}_s{seed}.zarr", variant, epochs, seed))
         for name in ("no_fdm", "no_idm"):
-            policies.append(policy(dataset, stage1[name], out / f"proxidex_{name}_s{seed}.zarr", "proxidex", epochs,
-                                   seed))
+            policies.append(
+                policy(dataset, stage1[name], out / f"proxidex_{name}_s{seed}.zarr", "proxidex", epochs, seed)
+            )
     compare(policies, dataset, out / "table", EVAL, progress=print)
     no_loop = dataclasses.replace(EVAL, dream=False)
-    compare([p for p in policies if p.name.startswith("proxidex_s")], dataset,
-                           out / "table_no_closed_loop", no_loop, progress=print)
+    compare(
+        [p for p in policies if p.name.startswith("proxidex_s")],
+        dataset,
+        out / "table_no_closed_loop",
+        no_loop,
+        progress=print,
+    )
     print((out / "table" / "table.md").read_text())
     print((out / "table_no_closed_loop" / "table.md").read_text())
 
@@ -82,7 +91,7 @@ def scalability(out: Path, epochs: int) -> None:
     counts, errors = [], []
     for pct in (5, 10, 20, 30, 50, 100):
         p = policy(dataset, c / "stage1.zarr", out / f"proxidex_{pct}pct.zarr", "proxidex", epochs, 0, pct / 100)
-        h = evaluate(p, dataset, out / f"eval_{pct}pct.zarr", EVAL).headline
+        h = evaluate_offline(p, dataset, out / f"eval_{pct}pct.zarr", EVAL).headline
         counts.append(int(open_artifact(p).attrs["train_episodes"]))
         errors.append(h["action_mse"])
         print(f"{pct:3d} % -> {counts[-1]} episodes: action MSE {errors[-1]:.4g}")

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import shutil
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -12,14 +14,16 @@ import pytest
 import torch
 from test_cli_calibrate import _one_line_error
 
+from pdx_cli.evaluate import legacy_argv
 from pipelines.artifacts import open_artifact
-from pipelines.dataset import end_effector_shift, hand_points_base, relabel, scene_of_dataset
+from pipelines.dataset.build import relabel
+from pipelines.dataset.interaction import end_effector_shift, hand_points_base, scene_of_dataset
 from pipelines.evaluation.compare import compare, row_values
 from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
 from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs
 from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, split_mse
-from pipelines.evaluation.offline import EvalConfig, evaluate, occlude
-from pipelines.learning.train_stage2 import load_policy
+from pipelines.evaluation.offline import EvalConfig, evaluate_offline, occlude
+from pipelines.learning.model_io import load_policy
 
 
 def test_metrics_on_hand_computed_cases() -> None:
@@ -54,16 +58,15 @@ def test_end_effector_shift_moves_the_palm_one_centimetre(chain_outputs: Path) -
     moved_q, hand = end_effector_shift(scene, q, 0.01, np.random.default_rng(0))
     palm = np.isin(scene.regions.index, scene.regions.palm)
     before = hand_points_base(scene, q)
-    np.testing.assert_allclose(hand, hand_points_base(scene, moved_q))     # the cloud follows the kinematics
-    np.testing.assert_allclose(np.linalg.norm(hand[:, palm].mean(1) - before[:, palm].mean(1), axis=1), 0.01,
-                               rtol=0.02)
+    np.testing.assert_allclose(hand, hand_points_base(scene, moved_q))  # the cloud follows the kinematics
+    np.testing.assert_allclose(np.linalg.norm(hand[:, palm].mean(1) - before[:, palm].mean(1), axis=1), 0.01, rtol=0.02)
     assert not np.allclose(moved_q, q)
 
 
 def test_ridge_probe_and_copy_baseline_on_known_cases() -> None:
     rng = np.random.default_rng(0)
     x = rng.normal(size=(400, 5))
-    y = x[:, :3] * 0.1 + 0.02                              # exactly linear: the probe recovers it
+    y = x[:, :3] * 0.1 + 0.02  # exactly linear: the probe recovers it
     rms, base = ridge_probe_rms(x[:300], y[:300], x[300:], y[300:])
     assert rms < 1e-3 < base
     frames = np.arange(10)
@@ -123,41 +126,49 @@ def test_controller_switches_exactly_at_tau_and_dreams_with_fdm_latents(policy, 
     assert s.mode == DREAM
     with torch.inference_mode():
         expected_z = ctrl._fdm(z_before[None], actions[0])[0]
-    assert torch.allclose(ctrl._last_z_in, expected_z, atol=1e-6)     # z^in is the FDM latent, not E(P)
+    assert torch.allclose(ctrl._last_z_in, expected_z, atol=1e-6)  # z^in is the FDM latent, not E(P)
 
 
 def test_an_unseen_object_is_dream_mode_whatever_e_dyn_says(policy, frames, chain_outputs: Path) -> None:
     part = open_artifact(chain_outputs / "dataset.zarr").array("meta/point_part")[...]
     clouds, states, actions = frames["point_cloud"].copy(), frames["state"], frames["action"]
-    clouds[2:4, part < 0] = np.nan                                   # the tracker lost the object for 2 frames
-    ctrl = DreamController(policy, float("inf"))                     # e_dyn never exceeds tau
+    clouds[2:4, part < 0] = np.nan  # the tracker lost the object for 2 frames
+    ctrl = DreamController(policy, float("inf"))  # e_dyn never exceeds tau
     modes = [ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None).mode for t in range(6)]
     assert modes == [NORMAL, NORMAL, DREAM, DREAM, NORMAL, NORMAL]
-    off = DreamController(policy, float("inf"), dream=False)         # w/o closed-loop: never dreams
+    off = DreamController(policy, float("inf"), dream=False)  # w/o closed-loop: never dreams
     assert {off.step(clouds[t], states[t]).mode for t in range(6)} == {NORMAL}
 
 
 def test_two_controllers_do_not_interfere(policy, frames) -> None:
     clouds, states = frames["point_cloud"], frames["state"]
-    a, b, c = DreamController(policy, 0.5, seed=1), DreamController(policy, 0.5, seed=1), \
-        DreamController(policy, 0.5, seed=1)
+    a, b, c = (
+        DreamController(policy, 0.5, seed=1),
+        DreamController(policy, 0.5, seed=1),
+        DreamController(policy, 0.5, seed=1),
+    )
     solo = [c.step(clouds[t], states[t]).action for t in range(10)]
     mixed = []
     for t in range(10):
         mixed.append(a.step(clouds[t], states[t]).action)
-        b.step(clouds[9 - t], states[9 - t])                          # another episode in between
+        b.step(clouds[9 - t], states[9 - t])  # another episode in between
     assert all(np.array_equal(x, y) for x, y in zip(solo, mixed, strict=True))
     a.reset()
     first = a.step(clouds[0], states[0])
-    assert first.plan is not None and np.array_equal(first.action, solo[0])   # reset: same start again
+    assert first.plan is not None and np.array_equal(first.action, solo[0])  # reset: same start again
 
 
 @pytest.fixture(scope="module")
 def evaluated(chain_outputs: Path, tmp_path_factory) -> tuple[Path, dict]:
     root = tmp_path_factory.mktemp("eval")
     out = root / "eval.zarr"
-    outcome = evaluate(chain_outputs / "policy.zarr", chain_outputs / "dataset.zarr", out,
-                       EvalConfig(occlusion_s=[1.0, 2.0]), report=root / "report")
+    outcome = evaluate_offline(
+        chain_outputs / "policy.zarr",
+        chain_outputs / "dataset.zarr",
+        out,
+        EvalConfig(occlusion_s=[1.0, 2.0]),
+        report=root / "report",
+    )
     return out, outcome.headline
 
 
@@ -167,8 +178,13 @@ def test_an_episode_without_contact_evaluates_with_null_occlusion_rows(chain_out
     relabel(chain_outputs / "dataset.zarr", 0.99, tmp_path / "no_contact.zarr")
     with warnings.catch_warnings():
         warnings.simplefilter("error", RuntimeWarning)
-        outcome = evaluate(chain_outputs / "policy.zarr", tmp_path / "no_contact.zarr", tmp_path / "e.zarr",
-                           EvalConfig(occlusion_s=[1.0]), report=tmp_path / "report")
+        outcome = evaluate_offline(
+            chain_outputs / "policy.zarr",
+            tmp_path / "no_contact.zarr",
+            tmp_path / "e.zarr",
+            EvalConfig(occlusion_s=[1.0]),
+            report=tmp_path / "report",
+        )
     rows = outcome.headline["occlusion"]
     assert [r["episodes"] for r in rows] == [0, 0] and all(r["deviation_during"] is None for r in rows)
     assert "have no occlusion window" in (tmp_path / "report" / "report.md").read_text()
@@ -183,8 +199,15 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
         assert isinstance(art.attrs[key], float) and np.isfinite(art.attrs[key]), key
     assert art.attrs["phase_accuracy"] > 0.8 and art.attrs["episodes"] == 1
     assert art.attrs["tau_dyn_rule"] == "ee-1cm" and art.attrs["tau_dyn"] == art.attrs["tau_dyn_ee_1cm"] > 0
-    for key in ("action_mse_hold", "fdm_copy_ratio", "fdm_copy_ratio_horizon", "idm_inference_mse", "idm_dream_mse",
-                "latent_probe_rms_m", "latent_probe_baseline_m"):
+    for key in (
+        "action_mse_hold",
+        "fdm_copy_ratio",
+        "fdm_copy_ratio_horizon",
+        "idm_inference_mse",
+        "idm_dream_mse",
+        "latent_probe_rms_m",
+        "latent_probe_baseline_m",
+    ):
         assert art.attrs[key] is not None and art.attrs[key] > 0, key
     moving = int((~load_policy(chain_outputs / "policy.zarr").action_fixed).sum())
     assert art.attrs["action_features_scored"] == moving > 0
@@ -192,7 +215,8 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
     assert len(art.attrs["occlusion"]) == 4
     errors = art.array("chunks/error_chunk")[...]
     assert art.attrs["action_mse"] == pytest.approx(
-        float(np.average(errors, weights=None)), rel=0.3)              # chunks of equal length but the last
+        float(np.average(errors, weights=None)), rel=0.3
+    )  # chunks of equal length but the last
     report = out.parent / "report"
     text = (report / "report.md").read_text()
     assert "Occlusion robustness" in text and f"{h['controller_hz']:.4g} Hz" in text
@@ -206,8 +230,9 @@ def test_compare_table_equals_single_evaluations(evaluated, chain_outputs: Path,
     out, h = evaluated
     twin = tmp_path / "twin.zarr"
     shutil.copytree(chain_outputs / "policy.zarr", twin)
-    rows, files = compare([chain_outputs / "policy.zarr", twin], None, tmp_path / "table",
-                          EvalConfig(occlusion_s=[1.0, 2.0]))
+    rows, files = compare(
+        [chain_outputs / "policy.zarr", twin], None, tmp_path / "table", EvalConfig(occlusion_s=[1.0, 2.0])
+    )
     assert len(rows) == 1 and rows[0]["artifacts"] == 2 and rows[0]["variant"] == "proxidex + state + geometry"
     single = row_values(dict(open_artifact(out).attrs))
     for key in ("action_mse", "phase_accuracy", "occlusion_deviation_dream", "idm_latent_mse"):
@@ -221,24 +246,66 @@ def test_compare_table_equals_single_evaluations(evaluated, chain_outputs: Path,
 def test_eval_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
     pol, ds = str(chain_outputs / "policy.zarr"), str(chain_outputs / "dataset.zarr")
     out = tmp_path / "e.zarr"
-    r = cli("eval", pol, ds, "-o", str(out), "--occlusion", "1")
+    r = cli("eval", "offline", pol, ds, "-o", str(out), "--occlusion", "1")
     assert r.exit_code == 0, r.output
     assert "controller" in r.stderr and (tmp_path / "e_report" / "report.md").is_file()
     info = json.loads(cli("inspect", str(out), "--json").stdout)
     assert {"controller_hz", "action_mse", "phase_accuracy", "tau_dyn"} <= set(info["attrs"])
     bad = str(tmp_path / "x.zarr")
-    _one_line_error(cli("eval", ds, ds, "-o", bad), "expected a 'policy' artifact")
-    _one_line_error(cli("eval", pol, str(chain_outputs / "stage1.zarr"), "-o", bad), "dataset")
-    _one_line_error(cli("eval", pol, ds, "-o", bad, "--split", "test"), "unknown split 'test'")
-    _one_line_error(cli("eval", pol, "-o", bad), "expected POLICY DATASET")
-    _one_line_error(cli("eval", pol, ds, "-o", bad, "--tau-rule", "median"), "tau rule must be one of ee-1cm")
+    _one_line_error(cli("eval", "offline", ds, ds, "-o", bad), "expected a 'policy' artifact")
+    _one_line_error(cli("eval", "offline", pol, str(chain_outputs / "stage1.zarr"), "-o", bad), "dataset")
+    _one_line_error(cli("eval", "offline", pol, ds, "-o", bad, "--split", "test"), "unknown split 'test'")
+    _one_line_error(cli("eval", "offline", pol, "-o", bad), "expected POLICY DATASET")
+    _one_line_error(
+        cli("eval", "offline", pol, ds, "-o", bad, "--tau-rule", "median"), "tau rule must be one of ee-1cm"
+    )
     other = tmp_path / "other_policy.zarr"
     shutil.copytree(pol, other)
     meta = json.loads((other / "zarr.json").read_text())
     meta["attributes"]["action_dim"] = 7
     (other / "zarr.json").write_text(json.dumps(meta))
-    _one_line_error(cli("eval", str(other), ds, "-o", bad), "policy was trained with action_dim 7", "has 13")
+    _one_line_error(cli("eval", "offline", str(other), ds, "-o", bad), "policy was trained with action_dim 7", "has 13")
     assert not Path(bad).exists()
+
+
+def test_the_old_eval_spelling_still_works(chain_outputs: Path, tmp_path: Path) -> None:
+    assert legacy_argv(["eval", "p.zarr", "d.zarr", "-o", "e.zarr"])[0] == [
+        "eval",
+        "offline",
+        "p.zarr",
+        "d.zarr",
+        "-o",
+        "e.zarr",
+    ]
+    assert legacy_argv(["--debug", "eval", "p.zarr", "--sim", "door", "-o", "e.zarr"])[0] == [
+        "--debug",
+        "eval",
+        "sim",
+        "p.zarr",
+        "--task",
+        "door",
+        "-o",
+        "e.zarr",
+    ]
+    assert legacy_argv(["eval", "--compare", "a.zarr", "b.zarr", "--sim", "relocate", "-o", "t"])[0] == [
+        "eval",
+        "compare",
+        "a.zarr",
+        "b.zarr",
+        "--task",
+        "relocate",
+        "-o",
+        "t",
+    ]
+    for unchanged in (["eval", "offline", "p", "d"], ["eval", "--help"], ["eval"], ["train", "stage1"]):
+        assert legacy_argv(unchanged) == (unchanged, None)
+    ds, bad = str(chain_outputs / "dataset.zarr"), tmp_path / "x.zarr"
+    pdx = Path(sys.executable).parent / "pdx"
+    r = subprocess.run([str(pdx), "eval", ds, ds, "-o", str(bad)], capture_output=True, text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 2, r.stderr
+    assert "is now 'pdx eval offline ...'" in lines[0] and "expected a 'policy' artifact" in lines[1]
+    assert not bad.exists()
 
 
 def test_eval_refuses_actions_in_other_units(cli, chain_outputs: Path, tmp_path: Path) -> None:
@@ -248,6 +315,18 @@ def test_eval_refuses_actions_in_other_units(cli, chain_outputs: Path, tmp_path:
     shutil.copytree(chain_outputs / "dataset.zarr", degrees)
     actions = zarr.open_array(str(degrees / "data" / "action"), mode="r+")
     actions[...] = np.degrees(actions[...])
-    _one_line_error(cli("eval", str(chain_outputs / "policy.zarr"), str(degrees), "-o", str(tmp_path / "x.zarr"),
-                        "--occlusion", "1"), "action 'joint_", "other units")
+    _one_line_error(
+        cli(
+            "eval",
+            "offline",
+            str(chain_outputs / "policy.zarr"),
+            str(degrees),
+            "-o",
+            str(tmp_path / "x.zarr"),
+            "--occlusion",
+            "1",
+        ),
+        "action 'joint_",
+        "other units",
+    )
     assert not (tmp_path / "x.zarr").exists()

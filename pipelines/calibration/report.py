@@ -2,23 +2,21 @@
 
 from __future__ import annotations
 
-import os
-import shutil
-import uuid
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from pipelines.artifacts import replace_atomic
 from pipelines.calibration import Calibration
 from pipelines.calibration.inputs import View
 from pipelines.errors import input_error
 from pipelines.geometry.camera import project
 from pipelines.geometry.raycast import render_depth
 
-MASK_BGR = (0, 215, 255)     # yellow: the input mask's outline
-MESH_BGR = (80, 220, 60)     # green: the fitted metric mesh's outline
-POINTS_BGR = (255, 200, 0)   # cyan: points kept for the estimate
+MASK_BGR = (0, 215, 255)  # yellow: the input mask's outline
+MESH_BGR = (80, 220, 60)  # green: the fitted metric mesh's outline
+POINTS_BGR = (255, 200, 0)  # cyan: points kept for the estimate
 
 
 def _outline(img: np.ndarray, mask: np.ndarray, colour: tuple[int, int, int]) -> None:
@@ -33,7 +31,7 @@ def view_overlay(calib: Calibration, view: View, index: int) -> np.ndarray:
     else:
         d = view.depth_m
         valid = d > 0
-        lo, hi = (np.percentile(d[valid], [1, 99]) if valid.any() else (0.0, 1.0))
+        lo, hi = np.percentile(d[valid], [1, 99]) if valid.any() else (0.0, 1.0)
         norm = np.clip((d - lo) / max(hi - lo, 1e-9), 0, 1)
         img = cv2.applyColorMap((255 * (1 - norm)).astype(np.uint8), cv2.COLORMAP_VIRIDIS)
         img[~valid] = 0
@@ -65,26 +63,17 @@ def check_report_folder(folder: Path, force: bool) -> None:
         raise input_error(folder, "--report: exists; use --force to replace it")
 
 
-def write_report(calib: Calibration, views: list[View], folder: Path, force: bool = False) -> list[Path]:
+def write_calibration_report(calib: Calibration, views: list[View], folder: Path, force: bool = False) -> list[Path]:
     """Write ``view<i>.png`` for every view into ``folder`` (built aside, renamed into place)."""
     check_report_folder(folder, force)
     folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = folder.parent / f".{folder.name}.tmp-{uuid.uuid4().hex[:8]}"
-    tmp.mkdir()
-    try:
-        names = []
+    names = [folder / f"view{i}.png" for i in range(len(views))]
+
+    def build(tmp: Path) -> None:
+        tmp.mkdir()
         for i, view in enumerate(views):
-            name = f"view{i}.png"
-            if not cv2.imwrite(str(tmp / name), view_overlay(calib, view, i)):
-                raise input_error(tmp / name, "could not write the report image")
-            names.append(folder / name)
-        if folder.exists():
-            old = folder.parent / f".{folder.name}.old-{uuid.uuid4().hex[:8]}"
-            os.replace(folder, old)
-            os.replace(tmp, folder)
-            shutil.rmtree(old)
-        else:
-            os.replace(tmp, folder)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+            if not cv2.imwrite(str(tmp / names[i].name), view_overlay(calib, view, i)):
+                raise input_error(names[i], "could not write the report image")
+
+    replace_atomic(folder, build)
     return names

@@ -10,7 +10,6 @@ from __future__ import annotations
 import csv
 import math
 import os
-import uuid
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -19,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from pipelines.artifacts import recover_leftovers
+from pipelines.artifacts import recover_leftovers, replace_atomic
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
 from pipelines.learning.data import FrameStore
@@ -39,8 +38,15 @@ class TrainOutcome:
     main_process: bool = True  # False on the other ranks of a torchrun job
 
 
-def finish_run(out: Path, metrics: list[dict[str, float]], writer, samples_per_s: float, d: Distributed,
-               save_checkpoint: Callable[[], None], write_artifact: Callable[[], None]) -> TrainOutcome:
+def finish_run(
+    out: Path,
+    metrics: list[dict[str, float]],
+    writer,
+    samples_per_s: float,
+    d: Distributed,
+    save_checkpoint: Callable[[], None],
+    write_artifact: Callable[[], None],
+) -> TrainOutcome:
     """End of a training run: close the TensorBoard writer, write the last checkpoint, and on rank 0 the
     artifact and ``OUT.metrics.csv``; all ranks meet before returning. ``samples_per_s``: this rank's."""
     if writer is not None:
@@ -98,8 +104,9 @@ def barrier(d: Distributed) -> None:
         dist.barrier()
 
 
-def wrap_distributed(model: torch.nn.Module, data: torch.utils.data.Dataset, d: Distributed, seed: int
-                     ) -> tuple[torch.nn.Module, torch.utils.data.Sampler | None]:
+def wrap_distributed(
+    model: torch.nn.Module, data: torch.utils.data.Dataset, d: Distributed, seed: int
+) -> tuple[torch.nn.Module, torch.utils.data.Sampler | None]:
     """DistributedDataParallel and a DistributedSampler in a torchrun job; the model itself otherwise."""
     if d.world <= 1:
         return model, None
@@ -109,32 +116,48 @@ def wrap_distributed(model: torch.nn.Module, data: torch.utils.data.Dataset, d: 
     return DistributedDataParallel(model, find_unused_parameters=True), sampler
 
 
-def loader(data: torch.utils.data.Dataset, batch: int, shuffle: bool, generator: torch.Generator,
-           sampler: torch.utils.data.Sampler | None = None) -> torch.utils.data.DataLoader:
-    return torch.utils.data.DataLoader(data, batch_size=batch, shuffle=shuffle and sampler is None,
-                                       generator=generator, sampler=sampler, drop_last=False, num_workers=0)
+def loader(
+    data: torch.utils.data.Dataset,
+    batch: int,
+    shuffle: bool,
+    generator: torch.Generator,
+    sampler: torch.utils.data.Sampler | None = None,
+) -> torch.utils.data.DataLoader:
+    return torch.utils.data.DataLoader(
+        data,
+        batch_size=batch,
+        shuffle=shuffle and sampler is None,
+        generator=generator,
+        sampler=sampler,
+        drop_last=False,
+        num_workers=0,
+    )
 
 
 def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
     return {k: v.to(device) for k, v in batch.items()}
 
 
-STATE_MIN_HALF_RANGE = 0.05   # rad or m: the state normaliser's smallest half-range (docs/training.md)
+STATE_MIN_HALF_RANGE = 0.05  # rad or m: the state normaliser's smallest half-range (docs/training.md)
 
 
-def fit_dataset_normalizer(store: FrameStore, frames: np.ndarray, chunk: int = 256,
-                           point_part: torch.Tensor | None = None) -> Normalizer:
+def fit_dataset_normalizer(
+    store: FrameStore, frames: np.ndarray, chunk: int = 256, point_part: torch.Tensor | None = None
+) -> Normalizer:
     """Point clouds: gaussian per coordinate over all points; state and action: limits -> [-1, 1] (the
     state's half-ranges at least ``STATE_MIN_HALF_RANGE``);
     with ``point_part`` also the cloud geometry (stage1.cloud_geometry): gaussian per feature.
     ``frames``: boolean mask (T,) of the frames to fit on (the valid training frames)."""
     index = np.flatnonzero(frames)
-    stats = {"point_cloud": StreamingStats(3), "state": StreamingStats(store.arrays["state"].shape[1]),
-             "action": StreamingStats(store.arrays["action"].shape[1])}
+    stats = {
+        "point_cloud": StreamingStats(3),
+        "state": StreamingStats(store.arrays["state"].shape[1]),
+        "action": StreamingStats(store.arrays["action"].shape[1]),
+    }
     if point_part is not None:
         stats["geometry"] = StreamingStats(geometry_dim(point_part))
     for s in range(0, len(index), chunk):
-        f = store.frames(index[s:s + chunk])
+        f = store.frames(index[s : s + chunk])
         if point_part is not None:
             f["geometry"] = cloud_geometry(torch.from_numpy(f["point_cloud"].astype(np.float32)), point_part).numpy()
         for key, st in stats.items():
@@ -153,17 +176,10 @@ def run_independent(config: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if k != "optim.max_steps"}
 
 
-def save_atomic(state: dict[str, Any], path: Path) -> None:
-    """torch.save through a temporary sibling, so a crash never leaves half a checkpoint."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
-
-
 def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] | None = None) -> dict[str, Any]:
     """The checkpoint at ``ckpt`` for ``--resume``, refused when one of its ``expect`` entries (e.g. the
     variant) differs or when it was trained with another config."""
-    recover_leftovers(ckpt)         # a run killed while it saved leaves a temporary file beside it
+    recover_leftovers(ckpt)  # a run killed while it saved leaves a temporary file beside it
     if not ckpt.is_file():
         raise PdxError(f"--resume: no checkpoint at {ckpt}")
     state = torch.load(ckpt, weights_only=False)
@@ -179,20 +195,13 @@ def load_checkpoint(ckpt: Path, config: dict[str, Any], expect: dict[str, Any] |
     return state
 
 
-def load_weights(model: torch.nn.Module, weights: dict[str, Any], source: Path | str) -> None:
-    """``load_state_dict`` whose size mismatches become one line naming ``source``."""
-    try:
-        model.load_state_dict(weights)
-    except RuntimeError as exc:
-        detail = next((ln.strip() for ln in str(exc).splitlines() if "size mismatch" in ln), str(exc)[:200])
-        raise PdxError(f"{source} does not fit this dataset's dimensions ({detail})") from None
-
-
 def check_finite(loss: torch.Tensor, step: int, epoch: int, ckpt: Path) -> None:
     """Stop on a non-finite loss, naming the step and the last good checkpoint."""
     if not torch.isfinite(loss):
-        raise PdxError(f"loss is {loss.item()} at step {step} (epoch {epoch}); training stopped, the "
-                       f"last good checkpoint is {ckpt if ckpt.exists() else 'not written yet'}")
+        raise PdxError(
+            f"loss is {loss.item()} at step {step} (epoch {epoch}); training stopped, the "
+            f"last good checkpoint is {ckpt if ckpt.exists() else 'not written yet'}"
+        )
 
 
 def tensorboard_writer(folder: Path):
@@ -215,33 +224,31 @@ def log_epoch(writer, row: dict[str, float], epoch: int) -> None:
 
 def epoch_line(epoch: int, epochs: int, label: str, row: dict[str, float]) -> str:
     return f"epoch {epoch + 1}/{epochs} ({label}): " + ", ".join(
-        f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_")))
+        f"{k} {v:.4g}" for k, v in row.items() if k.startswith(("train_", "val_"))
+    )
 
 
 def write_metrics_csv(path: Path, metrics: list[dict[str, float]]) -> None:
     keys = sorted({k for row in metrics for k in row}, key=lambda k: (k not in ("epoch", "step", "phase"), k))
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}")
-    with tmp.open("w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=keys)
-        w.writeheader()
-        w.writerows(metrics)
-    os.replace(tmp, path)
+
+    def write(tmp: Path) -> None:
+        with tmp.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=keys)
+            w.writeheader()
+            w.writerows(metrics)
+
+    replace_atomic(path, write)
 
 
-def write_weights_and_metrics(w, state_dict: dict[str, Any], metrics: list[dict[str, float]],
-                              group: str = "weights") -> None:
+def write_weights_and_metrics(
+    w, state_dict: dict[str, Any], metrics: list[dict[str, float]], group: str = "weights"
+) -> None:
     """One Zarr array per state-dict tensor (under ``group``) and one per metric (``metrics/KEY``, per epoch)."""
     for name, tensor in state_dict.items():
         if isinstance(tensor, torch.Tensor):
             w.array(f"{group}/{name}", tensor.detach().cpu().numpy())
     for k in sorted({k for row in metrics for k in row}):
         w.array(f"metrics/{k}", np.array([row.get(k, np.nan) for row in metrics], dtype=np.float64))
-
-
-def read_weights(art, group: str = "weights") -> dict[str, torch.Tensor]:
-    """The tensors stored by :func:`write_weights_and_metrics` under ``group``."""
-    prefix = f"{group}/"
-    return {n[len(prefix):]: torch.as_tensor(np.asarray(a[...])) for n, a in art.arrays() if n.startswith(prefix)}
 
 
 def warmup_cosine(step: int, warmup: int, total: int) -> float:
@@ -284,7 +291,8 @@ class TopK:
             return False
         self.folder.mkdir(parents=True, exist_ok=True)
         name = f"epoch={epoch:04d}-val_loss={loss:.6f}.ckpt"
-        save_atomic(state(), self.folder / name)
+        kept = state()
+        replace_atomic(self.folder / name, lambda tmp: torch.save(kept, tmp))
         self.kept = sorted([*self.kept, (loss, epoch, name)])
         while len(self.kept) > self.k:
             _, _, dropped = self.kept.pop()

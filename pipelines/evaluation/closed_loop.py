@@ -1,7 +1,7 @@
-"""``pdx eval POLICY --sim TASK``: the policy in the loop of the simulator, success rates.
+"""``pdx eval sim POLICY --task TASK``: the policy in the loop of an environment (the simulator), success rates.
 
 Per control step (100 Hz) the interaction cloud is rebuilt from simulator state with the same
-code and the same samples as ``pdx build-dataset`` (``dataset.compute_frames`` on a scene rebuilt
+code and the same samples as ``pdx build-dataset`` (``dataset.interaction.compute_frames`` on a scene rebuilt
 from the policy's dataset: its hand model, object artifacts and parameters, checked against the
 dataset's stored hand samples), passed to the Algorithm-1 controller, and its action (joint
 targets) is executed through the robot's servo.
@@ -22,7 +22,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -36,17 +36,18 @@ from pipelines.artifacts import (
     artifact_input,
     open_artifact,
     plan_output,
+    replace_atomic,
 )
-from pipelines.dataset import Scene, compute_frames, phase_label, scene_of_dataset
+from pipelines.dataset.interaction import Scene, compute_frames, phase_label, scene_of_dataset
 from pipelines.errors import PdxError, input_error
 from pipelines.evaluation.controller import DREAM, DreamController
 from pipelines.evaluation.offline import EvalConfig, TauCalibration, calibrate_tau_dyn, evaluation_label
 from pipelines.learning.data import FrameStore, split_episodes
+from pipelines.learning.model_io import check_stage1_fits, load_policy
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
-from pipelines.learning.train_stage2 import check_stage1_fits, load_policy
 from pipelines.sim.record import Rollout
-from pipelines.sim.robot import SimRobot
+from pipelines.sim.robot import Observation, SimRobot
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, task_spec
 
 Progress = Callable[[str], None]
@@ -60,12 +61,12 @@ class SimEvalConfig:
     seeds: list[int] = field(default_factory=lambda: [0, 1, 2])
     success: str = "steps"
     occlusion_s: list[float] = field(default_factory=lambda: [0.25, 0.5, 0.75])
-    occlusion_episodes: int | None = None     # default: all of the first seed's episodes
+    occlusion_episodes: int | None = None  # default: all of the first seed's episodes
     dream: bool = True
     tau_dyn: float | None = None
-    tau_rule: str = "ee-1cm"                  # as pdx eval's (docs/evaluation.md)
-    frames: int = 2                           # rollouts drawn as frame strips (needs rendering); 0: none
-    threads: int = 1                          # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
+    tau_rule: str = "ee-1cm"  # as pdx eval's (docs/evaluation.md)
+    frames: int = 2  # rollouts drawn as frame strips (needs rendering); 0: none
+    threads: int = 1  # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
@@ -77,8 +78,10 @@ class SimEvalConfig:
             raise PdxError(f"--success must be one of {', '.join(SUCCESS_RULES)}, got '{self.success}'")
         long = [d for d in self.occlusion_s if not 0 < d < spec.episode_steps * 0.01]
         if long:
-            raise PdxError(f"--occlusion {long[0]:g} s: must be positive and shorter than the {spec.name} episode "
-                           f"({spec.episode_steps * 0.01:g} s)")
+            raise PdxError(
+                f"--occlusion {long[0]:g} s: must be positive and shorter than the {spec.name} episode "
+                f"({spec.episode_steps * 0.01:g} s)"
+            )
         return spec
 
 
@@ -99,35 +102,66 @@ def dataset_path_of(policy_art: Artifact) -> Path:
 
 
 def scene_from_dataset(dataset: Artifact, task: str) -> Scene:
-    """The build-dataset scene of ``dataset`` (:func:`pipelines.dataset.scene_of_dataset`); the dataset must
+    """The build-dataset scene of ``dataset`` (:func:`pipelines.dataset.interaction.scene_of_dataset`); the dataset must
     have been recorded in ``task``."""
     sources = [str(e.get("source", "")) for e in dataset.root["meta"].attrs["episodes"]]
     if not all(s.startswith(f"sim:{task}:") for s in sources):
         other = next(s for s in sources if not s.startswith(f"sim:{task}:"))
-        raise input_error(dataset.path, f"the policy's dataset was not recorded in task {task} (episode source "
-                                        f"'{other}')")
+        raise input_error(
+            dataset.path, f"the policy's dataset was not recorded in task {task} (episode source '{other}')"
+        )
     return scene_of_dataset(dataset)
+
+
+class Environment(Protocol):
+    """What the closed-loop runner needs of an environment (``pipelines.sim.robot.SimRobot`` is one; a
+    real robot's bridge can be another). It knows nothing of policies: joint targets in, observations out."""
+
+    joint_names: list[str]
+
+    @property
+    def dt(self) -> float: ...  # control period, seconds
+
+    @property
+    def episode_steps(self) -> int: ...
+
+    def reset(self, seed: int) -> Observation: ...  # a new episode; joint positions and object poses
+
+    def observe(self) -> Observation: ...
+
+    def step(self, targets: np.ndarray) -> bool: ...  # one control period towards joint targets; goal achieved?
+
+    def render(self) -> np.ndarray: ...  # RGB frame (H, W, 3)
+
+    def close(self) -> None: ...
 
 
 @dataclass
 class SimEpisode:
     rollout: Rollout
-    dream: np.ndarray          # (T,) bool
-    e_dyn: np.ndarray          # (T,)
-    onset: int | None          # first frame labelled contact
-    step_s: np.ndarray         # (T,) controller time per step
+    dream: np.ndarray  # (T,) bool
+    e_dyn: np.ndarray  # (T,)
+    onset: int | None  # first frame labelled contact
+    step_s: np.ndarray  # (T,) controller time per step
     images: list[np.ndarray] = field(default_factory=list)
 
 
-def sim_rollout(robot: SimRobot, scene: Scene, controller: DreamController, seed: int, tau_palm: float,
-                occlusion_frames: int = 0, render_every: int = 0) -> SimEpisode:
+def sim_rollout(
+    robot: Environment,
+    scene: Scene,
+    controller: DreamController,
+    seed: int,
+    tau_palm: float,
+    occlusion_frames: int = 0,
+    render_every: int = 0,
+) -> SimEpisode:
     """One closed-loop episode from ``robot.reset(seed)``; with ``occlusion_frames`` the object points freeze
     for that many frames from contact onset."""
     obs = robot.reset(seed)
     controller.reset()
     n_hand = len(scene.samples.points)
     n_obj = len(scene.fields)
-    T = robot.spec.episode_steps
+    T = robot.episode_steps
     q, a, poses = [], [], []
     ok, dream, e_dyn, step_s = np.zeros(T, bool), np.zeros(T, bool), np.full(T, np.nan), np.zeros(T)
     onset, frozen, images = None, None, []
@@ -146,7 +180,7 @@ def sim_rollout(robot: SimRobot, scene: Scene, controller: DreamController, seed
         ok[t] = robot.step(step.action)
         dream[t], e_dyn[t], step_s[t] = step.mode == DREAM, step.e_dyn, step.timings["step"]
         if render_every and t % render_every == 0:
-            images.append(robot.env.render())
+            images.append(robot.render())
         obs = robot.observe()
     return SimEpisode(Rollout(np.array(q), np.array(a), np.array(poses), ok), dream, e_dyn, onset, step_s, images)
 
@@ -157,9 +191,12 @@ def _check_robot(policy_art: Artifact, dataset: Artifact, robot: SimRobot) -> No
         if names != robot.joint_names:
             extra = sorted(set(names) - set(robot.joint_names))
             missing = sorted(set(robot.joint_names) - set(names))
-            raise input_error(policy_art.path, f"policy was trained on other {what}s than task {robot.spec.name} "
-                                               f"has (policy only: {extra or 'none'}; task only: {missing or 'none'}"
-                                               f"{'; same names, other order' if not extra and not missing else ''})")
+            raise input_error(
+                policy_art.path,
+                f"policy was trained on other {what}s than task {robot.spec.name} "
+                f"has (policy only: {extra or 'none'}; task only: {missing or 'none'}"
+                f"{'; same names, other order' if not extra and not missing else ''})",
+            )
 
 
 @dataclass
@@ -179,9 +216,15 @@ def _tau(policy: Stage2Policy, dataset: Artifact, scene: Scene, cfg: SimEvalConf
     return calibrate_tau_dyn(policy, data, dataset.array("meta/point_part")[...], ecfg, say, scene)
 
 
-def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path: Path | None = None,
-                 force: bool = False, progress: Progress | None = None,
-                 strips_dir: Path | None = None) -> SimEvalOutcome:
+def evaluate_sim(
+    policy_path: Path,
+    out: Path,
+    cfg: SimEvalConfig,
+    dataset_path: Path | None = None,
+    force: bool = False,
+    progress: Progress | None = None,
+    strips_dir: Path | None = None,
+) -> SimEvalOutcome:
     """Closed-loop evaluation of ``policy_path`` in ``cfg.task``; writes a ``sim-evaluation`` artifact."""
     say = progress or (lambda _m: None)
     spec = cfg.check()
@@ -192,8 +235,9 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
     dataset = open_artifact(dpath, DATASET)
     check_stage1_fits(pol_art, dataset, "policy")
     params = {"config": dataclasses.asdict(cfg)}
-    plan = plan_output(out, SIM_EVALUATION, params, [artifact_input("policy", pol_art),
-                                                      artifact_input("dataset", dataset)], force)
+    plan = plan_output(
+        out, SIM_EVALUATION, params, [artifact_input("policy", pol_art), artifact_input("dataset", dataset)], force
+    )
     if plan.up_to_date:
         return SimEvalOutcome(out, True, dict(open_artifact(out).attrs))
     scene = scene_from_dataset(dataset, spec.name)
@@ -243,10 +287,16 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
                     ep = sim_rollout(robot, scene, ctrl, env_seed(cfg.seeds[0], k), tau_palm, occlusion_frames=frames)
                     occ[di, mi, k] = ep.rollout.success(cfg.success, spec)
                     if ep.onset is not None:
-                        inside.append(float(ep.dream[ep.onset:ep.onset + frames].mean()))
-                occ_rows.append({"duration_s": d, "dream": dream, "success": float(occ[di, mi].mean()),
-                                 "occluded_episodes": len(inside),
-                                 "dream_fraction_during": float(np.mean(inside)) if inside else None})
+                        inside.append(float(ep.dream[ep.onset : ep.onset + frames].mean()))
+                occ_rows.append(
+                    {
+                        "duration_s": d,
+                        "dream": dream,
+                        "success": float(occ[di, mi].mean()),
+                        "occluded_episodes": len(inside),
+                        "dream_fraction_during": float(np.mean(inside)) if inside else None,
+                    }
+                )
             say(f"occlusion {d:g} s: success {occ[di, 0].mean():.0%} (Dream off) / {occ[di, 1].mean():.0%} (on)")
     finally:
         robot.close()
@@ -254,16 +304,26 @@ def evaluate_sim(policy_path: Path, out: Path, cfg: SimEvalConfig, dataset_path:
     per_seed = success.mean(axis=1)
     steps = np.concatenate(step_times)
     headline = {
-        "task": spec.name, "variant": pol_art.attrs["variant"],
+        "task": spec.name,
+        "variant": pol_art.attrs["variant"],
         "label": evaluation_label(pol_art, EvalConfig(dream=cfg.dream)),
-        "success_rule": cfg.success, "episodes": E, "seeds": list(cfg.seeds),
-        "success_mean": float(per_seed.mean()), "success_std": float(per_seed.std()),
+        "success_rule": cfg.success,
+        "episodes": E,
+        "seeds": list(cfg.seeds),
+        "success_mean": float(per_seed.mean()),
+        "success_std": float(per_seed.std()),
         "success_per_seed": [float(x) for x in per_seed],
         f"success_mean_{other_rule}": float(success_other.mean(axis=1).mean()),
-        "goal_steps_mean": float(goal_steps.mean()), "dream_fraction": float(dream_frac.mean()),
-        "tau_dyn": _finite(tau), "tau_dyn_rule": cal.rule, "tau_dyn_percentile": _finite(cal.percentile),
-        "tau_dyn_object_1cm": _finite(cal.object_1cm), "tau_dyn_ee_1cm": _finite(cal.ee_1cm),
-        "occlusion": occ_rows, "wall_s": wall, "wall_s_per_episode": wall / (S * E),
+        "goal_steps_mean": float(goal_steps.mean()),
+        "dream_fraction": float(dream_frac.mean()),
+        "tau_dyn": _finite(tau),
+        "tau_dyn_rule": cal.rule,
+        "tau_dyn_percentile": _finite(cal.percentile),
+        "tau_dyn_object_1cm": _finite(cal.object_1cm),
+        "tau_dyn_ee_1cm": _finite(cal.ee_1cm),
+        "occlusion": occ_rows,
+        "wall_s": wall,
+        "wall_s_per_episode": wall / (S * E),
         "controller_step_ms_median": float(np.median(steps) * 1e3),
     }
     with ArtifactWriter(plan) as w:
@@ -286,11 +346,10 @@ def _write_strips(rollouts: list[tuple[int, bool, list[np.ndarray]]], folder: Pa
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from pipelines.viz import _atomic
-
     folder.mkdir(parents=True, exist_ok=True)
     paths = []
     for seed, ok, images in rollouts:
+
         def draw(p: Path, images: list[np.ndarray] = images, seed: int = seed, ok: bool = ok) -> None:
             fig, axes = plt.subplots(1, len(images), figsize=(1.3 * len(images), 1.6), layout="constrained")
             for i, (ax, img) in enumerate(zip(np.atleast_1d(axes), images, strict=True)):
@@ -301,5 +360,5 @@ def _write_strips(rollouts: list[tuple[int, bool, list[np.ndarray]]], folder: Pa
             fig.savefig(p, dpi=120, format="png")
             plt.close(fig)
 
-        paths.append(_atomic(folder / f"rollout_{seed}.png", draw))
+        paths.append(replace_atomic(folder / f"rollout_{seed}.png", draw))
     return paths
