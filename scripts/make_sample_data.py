@@ -77,8 +77,9 @@ output = "policy.zarr"
 dataset = "dataset.zarr"
 stage1 = "stage1.zarr"
 preset = "tiny"
-# also conditioned on the joint state and the cloud's part centroids (docs/training.md, deviation 9)
-set = { "policy.state_condition" = true, "policy.geometry_condition" = true }
+# also conditioned on the joint state and the cloud's part centroids (docs/training.md, deviation 9);
+# 300 epochs: three training episodes need them to beat the repeat-last-action baseline (100 do not)
+set = { "policy.state_condition" = true, "policy.geometry_condition" = true, "optim.epochs" = 300 }
 
 # The sample episodes are 7.5 s long with contact at about 2.7 s: occlusions of 1, 2 and 3 s
 # (the seed's 2, 4, 6 s scaled to the episode length).

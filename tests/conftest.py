@@ -8,6 +8,7 @@ import re
 import shlex
 import subprocess
 import sys
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -116,30 +117,63 @@ class ChainRun:
     result: subprocess.CompletedProcess[str]
 
 
+def chain_root(base: Path) -> Path:
+    """The folder the test processes share for the README chain: the session's temporary folder, which
+    for a pytest-xdist worker is its parent (the workers' own folders sit inside the controller's)."""
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+
+
+def run_readme_chain(root: Path, env: dict[str, str] | None = None) -> None:
+    """Run the README's main command into ``root/chain/runs`` unless another process did: under a file
+    lock, the result (exit status and output) kept in ``root/chain/result.json``."""
+    args = shlex.split(readme_main_command())
+    assert args[0] == ".venv/bin/pdx"
+    record = root / "chain" / "result.json"
+    with FileLock(str(root / "chain.lock")):
+        if record.is_file():
+            return
+        args[args.index("--out") + 1] = str(root / "chain" / "runs")
+        pdx = Path(sys.executable).with_name("pdx")
+        # the timeout guards against a hang; it is not a speed target (benchmarks/ time the steps)
+        done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200, env=env)
+        kept = {"args": done.args, "returncode": done.returncode, "stdout": done.stdout, "stderr": done.stderr}
+        record.write_text(json.dumps(kept))
+
+
+@pytest.hookimpl(trylast=True)  # after the tmp_path plugin set up the session folder
+def pytest_configure(config: pytest.Config) -> None:
+    """On a whole-suite run the README chain starts at once, in the background of the controlling process,
+    so that no worker waits for it idle; a run of chosen tests starts it when a test first needs it."""
+    whole = config.args_source == pytest.Config.ArgsSource.TESTPATHS and not config.option.collectonly
+    if os.environ.get("PYTEST_XDIST_WORKER") or not whole:
+        return
+    env = dict(os.environ)
+    if config.pluginmanager.hasplugin("xdist") and config.getoption("numprocesses", None):
+        env["OMP_NUM_THREADS"] = "1"  # beside the workers, one thread each
+    root = config._tmp_path_factory.getbasetemp()  # the controller's folder: the workers' parent
+    threading.Thread(target=run_readme_chain, args=(root, env), name="readme-chain").start()
+
+
+CHAIN_FIXTURES = {"readme_chain", "chain_outputs"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Test files that do not need the README chain run first (pytest-xdist hands out whole files in this
+    order), so that the workers are busy while the chain runs; the order within a file is kept."""
+    needs = {item.path for item in items if CHAIN_FIXTURES & set(getattr(item, "fixturenames", ()))}
+    items.sort(key=lambda item: item.path in needs)
+
+
 @pytest.fixture(scope="session")
 def readme_chain(tmp_path_factory) -> ChainRun:
     """The README's main command, run once per test session as a user runs it (a subprocess from the
     repository root, ``--out`` moved into a temporary folder); every test that needs the sample
-    chain's artifacts shares them. Under pytest-xdist the workers share one run: the first to need it
-    runs it under a file lock in the session's common temporary folder, the others read its result."""
-    args = shlex.split(readme_main_command())
-    assert args[0] == ".venv/bin/pdx"
-    base = tmp_path_factory.getbasetemp()
-    root = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    out, record = root / "chain" / "runs", root / "chain" / "result.json"
-    with FileLock(str(root / "chain.lock")):
-        if not record.is_file():
-            args[args.index("--out") + 1] = str(out)
-            pdx = Path(sys.executable).with_name("pdx")
-            # the timeout guards against a hang; it is not a speed target (benchmarks/ time the steps)
-            done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
-            record.write_text(
-                json.dumps(
-                    {"args": done.args, "returncode": done.returncode, "stdout": done.stdout, "stderr": done.stderr}
-                )
-            )
-    kept = json.loads(record.read_text())
-    return ChainRun(out, subprocess.CompletedProcess(kept["args"], kept["returncode"], kept["stdout"], kept["stderr"]))
+    chain's artifacts shares them, whichever process ran it (:func:`run_readme_chain`)."""
+    root = chain_root(tmp_path_factory.getbasetemp())
+    run_readme_chain(root)
+    kept = json.loads((root / "chain" / "result.json").read_text())
+    result = subprocess.CompletedProcess(kept["args"], kept["returncode"], kept["stdout"], kept["stderr"])
+    return ChainRun(root / "chain" / "runs", result)
 
 
 @pytest.fixture(scope="session")

@@ -211,6 +211,12 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
         assert art.attrs[key] is not None and art.attrs[key] > 0, key
     moving = int((~load_policy(chain_outputs / "policy.zarr").action_fixed).sum())
     assert art.attrs["action_features_scored"] == moving > 0
+    # the sample chain's models do their jobs on the inference path: the policy beats repeating the last
+    # action (measured 0.0044 against 0.0072; arm and hand each) and the FDM beats "nothing changes" (0.68)
+    assert art.attrs["action_mse"] < 0.85 * art.attrs["action_mse_hold"]
+    assert art.attrs["action_mse_arm"] < art.attrs["action_mse_hold_arm"]
+    assert art.attrs["action_mse_hand"] < art.attrs["action_mse_hold_hand"]
+    assert art.attrs["fdm_copy_ratio"] < 0.9 and art.attrs["fdm_copy_ratio_horizon"] < 0.9
     assert art.array("occlusion/deviation").shape[:2] == (2, 2)
     assert len(art.attrs["occlusion"]) == 4
     errors = art.array("chunks/error_chunk")[...]
