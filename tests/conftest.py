@@ -123,7 +123,7 @@ def chain_root(base: Path) -> Path:
     return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
-def run_readme_chain(root: Path, env: dict[str, str] | None = None) -> None:
+def run_readme_chain(root: Path) -> None:
     """Run the README's main command into ``root/chain/runs`` unless another process did: under a file
     lock, the result (exit status and output) kept in ``root/chain/result.json``."""
     args = shlex.split(readme_main_command())
@@ -135,7 +135,7 @@ def run_readme_chain(root: Path, env: dict[str, str] | None = None) -> None:
         args[args.index("--out") + 1] = str(root / "chain" / "runs")
         pdx = Path(sys.executable).with_name("pdx")
         # the timeout guards against a hang; it is not a speed target (benchmarks/ time the steps)
-        done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200, env=env)
+        done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
         kept = {"args": done.args, "returncode": done.returncode, "stdout": done.stdout, "stderr": done.stderr}
         record.write_text(json.dumps(kept))
 
@@ -147,11 +147,9 @@ def pytest_configure(config: pytest.Config) -> None:
     whole = config.args_source == pytest.Config.ArgsSource.TESTPATHS and not config.option.collectonly
     if os.environ.get("PYTEST_XDIST_WORKER") or not whole:
         return
-    env = dict(os.environ)
-    if config.pluginmanager.hasplugin("xdist") and config.getoption("numprocesses", None):
-        env["OMP_NUM_THREADS"] = "1"  # beside the workers, one thread each
+    # the chain keeps torch's own thread count: the workers need it soon and then wait for it, one core each
     root = config._tmp_path_factory.getbasetemp()  # the controller's folder: the workers' parent
-    threading.Thread(target=run_readme_chain, args=(root, env), name="readme-chain").start()
+    threading.Thread(target=run_readme_chain, args=(root,), name="readme-chain").start()
 
 
 CHAIN_FIXTURES = {"readme_chain", "chain_outputs"}
