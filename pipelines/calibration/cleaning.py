@@ -10,6 +10,7 @@ import open3d as o3d
 
 from pipelines.calibration.inputs import View
 from pipelines.geometry.camera import backproject
+from pipelines.step_params import param
 
 # Why a pixel was dropped; stored with the removed points in the artifact.
 REMOVAL_REASONS = ("mask-erosion", "neighbourhood-median", "statistical-outlier", "minor-cluster")
@@ -29,14 +30,20 @@ class CleaningConfig:
     min_points: fewer points than this after cleaning is an error.
     """
 
-    erode_px: int = 1
-    median_window: int = 5
-    median_tol_m: float = 0.01
-    sor_neighbors: int = 20
-    sor_std_ratio: float = 2.0
-    cluster: bool = True
-    cluster_eps_factor: float = 4.0
-    min_points: int = 100
+    erode_px: int = param(1, help="Erode the mask by this many pixels before use.")
+    median_window: int = param(5, help="Window (px) of the neighbourhood-median depth test; 0 disables.")
+    median_tol_m: float = param(
+        0.01, help="Drop pixels this far (m) from their neighbourhood median.", flag="--median-tol", key="median_tol_m"
+    )
+    sor_neighbors: int = param(20, help="Statistical outlier removal: neighbours.")
+    sor_std_ratio: float = param(
+        2.0, help="Statistical outlier removal: std ratio.", flag="--sor-std", key="sor_std_ratio"
+    )
+    cluster: bool = param(True, help="Keep only the largest DBSCAN cluster.")
+    cluster_eps_factor: float = param(
+        4.0, help="DBSCAN eps as a multiple of the median nearest-neighbour spacing of the cloud."
+    )
+    min_points: int = param(100, help="Fail when fewer points are left after clean-up.")
 
 
 SEED_CLEANING = CleaningConfig(erode_px=0, median_window=0, cluster=False)

@@ -39,27 +39,30 @@ from pipelines.geometry.rotations import (
     random_rotations,
     rotvec_to_matrix,
 )
+from pipelines.step_params import param
 
 
 @dataclass(frozen=True)
 class FitConfig:
     """Settings of the robust fit. Point counts are per view."""
 
-    random_orientations: int = 16
-    coarse_points: int = 500
-    coarse_samples: int = 250
-    coarse_iterations: int = 25
-    refine_top: int = 4
-    fine_points: int = 3000
-    fine_samples: int = 1500
-    fine_iterations: int = 100
-    polish_points: int = 1500
-    polish_iterations: int = 20
-    sdf_resolution: int = 56
-    slack_px: float = 0.5
-    sigma_m: float = 0.001
-    sigma_rel: float = 0.002
-    seed: int = 0
+    random_orientations: int = param(16, help="Random start orientations of the coarse search.", on_cli=False)
+    coarse_points: int = param(500, help="Cloud points used by the coarse stage.", on_cli=False)
+    coarse_samples: int = param(250, help="Mesh samples of the coarse stage.", on_cli=False)
+    coarse_iterations: int = param(25, help="Iterations of the coarse stage.", on_cli=False)
+    refine_top: int = param(4, help="Best coarse hypotheses that are refined.", on_cli=False)
+    fine_points: int = param(3000, help="Cloud points used by the fine stage.", on_cli=False)
+    fine_samples: int = param(1500, help="Mesh samples of the fine stage.", on_cli=False)
+    fine_iterations: int = param(100, help="Iterations of the fine stage.", on_cli=False)
+    polish_points: int = param(1500, help="Cloud points used by the final polish.", on_cli=False)
+    polish_iterations: int = param(20, help="Iterations of the final polish.", on_cli=False)
+    sdf_resolution: int = param(56, help="Voxels per side of the mesh's signed-distance grid.", on_cli=False)
+    slack_px: float = param(0.5, help="Silhouette slack, pixels.", on_cli=False)
+    sigma_m: float = param(
+        0.001, help="Depth noise floor, metres (the larger of this and sigma_rel's is used).", on_cli=False
+    )
+    sigma_rel: float = param(0.002, help="Depth noise as a share of the median depth.", on_cli=False)
+    seed: int = param(0, help="Random seed of the fit (hypotheses, subsampling).")
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,7 @@
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,38 +25,73 @@ from pipelines.calibration.inputs import MESH_SUFFIXES, load_intrinsics, load_me
 from pipelines.calibration.report import check_report_folder, write_calibration_report
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.mesh import Mesh
+from pipelines.step_params import INPUT, OUTPUT, param, recipe_params
 
 EXPORT_SUFFIXES = (".obj", ".ply", ".stl", ".glb")
 
 
 @dataclass(frozen=True)
 class CalibrateRequest:
-    """Everything the calibrate step is asked to do. Paths are as the user gave them.
+    """Everything the calibrate step is asked to do, declared once (:mod:`pipelines.step_params`: the CLI
+    options, the pipeline-file keys and the recipe come from here). Paths are as the user gave them.
 
     depth[i], mask[i] (and rgb[i] when given) form view i; ``intrinsics`` holds one file for all
     views or one per view.
     """
 
-    mesh: Path
-    depth: tuple[Path, ...]
-    mask: tuple[Path, ...]
-    intrinsics: tuple[Path, ...]
-    rgb: tuple[Path, ...] = ()
-    depth_scale: float = 0.001
-    depth_quantisation: str = "nearest"
-    config: CalibrationConfig = field(default_factory=CalibrationConfig)
+    mesh: Path = param(
+        help="Reconstructed object mesh (OBJ, PLY, STL, GLB), any scale.", relative_to=INPUT, recipe=False
+    )
+    depth: tuple[Path, ...] = param(
+        help="Aligned depth: 16-bit PNG (see --depth-scale) or .npy in metres. Repeat for several views.",
+        relative_to=INPUT,
+        recipe=False,
+    )
+    mask: tuple[Path, ...] = param(
+        help="Binary object mask PNG (non-zero = object), one per view.", relative_to=INPUT, recipe=False
+    )
+    intrinsics: tuple[Path, ...] = param(
+        help="Camera intrinsics JSON (fx, fy, cx, cy, width, height, or K): one for all views or one per view.",
+        relative_to=INPUT,
+        recipe=False,
+    )
+    rgb: tuple[Path, ...] = param(
+        (), help="Optional RGB image per view (recorded in the lineage).", relative_to=INPUT, recipe=False
+    )
+    depth_scale: float = param(0.001, help="Metres per unit of a 16-bit depth PNG.")
+    depth_quantisation: str = param(
+        "nearest",
+        help="How PNG depth was quantised: 'nearest' (rounded, as cameras deliver) or 'floor' "
+        "(truncated; adds half a unit back).",
+    )
+    method: str = param(
+        "fit",
+        help="'fit' (robust pose+scale fit, default), 'obb' (cleaned minimal box ratios) or 'seed' "
+        "(the paper's box ratios as written).",
+    )
+    trim: float = param(0.005, help="Quantile trimmed off each end of the box extents ('obb').")
+    cleaning: CleaningConfig = param(
+        default_factory=CleaningConfig, help="Clean-up of the depth views.", key="cleaning"
+    )
+    fit: FitConfig = param(default_factory=FitConfig, help="The robust fit.", key="fit")
+    export_mesh: Path | None = param(
+        None, help="Also write the metric mesh (OBJ, PLY, STL, GLB).", relative_to=OUTPUT, recipe=False
+    )
+    report: Path | None = param(
+        None,
+        help="Write view<i>.png per view into this folder: the fitted mesh outline over the RGB (or depth), "
+        "to check the result by eye.",
+        relative_to=OUTPUT,
+        recipe=False,
+    )
+
+    @property
+    def config(self) -> CalibrationConfig:
+        return CalibrationConfig(method=self.method, cleaning=self.cleaning, fit=self.fit, trim=self.trim)
 
     def params(self) -> dict[str, Any]:
         """The full parameters recorded in the artifact (inputs are recorded with digests separately)."""
-        return {
-            "views": len(self.depth),
-            "depth_scale": self.depth_scale,
-            "depth_quantisation": self.depth_quantisation,
-            "method": self.config.method,
-            "trim": self.config.trim,
-            "cleaning": dataclasses.asdict(self.config.cleaning),
-            "fit": dataclasses.asdict(self.config.fit),
-        }
+        return {"views": len(self.depth), **recipe_params(self)}
 
     def check_shape(self) -> None:
         if not self.depth:
@@ -87,19 +121,15 @@ def _export_mesh(mesh: Mesh, path: Path, force: bool) -> None:
 
 
 def run_calibrate(
-    req: CalibrateRequest,
-    out: Path,
-    force: bool = False,
-    export_mesh: Path | None = None,
-    report: Path | None = None,
-    progress: Progress | None = None,
+    req: CalibrateRequest, out: Path, force: bool = False, progress: Progress | None = None
 ) -> StepOutcome:
     """Run the calibrate step; does nothing when ``out`` is up to date (unless ``force``).
 
-    ``export_mesh`` also writes the metric mesh as a file; ``report`` writes one overlay PNG per
+    ``req.export_mesh`` also writes the metric mesh as a file; ``req.report`` writes one overlay PNG per
     view into that folder. Both are checked before any work is done.
     """
     req.check_shape()
+    export_mesh, report = req.export_mesh, req.report
     if export_mesh is not None and export_mesh.suffix.lower() not in EXPORT_SUFFIXES:
         raise input_error(
             export_mesh, f"--export-mesh: unsupported format '{export_mesh.suffix}' (use {', '.join(EXPORT_SUFFIXES)})"
@@ -224,11 +254,3 @@ def load_calibrated_object(path: Path | str) -> CalibratedObject:
         vertices=np.asarray(art.array("vertices")[...], np.float64), faces=np.asarray(art.array("faces")[...], np.int64)
     )
     return CalibratedObject(mesh_m=mesh, kappa=float(art.attrs["kappa"]), artifact=art)
-
-
-def config_from_options(method: str, trim: float, cleaning: dict[str, Any], fit: dict[str, Any]) -> CalibrationConfig:
-    """Build a CalibrationConfig from plain option values (CLI flags or a pipeline file)."""
-    try:
-        return CalibrationConfig(method=method, trim=trim, cleaning=CleaningConfig(**cleaning), fit=FitConfig(**fit))
-    except TypeError as exc:
-        raise PdxError(f"unknown calibration setting ({exc})") from None

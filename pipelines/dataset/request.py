@@ -33,22 +33,6 @@ def objects_from_file(value: Any, resolve: Callable[[str], Path]) -> Objects:
     raise TypeError("a list of paths or a table NAME = path")
 
 
-def package_dirs_from_cli(values: list[str]) -> dict[str, Path]:
-    out = {}
-    for v in values:
-        name, sep, path = v.partition("=")
-        if not sep or not name or not path:
-            raise PdxError(f"--package-dir '{v}': expected NAME=DIR")
-        out[name] = Path(path)
-    return out
-
-
-def package_dirs_from_file(value: Any, resolve: Callable[[str], Path]) -> dict[str, Path]:
-    if not isinstance(value, dict) or not all(isinstance(v, str) for v in value.values()):
-        raise TypeError("a table NAME = folder")
-    return {str(n): resolve(p) for n, p in value.items()}
-
-
 @dataclass(frozen=True)
 class BuildRequest:
     """What to build. ``objects`` pairs each tracked object name (None: by position) with its artifact."""
@@ -84,9 +68,6 @@ class BuildRequest:
         key="package_dirs",
         relative_to=INPUT,
         recipe=False,
-        cli=package_dirs_from_cli,
-        cli_type=list[str],
-        file=package_dirs_from_file,
     )
     hand_root: str | None = param(
         None, help="Sample only links at or below this link (e.g. the hand of an arm + hand model)."
@@ -105,8 +86,6 @@ class BuildRequest:
         "proximity. Repeatable (pipeline files: a list).",
         flag="--goal",
         key="goals",
-        cli=tuple,
-        cli_type=list[str],
     )
 
     def params(self) -> dict[str, Any]:

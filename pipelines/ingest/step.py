@@ -2,9 +2,8 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +18,6 @@ from pipelines.artifacts import (
     open_artifact,
     plan_output,
 )
-from pipelines.config_files import read_mapping
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.transforms import quat_to_matrix
 from pipelines.ingest.extrinsics import load_extrinsics
@@ -34,45 +32,77 @@ from pipelines.ingest.sync import (
     resample_linear,
     resample_poses,
 )
+from pipelines.step_params import INPUT, param, recipe_params
 
 Progress = Callable[[str], None]
 SPLIT_NAMES = ("train", "val")
 
 
+DEFAULT_OBJECT_TOPICS = {"object": "/object_pose"}
+
+
 @dataclass(frozen=True)
 class IngestRequest:
-    """What to ingest. ``object_topics`` and ``pose_folders`` map object names to their source;
-    a pose folder replaces the topic of that object (one recording per call then)."""
+    """What to ingest, declared once (:mod:`pipelines.step_params`: the CLI options, the pipeline-file and
+    config-file keys and the recipe come from here). ``object_topics`` and ``pose_folders`` map object
+    names to their source; a pose folder replaces the topic of that object (one recording per call then)."""
 
-    recordings: tuple[Path, ...]
-    state_topic: str = "/joint_states"
-    action_topic: str = "/joint_commands"
-    object_topics: dict[str, str] = field(default_factory=lambda: {"object": "/object_pose"})
-    pose_folders: dict[str, Path] = field(default_factory=dict)
-    extrinsics: Path | None = None
-    sync: SyncConfig = field(default_factory=SyncConfig)
-    val_fraction: float = 0.2
-    split_seed: int = 0
-    append: Path | None = None
-    config_file: Path | None = None
+    recordings: tuple[Path, ...] = param(
+        help="ROS 2 MCAP recordings, one episode each.", flag="", key="recordings", relative_to=INPUT, recipe=False
+    )
+    state_topic: str = param("/joint_states", help="Robot state (sensor_msgs/msg/JointState).")
+    action_topic: str = param("/joint_commands", help="Commanded actions (JointState or Float64MultiArray).")
+    object_topics: dict[str, str] = param(
+        default_factory=dict,
+        help="NAME=/topic of a tracked object's PoseStamped; repeat for several objects (files: a table). "
+        "[default: object=/object_pose; none when --poses is given]",
+        flag="--object-topic",
+        recipe=False,
+    )
+    pose_folders: dict[str, Path] = param(
+        default_factory=dict,
+        help="NAME=DIR: a FoundationPose-style folder (ob_in_cam/*.txt + timestamps) for that object, "
+        "instead of a topic (files: a table).",
+        flag="--poses",
+        relative_to=INPUT,
+        recipe=False,
+    )
+    extrinsics: Path | None = param(
+        None,
+        help="Camera-to-base 4x4 (JSON or text); without it poses are taken as already in the robot base frame.",
+        relative_to=INPUT,
+        recipe=False,
+    )
+    sync: SyncConfig = param(default_factory=SyncConfig, help="Synchronisation.", key="")
+    val_fraction: float = param(0.2, help="Fraction of episodes for validation.")
+    split_seed: int = param(0, help="Seed of the train/validation split.")
+    append: Path | None = param(
+        None,
+        help="Existing episodes artifact: write a new artifact with its episodes plus these "
+        "(the old one is not changed).",
+        recipe=False,
+        in_file=False,
+    )
+    config_file: Path | None = None  # the --config file the options came from (recorded as an input)
+
+    @property
+    def topics(self) -> dict[str, str]:
+        """Object name -> pose topic: the given ones, else the default unless pose folders name the objects."""
+        return self.object_topics or ({} if self.pose_folders else dict(DEFAULT_OBJECT_TOPICS))
 
     @property
     def object_names(self) -> list[str]:
-        names = list(self.object_topics)
+        names = list(self.topics)
         return names + [n for n in self.pose_folders if n not in names]
 
     def params(self) -> dict[str, Any]:
         return {
-            "state_topic": self.state_topic,
-            "action_topic": self.action_topic,
+            **recipe_params(self),
             "objects": {
-                n: (f"folder:{self.pose_folders[n]}" if n in self.pose_folders else self.object_topics[n])
+                n: (f"folder:{self.pose_folders[n]}" if n in self.pose_folders else self.topics[n])
                 for n in self.object_names
             },
             "extrinsics": self.extrinsics is not None,
-            "sync": dataclasses.asdict(self.sync),
-            "val_fraction": self.val_fraction,
-            "split_seed": self.split_seed,
             "append": self.append is not None,
         }
 
@@ -125,7 +155,7 @@ def ingest_recording(path: Path, req: IngestRequest, T_base_cam: np.ndarray | No
         "state": (req.state_topic, (JOINT_STATE,)),
         "action": (req.action_topic, (JOINT_STATE, FLOAT64_ARRAY)),
     }
-    for name, topic in req.object_topics.items():
+    for name, topic in req.topics.items():
         if name not in req.pose_folders:
             roles[f"object:{name}"] = (topic, (POSE_STAMPED,))
     streams = read_streams(path, roles)
@@ -260,30 +290,6 @@ def load_episodes(path: Path | str) -> EpisodesData:
         episodes=list(meta["episodes"]),
         poses_frame=str(art.attrs["poses_frame"]),
     )
-
-
-def load_config(path: Path) -> dict[str, Any]:
-    """An ingest config file (TOML or YAML): keys as the long options, with underscores."""
-    data = read_mapping(path)
-    allowed = {
-        "state_topic",
-        "action_topic",
-        "object_topic",
-        "rate",
-        "max_pose_gap",
-        "max_speed",
-        "max_angular_speed",
-        "rigid_tol",
-        "min_frames",
-        "val_fraction",
-        "split_seed",
-    }
-    unknown = set(data) - allowed
-    if unknown:
-        raise input_error(
-            path, f"unknown config keys: {', '.join(sorted(unknown))} (allowed: {', '.join(sorted(allowed))})"
-        )
-    return data
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,7 @@ from pipelines.geometry.transforms import (
     rotation_angle,
     slerp,
 )
+from pipelines.step_params import param
 
 
 @dataclass(frozen=True)
@@ -41,12 +42,16 @@ class SyncConfig:
     min_frames: an episode with fewer control frames is an error.
     """
 
-    rate_hz: float | None = None
-    max_pose_gap_s: float = 0.35
-    max_speed_m_s: float = 2.0
-    max_angular_speed_rad_s: float = 4 * np.pi
-    rigid_tol: float = 0.01
-    min_frames: int = 10
+    rate_hz: float | None = param(
+        None, help="Control-clock rate in Hz. [default: the state topic's median]", flag="--rate"
+    )
+    max_pose_gap_s: float = param(0.35, help="Longest pose gap (s) to interpolate.", flag="--max-pose-gap")
+    max_speed_m_s: float = param(2.0, help="Pose outlier limit, m/s.", flag="--max-speed")
+    max_angular_speed_rad_s: float = param(
+        4 * np.pi, help="Pose outlier limit, rad/s (2 turns/s).", flag="--max-angular-speed"
+    )
+    rigid_tol: float = param(0.01, help="Repairable deviation from a rigid matrix.")
+    min_frames: int = param(10, help="Shortest episode in frames.")
 
 
 @dataclass(frozen=True)

@@ -30,6 +30,7 @@ from pipelines.sim.experts import EXPERTS
 from pipelines.sim.export import SAMPLE_ROOT, export_assets
 from pipelines.sim.robot import SimRobot
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
+from pipelines.step_params import OUTPUT, param, recipe_params
 
 Progress = Callable[[str], None]
 POSES_FRAME = "base (simulator world)"
@@ -38,12 +39,30 @@ NOISE_CORRELATION = 0.9  # AR(1) coefficient of the executed-action noise per co
 
 @dataclass(frozen=True)
 class RecordRequest:
-    task: str
-    episodes: int = 30
-    seed: int = 0
-    val_fraction: float = 0.2
-    split_seed: int = 0
-    noise: float = 0.0  # rad or m: std of the noise on executed arm targets (0: none)
+    """What to record, declared once (:mod:`pipelines.step_params`: the CLI options, the pipeline-file keys
+    and the recipe come from here)."""
+
+    task: str = param(help=f"Task with a scripted expert ({', '.join(sorted(EXPERTS))}).", flag="")
+    episodes: int = param(30, help="Successful expert episodes to record.", flag="-n --episodes")
+    seed: int = param(0, help="First environment seed; seeds are tried in order.")
+    val_fraction: float = param(0.2, help="Share of episodes held out for validation.")
+    split_seed: int = param(0, help="Seed of the train/validation split.")
+    noise: float = param(
+        0.0,
+        help="DART-style recoveries: std (rad or m) of smooth noise on the executed arm targets; the recorded "
+        "action stays the expert's.",
+        recipe=False,
+    )
+    assets: Path | None = param(
+        None,
+        help="Folder for the exported hand model and object artifacts (default: TASK-assets beside the output).",
+        relative_to=OUTPUT,
+        recipe=False,
+    )
+
+    def assets_folder(self, out: Path) -> Path:
+        """Where the assets go for output ``out``."""
+        return self.assets if self.assets is not None else out.parent / f"{self.task}-assets"
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
@@ -62,11 +81,7 @@ class RecordRequest:
         import gymnasium_robotics
 
         return {
-            "task": self.task,
-            "episodes": self.episodes,
-            "seed": self.seed,
-            "val_fraction": self.val_fraction,
-            "split_seed": self.split_seed,
+            **recipe_params(self),
             "mujoco": mujoco.__version__,
             **({"noise": self.noise, "noise_correlation": NOISE_CORRELATION} if self.noise else {}),
             "gymnasium_robotics": gymnasium_robotics.__version__,
@@ -155,11 +170,11 @@ class RecordOutcome:
     kept: int = 0
 
 
-def run_record(
-    req: RecordRequest, out: Path, assets: Path, force: bool = False, progress: Progress | None = None
-) -> RecordOutcome:
-    """Record ``req.episodes`` successful expert episodes into ``out``; export hand and objects into ``assets``."""
+def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Progress | None = None) -> RecordOutcome:
+    """Record ``req.episodes`` successful expert episodes into ``out``; export hand and objects into
+    ``req.assets_folder(out)``."""
     spec = req.check()
+    assets = req.assets_folder(out)
     say = progress or (lambda _m: None)
     robot = SimRobot(spec)
     try:
