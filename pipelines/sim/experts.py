@@ -92,7 +92,7 @@ class DoorExpert:
 
     REACH_STEPS, GRIP_STEPS, TURN_STEPS, PULL_UNTIL = 30, 45, 65, 150  # phase ends, control steps
     APPROACH_M = np.array([0.0, -0.06, 0.03])  # start of the reach, relative to the grip point
-    GRIP_OFFSET_M = np.array([0.0, -0.02, 0.02])  # grip point relative to the lever's site
+    GRIP_OFFSET_M = np.array([-0.04, -0.02, -0.01])  # grip point relative to the lever's site (4 cm nearer its axis)
     LATCH_TURN = 1.6  # rad; the latch frees past about 1.2
     PULL_LEAD = 0.3  # rad the pull target leads the measured hinge angle
     RELEASE_AT = 0.8  # rad of the hinge where the fingers open
