@@ -87,3 +87,28 @@ def viz(
 
     for path in visualise(dataset, episode, frame, out):
         say(f"wrote {path}")
+
+
+@guarded
+def merge(
+    datasets: list[Path] = typer.Argument(..., help="Dataset artifacts, e.g. the shards of one build (--shard I/N)."),
+    output: Path = typer.Option(..., "-o", "--output", help="Merged dataset artifact (.zarr)."),
+    force: bool = typer.Option(False, "--force", help="Replace an existing output."),
+) -> None:
+    """Join dataset artifacts built with the same parameters and hand; shards go back in their episodes' order.
+
+    Example:
+
+      pdx build-dataset episodes.zarr --object object.zarr --hand hand.urdf --shard 0/2 -o part0.zarr
+
+      pdx build-dataset episodes.zarr --object object.zarr --hand hand.urdf --shard 1/2 -o part1.zarr
+
+      pdx merge part0.zarr part1.zarr -o dataset.zarr
+    """
+    from pipelines.dataset.merge import run_merge
+
+    outcome = run_merge(datasets, output, force=force, progress=say)
+    if outcome.up_to_date:
+        say(f"{output}: up to date (same inputs); use --force to merge again")
+        return
+    say(f"{outcome.episodes} episodes, {outcome.frames} frames -> {output}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from pdx_cli import calibrate, dataset, evaluate, ingest, inspection, run, sim, train
+from pdx_cli import calibrate, dataset, evaluate, export, ingest, inspection, run, sim, train
 from pdx_cli.common import DEBUG
 from pipelines import __version__
 
@@ -21,6 +21,7 @@ app = typer.Typer(
         "  pdx train stage2 dataset.zarr --stage1 stage1.zarr --preset tiny -o policy.zarr\n\n"
         "  pdx eval offline policy.zarr dataset.zarr -o eval.zarr\n\n"
         "  pdx sim record relocate -n 30 -o relocate.zarr\n\n"
+        "  pdx export dataset.zarr --format dp3 -o dp3.zarr\n\n"
         "  pdx inspect object.zarr --json"
     ),
     no_args_is_help=True,
@@ -46,9 +47,11 @@ def root(
 app.command("calibrate", no_args_is_help=True)(calibrate.calibrate)
 app.command("ingest", no_args_is_help=True)(ingest.ingest)
 app.command("build-dataset", no_args_is_help=True)(dataset.build_dataset)
+app.command("merge", no_args_is_help=True)(dataset.merge)
 app.command("label", no_args_is_help=True)(dataset.label)
 app.command("viz", no_args_is_help=True)(dataset.viz)
 app.command("inspect", no_args_is_help=True)(inspection.inspect)
+app.command("export", no_args_is_help=True)(export.export)
 app.add_typer(train.app, name="train")
 app.add_typer(sim.app, name="sim")
 app.add_typer(evaluate.app, name="eval")

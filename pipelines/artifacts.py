@@ -92,8 +92,13 @@ SIM_EVALUATION = ArtifactKind(
     "sim-evaluation", 1, ("episodes/success", "episodes/goal_steps", "episodes/env_seed", "occlusion/success")
 )
 
+DP3_EXPORT = ArtifactKind(
+    "dp3-export", 1, ("data/state", "data/action", "data/point_cloud", "data/img", "data/valid", "meta/episode_ends")
+)
+
 KINDS: dict[str, ArtifactKind] = {
-    k.name: k for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY, EVALUATION, SIM_EVALUATION)
+    k.name: k
+    for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY, EVALUATION, SIM_EVALUATION, DP3_EXPORT)
 }
 
 
@@ -301,6 +306,17 @@ class Artifact:
         if not isinstance(member, zarr.Array):
             raise input_error(self.path, f"'{name}' is a group, not an array")
         return member
+
+    def read(self, name: str, selection: Any = slice(None)) -> np.ndarray:
+        """The values of ``array(name)[selection]``; a chunk that does not decode is one line naming the
+        artifact and the array."""
+        arr = self.array(name)
+        try:
+            return np.asarray(arr[selection])
+        except Exception as exc:  # the codecs raise many types on damaged chunks
+            raise input_error(
+                self.path, f"array '{name}' does not decode ({type(exc).__name__}: {exc}); the artifact is damaged"
+            ) from None
 
     def arrays(self) -> list[tuple[str, zarr.Array]]:
         """Every array with its path, sorted by path."""

@@ -61,6 +61,17 @@ def _episode_blocks(scene: Scene, q: np.ndarray, poses: np.ndarray, valid: np.nd
     )
 
 
+def shard_episodes(count: int, spec: tuple[int, int] | None, episodes: Path) -> list[int]:
+    """Indices of the episodes a build covers: all of them, or those of shard ``spec`` = (I, N)."""
+    if spec is None:
+        return list(range(count))
+    index, n = spec
+    chosen = list(range(index, count, n))
+    if not chosen:
+        raise input_error(episodes, f"--shard {index}/{n}: has no episodes (the artifact holds {count})")
+    return chosen
+
+
 @dataclass(frozen=True)
 class BuildOutcome:
     path: Path
@@ -89,6 +100,8 @@ def run_build_dataset(
     req.check()
     say = progress or (lambda _m: None)
     episodes_art = open_artifact(req.episodes, EPISODES)
+    all_ends = episodes_art.read("meta/episode_ends")
+    chosen = shard_episodes(len(all_ends), req.shard_spec(), req.episodes)
     meta = episodes_art.root["meta"].attrs.asdict()
     joint_names, tracked = list(meta["joint_names"]), list(meta["object_names"])
     object_paths = match_objects(req, tracked)
@@ -112,7 +125,8 @@ def run_build_dataset(
             + ", ".join(f"{n} ({c} pts)" for n, c in zip(scene.regions.names, scene.regions.sizes, strict=True))
         )
 
-    ends = episodes_art.array("meta/episode_ends")[...]
+    source = [(0 if e == 0 else int(all_ends[e - 1]), int(all_ends[e])) for e in chosen]  # frames in the episodes
+    ends = np.cumsum([b - a for a, b in source]).astype(np.int64)
     total = int(ends[-1]) if len(ends) else 0
     n_hand = len(scene.samples.points)
     n_points = n_hand + req.object_points * len(tracked)
@@ -138,10 +152,13 @@ def run_build_dataset(
             ("data/object_pose", "object_pose", "m"),
         ):
             a = src[key]
-            dst = w.create(name, a.shape, a.dtype, (chunk, *a.shape[1:]), **({"units": units} if units else {}))
-            for s in range(0, total, chunk):
-                dst[s : s + chunk] = a[s : s + chunk]
-        bounds = [(0 if e == 0 else int(ends[e - 1]), int(ends[e])) for e in range(len(ends))]
+            shape = (total, *a.shape[1:])
+            dst = w.create(name, shape, a.dtype, (chunk, *a.shape[1:]), **({"units": units} if units else {}))
+            for (a0, b0), end in zip(source, ends, strict=True):
+                for s in range(a0, b0, chunk):
+                    at = end - (b0 - a0) + (s - a0)
+                    dst[at : at + min(chunk, b0 - s)] = a[s : min(s + chunk, b0)]
+        bounds = [(int(end) - (b0 - a0), int(end)) for (a0, b0), end in zip(source, ends, strict=True)]
 
         def write_block(start: int, block: FrameBlock) -> None:
             stop = start + len(block.valid)
@@ -151,7 +168,8 @@ def run_build_dataset(
             valid_arr[start:stop] = block.valid
             traj_arr[start:stop] = phase_label(block.prox, scene.regions.palm, scene.regions.sizes, req.tau_palm)
 
-        def episode_inputs(a: int, b: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        def episode_inputs(e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            a, b = source[e]  # frames in the episodes artifact
             return src["joint_pos"][a:b], src["object_pose"][a:b], src["pose_valid"][a:b].astype(bool)
 
         def report(e: int, done: int, a: int, b: int) -> None:
@@ -169,19 +187,20 @@ def run_build_dataset(
                 initializer=_worker_init,
                 initargs=(req, joint_names, tracked),
             ) as pool:
-                results = pool.map(_worker_episode, (episode_inputs(a, b) for a, b in bounds))
+                results = pool.map(_worker_episode, (episode_inputs(e) for e in range(len(bounds))))
                 for e, ((a, b), block) in enumerate(zip(bounds, results, strict=True)):
                     write_block(a, block)
                     report(e, b - a, a, b)
         else:  # chunk by chunk: memory does not grow with episode length or count
             for e, (a, b) in enumerate(bounds):
-                q, poses, pose_valid = episode_inputs(a, b)
+                q, poses, pose_valid = episode_inputs(e)
                 for s in range(0, b - a, CHUNK_FRAMES):
                     sl = slice(s, s + CHUNK_FRAMES)
                     write_block(a + s, compute_frames(scene, q[sl], poses[sl], pose_valid[sl]))
                     report(e, min(s + CHUNK_FRAMES, b - a), a, b)
         w.array("meta/episode_ends", ends.astype(np.int64))
-        w.array("meta/split", episodes_art.array("meta/split")[...], values=["train", "val"])
+        w.array("meta/split", episodes_art.array("meta/split")[...][chosen], values=["train", "val"])
+        w.array("meta/source_episode", np.asarray(chosen, np.int64))
         part = np.concatenate([scene.samples.link] + [np.full(req.object_points, -1 - o) for o in range(len(tracked))])
         w.array("meta/point_part", part.astype(np.int32))
         w.array("meta/hand_region", scene.regions.index.astype(np.int32))
@@ -195,7 +214,9 @@ def run_build_dataset(
             link_names=scene.links,
             object_names=tracked,
             goal_names=list(req.goals),
-            episodes=[{"source": e.get("source"), "digest": e.get("digest")} for e in meta["episodes"]],
+            episodes=[
+                {"source": e.get("source"), "digest": e.get("digest")} for e in (meta["episodes"][i] for i in chosen)
+            ],
         )
         valid_all = valid_arr[...]
         traj_all = traj_arr[...]

@@ -88,6 +88,24 @@ class BuildRequest:
         key="goals",
     )
 
+    shard: str | None = param(
+        None,
+        help="I/N: build only the episodes whose index i has i mod N = I (0 <= I < N), one shard of a build "
+        "spread over machines; pdx merge joins the shards into the dataset a single build makes.",
+    )
+
+    def shard_spec(self) -> tuple[int, int] | None:
+        """(I, N) of ``shard``, or None for every episode."""
+        if self.shard is None:
+            return None
+        i, sep, n = self.shard.partition("/")
+        if not sep or not i.strip().isdigit() or not n.strip().isdigit():
+            raise PdxError(f"--shard '{self.shard}': expected I/N, e.g. 0/4")
+        index, count = int(i), int(n)
+        if count < 1 or not 0 <= index < count:
+            raise PdxError(f"--shard '{self.shard}': I must be in 0..N-1 (here 0..{max(count - 1, 0)})")
+        return index, count
+
     def params(self) -> dict[str, Any]:
         """The recipe: the declared recipe fields and the proximity cut-off."""
         return {**recipe_params(self), "cutoff_sigmas": ProximityConfig().cutoff_sigmas}
@@ -105,3 +123,4 @@ class BuildRequest:
             raise PdxError(f"--zarr-format must be 2 or 3, got {self.zarr_format}")
         if not self.objects:
             raise PdxError("--object: at least one calibrated object is needed")
+        self.shard_spec()

@@ -1,0 +1,177 @@
+"""``pdx export --format dp3``: a dataset artifact as the zarr that DP3's dataset classes load unchanged.
+
+DP3 (3D Diffusion Policy) opens ``ReplayBuffer.copy_from_path(path, keys=['state', 'action',
+'point_cloud', 'img'])`` (zarr 2: ``data/*`` per frame, ``meta/episode_ends``), samples windows with
+its ``SequenceSampler`` and fits a min/max normaliser on ``action``, ``state`` and ``point_cloud``.
+So the export holds, per frame (layout and choices: docs/export.md):
+
+- ``point_cloud`` (T, M, 3) float32: M points (DP3's own configs use 512 or 1024) drawn from pdx's
+  interaction cloud by farthest-point sampling (DP3 samples its clouds the same way), base frame, metres;
+- object points of frames whose pose is invalid held at their last valid value in the episode
+  (the first valid one before it), as ``pdx eval``'s ``freeze`` occlusion does; ``valid`` keeps
+  which frames were measured;
+- ``img`` (T, 1, 1, 3) uint8 zeros: the loaders list the key, DP3's point-cloud policies never read it;
+- ``state``, ``action`` float32, and pdx's ``prox`` (held like the points) and ``traj``.
+
+No value is NaN. Episodes are read one at a time, never the whole dataset.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pipelines.artifacts import (
+    DATASET,
+    DP3_EXPORT,
+    Artifact,
+    ArtifactWriter,
+    artifact_input,
+    open_artifact,
+    plan_output,
+)
+from pipelines.errors import PdxError
+from pipelines.step_params import param, recipe_params
+
+Progress = Callable[[str], None]
+SPLITS = ("all", "train", "val")
+CHUNK_FRAMES = 256  # frames per chunk, as the dataset's
+IMG_SHAPE = (1, 1, 3)
+
+
+@dataclass(frozen=True)
+class Dp3ExportRequest:
+    """What to export, declared once (:mod:`pipelines.step_params`)."""
+
+    dataset: Path = param(help="The dataset artifact (from pdx build-dataset).", flag="", recipe=False)
+    points: int = param(512, help="Points per cloud, by farthest-point sampling (DP3's configs: 512 or 1024).")
+    split: str = param("all", help="Episodes to export: all, train or val (DP3 draws its own validation split).")
+
+    def check(self) -> None:
+        if self.points < 1:
+            raise PdxError(f"--points must be 1 or more, got {self.points}")
+        if self.split not in SPLITS:
+            raise PdxError(f"--split must be one of {', '.join(SPLITS)}, got '{self.split}'")
+
+    def params(self) -> dict[str, Any]:
+        return {**recipe_params(self), "sampling": "fps-from-first-hand-point", "fill": "hold-last-valid"}
+
+
+def hold_last_valid(values: np.ndarray) -> np.ndarray:
+    """(L, ...) per-frame values of one episode with NaN entries replaced along time: by the last finite
+    value before them, or the first one after them when none came before; entries NaN in every frame stay NaN.
+    An entry is the first axis after time (a point, a region); it is NaN when any of its components is."""
+    L = values.shape[0]
+    finite = np.isfinite(values.reshape(L, values.shape[1], -1)).all(-1)  # (L, N)
+    frame = np.where(finite, np.arange(L)[:, None], -1)
+    last = np.maximum.accumulate(frame, axis=0)
+    first = np.where(finite.any(0), finite.argmax(0), 0)
+    source = np.where(last < 0, first[None], last)
+    return values[source, np.arange(values.shape[1])[None]]
+
+
+def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
+    """(B, N, 3) finite points -> (B, count) indices of a farthest-point sample starting at point 0 (each
+    next point the one farthest from those taken). With ``count`` ≥ N every point is taken, in order,
+    and the list repeats from the start. Distances are float32 (|p|² − 2 p·q + |q|², points centred per
+    frame first), so near-ties may break differently from a float64 reference."""
+    B, N, _ = points.shape
+    if count >= N:
+        return np.broadcast_to(np.resize(np.arange(N), count), (B, count)).copy()
+    p = np.ascontiguousarray(points - points.mean(axis=1, keepdims=True), dtype=np.float32)
+    sq = (p * p).sum(-1)
+    idx = np.zeros((B, count), np.int64)
+    nearest = np.full((B, N), np.inf, np.float32)
+    d = np.empty((B, N, 1), np.float32)
+    rows = np.arange(B)
+    last = p[:, 0]
+    for k in range(1, count):
+        np.matmul(p, last[:, :, None], out=d)
+        dist = sq - 2.0 * d[..., 0] + (last * last).sum(-1)[:, None]
+        np.minimum(nearest, dist, out=nearest)
+        idx[:, k] = nearest.argmax(1)
+        last = p[rows, idx[:, k]]
+    return idx
+
+
+def sample_cloud(cloud: np.ndarray, count: int) -> np.ndarray:
+    """(L, N, 3) clouds (NaN-free except points never seen in the episode) -> (L, count, 3) float32 by
+    farthest-point sampling; unseen points stand in as copies of point 0 (a hand point), which the
+    sampling never takes again."""
+    safe = np.where(np.isfinite(cloud).all(-1, keepdims=True), cloud, cloud[:, :1])
+    idx = farthest_point_indices(safe, count)
+    return np.take_along_axis(safe, idx[..., None], axis=1).astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ExportOutcome:
+    path: Path
+    up_to_date: bool
+    episodes: int = 0
+    frames: int = 0
+
+
+def _episodes(art: Artifact, split: str) -> list[tuple[int, int, int]]:
+    """(start, end, split flag) of the episodes to export, in the dataset's order."""
+    ends = art.read("meta/episode_ends").astype(np.int64)
+    flags = art.read("meta/split")
+    starts = np.concatenate([[0], ends[:-1]])
+    keep = {"all": np.ones(len(ends), bool), "train": flags == 0, "val": flags == 1}[split]
+    return [(int(a), int(b), int(f)) for a, b, f, k in zip(starts, ends, flags, keep, strict=True) if k]
+
+
+def run_export_dp3(
+    req: Dp3ExportRequest, out: Path, force: bool = False, progress: Progress | None = None
+) -> ExportOutcome:
+    """Write the DP3 export of ``req.dataset`` to ``out`` (zarr 2); nothing when it is up to date."""
+    req.check()
+    say = progress or (lambda _m: None)
+    art = open_artifact(req.dataset, DATASET)
+    ranges = _episodes(art, req.split)
+    if not ranges:
+        raise PdxError(f"{req.dataset}: no '{req.split}' episodes to export")
+    plan = plan_output(out, DP3_EXPORT, req.params(), [artifact_input("dataset", art)], force)
+    if plan.up_to_date:
+        return ExportOutcome(out, True)
+    total = sum(b - a for a, b, _ in ranges)
+    S, A = art.array("data/state").shape[1], art.array("data/action").shape[1]
+    K = art.array("data/prox").shape[1]
+    with ArtifactWriter(plan, zarr_format=2) as w:
+        c = CHUNK_FRAMES
+        arrays = {
+            "data/state": w.create("data/state", (total, S), np.float32, (c, S)),
+            "data/action": w.create("data/action", (total, A), np.float32, (c, A)),
+            "data/point_cloud": w.create(
+                "data/point_cloud", (total, req.points, 3), np.float32, (c, req.points, 3), units="m", frame="base"
+            ),
+            "data/img": w.create("data/img", (total, *IMG_SHAPE), np.uint8, (c, *IMG_SHAPE)),
+            "data/prox": w.create("data/prox", (total, K), np.float32, (c, K)),
+            "data/traj": w.create("data/traj", (total,), np.uint8, (c,)),
+            "data/valid": w.create("data/valid", (total,), bool, (c,)),
+        }
+        at, ends = 0, []
+        for e, (a, b, _) in enumerate(ranges):
+            block = {
+                "data/state": art.read("data/state", slice(a, b)),
+                "data/action": art.read("data/action", slice(a, b)),
+                "data/point_cloud": sample_cloud(
+                    hold_last_valid(art.read("data/point_cloud", slice(a, b))), req.points
+                ),
+                "data/prox": np.nan_to_num(hold_last_valid(art.read("data/prox", slice(a, b)))),
+                "data/traj": art.read("data/traj", slice(a, b)),
+                "data/valid": art.read("data/valid", slice(a, b)),
+            }
+            for name, values in block.items():
+                arrays[name][at : at + b - a] = values
+            at += b - a
+            ends.append(at)
+            say(f"episode {e + 1}/{len(ranges)}: {b - a} frames")
+        w.array("meta/episode_ends", np.array(ends, np.int64))
+        w.array("meta/split", np.array([f for _, _, f in ranges], np.uint8))
+        w.group_attrs("meta", **{k: art.root["meta"].attrs[k] for k in ("joint_names", "action_names", "region_names")})
+        w.attrs(points=req.points, frames=total, episodes=len(ranges))
+    return ExportOutcome(out, False, len(ranges), total)
