@@ -4,10 +4,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import typer
-
 from pdx_cli.common import guarded, say
-from pdx_cli.options import command, option_parameter
+from pdx_cli.options import command, output_options
 from pipelines.calibration.step import CalibrateRequest, run_calibrate
 
 
@@ -29,12 +27,7 @@ def _calibrate(request: CalibrateRequest, output: Path, force: bool) -> None:
 calibrate = guarded(
     command(
         CalibrateRequest,
-        [
-            option_parameter(
-                "output", Path, typer.Option(..., "-o", "--output", help="Output calibrated-object artifact (.zarr).")
-            ),
-            option_parameter("force", bool, typer.Option(False, "--force", help="Replace an existing output.")),
-        ],
+        output_options("Output calibrated-object artifact (.zarr)."),
         _calibrate,
         """Estimate the metric scale kappa of a reconstructed mesh and write a calibrated-object artifact.
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import frames_bar, guarded, say
-from pdx_cli.options import command, option_parameter
+from pdx_cli.options import command, output_options
 from pipelines.dataset.build import relabel, run_build_dataset
 from pipelines.dataset.request import BuildRequest
 
@@ -27,12 +27,7 @@ def _build(request: BuildRequest, output: Path, force: bool) -> None:
 build_dataset = guarded(
     command(
         BuildRequest,
-        [
-            option_parameter(
-                "output", Path, typer.Option(..., "-o", "--output", help="Output dataset artifact (.zarr).")
-            ),
-            option_parameter("force", bool, typer.Option(False, "--force", help="Replace an existing output.")),
-        ],
+        output_options("Output dataset artifact (.zarr)."),
         _build,
         """Build interaction clouds, region proximity and phase labels for every frame.
 

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import guarded, say
-from pdx_cli.options import command, option_parameter
+from pdx_cli.options import command, option_parameter, output_options
 from pipelines.errors import PdxError
 from pipelines.export.dp3 import Dp3ExportRequest, run_export_dp3
 
@@ -30,8 +30,7 @@ export = guarded(
         Dp3ExportRequest,
         [
             option_parameter("format_", str, typer.Option(..., "--format", help=f"Layout: {', '.join(FORMATS)}.")),
-            option_parameter("output", Path, typer.Option(..., "-o", "--output", help="Output folder (.zarr).")),
-            option_parameter("force", bool, typer.Option(False, "--force", help="Replace an existing output.")),
+            *output_options("Output folder (.zarr)."),
         ],
         _export,
         """Export a dataset for another tool: --format dp3 writes the zarr that DP3's dataset classes load.

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import guarded, say, stdout
-from pdx_cli.options import command, option_parameter
+from pdx_cli.options import command, option_parameter, output_options
 from pipelines.errors import PdxError
 from pipelines.ingest.mcap_io import list_topics
 from pipelines.ingest.step import IngestRequest, run_ingest
@@ -39,15 +39,12 @@ ingest = guarded(
     command(
         IngestRequest,
         [
-            option_parameter(
-                "output", Path | None, typer.Option(None, "-o", "--output", help="Output episodes artifact (.zarr).")
-            ),
+            *output_options("Output episodes artifact (.zarr).", required=False),
             option_parameter(
                 "list_topics_",
                 bool,
                 typer.Option(False, "--list-topics", help="Only list each recording's topics (type, count, rate)."),
             ),
-            option_parameter("force", bool, typer.Option(False, "--force", help="Replace an existing output.")),
         ],
         _ingest,
         """Synchronise demonstrations (robot state, actions, object poses) into one episodes artifact.

@@ -189,5 +189,14 @@ def command(
 
 
 def option_parameter(name: str, annotation: Any, info: Any) -> inspect.Parameter:
-    """A further typer parameter for :func:`command` (e.g. ``-o``, ``--force``)."""
+    """A further typer parameter for :func:`command` (e.g. ``--format``)."""
     return inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=info, annotation=annotation)
+
+
+def output_options(help: str, required: bool = True) -> list[inspect.Parameter]:
+    """``-o/--output`` (the step's artifact, described by ``help``) and ``--force``, as every step has them."""
+    output = typer.Option(... if required else None, "-o", "--output", help=help)
+    return [
+        option_parameter("output", Path if required else Path | None, output),
+        option_parameter("force", bool, typer.Option(False, "--force", help="Replace an existing output.")),
+    ]

@@ -7,7 +7,7 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import guarded, say
-from pdx_cli.options import command, option_parameter
+from pdx_cli.options import command, output_options
 from pipelines.sim.record import RecordRequest, build_dataset_hint, run_record
 from pipelines.sim.tasks import task_spec
 
@@ -29,12 +29,7 @@ app.command("record", no_args_is_help=True)(
     guarded(
         command(
             RecordRequest,
-            [
-                option_parameter(
-                    "output", Path, typer.Option(..., "-o", "--output", help="Output episodes artifact (.zarr).")
-                ),
-                option_parameter("force", bool, typer.Option(False, "--force", help="Replace an existing output.")),
-            ],
+            output_options("Output episodes artifact (.zarr)."),
             _record,
             """Record scripted-expert demonstrations as an episodes artifact, like pdx ingest does for a real robot.
 

@@ -330,6 +330,17 @@ class Artifact:
         return _content_digest(self.root, self.meta.to_json()) == self.meta.digest
 
 
+@dataclass(frozen=True)
+class EpisodesOutcome:
+    """What a step that writes episodes from other artifacts (an export, a merge) did: its output, whether
+    that was up to date already, and how many episodes and frames it wrote."""
+
+    path: Path
+    up_to_date: bool
+    episodes: int = 0
+    frames: int = 0
+
+
 def open_artifact(path: Path | str, expect: ArtifactKind | None = None) -> Artifact:
     """Open an artifact and check its kind and schema version against ``expect``.
 

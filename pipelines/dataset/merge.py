@@ -11,12 +11,19 @@ the lineage (each input as ``part[i]``) are kept.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from pipelines.artifacts import DATASET, Artifact, ArtifactWriter, artifact_input, open_artifact, plan_output
+from pipelines.artifacts import (
+    DATASET,
+    Artifact,
+    ArtifactWriter,
+    EpisodesOutcome,
+    artifact_input,
+    open_artifact,
+    plan_output,
+)
 from pipelines.dataset.build import CHUNK_FRAMES
 from pipelines.errors import PdxError, input_error
 
@@ -24,14 +31,6 @@ Progress = Callable[[str], None]
 SAME_INPUTS = ("hand", "hand-mesh", "regions", "object")  # input roles (before any "[i]") that must match
 SAME_META = ("meta/point_part", "meta/hand_region", "meta/region_sizes", "meta/hand_points_link")
 SAME_NAMES = ("region_names", "joint_names", "action_names", "link_names", "object_names", "goal_names")
-
-
-@dataclass(frozen=True)
-class MergeOutcome:
-    path: Path
-    up_to_date: bool
-    episodes: int = 0
-    frames: int = 0
 
 
 def _role(role: str) -> str:
@@ -87,7 +86,7 @@ def _order(arts: list[Artifact]) -> list[tuple[int, int]]:
 
 def run_merge(
     datasets: Sequence[Path], out: Path, force: bool = False, progress: Progress | None = None
-) -> MergeOutcome:
+) -> EpisodesOutcome:
     """Merge ``datasets`` into the dataset artifact ``out``; nothing when it is up to date."""
     if len(datasets) < 2:
         raise PdxError("pdx merge: give two or more dataset artifacts")
@@ -98,7 +97,7 @@ def run_merge(
     params = {**arts[0].meta.params, "shard": None} if "shard" in arts[0].meta.params else dict(arts[0].meta.params)
     plan = plan_output(out, DATASET, params, [artifact_input(f"part[{k}]", a) for k, a in enumerate(arts)], force)
     if plan.up_to_date:
-        return MergeOutcome(out, True)
+        return EpisodesOutcome(out, True)
     order = _order(arts)
     bounds = []
     for a in arts:
@@ -148,4 +147,4 @@ def run_merge(
                 "contact_fraction": float(traj[valid].mean()) if valid.any() else 0.0,
             }
         )
-    return MergeOutcome(out, False, len(order), total)
+    return EpisodesOutcome(out, False, len(order), total)

@@ -30,6 +30,7 @@ from pipelines.artifacts import (
     DP3_EXPORT,
     Artifact,
     ArtifactWriter,
+    EpisodesOutcome,
     artifact_input,
     open_artifact,
     plan_output,
@@ -107,14 +108,6 @@ def sample_cloud(cloud: np.ndarray, count: int) -> np.ndarray:
     return np.take_along_axis(safe, idx[..., None], axis=1).astype(np.float32)
 
 
-@dataclass(frozen=True)
-class ExportOutcome:
-    path: Path
-    up_to_date: bool
-    episodes: int = 0
-    frames: int = 0
-
-
 def _episodes(art: Artifact, split: str) -> list[tuple[int, int, int]]:
     """(start, end, split flag) of the episodes to export, in the dataset's order."""
     ends = art.read("meta/episode_ends").astype(np.int64)
@@ -126,7 +119,7 @@ def _episodes(art: Artifact, split: str) -> list[tuple[int, int, int]]:
 
 def run_export_dp3(
     req: Dp3ExportRequest, out: Path, force: bool = False, progress: Progress | None = None
-) -> ExportOutcome:
+) -> EpisodesOutcome:
     """Write the DP3 export of ``req.dataset`` to ``out`` (zarr 2); nothing when it is up to date."""
     req.check()
     say = progress or (lambda _m: None)
@@ -136,7 +129,7 @@ def run_export_dp3(
         raise PdxError(f"{req.dataset}: no '{req.split}' episodes to export")
     plan = plan_output(out, DP3_EXPORT, req.params(), [artifact_input("dataset", art)], force)
     if plan.up_to_date:
-        return ExportOutcome(out, True)
+        return EpisodesOutcome(out, True)
     total = sum(b - a for a, b, _ in ranges)
     S, A = art.array("data/state").shape[1], art.array("data/action").shape[1]
     K = art.array("data/prox").shape[1]
@@ -174,4 +167,4 @@ def run_export_dp3(
         w.array("meta/split", np.array([f for _, _, f in ranges], np.uint8))
         w.group_attrs("meta", **{k: art.root["meta"].attrs[k] for k in ("joint_names", "action_names", "region_names")})
         w.attrs(points=req.points, frames=total, episodes=len(ranges))
-    return ExportOutcome(out, False, len(ranges), total)
+    return EpisodesOutcome(out, False, len(ranges), total)
