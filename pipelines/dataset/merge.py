@@ -84,6 +84,12 @@ def _order(arts: list[Artifact]) -> list[tuple[int, int]]:
     return sorted(order, key=lambda ke: source[ke])
 
 
+def _per_episode(arts: list[Artifact], order: list[tuple[int, int]], name: str, dtype: type) -> np.ndarray:
+    """A per-episode meta array of the merge, each input's array read once."""
+    values = [a.read(name) for a in arts]
+    return np.array([values[k][e] for k, e in order], dtype)
+
+
 def run_merge(
     datasets: Sequence[Path], out: Path, force: bool = False, progress: Progress | None = None
 ) -> EpisodesOutcome:
@@ -123,13 +129,9 @@ def run_merge(
                     at += n
             say(f"{name}: {total} frames")
         w.array("meta/episode_ends", ends)
-        w.array(
-            "meta/split", np.array([arts[k].read("meta/split")[e] for k, e in order], np.uint8), values=["train", "val"]
-        )
+        w.array("meta/split", _per_episode(arts, order, "meta/split", np.uint8), values=["train", "val"])
         if all("meta/source_episode" in a.root for a in arts):
-            w.array(
-                "meta/source_episode", np.array([arts[k].read("meta/source_episode")[e] for k, e in order], np.int64)
-            )
+            w.array("meta/source_episode", _per_episode(arts, order, "meta/source_episode", np.int64))
         for name in SAME_META:
             w.array(name, ref.read(name), **ref.array(name).attrs.asdict())
         meta = ref.root["meta"].attrs.asdict()
