@@ -14,7 +14,7 @@ from pdx_cli.common import guarded, say
 from pipelines.errors import PdxError
 from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim
 from pipelines.evaluation.compare import compare, compare_sim
-from pipelines.evaluation.offline import EvalConfig, evaluate_offline
+from pipelines.evaluation.offline import DEFAULT_TAU_RULE, EvalConfig, evaluate_offline
 from pipelines.sim.tasks import TASKS
 
 app = typer.Typer(
@@ -32,9 +32,10 @@ OCCLUSION = typer.Option(
 )
 TAU_DYN = typer.Option(None, help="Fixed dynamics threshold instead of the calibration.")
 TAU_RULE = typer.Option(
-    "ee-1cm",
-    help="How tau_dyn is calibrated: ee-1cm (the seed's: the latent change of a 1 cm end-effector deviation) "
-    "or percentile-object (docs/evaluation.md).",
+    DEFAULT_TAU_RULE,
+    help="How tau_dyn is calibrated: ee-1cm-floor (the seed's ee-1cm, raised to the FDM's 99th-percentile "
+    "clean error when that is larger), ee-1cm (the seed's: the latent change of a 1 cm end-effector "
+    "deviation) or percentile-object (docs/evaluation.md).",
 )
 DREAM = typer.Option(
     True, "--dream/--no-dream", help="--no-dream: never switch to Dream mode (the seed's w/o closed-loop ablation)."

@@ -198,7 +198,8 @@ def test_evaluation_artifact_and_report(evaluated, chain_outputs: Path) -> None:
     for key in ("controller_hz", "action_mse", "phase_accuracy", "tau_dyn"):
         assert isinstance(art.attrs[key], float) and np.isfinite(art.attrs[key]), key
     assert art.attrs["phase_accuracy"] > 0.8 and art.attrs["episodes"] == 1
-    assert art.attrs["tau_dyn_rule"] == "ee-1cm" and art.attrs["tau_dyn"] == art.attrs["tau_dyn_ee_1cm"] > 0
+    a = art.attrs
+    assert a["tau_dyn_rule"] == "ee-1cm-floor" and a["tau_dyn"] == max(a["tau_dyn_ee_1cm"], a["tau_dyn_percentile"]) > 0
     for key in (
         "action_mse_hold",
         "fdm_copy_ratio",

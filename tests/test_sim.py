@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import subprocess
 import sys
@@ -186,7 +187,15 @@ def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:
     h = outcome.headline
     assert h["success_rule"] == "steps" and 0.0 <= h["success_mean"] <= 1.0 and "success_mean_end" in h
     assert [r["dream"] for r in h["occlusion"]] == [False, True]
+    # the default tau rule: the seed's 1 cm end-effector figure, floored at the FDM's clean p99 error
+    assert h["tau_dyn_rule"] == "ee-1cm-floor"
+    assert h["tau_dyn"] == pytest.approx(max(h["tau_dyn_ee_1cm"], h["tau_dyn_percentile"]))
     assert evaluate_sim(sim_chain["policy"], out, cfg).up_to_date
+    # no occlusion episodes: no occlusion rows (this was a NaN in the headline)
+    none = dataclasses.replace(cfg, episodes=1, seeds=[0], occlusion_episodes=0)
+    h = evaluate_sim(sim_chain["policy"], sim_chain["out"] / "eval0.zarr", none).headline
+    occ = open_artifact(sim_chain["out"] / "eval0.zarr", SIM_EVALUATION).array("occlusion/success")
+    assert h["occlusion"] == [] and occ.shape == (0, 2, 0)
 
 
 def test_door_frame_round_trip_and_known_points() -> None:
@@ -391,7 +400,7 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     table = (out / "table" / "table.md").read_text()
     assert "proxidex + state + geometry" in table and "lowdim + state + geometry" in table
     assert open_artifact(out / "lowdim.zarr").attrs["variant"] == "lowdim"
-    assert open_artifact(out / "table" / "proxidex.zarr", SIM_EVALUATION).attrs["tau_dyn_rule"] == "ee-1cm"
+    assert open_artifact(out / "table" / "proxidex.zarr", SIM_EVALUATION).attrs["tau_dyn_rule"] == "ee-1cm-floor"
     again = cli("run", str(file), "--out", str(out))
     assert again.exit_code == 0 and again.output.count("up to date") >= 5
     bad = tmp_path / "bad.toml"

@@ -41,7 +41,13 @@ from pipelines.artifacts import (
 from pipelines.dataset.interaction import Scene, compute_frames, phase_label, scene_of_dataset
 from pipelines.errors import PdxError, input_error
 from pipelines.evaluation.controller import DREAM, DreamController
-from pipelines.evaluation.offline import EvalConfig, TauCalibration, calibrate_tau_dyn, evaluation_label
+from pipelines.evaluation.offline import (
+    DEFAULT_TAU_RULE,
+    EvalConfig,
+    TauCalibration,
+    calibrate_tau_dyn,
+    evaluation_label,
+)
 from pipelines.learning.data import FrameStore, split_episodes
 from pipelines.learning.model_io import check_stage1_fits, load_policy
 from pipelines.learning.sampler import episode_bounds
@@ -64,7 +70,7 @@ class SimEvalConfig:
     occlusion_episodes: int | None = None  # default: all of the first seed's episodes
     dream: bool = True
     tau_dyn: float | None = None
-    tau_rule: str = "ee-1cm"  # as pdx eval's (docs/evaluation.md)
+    tau_rule: str = DEFAULT_TAU_RULE  # as pdx eval's (docs/evaluation.md)
     frames: int = 2  # rollouts drawn as frame strips (needs rendering); 0: none
     threads: int = 1  # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
 
@@ -72,6 +78,8 @@ class SimEvalConfig:
         spec = task_spec(self.task)
         if self.threads < 1:
             raise PdxError(f"--threads must be 1 or more, got {self.threads}")
+        if self.occlusion_episodes is not None and self.occlusion_episodes < 0:
+            raise PdxError(f"--occlusion-episodes must be 0 or more, got {self.occlusion_episodes}")
         if self.episodes < 1 or not self.seeds:
             raise PdxError("--episodes must be 1 or more and --seeds must name at least one seed")
         if self.success not in SUCCESS_RULES:
@@ -276,9 +284,10 @@ def evaluate_sim(
         wall = time.perf_counter() - start
         # --- occlusion in the loop, first seed's episodes
         n_occ = E if cfg.occlusion_episodes is None else min(E, cfg.occlusion_episodes)
-        occ = np.zeros((len(cfg.occlusion_s), 2, n_occ), bool)
+        windows = cfg.occlusion_s if n_occ else []  # --occlusion-episodes 0: no occlusion rows
+        occ = np.zeros((len(windows), 2, n_occ), bool)
         occ_rows = []
-        for di, d in enumerate(cfg.occlusion_s):
+        for di, d in enumerate(windows):
             frames = round(d / robot.dt)
             for mi, dream in enumerate((False, True)):
                 ctrl = DreamController(policy, tau, dream=dream, seed=cfg.seeds[0])

@@ -55,6 +55,11 @@ from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_p
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
 
+# how tau_dyn is calibrated (calibrate_tau_dyn; docs/evaluation.md): the end-effector rules need the hand model
+EE_TAU_RULES = ("ee-1cm-floor", "ee-1cm")
+TAU_RULES = (*EE_TAU_RULES, "percentile-object")
+DEFAULT_TAU_RULE = "ee-1cm-floor"
+
 Progress = Callable[[str], None]
 
 
@@ -65,7 +70,7 @@ class EvalConfig:
     occlusion_mode: str = "freeze"  # freeze: object points keep their last seen pose; remove: NaN, invalid
     recovery_s: float = 1.0  # window after an occlusion in which recovery is measured
     deviation_threshold: float = 0.05  # action deviation (robot units, L2 over joints) that counts as "off"
-    tau_rule: str = "ee-1cm"  # how tau_dyn is calibrated (TAU_RULES; docs/evaluation.md)
+    tau_rule: str = DEFAULT_TAU_RULE  # how tau_dyn is calibrated (TAU_RULES; docs/evaluation.md)
     tau_percentile: float = 99.0  # percentile of clean e^dyn (rule "percentile-object")
     tau_shift_m: float = 0.01  # the deviation the 1 cm rules apply, metres
     tau_dyn: float | None = None  # fixed threshold instead of the calibration
@@ -215,7 +220,6 @@ def _tau_from_shift(
         return torch.linalg.vector_norm(policy.encode(m, s) - policy.encode(c, s), dim=-1).numpy()
 
 
-TAU_RULES = ("ee-1cm", "percentile-object")
 EE_FRAMES = 64  # frames per episode the end-effector rule perturbs (evenly spaced)
 
 
@@ -266,6 +270,9 @@ def calibrate_tau_dyn(
 ) -> TauCalibration:
     """tau_dyn from episodes' frames (``point_cloud``, ``state``, ``action``, ``valid``) by ``cfg.tau_rule``:
 
+    - ``ee-1cm-floor`` (the default): the seed's ``ee-1cm`` threshold, raised to the ``cfg.tau_percentile``
+      percentile of clean e^dyn when the FDM's own clean error is larger, so that Dream mode does not
+      replace clean observations;
     - ``ee-1cm`` (the seed's): the latent discrepancy of a ``cfg.tau_shift_m`` end-effector deviation,
       the hand moved through the kinematics of ``scene`` (the dataset's hand model), median over frames;
     - ``percentile-object``: max of the ``cfg.tau_percentile`` percentile of clean e^dyn (Dream off) and
@@ -295,10 +302,13 @@ def calibrate_tau_dyn(
     ee = float(np.median(ee_all)) if len(ee_all) else float("nan")
     if cfg.tau_dyn is not None:
         return TauCalibration(float(cfg.tau_dyn), "fixed", pct, obj, ee)
-    if cfg.tau_rule == "ee-1cm":
+    if cfg.tau_rule in EE_TAU_RULES:
         if scene is None:
-            raise PdxError("tau rule ee-1cm needs the dataset's hand model (or choose --tau-rule percentile-object)")
-        return TauCalibration(ee, "ee-1cm", pct, obj, ee)
+            raise PdxError(
+                f"tau rule {cfg.tau_rule} needs the dataset's hand model (or choose --tau-rule percentile-object)"
+            )
+        tau = ee if cfg.tau_rule == "ee-1cm" else float(np.nanmax([ee, pct]))
+        return TauCalibration(tau, cfg.tau_rule, pct, obj, ee)
     return TauCalibration(float(np.nanmax([pct, obj])), "percentile-object", pct, obj, ee)
 
 
@@ -385,7 +395,7 @@ def evaluate_offline(
         data[int(e)] = f
     scene = (
         scene_of_dataset(art)
-        if cfg.tau_rule == "ee-1cm" and cfg.tau_dyn is None and policy.variant.pretrained
+        if cfg.tau_rule in EE_TAU_RULES and cfg.tau_dyn is None and policy.variant.pretrained
         else None
     )
     cal = calibrate_tau_dyn(policy, data, point_part, cfg, say, scene)
