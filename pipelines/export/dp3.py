@@ -45,12 +45,11 @@ IMG_SHAPE = (1, 1, 3)
 
 
 @dataclass(frozen=True)
-class Dp3ExportRequest:
-    """What to export, declared once (:mod:`pipelines.step_params`)."""
+class Dp3Options:
+    """The options of ``--format dp3``, declared once (:mod:`pipelines.step_params`)."""
 
-    dataset: Path = param(help="The dataset artifact (from pdx build-dataset).", flag="", recipe=False)
-    points: int = param(512, help="Points per cloud, by farthest-point sampling (DP3's configs: 512 or 1024).")
-    split: str = param("all", help="Episodes to export: all, train or val (DP3 draws its own validation split).")
+    points: int = param(512, help="dp3: points per cloud, by farthest-point sampling (DP3's configs: 512 or 1024).")
+    split: str = param("all", help="dp3: episodes to export, all, train or val (DP3 draws its own validation split).")
 
     def check(self) -> None:
         if self.points < 1:
@@ -118,15 +117,15 @@ def _episodes(art: Artifact, split: str) -> list[tuple[int, int, int]]:
 
 
 def run_export_dp3(
-    req: Dp3ExportRequest, out: Path, force: bool = False, progress: Progress | None = None
+    dataset: Path, req: Dp3Options, out: Path, force: bool = False, progress: Progress | None = None
 ) -> EpisodesOutcome:
-    """Write the DP3 export of ``req.dataset`` to ``out`` (zarr 2); nothing when it is up to date."""
+    """Write the DP3 export of ``dataset`` to ``out`` (zarr 2); nothing when it is up to date."""
     req.check()
     say = progress or (lambda _m: None)
-    art = open_artifact(req.dataset, DATASET)
+    art = open_artifact(dataset, DATASET)
     ranges = _episodes(art, req.split)
     if not ranges:
-        raise PdxError(f"{req.dataset}: no '{req.split}' episodes to export")
+        raise PdxError(f"{dataset}: no '{req.split}' episodes to export")
     plan = plan_output(out, DP3_EXPORT, req.params(), [artifact_input("dataset", art)], force)
     if plan.up_to_date:
         return EpisodesOutcome(out, True)
