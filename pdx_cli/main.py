@@ -21,7 +21,8 @@ app = typer.Typer(
         "  pdx train stage2 dataset.zarr --stage1 stage1.zarr --preset tiny -o policy.zarr\n\n"
         "  pdx eval offline policy.zarr dataset.zarr -o eval.zarr\n\n"
         "  pdx sim record relocate -n 30 -o relocate.zarr\n\n"
-        "  pdx export dataset.zarr --format dp3 -o dp3.zarr\n\n"
+        "  pdx export dataset.zarr --format dp3 -o dp3.zarr\n"
+        "  pdx export dataset.zarr --format lerobot -o lerobot_folder\n\n"
         "  pdx inspect object.zarr --json"
     ),
     no_args_is_help=True,

@@ -10,6 +10,7 @@ from pdx_cli.common import guarded, say, steps_bar
 from pipelines.learning.config import parse_sets, resolve_config
 from pipelines.learning.stage1 import stage1_preset
 from pipelines.learning.stage2 import VARIANTS, stage2_preset
+from pipelines.learning.tracking import Tracking
 from pipelines.learning.train_stage1 import train_stage1
 from pipelines.learning.train_stage2 import train_stage2
 from pipelines.learning.training import TrainOutcome
@@ -23,9 +24,11 @@ MAX_STEPS = typer.Option(None, help="Stop after this many optimiser steps.")
 DEVICE = typer.Option("auto", help="auto, cpu or cuda.")
 RESUME = typer.Option(False, "--resume", help="Continue from OUTPUT.ckpt.")
 CHECKPOINT_EVERY = typer.Option(5, help="Epochs between checkpoints (OUTPUT.ckpt).")
-TENSORBOARD = typer.Option(
-    None, help="Also log the epoch losses for TensorBoard in this folder (pip install tensorboard)."
+TENSORBOARD = typer.Option(None, help="Also log the losses for TensorBoard in this folder (pip install tensorboard).")
+WANDB = typer.Option(
+    None, "--wandb", help="Also log the losses to this Weights & Biases project (pip install 'pdx\\[wandb]')."
 )
+LOG_EVERY = typer.Option(50, help="Optimiser steps per logged training-loss point (TensorBoard, wandb).")
 FORCE = typer.Option(False, "--force", help="Replace an existing output.")
 
 
@@ -67,6 +70,8 @@ def stage1(
     resume: bool = RESUME,
     checkpoint_every: int = CHECKPOINT_EVERY,
     tensorboard: Path | None = TENSORBOARD,
+    wandb: str | None = WANDB,
+    log_every: int = LOG_EVERY,
     force: bool = FORCE,
 ) -> None:
     """Train stage 1 (proximity VAE, observation encoder, FDM, IDM, phase head) on a dataset.
@@ -76,6 +81,8 @@ def stage1(
       pdx train stage1 runs/sample/dataset.zarr --preset tiny -o runs/sample/stage1.zarr
 
       pdx train stage1 dataset.zarr --set fdm.hidden=128 --set optim.batch_size=32 --epochs 50 -o stage1.zarr
+
+      WANDB_MODE=offline pdx train stage1 dataset.zarr --wandb pdx-runs --tensorboard tb --log-every 20 -o stage1.zarr
 
       torchrun --nproc_per_node 2 -m pdx_cli train stage1 dataset.zarr -o stage1.zarr
     """
@@ -91,7 +98,7 @@ def stage1(
             checkpoint_every=checkpoint_every,
             progress=say,
             step_progress=steps_bar,
-            tensorboard=tensorboard,
+            tracking=Tracking(tensorboard, wandb, log_every),
         ),
         output,
     )
@@ -113,6 +120,8 @@ def stage2(
     resume: bool = RESUME,
     checkpoint_every: int = CHECKPOINT_EVERY,
     tensorboard: Path | None = TENSORBOARD,
+    wandb: str | None = WANDB,
+    log_every: int = LOG_EVERY,
     force: bool = FORCE,
 ) -> None:
     """Train the stage-2 proximity diffusion policy (or one of its baselines) on a dataset.
@@ -142,7 +151,7 @@ def stage2(
             checkpoint_every=checkpoint_every,
             progress=say,
             step_progress=steps_bar,
-            tensorboard=tensorboard,
+            tracking=Tracking(tensorboard, wandb, log_every),
         ),
         output,
     )

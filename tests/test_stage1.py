@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +15,7 @@ from pipelines.artifacts import open_artifact
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.model_io import load_stage1
 from pipelines.learning.stage1 import stage1_preset
+from pipelines.learning.tracking import Tracking
 from pipelines.learning.train_stage1 import train_stage1
 
 
@@ -194,6 +196,12 @@ def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> N
         "at step",
     )
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "n.zarr").exists()
+    base = ("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "-o", str(tmp_path / "x.zarr"))
+    _one_line_error(cli(*base, "--log-every", "0", "--tensorboard", str(tmp_path / "tb")), "--log-every")
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setitem(sys.modules, "wandb", None)  # the extra not installed
+        _one_line_error(cli(*base, "--wandb", "proj"), "--wandb", "pip install 'pdx[wandb]'")
+    assert not (tmp_path / "x.zarr").exists()
 
 
 def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None:
@@ -274,7 +282,9 @@ def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_
     assert calls and calls[-1][2] == calls[-1][3] and "forward" in calls[-1][4]
 
 
-def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: Path, tmp_path: Path) -> None:
+def test_tiny_model_overfits_a_small_batch_and_logs_its_scalars(
+    chain_outputs: Path, tmp_path: Path, monkeypatch
+) -> None:
     from pipelines.learning.stage1 import Stage1Model, joint_step_loss
     from pipelines.learning.training import fit_dataset_normalizer
 
@@ -305,8 +315,27 @@ def test_tiny_model_overfits_a_small_batch_and_logs_tensorboard(chain_outputs: P
         opt.step()
     assert parts["traj"] < 0.05 * first["traj"] and parts["phase_acc"] == 1.0
     assert parts["inverse"] < 0.2 * first["inverse"]
+    # the scalars: every 3 optimiser steps (train_step/*) and per epoch, to TensorBoard and wandb (offline)
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    monkeypatch.setenv("WANDB_DIR", str(tmp_path))
+    monkeypatch.setenv("WANDB_SILENT", "true")
     tb = tmp_path / "tb"
-    train_stage1(
-        chain_outputs / "dataset.zarr", tmp_path / "t.zarr", _tiny(epochs=2, vae_epochs=1), "cpu", tensorboard=tb
+    out = train_stage1(
+        chain_outputs / "dataset.zarr",
+        tmp_path / "t.zarr",
+        _tiny(epochs=2, vae_epochs=1),
+        "cpu",
+        tracking=Tracking(tensorboard=tb, wandb="pdx-test", every=3),
     )
-    assert any(p.name.startswith("events.out.tfevents") for p in tb.iterdir())
+    events = EventAccumulator(str(tb))
+    events.Reload()
+    vae_end, steps = (int(r["step"]) for r in out.metrics)  # one VAE epoch, then one joint epoch
+    # a point every 3 steps, each part's from the steps that had it (the VAE's last ones may end in a joint point)
+    assert [e.step for e in events.Scalars("train_step/vae")] == list(range(3, vae_end + 3, 3))
+    assert [e.step for e in events.Scalars("train_step/forward")] == [s for s in range(3, steps + 1, 3) if s > vae_end]
+    assert [e.step for e in events.Scalars("val/forward")] == [steps]
+    assert events.Scalars("train/forward")[-1].value == pytest.approx(out.metrics[-1]["train_forward"], rel=1e-5)
+    runs = list((tmp_path / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert len(runs) == 1 and runs[0].stat().st_size > 0

@@ -31,6 +31,7 @@ from pipelines.learning.config import flatten
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.model_io import dataset_names, load_weights
 from pipelines.learning.stage1 import Stage1Config, Stage1Model, joint_step_loss, vae_step_loss
+from pipelines.learning.tracking import Tracker, Tracking
 from pipelines.learning.training import (
     Progress,
     StepProgress,
@@ -42,9 +43,7 @@ from pipelines.learning.training import (
     init_distributed,
     load_checkpoint,
     loader,
-    log_epoch,
     pick_device,
-    tensorboard_writer,
     to_device,
     wrap_distributed,
     write_weights_and_metrics,
@@ -61,13 +60,13 @@ def train_stage1(
     checkpoint_every: int = 5,
     progress: Progress | None = None,
     step_progress: StepProgress | None = None,
-    tensorboard: Path | None = None,
+    tracking: Tracking | None = None,
 ) -> TrainOutcome:
     """Train stage 1 on a dataset artifact and write a ``stage1-model`` artifact.
 
     ``step_progress(epoch, epochs, step_in_epoch, steps_per_epoch, running_losses)`` is called
     after every optimiser step on rank 0 (a progress bar); ``progress`` gets one line per epoch.
-    ``tensorboard``: a folder for TensorBoard event files (needs the ``tensorboard`` package)."""
+    ``tracking``: where the scalars go besides ``OUT.metrics.csv`` (:mod:`pipelines.learning.tracking`)."""
     say = progress or (lambda _m: None)
     art = open_artifact(dataset, None)
     if art.meta.kind != "dataset":
@@ -126,7 +125,7 @@ def train_stage1(
             }
             replace_atomic(ckpt, lambda tmp: torch.save(state, tmp))
 
-    writer = tensorboard_writer(tensorboard) if tensorboard is not None and dist_info.main else None
+    tracker = Tracker(tracking, out.name, flatten(cfg), dist_info.main)
     started, seen = time.perf_counter(), 0
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -156,6 +155,7 @@ def train_stage1(
                 count += 1
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + v
+                tracker.step(step, parts)
                 if step_progress is not None and dist_info.main:
                     step_progress(epoch, cfg.optim.epochs, count, epoch_steps, {k: v / count for k, v in sums.items()})
                 if cfg.optim.max_steps and step >= cfg.optim.max_steps:
@@ -166,7 +166,7 @@ def train_stage1(
                 row.update({f"val_{k}": v for k, v in validate(model, val, device, in_vae).items()})
                 say(epoch_line(epoch, cfg.optim.epochs, "vae" if in_vae else "joint", row))
             metrics.append(row)
-            log_epoch(writer, row, epoch)
+            tracker.epoch(row, step)
             epoch += 1
             if checkpoint_every and epoch % checkpoint_every == 0:
                 save_checkpoint()
@@ -176,7 +176,7 @@ def train_stage1(
     return finish_run(
         out,
         metrics,
-        writer,
+        tracker,
         seen / max(1e-9, time.perf_counter() - started),
         dist_info,
         save_checkpoint,

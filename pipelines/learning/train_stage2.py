@@ -38,6 +38,7 @@ from pipelines.learning.latents import frame_latents, rollout_proximity
 from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_stage1, load_weights
 from pipelines.learning.sampler import make_windows
 from pipelines.learning.stage2 import Stage2Config, Stage2Policy, variant
+from pipelines.learning.tracking import Tracker, Tracking
 from pipelines.learning.training import (
     Progress,
     RunningMeans,
@@ -51,9 +52,7 @@ from pipelines.learning.training import (
     init_distributed,
     load_checkpoint,
     loader,
-    log_epoch,
     pick_device,
-    tensorboard_writer,
     to_device,
     warmup_cosine,
     wrap_distributed,
@@ -147,9 +146,10 @@ def train_stage2(
     checkpoint_every: int = 5,
     progress: Progress | None = None,
     step_progress: StepProgress | None = None,
-    tensorboard: Path | None = None,
+    tracking: Tracking | None = None,
 ) -> TrainOutcome:
-    """Train the stage-2 policy of ``cfg.policy.variant`` on a dataset and write a ``policy`` artifact."""
+    """Train the stage-2 policy of ``cfg.policy.variant`` on a dataset and write a ``policy`` artifact;
+    ``tracking``: where the scalars go besides ``OUT.metrics.csv`` (:mod:`pipelines.learning.tracking`)."""
     say = progress or (lambda _m: None)
     var = variant(cfg.policy.variant)
     if not var.point_encoder:  # lowdim: its only conditions
@@ -242,7 +242,7 @@ def train_stage2(
             state = checkpoint_state()
             replace_atomic(ckpt, lambda tmp: torch.save(state, tmp))
 
-    writer = tensorboard_writer(tensorboard) if tensorboard is not None and dist_info.main else None
+    tracker = Tracker(tracking, out.name, flatten(cfg), dist_info.main)
     started, seen = time.perf_counter(), 0
     out.parent.mkdir(parents=True, exist_ok=True)
     try:
@@ -263,7 +263,9 @@ def train_stage2(
                 ema.update(policy)
                 step += 1
                 seen += len(batch["action"])
-                means.add({k: float(v.detach()) for k, v in parts.items()})
+                values = {k: float(v.detach()) for k, v in parts.items()}
+                means.add(values)
+                tracker.step(step, values)
                 if step_progress is not None and dist_info.main:
                     step_progress(epoch, cfg.optim.epochs, means.count, steps_per_epoch, means.means())
                 if cfg.optim.max_steps and step >= cfg.optim.max_steps:
@@ -283,7 +285,7 @@ def train_stage2(
                 row.update({f"val_{k}": v for k, v in validate(ema.model, val, latents, device).items()})
                 say(epoch_line(epoch, cfg.optim.epochs, cfg.policy.variant, row))
             metrics.append(row)
-            log_epoch(writer, row, epoch)
+            tracker.epoch(row, step)
             epoch += 1
             if dist_info.main:
                 top.offer(row["val_loss"], epoch - 1, checkpoint_state)
@@ -296,7 +298,7 @@ def train_stage2(
     return finish_run(
         out,
         metrics,
-        writer,
+        tracker,
         seen / max(1e-9, time.perf_counter() - started),
         dist_info,
         save_checkpoint,

@@ -23,6 +23,7 @@ from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
 from pipelines.learning.data import FrameStore
 from pipelines.learning.normalizer import Normalizer, StreamingStats
+from pipelines.learning.tracking import Tracker
 
 Progress = Callable[[str], None]
 StepProgress = Callable[[int, int, int, int, dict[str, float]], None]
@@ -41,16 +42,15 @@ class TrainOutcome:
 def finish_run(
     out: Path,
     metrics: list[dict[str, float]],
-    writer,
+    tracker: Tracker,
     samples_per_s: float,
     d: Distributed,
     save_checkpoint: Callable[[], None],
     write_artifact: Callable[[], None],
 ) -> TrainOutcome:
-    """End of a training run: close the TensorBoard writer, write the last checkpoint, and on rank 0 the
+    """End of a training run: close the tracker, write the last checkpoint, and on rank 0 the
     artifact and ``OUT.metrics.csv``; all ranks meet before returning. ``samples_per_s``: this rank's."""
-    if writer is not None:
-        writer.close()
+    tracker.close()
     save_checkpoint()
     if d.main:
         write_artifact()
@@ -202,24 +202,6 @@ def check_finite(loss: torch.Tensor, step: int, epoch: int, ckpt: Path) -> None:
             f"loss is {loss.item()} at step {step} (epoch {epoch}); training stopped, the "
             f"last good checkpoint is {ckpt if ckpt.exists() else 'not written yet'}"
         )
-
-
-def tensorboard_writer(folder: Path):
-    try:
-        from torch.utils.tensorboard import SummaryWriter
-    except ImportError:
-        raise PdxError("--tensorboard needs the tensorboard package: pip install tensorboard") from None
-    return SummaryWriter(str(folder))
-
-
-def log_epoch(writer, row: dict[str, float], epoch: int) -> None:
-    """Every ``train_*``/``val_*``/``sched_*`` value of an epoch's row as a TensorBoard scalar."""
-    if writer is None:
-        return
-    for k, v in row.items():
-        if k.startswith(("train_", "val_", "sched_")):
-            writer.add_scalar(k.replace("_", "/", 1), v, epoch)
-    writer.flush()
 
 
 def epoch_line(epoch: int, epochs: int, label: str, row: dict[str, float]) -> str:
