@@ -65,22 +65,42 @@ def label(
 
 @guarded
 def viz(
-    dataset: Path = typer.Argument(..., help="Dataset artifact."),
-    episode: int = typer.Option(0, "--episode", help="Episode index."),
+    source: Path = typer.Argument(..., help="Dataset artifact (with --rerun/--spawn also an evaluation artifact)."),
+    episode: int | None = typer.Option(
+        None, "--episode", help="Episode index. [default: 0 for the PNGs; every episode with --rerun/--spawn]"
+    ),
     frame: int | None = typer.Option(
         None, "--frame", help="Frame within the episode (default: the frame of highest palm proximity)."
     ),
     out: Path = typer.Option(Path("viz"), "--out", help="Folder for the PNGs and the PLY."),
+    rerun: Path | None = typer.Option(
+        None, "--rerun", help="Write the episodes' time lines as a rerun recording (.rrd) instead (pdx[viz])."
+    ),
+    spawn: bool = typer.Option(False, "--spawn", help="Show the time lines in a live rerun viewer (pdx[viz])."),
 ) -> None:
-    """Draw a frame's interaction cloud (hand coloured by proximity) and the episode's proximity over time.
+    """Draw a frame's interaction cloud (hand coloured by proximity) and the episode's proximity over time;
+    with --rerun or --spawn, every frame of the episodes as a rerun time line.
 
-    Example:
+    Examples:
 
       pdx viz runs/sample/dataset.zarr --episode 0 --out runs/sample/viz
+
+      pdx viz runs/sample/dataset.zarr --rerun runs/sample/dataset.rrd
+
+      pdx viz runs/sample/eval.zarr --rerun runs/sample/eval.rrd
+
+      pdx viz dataset.zarr --episode 3 --spawn
     """
+    if rerun is not None or spawn:
+        from pipelines.rerun_recording import record
+
+        outcome = record(source, rerun, None if episode is None else [episode], spawn, progress=say)
+        where = f" -> {outcome.path}" if outcome.path is not None else " (live viewer)"
+        say(f"{len(outcome.episodes)} episodes, {outcome.frames} frames{where}")
+        return
     from pipelines.viz import visualise
 
-    for path in visualise(dataset, episode, frame, out):
+    for path in visualise(source, 0 if episode is None else episode, frame, out):
         say(f"wrote {path}")
 
 

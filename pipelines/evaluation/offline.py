@@ -88,6 +88,7 @@ class EpisodeRun:
     e_dyn: np.ndarray  # (L,)
     dream: np.ndarray  # (L,) bool
     p_int: np.ndarray  # (L,)
+    gate: np.ndarray  # (L,) g(p^int), the weight of the proximity tokens
     attention_prox: np.ndarray  # (L,) share of cross-attention on proximity tokens (NaN when not planned)
     plans: list[tuple[int, np.ndarray]]  # (frame, chunk (T_a, A))
     timings: dict[str, list[float]]
@@ -102,12 +103,14 @@ def _run(controller: DreamController, clouds: np.ndarray, states: np.ndarray, ex
         np.zeros(L, bool),
         np.full(L, np.nan),
         np.full(L, np.nan),
+        np.full(L, np.nan),
         [],
         {},
     )
     for t in range(L):
         s = controller.step(clouds[t], states[t], executed=expert[t - 1] if t else None)
         rec.actions[t], rec.e_dyn[t], rec.dream[t], rec.p_int[t] = s.action, s.e_dyn, s.mode == DREAM, s.p_int
+        rec.gate[t] = s.gate
         if s.plan is not None:
             rec.plans.append((t, s.plan))
             if s.attention_prox is not None:
@@ -564,6 +567,7 @@ def evaluate_offline(
         w.array("frames/e_dyn", all_e.astype(np.float32))
         w.array("frames/mode", all_dream.astype(np.int8))
         w.array("frames/p_int", np.concatenate([r.p_int for r in clean.values()]).astype(np.float32))
+        w.array("frames/gate", np.concatenate([r.gate for r in clean.values()]).astype(np.float32))
         w.array("frames/attention_prox", np.concatenate([r.attention_prox for r in clean.values()]).astype(np.float32))
         w.array("frames/index", frames.astype(np.int64))
         owner = np.concatenate([np.full(bounds[e][1] - bounds[e][0], e) for e in data])
