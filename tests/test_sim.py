@@ -400,6 +400,9 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     table = (out / "table" / "table.md").read_text()
     assert "proxidex + state + geometry" in table and "lowdim + state + geometry" in table
     assert open_artifact(out / "lowdim.zarr").attrs["variant"] == "lowdim"
+    # without an FDM Dream mode never starts: the Dream-on occlusion row is the Dream-off one, not run twice
+    rows = open_artifact(out / "table" / "lowdim.zarr", SIM_EVALUATION).attrs["occlusion"]
+    assert [r["dream"] for r in rows] == [False, True] and rows[0]["success"] == rows[1]["success"]
     assert open_artifact(out / "table" / "proxidex.zarr", SIM_EVALUATION).attrs["tau_dyn_rule"] == "ee-1cm-floor"
     again = cli("run", str(file), "--out", str(out))
     assert again.exit_code == 0 and again.output.count("up to date") >= 5

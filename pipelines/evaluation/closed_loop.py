@@ -290,6 +290,12 @@ def evaluate_sim(
         for di, d in enumerate(windows):
             frames = round(d / robot.dt)
             for mi, dream in enumerate((False, True)):
+                if dream and not np.isfinite(tau):
+                    # no FDM (tau infinite): Dream mode never starts, so the Dream-on pass would be the
+                    # Dream-off pass again, rollout for rollout (same seeds): its result is reused
+                    occ[di, 1] = occ[di, 0]
+                    occ_rows.append({**occ_rows[-1], "dream": True})
+                    continue
                 ctrl = DreamController(policy, tau, dream=dream, seed=cfg.seeds[0])
                 inside = []
                 for k in range(n_occ):
