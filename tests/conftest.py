@@ -32,9 +32,6 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # one thread per worker (and for the pdx processes the tests start): the workers share the cores
     os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
-    # the README chain (the controller's background thread, below) is the suite's critical path: the
-    # workers yield the cores to it, so that the tests that need it do not wait for it at the end
-    os.nice(10)
 
 
 def write_view_files(

@@ -310,7 +310,8 @@ def calibrate_tau_dyn(
             raise PdxError(
                 f"tau rule {cfg.tau_rule} needs the dataset's hand model (or choose --tau-rule percentile-object)"
             )
-        tau = ee if cfg.tau_rule == "ee-1cm" else float(np.nanmax([ee, pct]))
+        floor = cfg.tau_rule == "ee-1cm-floor" and np.isfinite(pct)  # no finite clean e^dyn: no floor
+        tau = float(max(ee, pct)) if floor else ee
         return TauCalibration(tau, cfg.tau_rule, pct, obj, ee)
     return TauCalibration(float(np.nanmax([pct, obj])), "percentile-object", pct, obj, ee)
 

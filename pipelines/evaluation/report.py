@@ -69,7 +69,8 @@ def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> li
             if np.isfinite(tau):
                 ax.axhline(tau, color="tab:red", lw=0.8, ls="--", label=f"tau_dyn {tau:.3g}")
             ax.set(ylabel="e_dyn (latent units)", title=f"episode {first_ep}, {title}")
-            ax.legend(fontsize=7, loc="upper right")
+            if ax.get_legend_handles_labels()[0]:  # an empty panel (no occlusion example, no tau) has none
+                ax.legend(fontsize=7, loc="upper right")
         axes[1].set_xlabel("time (s)")
         fig.savefig(path, dpi=110, format="png")
         plt.close(fig)
