@@ -235,7 +235,7 @@ def run_export_lerobot(
     )
     row_bytes = sum(4 * int(np.prod(f.shape)) for f in features) + 36
 
-    def write(tmp: Path) -> int:
+    def write(tmp: Path) -> None:
         (tmp / "meta").mkdir(parents=True)
         totals = {f.key: StreamingStats(3 if len(f.shape) == 2 else int(np.prod(f.shape))) for f in features}
         episode_rows: dict[str, list] = {}
@@ -308,14 +308,7 @@ def run_export_lerobot(
             "goal_names": list(art.root["meta"].attrs.get("goal_names", [])),
         }
         (tmp / PDX_META).write_text(json.dumps(pdx, indent=2))
-        return at
-
-    frames = 0
-
-    def build(tmp: Path) -> None:
-        nonlocal frames
-        frames = write(tmp)
 
     out.parent.mkdir(parents=True, exist_ok=True)
-    replace_atomic(out, build)  # a previous pdx export is replaced only once the new one is complete
-    return EpisodesOutcome(out, False, len(ranges), frames)
+    replace_atomic(out, write)  # a previous pdx export is replaced only once the new one is complete
+    return EpisodesOutcome(out, False, len(ranges), sum(b - a for a, b, _ in ranges))
