@@ -223,6 +223,9 @@ def compare_command(
     occlusion_episodes: int | None = OCCLUSION_EPISODES,
     frames: int = FRAMES,
     threads: int = THREADS,
+    workers: int = typer.Option(
+        1, help="Sim: policies evaluated at once, one process each (--threads torch threads each); same table."
+    ),
     force: bool = FORCE,
 ) -> None:
     """Several policies in one table (table.md, .csv, .png): offline, or with --task in the loop of a task.
@@ -231,13 +234,13 @@ def compare_command(
 
       pdx eval compare runs/a/policy.zarr runs/b/policy.zarr -o runs/table --occlusion 1
 
-      pdx eval compare runs/sim/relocate-*.zarr --task relocate -o runs/sim/table
+      pdx eval compare runs/sim/relocate-*.zarr --task relocate --workers 2 -o runs/sim/table
     """
     if task is not None:
         cfg = sim_config(
             task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads
         )
-        rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say)
+        rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say, workers=workers)
     else:
         cfg_offline = offline_config(split, occlusion, occlusion_mode, tau_dyn, tau_rule, arm_joints, seed, dream)
         rows, files = compare(list(policies), dataset, output, cfg_offline, force=force, progress=say)

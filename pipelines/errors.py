@@ -22,3 +22,6 @@ class StaleArtifact(PdxError):
     def __init__(self, path: object, reason: str) -> None:
         super().__init__(f"{path}: output exists and is stale ({reason}); use --force to replace it")
         self.path, self.reason = path, reason
+
+    def __reduce__(self) -> tuple[type, tuple[object, str]]:  # raised in a worker process, re-raised here
+        return (StaleArtifact, (self.path, self.reason))

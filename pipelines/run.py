@@ -222,6 +222,7 @@ _COMPARE_SIM_KEYS = {
     "tau_rule",
     "frames",
     "threads",
+    "workers",
 }
 
 
@@ -255,6 +256,7 @@ def _compare_sim(
         cfg,
         force=force,
         progress=progress,
+        workers=int(table.get("workers", 1)),
     )
     return StepResult("compare-sim", folder, False, tuple(files))
 

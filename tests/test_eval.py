@@ -156,6 +156,9 @@ def test_two_controllers_do_not_interfere(policy, frames) -> None:
     a.reset()
     first = a.step(clouds[0], states[0])
     assert first.plan is not None and np.array_equal(first.action, solo[0])  # reset: same start again
+    # per episode: its own noise (another first chunk), and the same noise when the episode runs again
+    episode = [a.reset(episode=e) or a.step(clouds[0], states[0]).action for e in (100000, 100001, 100000)]
+    assert not np.allclose(episode[0], episode[1]) and np.array_equal(episode[0], episode[2])
 
 
 @pytest.fixture(scope="module")

@@ -330,8 +330,18 @@ def test_compare_table_and_frame_strips(sim_chain: dict[str, Path], tmp_path: Pa
     twin = tmp_path / "twin.zarr"
     shutil.copytree(sim_chain["policy"], twin)
     cfg = SimEvalConfig(task="relocate", episodes=1, seeds=[0, 1], occlusion_s=[0.25], frames=1)
-    rows, files = compare_sim([sim_chain["policy"], twin], tmp_path / "table", cfg)
+    lines: list[str] = []
+    # two worker processes: each evaluation is the one a single process makes (the twins agree frame for frame)
+    rows, files = compare_sim([sim_chain["policy"], twin], tmp_path / "table", cfg, progress=lines.append, workers=2)
     assert len(rows) == 1 and rows[0]["artifacts"] == 2 and rows[0]["variant"] == "proxidex"
+    a, b = (open_artifact(tmp_path / "table" / f"{n}.zarr") for n in (sim_chain["policy"].name[:-5], "twin"))
+    for key in ("success_per_seed", "goal_steps_mean", "dream_fraction", "occlusion"):
+        assert a.attrs[key] == b.attrs[key], key
+    assert any(line.startswith("twin: seed 1:") for line in lines), lines  # the workers' progress, by policy
+    with pytest.raises(PdxError, match="dataset.zarr"):  # a worker's error reaches the caller
+        compare_sim([sim_chain["dataset"], twin], tmp_path / "bad", cfg, workers=2)
+    with pytest.raises(PdxError, match="--workers must be 1 or more"):
+        compare_sim([twin], tmp_path / "bad", cfg, workers=0)
     table = (tmp_path / "table" / "table.md").read_text()
     assert "| proxidex | 2 |" in table and "success" in table.splitlines()[0]
     assert files[1].suffix == ".png" and files[1].stat().st_size > 1000

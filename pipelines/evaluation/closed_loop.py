@@ -166,7 +166,7 @@ def sim_rollout(
     """One closed-loop episode from ``robot.reset(seed)``; with ``occlusion_frames`` the object points freeze
     for that many frames from contact onset."""
     obs = robot.reset(seed)
-    controller.reset()
+    controller.reset(episode=seed)  # each episode its own sampling noise, the same in its occlusion runs
     n_hand = len(scene.samples.points)
     n_obj = len(scene.fields)
     T = robot.episode_steps

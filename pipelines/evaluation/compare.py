@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import csv
 import io
+import multiprocessing
+import threading
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -149,29 +152,43 @@ def sim_row_values(attrs: dict[str, Any]) -> dict[str, float]:
 
 
 def compare_sim(
-    policies: list[Path], out_dir: Path, cfg: SimEvalConfig, force: bool = False, progress: Progress | None = None
+    policies: list[Path],
+    out_dir: Path,
+    cfg: SimEvalConfig,
+    force: bool = False,
+    progress: Progress | None = None,
+    workers: int = 1,
 ) -> tuple[list[dict[str, Any]], list[Path]]:
     """Closed-loop evaluation of every policy in ``cfg.task`` and one table: success mean ± std over the
-    seeds (one policy per label) or over the policies sharing a label; frame strips per policy."""
+    seeds (one policy per label) or over the policies sharing a label; frame strips per policy.
+
+    ``workers`` > 1 evaluates that many policies at once, one process each with ``cfg.threads`` torch
+    threads; each evaluation is the same as on its own (its seeds fix it), so the table does not depend
+    on ``workers``."""
     if not policies:
         raise PdxError("--compare: name at least one policy artifact")
+    if workers < 1:
+        raise PdxError(f"--workers must be 1 or more, got {workers}")
     names = [p.name.removesuffix(".zarr") for p in policies]
     if len(set(names)) != len(names):
         raise PdxError("--compare: two policy artifacts share a name; their evaluations would overwrite each other")
+    cfg.check()
     out_dir.mkdir(parents=True, exist_ok=True)
+    jobs = [
+        (policy, out_dir / f"{name}.zarr", out_dir / f"{name}_frames" if cfg.frames > 0 else None)
+        for policy, name in zip(policies, names, strict=True)
+    ]
+    say = progress or (lambda _m: None)
+    if workers == 1 or len(jobs) == 1:
+        headlines = []
+        for policy, out, strips in jobs:
+            say(f"evaluating {policy} in {cfg.task}")
+            headlines.append(evaluate_sim(policy, out, cfg, force=force, progress=say, strips_dir=strips).headline)
+    else:
+        headlines = _evaluate_in_parallel(jobs, cfg, force, say, min(workers, len(jobs)))
     per_variant: dict[str, list[dict[str, float]]] = {}
-    for policy, name in zip(policies, names, strict=True):
-        if progress:
-            progress(f"evaluating {policy} in {cfg.task}")
-        outcome = evaluate_sim(
-            policy,
-            out_dir / f"{name}.zarr",
-            cfg,
-            force=force,
-            progress=progress,
-            strips_dir=out_dir / f"{name}_frames" if cfg.frames > 0 else None,
-        )
-        per_variant.setdefault(str(outcome.headline["label"]), []).append(sim_row_values(outcome.headline))
+    for headline in headlines:
+        per_variant.setdefault(str(headline["label"]), []).append(sim_row_values(headline))
     rows = _rows(per_variant, SIM_COLUMNS)
     for r, values in zip(rows, per_variant.values(), strict=True):
         if r["artifacts"] == 1:  # one policy: the spread is over its evaluation seeds
@@ -187,6 +204,49 @@ def compare_sim(
         ),
     ]
     return rows, files
+
+
+_messages: Any = None  # in a worker process of _evaluate_in_parallel: the queue its progress lines go to
+
+
+def _worker_init(messages: Any) -> None:
+    global _messages
+    _messages = messages
+
+
+def _evaluate_in_worker(policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None) -> dict:
+    name = policy.name.removesuffix(".zarr")
+    _messages.put(f"evaluating {policy} in {cfg.task}")
+    return evaluate_sim(
+        policy, out, cfg, force=force, progress=lambda m: _messages.put(f"{name}: {m}"), strips_dir=strips
+    ).headline
+
+
+def _evaluate_in_parallel(
+    jobs: list[tuple[Path, Path, Path | None]], cfg: SimEvalConfig, force: bool, say: Progress, workers: int
+) -> list[dict]:
+    """The headlines of ``evaluate_sim`` over ``jobs`` (policy, output, strips folder), ``workers`` at once;
+    the workers' progress lines reach ``say`` through a queue, in the order they come."""
+    # spawn, not fork: torch and MuJoCo hold thread pools and GL state that a forked child would inherit
+    ctx = multiprocessing.get_context("spawn")
+    messages = ctx.Queue()
+
+    def relay() -> None:
+        while (line := messages.get()) is not None:
+            say(line)
+
+    relay_thread = threading.Thread(target=relay, name="compare-sim-progress", daemon=True)
+    relay_thread.start()
+    try:
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(messages,))
+        try:
+            futures = [pool.submit(_evaluate_in_worker, pol, out, cfg, force, strips) for pol, out, strips in jobs]
+            return [f.result() for f in futures]
+        finally:  # on an error, the evaluations not yet started do not start
+            pool.shutdown(cancel_futures=True)
+    finally:
+        messages.put(None)
+        relay_thread.join()
 
 
 def _write_tables(

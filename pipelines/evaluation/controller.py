@@ -80,10 +80,14 @@ class DreamController:
         self.has_fdm = self.stage1 is not None
         self.reset()
 
-    def reset(self) -> None:
-        """Start a new episode: histories, plan, prediction and mode forgotten, the noise generator reseeded
-        (the same observations give the same actions in every episode)."""
-        self.runner.generator.manual_seed(self.seed)
+    def reset(self, episode: int | None = None) -> None:
+        """Start a new episode: histories, plan, prediction and mode forgotten, the noise generator reseeded.
+
+        Without ``episode`` it is reseeded with the controller's seed (the same observations give the same
+        actions in every episode); with it, from the seed and ``episode`` together, so that the episodes of
+        an evaluation draw independent noise while an episode run again draws the same."""
+        seed = self.seed if episode is None else int(np.random.SeedSequence([self.seed, episode]).generate_state(1)[0])
+        self.runner.generator.manual_seed(seed)
         self.mode = NORMAL
         self._z_in: list[torch.Tensor] = []
         self._z_prox: list[torch.Tensor] = []
