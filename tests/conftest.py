@@ -9,6 +9,7 @@ import shlex
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 import trimesh
-from filelock import FileLock
+from filelock import FileLock, Timeout
 from typer.testing import CliRunner
 
 from pdx_cli.main import app
@@ -32,6 +33,9 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # one thread per worker (and for the pdx processes the tests start): the workers share the cores
     os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
+    # and they yield to the README chain, which every test file of the last group waits for: while it runs
+    # it keeps one core, the workers share the others (once it is done, the workers are alike again)
+    os.nice(10)
 
 
 def write_view_files(
@@ -135,7 +139,10 @@ def run_readme_chain(root: Path) -> None:
         args[args.index("--out") + 1] = str(root / "chain" / "runs")
         pdx = Path(sys.executable).with_name("pdx")
         # the timeout guards against a hang; it is not a speed target (benchmarks/ time the steps)
-        done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, capture_output=True, text=True, timeout=1200)
+        # one torch thread, as the workers beside it have: a multi-threaded torch job beside busy processes
+        # spins its idle threads and slows every process down (docs/sim.md measured it)
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        done = subprocess.run([str(pdx), *args[1:]], cwd=REPO, env=env, capture_output=True, text=True, timeout=1200)
         kept = {"args": done.args, "returncode": done.returncode, "stdout": done.stdout, "stderr": done.stderr}
         record.write_text(json.dumps(kept))
 
@@ -147,19 +154,24 @@ def pytest_configure(config: pytest.Config) -> None:
     whole = config.args_source == pytest.Config.ArgsSource.TESTPATHS and not config.option.collectonly
     if os.environ.get("PYTEST_XDIST_WORKER") or not whole:
         return
-    # the chain keeps torch's own thread count: the workers need it soon and then wait for it, one core each
     root = config._tmp_path_factory.getbasetemp()  # the controller's folder: the workers' parent
     threading.Thread(target=run_readme_chain, args=(root,), name="readme-chain").start()
 
 
-CHAIN_FIXTURES = {"readme_chain", "chain_outputs"}
+CHAIN_FIXTURES = {"readme_chain", "chain_outputs"}  # the whole chain, its trainings and evaluation included
+CHAIN_DATA_FIXTURES = {"chain_data"}  # its data artifacts only, there within its first half minute
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Test files that do not need the README chain run first (pytest-xdist hands out whole files in this
-    order), so that the workers are busy while the chain runs; the order within a file is kept."""
-    needs = {item.path for item in items if CHAIN_FIXTURES & set(getattr(item, "fixturenames", ()))}
-    items.sort(key=lambda item: item.path in needs)
+    """Test files in the order of what they need of the README chain: nothing, its data artifacts, all of it.
+    pytest-xdist hands out whole files in this order (``--no-loadscope-reorder``), so the workers are busy
+    while the chain trains; the order within a file is kept."""
+
+    def needs(fixtures: set[str]) -> set[Path]:
+        return {item.path for item in items if fixtures & set(getattr(item, "fixturenames", ()))}
+
+    whole, data = needs(CHAIN_FIXTURES), needs(CHAIN_DATA_FIXTURES)
+    items.sort(key=lambda item: 2 if item.path in whole else 1 if item.path in data else 0)
 
 
 @pytest.fixture(scope="session")
@@ -172,6 +184,26 @@ def readme_chain(tmp_path_factory) -> ChainRun:
     kept = json.loads((root / "chain" / "result.json").read_text())
     result = subprocess.CompletedProcess(kept["args"], kept["returncode"], kept["stdout"], kept["stderr"])
     return ChainRun(root / "chain" / "runs", result)
+
+
+@pytest.fixture(scope="session")
+def chain_data(tmp_path_factory) -> Path:
+    """The README chain's output folder as soon as its data artifacts are there (``object.zarr``,
+    ``episodes.zarr``, ``dataset.zarr``, each renamed into place whole), while the chain may still train;
+    runs the chain when no process does."""
+    root = chain_root(tmp_path_factory.getbasetemp())
+    runs, record = root / "chain" / "runs", root / "chain" / "result.json"
+    while not (runs / "dataset.zarr").is_dir() and not record.is_file():
+        try:
+            with FileLock(str(root / "chain.lock"), timeout=0):
+                pass  # no process runs it
+        except Timeout:  # another process runs it: wait for its dataset
+            time.sleep(1)
+            continue
+        run_readme_chain(root)
+    if not (runs / "dataset.zarr").is_dir():
+        pytest.fail(f"the README chain wrote no dataset.zarr: {json.loads(record.read_text())['stderr']}")
+    return runs
 
 
 @pytest.fixture(scope="session")

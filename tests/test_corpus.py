@@ -69,10 +69,10 @@ output = "{name}-eval.zarr"
 
 
 @pytest.fixture(scope="session")
-def corpus_runs(chain_outputs: Path, tmp_path_factory) -> dict[str, Path]:
+def corpus_runs(chain_data: Path, tmp_path_factory) -> dict[str, Path]:
     """``pdx run`` over each corpus variant (the one-region hand on ``mixed``), with warnings as errors."""
     folder = tmp_path_factory.mktemp("corpus")
-    episodes = make_corpus(chain_outputs, folder)
+    episodes = make_corpus(chain_data, folder)
     links = sorted(load_hand(HAND).meshes)
     variants = {
         "mixed": (episodes["mixed"], None),
@@ -83,7 +83,7 @@ def corpus_runs(chain_outputs: Path, tmp_path_factory) -> dict[str, Path]:
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         for name, (eps, regions) in variants.items():
-            steps = [r.step for r in run_pipeline(_pipeline(folder, chain_outputs, eps, name, regions), out)]
+            steps = [r.step for r in run_pipeline(_pipeline(folder, chain_data, eps, name, regions), out)]
             assert steps == ["build-dataset", "viz", "train-stage1", "train-stage2", "eval"]
     return {name: out for name in variants}
 

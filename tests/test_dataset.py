@@ -101,11 +101,9 @@ def test_hand_root_limits_samples_to_the_hand() -> None:
     assert "hand_base_link" in links and "rm75_link_3" not in links and "index_tip" in links
 
 
-def test_fast_path_matches_the_reference(chain_outputs: Path) -> None:
-    ep = load_episodes(chain_outputs / "episodes.zarr")
-    req = BuildRequest(
-        episodes=chain_outputs / "episodes.zarr", objects=((None, chain_outputs / "object.zarr"),), hand=HAND
-    )
+def test_fast_path_matches_the_reference(chain_data: Path) -> None:
+    ep = load_episodes(chain_data / "episodes.zarr")
+    req = BuildRequest(episodes=chain_data / "episodes.zarr", objects=((None, chain_data / "object.zarr"),), hand=HAND)
     scene = build_scene(req, ep.joint_names, ep.object_names)
     frames = np.arange(60, 140, 8)  # approach, grasp and carry of episode 0
     block = compute_frames(scene, ep.joint_pos[frames], ep.object_pose[frames], ep.pose_valid[frames])
@@ -114,7 +112,7 @@ def test_fast_path_matches_the_reference(chain_outputs: Path) -> None:
         HAND, ep.joint_names, ep.joint_pos[frames], scene.links, scene.samples.link, scene.samples.points
     )
     np.testing.assert_allclose(block.point_cloud[:, :n_h], ref_hand, atol=1e-6)
-    obj = open_artifact(chain_outputs / "object.zarr")
+    obj = open_artifact(chain_data / "object.zarr")
     mesh = Mesh(obj.array("vertices")[...], obj.array("faces")[...])
     d_ref = reference_distances(ref_hand, ep.object_pose[frames], [mesh], [scene.fields[0].samples])
     near = d_ref < scene.prox.bound_m
@@ -124,9 +122,9 @@ def test_fast_path_matches_the_reference(chain_outputs: Path) -> None:
     assert (block.hand_eta[~near] == 0).all()
 
 
-def test_dataset_layout_and_contents(chain_outputs: Path) -> None:
-    art = open_artifact(chain_outputs / "dataset.zarr")
-    ep = load_episodes(chain_outputs / "episodes.zarr")
+def test_dataset_layout_and_contents(chain_data: Path) -> None:
+    art = open_artifact(chain_data / "dataset.zarr")
+    ep = load_episodes(chain_data / "episodes.zarr")
     n = art.array("data/point_cloud").shape
     part = art.array("meta/point_part")[...]
     assert n[1:] == (1024, 3) and (part >= 0).sum() == 512 and (part == -1).sum() == 512
@@ -152,46 +150,46 @@ def test_dataset_layout_and_contents(chain_outputs: Path) -> None:
     assert art.verify()
 
 
-def test_determinism_workers_and_zarr2(chain_outputs: Path, tmp_path: Path, monkeypatch) -> None:
+def test_determinism_workers_and_zarr2(chain_data: Path, tmp_path: Path, monkeypatch) -> None:
     monkeypatch.chdir(REPO)  # the hand path as the README's pipeline run recorded it (paths enter the digest)
     base = dict(
-        episodes=chain_outputs / "episodes.zarr",
-        objects=((None, chain_outputs / "object.zarr"),),
+        episodes=chain_data / "episodes.zarr",
+        objects=((None, chain_data / "object.zarr"),),
         hand=Path("sample_data/hand/hand.urdf"),
     )
     run_build_dataset(BuildRequest(**base, workers=2), tmp_path / "w2.zarr")
     assert open_artifact(tmp_path / "w2.zarr").meta.digest != ""
-    a = open_artifact(chain_outputs / "dataset.zarr").meta
+    a = open_artifact(chain_data / "dataset.zarr").meta
     b = open_artifact(tmp_path / "w2.zarr").meta
     assert a.digest == b.digest
     run_build_dataset(BuildRequest(**base, zarr_format=2), tmp_path / "v2.zarr")
     assert (tmp_path / "v2.zarr" / ".zgroup").is_file()
     root = zarr.open_group(str(tmp_path / "v2.zarr"), mode="r", zarr_format=2)  # ReplayBuffer-style access
     np.testing.assert_array_equal(
-        root["meta/episode_ends"][...], open_artifact(chain_outputs / "dataset.zarr").array("meta/episode_ends")[...]
+        root["meta/episode_ends"][...], open_artifact(chain_data / "dataset.zarr").array("meta/episode_ends")[...]
     )
     assert root["data/point_cloud"].shape[1:] == (1024, 3)
     np.testing.assert_array_equal(
-        root["data/prox"][...], open_artifact(chain_outputs / "dataset.zarr").array("data/prox")[...]
+        root["data/prox"][...], open_artifact(chain_data / "dataset.zarr").array("data/prox")[...]
     )
 
 
-def test_label_lineage_and_viz(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_label_lineage_and_viz(cli, chain_data: Path, tmp_path: Path) -> None:
     out = tmp_path / "relabelled.zarr"
-    r = cli("label", str(chain_outputs / "dataset.zarr"), "--tau", "0.5", "-o", str(out))
+    r = cli("label", str(chain_data / "dataset.zarr"), "--tau", "0.5", "-o", str(out))
     assert r.exit_code == 0, r.output
-    new, old = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
+    new, old = open_artifact(out), open_artifact(chain_data / "dataset.zarr")
     assert new.attrs["tau_palm"] == 0.5 and new.meta.inputs[0].digest == old.meta.digest
     assert new.meta.inputs[0].kind == "dataset" and new.meta.inputs[0].inputs[0].role == "episodes"
     assert new.array("data/traj")[...].sum() < old.array("data/traj")[...].sum()
     np.testing.assert_array_equal(new.array("data/point_cloud")[5], old.array("data/point_cloud")[5])
-    v = cli("viz", str(chain_outputs / "dataset.zarr"), "--episode", "1", "--out", str(tmp_path / "viz"))
+    v = cli("viz", str(chain_data / "dataset.zarr"), "--episode", "1", "--out", str(tmp_path / "viz"))
     assert v.exit_code == 0, v.output
     names = sorted(p.name for p in (tmp_path / "viz").iterdir())
     assert "episode1_proximity.png" in names and any(n.endswith("_cloud.ply") for n in names)
     ply = trimesh.load(str(next((tmp_path / "viz").glob("*.ply"))))
     assert len(ply.vertices) > 512
-    _one_line_error(cli("viz", str(chain_outputs / "dataset.zarr"), "--episode", "9"), "--episode 9")
+    _one_line_error(cli("viz", str(chain_data / "dataset.zarr"), "--episode", "9"), "--episode 9")
 
 
 # ----------------------------------------------------------------------------- bad input
@@ -209,12 +207,12 @@ def _bad(cli, chain, tmp_path, fragments, *extra, **kw):
     assert not out.exists() and not (out.parent.exists() and any(out.parent.iterdir()))
 
 
-def test_bad_hand_models(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_bad_hand_models(cli, chain_data: Path, tmp_path: Path) -> None:
     broken = tmp_path / "broken.urdf"
     broken.write_text("<robot name='x'><link name='a'>")
     _bad(
         cli,
-        chain_outputs,
+        chain_data,
         tmp_path,
         ["broken.urdf", "not a valid URDF file: line 1, column 32: Premature end"],
         hand=broken,
@@ -222,34 +220,34 @@ def test_bad_hand_models(cli, chain_outputs: Path, tmp_path: Path) -> None:
     folder = tmp_path / "hand"
     shutil.copytree(HAND.parent, folder)
     (folder / "meshes" / "palm.obj").unlink()
-    _bad(cli, chain_outputs, tmp_path, ["hand.urdf", "palm.obj is missing"], hand=folder / "hand.urdf")
+    _bad(cli, chain_data, tmp_path, ["hand.urdf", "palm.obj is missing"], hand=folder / "hand.urdf")
     (folder / "meshes" / "palm.obj").write_text("this is not a mesh")
-    _bad(cli, chain_outputs, tmp_path, ["palm.obj"], hand=folder / "hand.urdf")
+    _bad(cli, chain_data, tmp_path, ["palm.obj"], hand=folder / "hand.urdf")
     renamed = tmp_path / "renamed.urdf"
     renamed.write_text(HAND.read_text().replace("joint_7", "wrist_joint").replace("meshes/", f"{HAND.parent}/meshes/"))
-    _bad(cli, chain_outputs, tmp_path, ["joint names do not match", "joint_7", "wrist_joint"], hand=renamed)
+    _bad(cli, chain_data, tmp_path, ["joint names do not match", "joint_7", "wrist_joint"], hand=renamed)
     other = tmp_path / "hand.sdf"
     other.write_text("<sdf/>")
-    _bad(cli, chain_outputs, tmp_path, ["hand.sdf", "unknown hand model format"], hand=other)
+    _bad(cli, chain_data, tmp_path, ["hand.sdf", "unknown hand model format"], hand=other)
 
 
-def test_bad_regions(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_bad_regions(cli, chain_data: Path, tmp_path: Path) -> None:
     reg = tmp_path / "regions.yaml"
     reg.write_text("palm: [hand_base_link]\nindex: [index_proximal, no_such_link]\n")
-    _bad(cli, chain_outputs, tmp_path, ["regions.yaml", "no_such_link"], "--regions", str(reg))
+    _bad(cli, chain_data, tmp_path, ["regions.yaml", "no_such_link"], "--regions", str(reg))
     reg.write_text("index: [index_proximal]\n")
-    _bad(cli, chain_outputs, tmp_path, ["regions.yaml", "palm"], "--regions", str(reg))
+    _bad(cli, chain_data, tmp_path, ["regions.yaml", "palm"], "--regions", str(reg))
     reg.write_text("palm: [hand_base_link]\narm: [link_3]\n")
-    _bad(cli, chain_outputs, tmp_path, ["regions.yaml", "link_3", "no sampled surface"], "--regions", str(reg))
+    _bad(cli, chain_data, tmp_path, ["regions.yaml", "link_3", "no sampled surface"], "--regions", str(reg))
 
 
-def test_regions_file_with_patches(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_regions_file_with_patches(cli, chain_data: Path, tmp_path: Path) -> None:
     reg = tmp_path / "regions.yaml"
     reg.write_text(
         "palm: {links: [hand_base_link], patches: 4}\nfingers: [index_proximal, index_intermediate, "
         "middle_proximal, middle_intermediate]\n"
     )
-    out, r = _build(cli, chain_outputs, tmp_path, "--regions", str(reg))
+    out, r = _build(cli, chain_data, tmp_path, "--regions", str(reg))
     assert r.exit_code == 0, r.output
     art = open_artifact(out)
     assert art.root["meta"].attrs["region_names"] == ["palm.0", "palm.1", "palm.2", "palm.3", "fingers"]
@@ -257,38 +255,38 @@ def test_regions_file_with_patches(cli, chain_outputs: Path, tmp_path: Path) -> 
     assert (region == -1).any() and set(np.unique(region)) == {-1, 0, 1, 2, 3, 4}
 
 
-def test_bad_numbers_and_artifacts(cli, chain_outputs: Path, tmp_path: Path) -> None:
-    _bad(cli, chain_outputs, tmp_path, ["--sigma"], "--sigma", "0")
-    _bad(cli, chain_outputs, tmp_path, ["--tau"], "--tau", "1.5")
+def test_bad_numbers_and_artifacts(cli, chain_data: Path, tmp_path: Path) -> None:
+    _bad(cli, chain_data, tmp_path, ["--sigma"], "--sigma", "0")
+    _bad(cli, chain_data, tmp_path, ["--tau"], "--tau", "1.5")
     _bad(
         cli,
-        chain_outputs,
+        chain_data,
         tmp_path,
         ["expected a 'calibrated-object' artifact, found 'episodes'"],
-        objects=["--object", str(chain_outputs / "episodes.zarr")],
+        objects=["--object", str(chain_data / "episodes.zarr")],
     )
     _bad(
         cli,
-        chain_outputs,
+        chain_data,
         tmp_path,
         ["2 given", "tracks 1"],
-        objects=["--object", str(chain_outputs / "object.zarr"), "--object", str(chain_outputs / "object.zarr")],
+        objects=["--object", str(chain_data / "object.zarr"), "--object", str(chain_data / "object.zarr")],
     )
     _bad(
         cli,
-        chain_outputs,
+        chain_data,
         tmp_path,
         ["tool", "not tracked"],
-        objects=["--object", f"tool={chain_outputs / 'object.zarr'}"],
+        objects=["--object", f"tool={chain_data / 'object.zarr'}"],
     )
-    _bad(cli, chain_outputs, tmp_path, ["--goal: ball not tracked"], "--goal", "ball")
-    _bad(cli, chain_outputs, tmp_path, ["every tracked object is a goal"], "--goal", "object")
+    _bad(cli, chain_data, tmp_path, ["--goal: ball not tracked"], "--goal", "ball")
+    _bad(cli, chain_data, tmp_path, ["every tracked object is a goal"], "--goal", "object")
     out = tmp_path / "x.zarr"
     r = cli(
         "build-dataset",
-        str(chain_outputs / "object.zarr"),
+        str(chain_data / "object.zarr"),
         "--object",
-        str(chain_outputs / "object.zarr"),
+        str(chain_data / "object.zarr"),
         "--hand",
         str(HAND),
         "-o",
@@ -297,10 +295,10 @@ def test_bad_numbers_and_artifacts(cli, chain_outputs: Path, tmp_path: Path) -> 
     _one_line_error(r, "expected a 'episodes' artifact, found 'calibrated-object'")
 
 
-def test_non_watertight_object_from_the_cli(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_non_watertight_object_from_the_cli(cli, chain_data: Path, tmp_path: Path) -> None:
     from pipelines.artifacts import CALIBRATED_OBJECT, ArtifactWriter, plan_output
 
-    src = open_artifact(chain_outputs / "object.zarr")
+    src = open_artifact(chain_data / "object.zarr")
     holed = tmp_path / "holed.zarr"
     plan = plan_output(holed, CALIBRATED_OBJECT, {}, [])
     with ArtifactWriter(plan) as w:
@@ -308,8 +306,8 @@ def test_non_watertight_object_from_the_cli(cli, chain_outputs: Path, tmp_path: 
             data = arr[...]
             w.array(name, data[:-4] if name == "faces" else data)
         w.attrs(**src.attrs)
-    _bad(cli, chain_outputs, tmp_path, ["not watertight", "--no-inside-test"], objects=["--object", str(holed)])
-    out, r = _build(cli, chain_outputs, tmp_path, "--no-inside-test", objects=["--object", str(holed)])
+    _bad(cli, chain_data, tmp_path, ["not watertight", "--no-inside-test"], objects=["--object", str(holed)])
+    out, r = _build(cli, chain_data, tmp_path, "--no-inside-test", objects=["--object", str(holed)])
     assert r.exit_code == 0, r.output
     assert json.loads(json.dumps(open_artifact(out).meta.params))["inside_test"] is False
 
@@ -372,20 +370,20 @@ def test_mjcf_hand_kinematics_geometry_and_coupling(tmp_path: Path) -> None:
         hand.check_joints(["slide_x", "rot_z"])
 
 
-def test_mjcf_errors(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_mjcf_errors(cli, chain_data: Path, tmp_path: Path) -> None:
     pytest.importorskip("mujoco")
     bad = tmp_path / "bad.xml"
     bad.write_text("<mujoco><worldbody><body><geom type='sphere'/></body>")
-    _bad(cli, chain_outputs, tmp_path, ["bad.xml", "not a valid MJCF file: line 1, column 54: Premature end"], hand=bad)
+    _bad(cli, chain_data, tmp_path, ["bad.xml", "not a valid MJCF file: line 1, column 54: Premature end"], hand=bad)
     bad.write_text("<mujoco><worldbody><body><geom type='blob'/></body></worldbody></mujoco>")
-    _bad(cli, chain_outputs, tmp_path, ["bad.xml", "MJCF does not compile"], hand=bad)
+    _bad(cli, chain_data, tmp_path, ["bad.xml", "MJCF does not compile"], hand=bad)
     path = _mjcf(tmp_path / "m")
     (tmp_path / "m" / "meshes" / "palm.obj").unlink()
-    _bad(cli, chain_outputs, tmp_path, ["hand.xml", "palm.obj"], hand=path)
-    _bad(cli, chain_outputs, tmp_path, ["joint names do not match", "slide_x"], hand=_mjcf(tmp_path / "n"))
+    _bad(cli, chain_data, tmp_path, ["hand.xml", "palm.obj"], hand=path)
+    _bad(cli, chain_data, tmp_path, ["joint names do not match", "slide_x"], hand=_mjcf(tmp_path / "n"))
 
 
-def test_sample_hand_mjcf_matches_urdf(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_sample_hand_mjcf_matches_urdf(cli, chain_data: Path, tmp_path: Path) -> None:
     pytest.importorskip("mujoco")
     from pipelines.geometry.hand_model import MjcfHand
     from pipelines.synthetic.demos import SAMPLE_JOINT_LOWER, SAMPLE_JOINT_NAMES, SAMPLE_JOINT_UPPER
@@ -397,28 +395,28 @@ def test_sample_hand_mjcf_matches_urdf(cli, chain_outputs: Path, tmp_path: Path)
     np.testing.assert_allclose(
         mjcf.link_poses(SAMPLE_JOINT_NAMES, q, links), urdf.link_poses(SAMPLE_JOINT_NAMES, q, links), atol=1e-9
     )
-    out, r = _build(cli, chain_outputs, tmp_path, hand=SAMPLE / "hand" / "hand.xml")
+    out, r = _build(cli, chain_data, tmp_path, hand=SAMPLE / "hand" / "hand.xml")
     assert r.exit_code == 0, r.output
-    a, b = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
+    a, b = open_artifact(out), open_artifact(chain_data / "dataset.zarr")
     assert abs(a.attrs["contact_fraction"] - b.attrs["contact_fraction"]) < 0.02
 
 
-def test_package_paths_need_package_dirs(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_package_paths_need_package_dirs(cli, chain_data: Path, tmp_path: Path) -> None:
     pkg = tmp_path / "pkg.urdf"
     pkg.write_text(
         HAND.read_text().replace('filename="meshes/palm.obj"', 'filename="package://samplehand/meshes/palm.obj"')
     )
-    _bad(cli, chain_outputs, tmp_path, ["pkg.urdf", "--package-dir samplehand=DIR"], hand=pkg)
-    out, r = _build(cli, chain_outputs, tmp_path, "--package-dir", f"samplehand={HAND.parent}", hand=pkg)
+    _bad(cli, chain_data, tmp_path, ["pkg.urdf", "--package-dir samplehand=DIR"], hand=pkg)
+    out, r = _build(cli, chain_data, tmp_path, "--package-dir", f"samplehand={HAND.parent}", hand=pkg)
     assert r.exit_code == 0, r.output
     assert "episode 4/4" in r.stderr and "frames/s" in r.stderr
-    a, b = open_artifact(out), open_artifact(chain_outputs / "dataset.zarr")
+    a, b = open_artifact(out), open_artifact(chain_data / "dataset.zarr")
     np.testing.assert_array_equal(a.array("data/prox")[...], b.array("data/prox")[...])
     # the same from a pipeline file: package_dirs is a table, relative to the file's folder
     run_dir = tmp_path / "run"
     run_dir.mkdir()
     for name in ("episodes.zarr", "object.zarr"):
-        shutil.copytree(chain_outputs / name, run_dir / name)
+        shutil.copytree(chain_data / name, run_dir / name)
     (tmp_path / "meshes").symlink_to(HAND.parent / "meshes")
     pipeline = tmp_path / "p.toml"
     pipeline.write_text(

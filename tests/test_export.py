@@ -60,8 +60,8 @@ def _sequences(ends: np.ndarray, horizon: int, pad_before: int, pad_after: int) 
     return out
 
 
-def test_dp3_export_loads_as_dp3_does(cli, chain_outputs: Path, tmp_path: Path) -> None:
-    dataset, out = chain_outputs / "dataset.zarr", tmp_path / "dp3.zarr"
+def test_dp3_export_loads_as_dp3_does(cli, chain_data: Path, tmp_path: Path) -> None:
+    dataset, out = chain_data / "dataset.zarr", tmp_path / "dp3.zarr"
     r = cli("export", str(dataset), "--format", "dp3", "--points", "256", "-o", str(out))
     assert r.exit_code == 0, r.output
     root = zarr.open_group(str(out), mode="r")
@@ -107,11 +107,11 @@ def test_dp3_export_loads_as_dp3_does(cli, chain_outputs: Path, tmp_path: Path) 
     assert again.exit_code == 0 and "up to date" in again.stderr
 
 
-def test_export_bad_input(cli, chain_outputs: Path, tmp_path: Path) -> None:
-    dataset = chain_outputs / "dataset.zarr"
+def test_export_bad_input(cli, chain_data: Path, tmp_path: Path) -> None:
+    dataset = chain_data / "dataset.zarr"
     out = tmp_path / "x.zarr"
     _one_line_error(
-        cli("export", str(chain_outputs / "episodes.zarr"), "--format", "dp3", "-o", str(out)),
+        cli("export", str(chain_data / "episodes.zarr"), "--format", "dp3", "-o", str(out)),
         "episodes.zarr",
         "expected a 'dataset' artifact",
     )
@@ -131,16 +131,16 @@ def test_export_bad_input(cli, chain_outputs: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("points", [1024])
-def test_export_keeps_every_point_when_asked_for_all(cli, chain_outputs: Path, tmp_path: Path, points: int) -> None:
+def test_export_keeps_every_point_when_asked_for_all(cli, chain_data: Path, tmp_path: Path, points: int) -> None:
     """With as many points as the cloud has, the export is the cloud itself (hold-filled), in order."""
     out = tmp_path / "all.zarr"
     assert (
         cli(
-            "export", str(chain_outputs / "dataset.zarr"), "--format", "dp3", "--points", str(points), "-o", str(out)
+            "export", str(chain_data / "dataset.zarr"), "--format", "dp3", "--points", str(points), "-o", str(out)
         ).exit_code
         == 0
     )
-    source = zarr.open_group(str(chain_outputs / "dataset.zarr"), mode="r")
+    source = zarr.open_group(str(chain_data / "dataset.zarr"), mode="r")
     valid = source["data/valid"][:]
     t = int(np.flatnonzero(valid)[-1])
     np.testing.assert_allclose(

@@ -45,12 +45,12 @@ EPISODE_COLUMNS = {
 
 
 @pytest.fixture(scope="module")
-def exported(chain_outputs: Path, tmp_path_factory) -> tuple[Path, Path]:
+def exported(chain_data: Path, tmp_path_factory) -> tuple[Path, Path]:
     from typer.testing import CliRunner
 
     from pdx_cli.main import app
 
-    dataset, out = chain_outputs / "dataset.zarr", tmp_path_factory.mktemp("lerobot") / "sample_lerobot"
+    dataset, out = chain_data / "dataset.zarr", tmp_path_factory.mktemp("lerobot") / "sample_lerobot"
     r = CliRunner().invoke(app, ["export", str(dataset), "--format", "lerobot", "--task", "grasp", "-o", str(out)])
     assert r.exit_code == 0, r.output
     return dataset, out

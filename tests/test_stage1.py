@@ -29,11 +29,9 @@ def _tiny(epochs: int = 8, vae_epochs: int = 3, max_steps: int = 0) -> object:
 
 
 @pytest.fixture(scope="module")
-def trained(chain_outputs: Path, tmp_path_factory) -> tuple[Path, list[dict[str, float]]]:
+def trained(chain_data: Path, tmp_path_factory) -> tuple[Path, list[dict[str, float]]]:
     out = tmp_path_factory.mktemp("s1") / "stage1.zarr"
-    outcome = train_stage1(
-        chain_outputs / "dataset.zarr", out, _tiny(epochs=20, vae_epochs=14), "cpu", checkpoint_every=1
-    )
+    outcome = train_stage1(chain_data / "dataset.zarr", out, _tiny(epochs=20, vae_epochs=14), "cpu", checkpoint_every=1)
     return out, outcome.metrics
 
 
@@ -50,13 +48,13 @@ def test_losses_fall_and_latent_does_not_collapse(trained) -> None:
     assert min(m["val_z_std"] for m in joint) > 0.05
 
 
-def test_fdm_beats_nothing_changes_on_the_inference_path(trained, chain_outputs: Path) -> None:
+def test_fdm_beats_nothing_changes_on_the_inference_path(trained, chain_data: Path) -> None:
     """``predict`` (Algorithm 1's path) against "z_{t+1} = z_t", both scored against the online encoder's
     next latent; and its fixed noise draws are no special input (a loss term that used them once taught
     the FDM to recognise them and answer far from the truth)."""
     path, _ = trained
     model = load_stage1(path)
-    data = WindowDataset(chain_outputs / "dataset.zarr", "val", 3, 2)
+    data = WindowDataset(chain_data / "dataset.zarr", "val", 3, 2)
     batch = torch.utils.data.default_collate([data[i] for i in range(0, len(data), 4)])
     ok = batch["valid"][:, 0] & batch["valid"][:, 1]
     with torch.no_grad():
@@ -74,10 +72,10 @@ def test_fdm_beats_nothing_changes_on_the_inference_path(trained, chain_outputs:
     assert torch.allclose(again, pred[:3], atol=1e-5)  # deterministic, batch-independent
 
 
-def test_vae_reconstructs_far_below_the_data_variance(trained, chain_outputs: Path) -> None:
+def test_vae_reconstructs_far_below_the_data_variance(trained, chain_data: Path) -> None:
     path, _ = trained
     model = load_stage1(path)
-    art = open_artifact(chain_outputs / "dataset.zarr")
+    art = open_artifact(chain_data / "dataset.zarr")
     prox = art.array("data/prox")[...]
     prox = torch.as_tensor(prox[np.isfinite(prox).all(axis=1)])
     with torch.no_grad():
@@ -87,7 +85,7 @@ def test_vae_reconstructs_far_below_the_data_variance(trained, chain_outputs: Pa
     assert mse < 0.25 * variance
 
 
-def test_artifact_round_trip_is_bit_identical(trained, chain_outputs: Path) -> None:
+def test_artifact_round_trip_is_bit_identical(trained, chain_data: Path) -> None:
     path, metrics = trained
     art = open_artifact(path)
     assert art.meta.kind == "stage1-model" and art.meta.inputs[0].kind == "dataset"
@@ -95,7 +93,7 @@ def test_artifact_round_trip_is_bit_identical(trained, chain_outputs: Path) -> N
     assert (path.parent / "stage1.zarr.metrics.csv").read_text().startswith("epoch,")
     a, b = load_stage1(path), load_stage1(path)
     state = torch.load(path.parent / "stage1.zarr.ckpt", weights_only=False)["model"]
-    data = WindowDataset(chain_outputs / "dataset.zarr", "val", 3, 2)
+    data = WindowDataset(chain_data / "dataset.zarr", "val", 3, 2)
     batch = torch.utils.data.default_collate([data[i] for i in range(8)])
     za = a.encode(batch["point_cloud"][:, 0], batch["state"][:, 0])
     assert torch.equal(za, b.encode(batch["point_cloud"][:, 0], batch["state"][:, 0]))
@@ -104,8 +102,8 @@ def test_artifact_round_trip_is_bit_identical(trained, chain_outputs: Path) -> N
             assert torch.equal(value, state[name]), name
 
 
-def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
-    ds = chain_outputs / "dataset.zarr"
+def test_resume_is_bit_identical(chain_data: Path, tmp_path: Path) -> None:
+    ds = chain_data / "dataset.zarr"
     # stopped in the joint stage (after the VAE epoch and one joint epoch), resumed to the end
     straight = train_stage1(ds, tmp_path / "a.zarr", _tiny(epochs=3, vae_epochs=1), "cpu", checkpoint_every=1)
     steps_per_epoch = int(straight.metrics[0]["step"])
@@ -122,12 +120,12 @@ def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
             assert torch.equal(a[name], b[name]), name
 
 
-def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_train_cli_and_bad_inputs(cli, chain_data: Path, tmp_path: Path) -> None:
     out = tmp_path / "s.zarr"
     r = cli(
         "train",
         "stage1",
-        str(chain_outputs / "dataset.zarr"),
+        str(chain_data / "dataset.zarr"),
         "--preset",
         "tiny",
         "--epochs",
@@ -142,16 +140,14 @@ def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> N
     assert r.exit_code == 0, r.output
     assert "samples/s" in r.stderr and out.is_dir()
     _one_line_error(
-        cli(
-            "train", "stage1", str(chain_outputs / "episodes.zarr"), "--preset", "tiny", "-o", str(tmp_path / "x.zarr")
-        ),
+        cli("train", "stage1", str(chain_data / "episodes.zarr"), "--preset", "tiny", "-o", str(tmp_path / "x.zarr")),
         "expected a 'dataset' artifact, found 'episodes'",
     )
     _one_line_error(
         cli(
             "train",
             "stage1",
-            str(chain_outputs / "dataset.zarr"),
+            str(chain_data / "dataset.zarr"),
             "--set",
             "fdm.hiden=4",
             "-o",
@@ -160,14 +156,14 @@ def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> N
         "did you mean 'fdm.hidden'",
     )
     _one_line_error(
-        cli("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "huge", "-o", str(tmp_path / "x.zarr")),
+        cli("train", "stage1", str(chain_data / "dataset.zarr"), "--preset", "huge", "-o", str(tmp_path / "x.zarr")),
         "--preset",
     )
     _one_line_error(
         cli(
             "train",
             "stage1",
-            str(chain_outputs / "dataset.zarr"),
+            str(chain_data / "dataset.zarr"),
             "--preset",
             "tiny",
             "--resume",
@@ -180,7 +176,7 @@ def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> N
         cli(
             "train",
             "stage1",
-            str(chain_outputs / "dataset.zarr"),
+            str(chain_data / "dataset.zarr"),
             "--preset",
             "tiny",
             "--set",
@@ -196,7 +192,7 @@ def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> N
         "at step",
     )
     assert not (tmp_path / "x.zarr").exists() and not (tmp_path / "n.zarr").exists()
-    base = ("train", "stage1", str(chain_outputs / "dataset.zarr"), "--preset", "tiny", "-o", str(tmp_path / "x.zarr"))
+    base = ("train", "stage1", str(chain_data / "dataset.zarr"), "--preset", "tiny", "-o", str(tmp_path / "x.zarr"))
     _one_line_error(cli(*base, "--log-every", "0", "--tensorboard", str(tmp_path / "tb")), "--log-every")
     with pytest.MonkeyPatch.context() as mp:
         mp.setitem(sys.modules, "wandb", None)  # the extra not installed
@@ -204,7 +200,7 @@ def test_train_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> N
     assert not (tmp_path / "x.zarr").exists()
 
 
-def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None:
+def test_torchrun_two_cpu_processes(chain_data: Path, tmp_path: Path) -> None:
     import os
     import subprocess
     import sys
@@ -222,7 +218,7 @@ def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None
             "pdx_cli",
             "train",
             "stage1",
-            str(chain_outputs / "dataset.zarr"),
+            str(chain_data / "dataset.zarr"),
             "--preset",
             "tiny",
             "--epochs",
@@ -247,12 +243,12 @@ def test_torchrun_two_cpu_processes(chain_outputs: Path, tmp_path: Path) -> None
     assert all(torch.isfinite(p).all() for p in model.parameters())
 
 
-def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_path: Path) -> None:
+def test_resume_into_other_dimensions_is_one_line(cli, chain_data: Path, tmp_path: Path) -> None:
     out = tmp_path / "s.zarr"
     base = (
         "train",
         "stage1",
-        str(chain_outputs / "dataset.zarr"),
+        str(chain_data / "dataset.zarr"),
         "--preset",
         "tiny",
         "--epochs",
@@ -273,7 +269,7 @@ def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_
     from pipelines.learning.train_stage1 import train_stage1 as train
 
     train(
-        chain_outputs / "dataset.zarr",
+        chain_data / "dataset.zarr",
         tmp_path / "p.zarr",
         _tiny(epochs=2, vae_epochs=1),
         "cpu",
@@ -282,15 +278,13 @@ def test_resume_into_other_dimensions_is_one_line(cli, chain_outputs: Path, tmp_
     assert calls and calls[-1][2] == calls[-1][3] and "forward" in calls[-1][4]
 
 
-def test_tiny_model_overfits_a_small_batch_and_logs_its_scalars(
-    chain_outputs: Path, tmp_path: Path, monkeypatch
-) -> None:
+def test_tiny_model_overfits_a_small_batch_and_logs_its_scalars(chain_data: Path, tmp_path: Path, monkeypatch) -> None:
     from pipelines.learning.stage1 import Stage1Model, joint_step_loss
     from pipelines.learning.training import fit_dataset_normalizer
 
     torch.manual_seed(0)
-    data = WindowDataset(chain_outputs / "dataset.zarr", "train", 3, 2)
-    art = open_artifact(chain_outputs / "dataset.zarr")
+    data = WindowDataset(chain_data / "dataset.zarr", "train", 3, 2)
+    art = open_artifact(chain_data / "dataset.zarr")
     cfg = dataclasses.replace(stage1_preset("tiny"), action_dropout=0.0, negative_sampling=0.0)
     model = Stage1Model(
         cfg,
@@ -323,7 +317,7 @@ def test_tiny_model_overfits_a_small_batch_and_logs_its_scalars(
     monkeypatch.setenv("WANDB_SILENT", "true")
     tb = tmp_path / "tb"
     out = train_stage1(
-        chain_outputs / "dataset.zarr",
+        chain_data / "dataset.zarr",
         tmp_path / "t.zarr",
         _tiny(epochs=2, vae_epochs=1),
         "cpu",
