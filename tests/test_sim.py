@@ -339,7 +339,7 @@ def test_compare_table_and_frame_strips(sim_chain: dict[str, Path], tmp_path: Pa
         assert a.attrs[key] == b.attrs[key], key
     assert any(line.startswith("twin: seed 1:") for line in lines), lines  # the workers' progress, by policy
     with pytest.raises(PdxError, match="dataset.zarr"):  # a worker's error reaches the caller
-        compare_sim([sim_chain["dataset"], twin], tmp_path / "bad", cfg, workers=2)
+        compare_sim([sim_chain["dataset"], sim_chain["episodes"]], tmp_path / "bad", cfg, workers=2)
     with pytest.raises(PdxError, match="--workers must be 1 or more"):
         compare_sim([twin], tmp_path / "bad", cfg, workers=0)
     table = (tmp_path / "table" / "table.md").read_text()
