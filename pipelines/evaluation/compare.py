@@ -180,10 +180,7 @@ def compare_sim(
     ]
     say = progress or (lambda _m: None)
     if workers == 1 or len(jobs) == 1:
-        headlines = []
-        for policy, out, strips in jobs:
-            say(f"evaluating {policy} in {cfg.task}")
-            headlines.append(evaluate_sim(policy, out, cfg, force=force, progress=say, strips_dir=strips).headline)
+        headlines = [_evaluate_one(policy, out, cfg, force, strips, say) for policy, out, strips in jobs]
     else:
         headlines = _evaluate_in_parallel(jobs, cfg, force, say, min(workers, len(jobs)))
     per_variant: dict[str, list[dict[str, float]]] = {}
@@ -214,12 +211,14 @@ def _worker_init(messages: Any) -> None:
     _messages = messages
 
 
+def _evaluate_one(policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None, say: Progress) -> dict:
+    say(f"evaluating {policy} in {cfg.task}")
+    return evaluate_sim(policy, out, cfg, force=force, progress=say, strips_dir=strips).headline
+
+
 def _evaluate_in_worker(policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None) -> dict:
     name = policy.name.removesuffix(".zarr")
-    _messages.put(f"evaluating {policy} in {cfg.task}")
-    return evaluate_sim(
-        policy, out, cfg, force=force, progress=lambda m: _messages.put(f"{name}: {m}"), strips_dir=strips
-    ).headline
+    return _evaluate_one(policy, out, cfg, force, strips, lambda m: _messages.put(f"{name}: {m}"))
 
 
 def _evaluate_in_parallel(
