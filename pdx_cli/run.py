@@ -17,6 +17,12 @@ def run(
     pipeline: Path = typer.Argument(..., help="Pipeline file (TOML); its paths are relative to its folder."),
     out: Path = typer.Option(Path("runs/pipeline"), "--out", help="Folder for the artifacts."),
     force: bool = typer.Option(False, "--force", help="Rebuild every step, replacing existing artifacts."),
+    jobs: int | None = typer.Option(
+        None,
+        "--jobs",
+        help="Trainings of one step run this many at once, each on its share of the cores "
+        "(default: the file's \\[run] jobs, else 1).",
+    ),
 ) -> None:
     """Run every step of a pipeline file in order, then inspect what it produced.
 
@@ -30,9 +36,11 @@ def run(
       pdx run sample_data/pipeline.toml --out runs/sample --force
 
       pdx run benchmarks/sim/relocate.toml --out runs/bench-relocate
+
+      pdx run benchmarks/sim/door.toml --out runs/bench-door --jobs 1
     """
     report = None
-    for result in run_pipeline(pipeline, out, force=force, progress=say):
+    for result in run_pipeline(pipeline, out, force=force, progress=say, jobs=jobs):
         if result.step in ("viz", "compare-sim"):
             say(f"[{result.step}] wrote " + ", ".join(str(f) for f in result.files))
             continue

@@ -8,6 +8,7 @@ The format is documented in docs/pipeline.md.
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
@@ -21,6 +22,7 @@ from pipelines.errors import PdxError, StaleArtifact, input_error
 from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.parsing import parse_toml
 from pipelines.step_params import check_keys, file_keys, request_from_table
+from pipelines.workers import Call, run_calls
 
 STEP_ORDER = (
     "calibrate",
@@ -33,7 +35,8 @@ STEP_ORDER = (
     "eval",
     "compare-sim",
 )
-REPEATABLE = ("train-stage1", "train-stage2")  # may be arrays of tables ([[train-stage2]]): one run each
+# the trainings: may be arrays of tables ([[train-stage2]], one training each); with jobs > 1 trained together
+REPEATABLE = ("train-stage1", "train-stage2")
 
 
 @dataclass(frozen=True)
@@ -261,45 +264,112 @@ def _compare_sim(
     return StepResult("compare-sim", folder, False, tuple(files))
 
 
+RUNNERS: dict[str, Callable[..., StepResult]] = {
+    "calibrate": _calibrate,
+    "ingest": _ingest,
+    "sim-record": _sim_record,
+    "build-dataset": _build_dataset,
+    "viz": _viz,
+    "train-stage1": partial(_train, "train-stage1"),
+    "train-stage2": partial(_train, "train-stage2"),
+    "eval": _eval,
+    "compare-sim": _compare_sim,
+}
+
+
+def _run_step(
+    step: str, table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress
+) -> StepResult:
+    """One table of ``step``; a stale output (found before any work) is rebuilt, saying why."""
+    try:
+        return RUNNERS[step](table, base, out_dir, file, force, progress)
+    except StaleArtifact as stale:
+        progress(f"[{step}] {stale.path} is stale ({stale.reason}): rebuilding")
+        return RUNNERS[step](table, base, out_dir, file, True, progress)
+
+
+def _tables(spec: dict[str, Any], step: str, file: Path) -> list[dict[str, Any]]:
+    """The tables of ``step`` in a parsed pipeline file (a repeatable step's array, or one table)."""
+    tables = spec[step] if step in REPEATABLE and isinstance(spec[step], list) else [spec[step]]
+    for table in tables:
+        if not isinstance(table, dict):
+            array = f" or an array of tables ([[{step}]])" if step in REPEATABLE else ""
+            raise PdxError(f"{file}: [{step}] must be a table{array}")
+    return tables
+
+
+def pipeline_jobs(spec: dict[str, Any], file: Path) -> int:
+    """``[run] jobs`` of a parsed pipeline file (1 when absent): the trainings of one step run that many at once."""
+    table = spec.get("run", {})
+    if not isinstance(table, dict):
+        raise input_error(file, "[run] must be a table")
+    check_keys(table, "run", {"jobs"}, (), file)
+    jobs = table.get("jobs", 1)
+    if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
+        raise input_error(file, f"[run] jobs must be a whole number, 1 or more, got {jobs!r}")
+    return jobs
+
+
 def run_pipeline(
-    file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None
+    file: Path, out_dir: Path, force: bool = False, progress: Progress | None = None, jobs: int | None = None
 ) -> Iterator[StepResult]:
-    """Run each step of the pipeline ``file`` in chain order, yielding each step's result."""
+    """Run each step of the pipeline ``file`` in chain order, yielding each step's result.
+
+    ``jobs`` (default: the file's ``[run] jobs``, else 1): the trainings (``[[train-stage1]]`` and
+    ``[[train-stage2]]``) run that many at once, each in its own process with an equal share of the cores
+    as torch threads and its progress lines prefixed by its output's name, a stage-2 training once the
+    stage-1 model it reads is written. Each training is the one it would be on its own."""
     if not file.is_file():
         raise input_error(file, "no such pipeline file")
     spec = parse_toml(file)
-    unknown = set(spec) - set(STEP_ORDER)
+    unknown = set(spec) - set(STEP_ORDER) - {"run"}
     if unknown:
         raise input_error(file, f"unknown steps {', '.join(sorted(unknown))} (known: {', '.join(STEP_ORDER)})")
-    if not spec:
+    if not set(spec) - {"run"}:
         raise input_error(file, "no steps")
+    file_jobs = pipeline_jobs(spec, file)
+    jobs = file_jobs if jobs is None else jobs
+    if jobs < 1:
+        raise PdxError(f"--jobs must be 1 or more, got {jobs}")
+    if jobs > 1 and int(os.environ.get("WORLD_SIZE", "1")) > 1:
+        raise PdxError("pdx run under torchrun trains one table at a time: drop --jobs (or [run] jobs)")
+    steps = {step: _tables(spec, step, file) for step in STEP_ORDER if step in spec}
+    trainings = [(step, t) for step in REPEATABLE for t in steps.get(step, [])]
+    outputs = [str(t.get("output")) for _, t in trainings]
+    shared = sorted({o for o in outputs if outputs.count(o) > 1})
+    if shared:
+        raise input_error(file, f"two training tables write the same output {', '.join(shared)}")
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
     say = progress or (lambda _msg: None)
-    runners = {
-        "calibrate": _calibrate,
-        "ingest": _ingest,
-        "sim-record": _sim_record,
-        "build-dataset": _build_dataset,
-        "viz": _viz,
-        "train-stage1": partial(_train, "train-stage1"),
-        "train-stage2": partial(_train, "train-stage2"),
-        "eval": _eval,
-        "compare-sim": _compare_sim,
-    }
-    for step in STEP_ORDER:
-        if step not in spec:
+    for step, tables in steps.items():
+        if jobs > 1 and len(trainings) > 1 and step in REPEATABLE:
+            if step == REPEATABLE[0] or REPEATABLE[0] not in steps:  # all the trainings, once
+                yield from _train_at_once(trainings, base, out_dir, file, force, say, jobs)
             continue
-        tables = spec[step] if step in REPEATABLE and isinstance(spec[step], list) else [spec[step]]
         for table in tables:
-            if not isinstance(table, dict):
-                raise PdxError(
-                    f"{file}: [{step}] must be a table"
-                    + (" or an array of tables ([[{step}]])" if step in REPEATABLE else "")
-                )
-            try:
-                result = runners[step](table, base, out_dir, file, force, progress)
-            except StaleArtifact as stale:  # raised before the step did any work
-                say(f"[{step}] {stale.path} is stale ({stale.reason}): rebuilding")
-                result = runners[step](table, base, out_dir, file, True, progress)
-            yield result
+            yield _run_step(step, table, base, out_dir, file, force, say)
+
+
+def _train_at_once(
+    trainings: list[tuple[str, dict[str, Any]]],
+    base: Path,
+    out_dir: Path,
+    file: Path,
+    force: bool,
+    say: Progress,
+    jobs: int,
+) -> list[StepResult]:
+    """Every ``[[train-stage1]]`` and ``[[train-stage2]]`` table, ``jobs`` at once, each in its own process with
+    an equal share of the cores; a stage-2 training starts once the stage-1 training it reads has ended."""
+    names = [str(t.get("output", step)) for step, t in trainings]
+    calls = [
+        Call(
+            name.removesuffix(".zarr"),
+            _run_step,
+            (step, table, base, out_dir, file, force),
+            after=(str(table["stage1"]).removesuffix(".zarr"),) if table.get("stage1") in names else (),
+        )
+        for name, (step, table) in zip(names, trainings, strict=True)
+    ]
+    return run_calls(calls, jobs, say, threads=max(1, (os.cpu_count() or 1) // jobs))

@@ -158,20 +158,25 @@ def pytest_configure(config: pytest.Config) -> None:
     threading.Thread(target=run_readme_chain, args=(root,), name="readme-chain").start()
 
 
-CHAIN_FIXTURES = {"readme_chain", "chain_outputs"}  # the whole chain, its trainings and evaluation included
-CHAIN_DATA_FIXTURES = {"chain_data"}  # its data artifacts only, there within its first half minute
+# what a test file needs of the README chain, by fixture: its data artifacts (there within its first half
+# minute), stage 1 too (within about two minutes), all of it (its trainings and evaluation included)
+CHAIN_NEEDS = {"chain_data": 1, "chain_stage1": 2, "readme_chain": 3, "chain_outputs": 3}
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """Test files in the order of what they need of the README chain: nothing, its data artifacts, all of it.
-    pytest-xdist hands out whole files in this order (``--no-loadscope-reorder``), so the workers are busy
-    while the chain trains; the order within a file is kept."""
+    """Test files in the order of what they need of the README chain (nothing, its data, stage 1, all of it),
+    and a file's tests likewise. pytest-xdist hands out whole files in this order (``--no-loadscope-reorder``),
+    so the workers are busy while the chain trains."""
 
-    def needs(fixtures: set[str]) -> set[Path]:
-        return {item.path for item in items if fixtures & set(getattr(item, "fixturenames", ()))}
+    def need(item: pytest.Item) -> int:
+        return max((CHAIN_NEEDS.get(f, 0) for f in getattr(item, "fixturenames", ())), default=0)
 
-    whole, data = needs(CHAIN_FIXTURES), needs(CHAIN_DATA_FIXTURES)
-    items.sort(key=lambda item: 2 if item.path in whole else 1 if item.path in data else 0)
+    file_need: dict[Path, int] = {}
+    first: dict[Path, int] = {}
+    for i, item in enumerate(items):
+        file_need[item.path] = max(file_need.get(item.path, 0), need(item))
+        first.setdefault(item.path, i)
+    items.sort(key=lambda item: (file_need[item.path], first[item.path], need(item)))
 
 
 @pytest.fixture(scope="session")
@@ -186,24 +191,35 @@ def readme_chain(tmp_path_factory) -> ChainRun:
     return ChainRun(root / "chain" / "runs", result)
 
 
-@pytest.fixture(scope="session")
-def chain_data(tmp_path_factory) -> Path:
-    """The README chain's output folder as soon as its data artifacts are there (``object.zarr``,
-    ``episodes.zarr``, ``dataset.zarr``, each renamed into place whole), while the chain may still train;
-    runs the chain when no process does."""
+def wait_for_chain_artifact(tmp_path_factory, name: str) -> Path:
+    """The README chain's output folder as soon as its artifact ``name`` is there (each is renamed into place
+    whole), while the chain may still train; runs the chain when no process does."""
     root = chain_root(tmp_path_factory.getbasetemp())
     runs, record = root / "chain" / "runs", root / "chain" / "result.json"
-    while not (runs / "dataset.zarr").is_dir() and not record.is_file():
+    while not (runs / name).is_dir() and not record.is_file():
         try:
             with FileLock(str(root / "chain.lock"), timeout=0):
                 pass  # no process runs it
-        except Timeout:  # another process runs it: wait for its dataset
+        except Timeout:  # another process runs it: wait for the artifact
             time.sleep(1)
             continue
         run_readme_chain(root)
-    if not (runs / "dataset.zarr").is_dir():
-        pytest.fail(f"the README chain wrote no dataset.zarr: {json.loads(record.read_text())['stderr']}")
+    if not (runs / name).is_dir():
+        pytest.fail(f"the README chain wrote no {name}: {json.loads(record.read_text())['stderr']}")
     return runs
+
+
+@pytest.fixture(scope="session")
+def chain_data(tmp_path_factory) -> Path:
+    """The README chain's folder once its data artifacts are there (``object.zarr``, ``episodes.zarr``,
+    ``dataset.zarr``)."""
+    return wait_for_chain_artifact(tmp_path_factory, "dataset.zarr")
+
+
+@pytest.fixture(scope="session")
+def chain_stage1(tmp_path_factory) -> Path:
+    """The README chain's folder once its stage-1 model (``stage1.zarr``) is there, beside the data."""
+    return wait_for_chain_artifact(tmp_path_factory, "stage1.zarr")
 
 
 @pytest.fixture(scope="session")

@@ -41,16 +41,16 @@ def _chunks(folder: Path) -> list[Path]:
     return [p for p in folder.rglob("*") if p.is_file() and "c" in p.relative_to(folder).parts]
 
 
-def test_a_killed_build_dataset_leaves_the_previous_artifact(chain_outputs: Path, tmp_path: Path) -> None:
+def test_a_killed_build_dataset_leaves_the_previous_artifact(chain_data: Path, tmp_path: Path) -> None:
     out = tmp_path / "dataset.zarr"
-    shutil.copytree(chain_outputs / "dataset.zarr", out)
+    shutil.copytree(chain_data / "dataset.zarr", out)
     before = file_digest(out)
     args = [
         PDX,
         "build-dataset",
-        str(chain_outputs / "episodes.zarr"),
+        str(chain_data / "episodes.zarr"),
         "--object",
-        str(chain_outputs / "object.zarr"),
+        str(chain_data / "object.zarr"),
         "--hand",
         str(SAMPLE_HAND),
         "--tau",
@@ -74,25 +74,25 @@ def test_a_killed_build_dataset_leaves_the_previous_artifact(chain_outputs: Path
     assert open_artifact(out).meta.params["tau_palm"] == 0.2 and open_artifact(out).verify()
 
 
-def test_a_moved_aside_artifact_is_put_back(chain_outputs: Path, tmp_path: Path) -> None:
+def test_a_moved_aside_artifact_is_put_back(chain_data: Path, tmp_path: Path) -> None:
     """Killed between moving the old artifact aside and renaming the new one in (the --force window)."""
     out = tmp_path / "object.zarr"
-    shutil.copytree(chain_outputs / "object.zarr", tmp_path / ".object.zarr.old-999999999-deadbeef")
+    shutil.copytree(chain_data / "object.zarr", tmp_path / ".object.zarr.old-999999999-deadbeef")
     plan = plan_output(
         out,
         CALIBRATED_OBJECT,
-        open_artifact(chain_outputs / "object.zarr").meta.params,
-        open_artifact(chain_outputs / "object.zarr").meta.inputs,
+        open_artifact(chain_data / "object.zarr").meta.params,
+        open_artifact(chain_data / "object.zarr").meta.inputs,
     )
-    assert file_digest(out) == file_digest(chain_outputs / "object.zarr") and plan.up_to_date
+    assert file_digest(out) == file_digest(chain_data / "object.zarr") and plan.up_to_date
     assert not list(tmp_path.glob(".object.zarr.*"))
 
 
-def test_a_killed_training_resumes_to_the_unbroken_weights(chain_outputs: Path, tmp_path: Path) -> None:
+def test_a_killed_training_resumes_to_the_unbroken_weights(chain_stage1: Path, tmp_path: Path) -> None:
     common = [
-        str(chain_outputs / "dataset.zarr"),
+        str(chain_stage1 / "dataset.zarr"),
         "--stage1",
-        str(chain_outputs / "stage1.zarr"),
+        str(chain_stage1 / "stage1.zarr"),
         "--preset",
         "tiny",
         "--set",

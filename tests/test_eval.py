@@ -8,6 +8,7 @@ import subprocess
 import sys
 import warnings
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -22,7 +23,7 @@ from pipelines.evaluation.compare import compare, row_values
 from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
 from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs
 from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, split_mse
-from pipelines.evaluation.offline import EvalConfig, evaluate_offline, occlude
+from pipelines.evaluation.offline import EvalConfig, calibrate_tau_dyn, evaluate_offline, evaluation_label, occlude
 from pipelines.learning.model_io import load_policy
 
 
@@ -138,6 +139,25 @@ def test_an_unseen_object_is_dream_mode_whatever_e_dyn_says(policy, frames, chai
     assert modes == [NORMAL, NORMAL, DREAM, DREAM, NORMAL, NORMAL]
     off = DreamController(policy, float("inf"), dream=False)  # w/o closed-loop: never dreams
     assert {off.step(clouds[t], states[t]).mode for t in range(6)} == {NORMAL}
+
+
+def test_without_a_trained_fdm_there_is_no_dream_mode(chain_outputs: Path, frames) -> None:
+    """w/o FDM (stage 1 trained with loss.forward = 0): its FDM is untrained, so no e^dyn, no Dream mode,
+    an infinite tau_dyn, even for an unseen object, and the ablation's label says so."""
+    policy = load_policy(chain_outputs / "policy.zarr")
+    assert policy.has_fdm
+    policy.stage1.cfg.loss.forward = 0.0
+    assert not policy.has_fdm
+    part = open_artifact(chain_outputs / "dataset.zarr").array("meta/point_part")[...]
+    clouds = frames["point_cloud"].copy()
+    clouds[2:4, part < 0] = np.nan
+    ctrl = DreamController(policy, 0.0)  # with an FDM every frame would be Dream mode
+    steps = [ctrl.step(clouds[t], frames["state"][t]) for t in range(5)]
+    assert {s.mode for s in steps} == {NORMAL} and all(np.isnan(s.e_dyn) for s in steps)
+    assert calibrate_tau_dyn(policy, {}, part, EvalConfig(), print).tau == float("inf")
+    art = open_artifact(chain_outputs / "policy.zarr")
+    spoiled = SimpleNamespace(attrs={**art.attrs, "stage1_config": {**art.attrs["stage1_config"], "loss.forward": 0}})
+    assert evaluation_label(spoiled, EvalConfig()).endswith("w/o FDM")
 
 
 def test_two_controllers_do_not_interfere(policy, frames) -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -416,6 +417,33 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     assert open_artifact(out / "table" / "proxidex.zarr", SIM_EVALUATION).attrs["tau_dyn_rule"] == "ee-1cm-floor"
     again = cli("run", str(file), "--out", str(out))
     assert again.exit_code == 0 and again.output.count("up to date") >= 5
+
+    # --jobs 2: stage 1 and lowdim at once, proxidex once stage 1 is written, each in its own process; the
+    # same trainings
+    def validation(name: str) -> dict[str, float]:
+        return {k: v for k, v in open_artifact(out / f"{name}.zarr").attrs.items() if k.startswith("val_")}
+
+    val = {name: validation(name) for name in ("stage1", "proxidex", "lowdim")}
+    for name in val:
+        shutil.rmtree(out / f"{name}.zarr")
+    r = cli("run", str(file), "--out", str(out), "--jobs", "2")
+    assert r.exit_code == 0, r.output
+    assert "proxidex: epoch 1/1" in r.stderr and "lowdim: epoch 1/1" in r.stderr
+    assert r.stderr.index("stage1: ") < r.stderr.index("lowdim: ")  # started first, in file order
+    for name, v in val.items():
+        assert v and validation(name) == pytest.approx(v, rel=1e-4, abs=1e-7), name
+    for text, message in (
+        ("[run]\njobs = 0\n" + SIM_PIPELINE, "[run] jobs must be a whole number, 1 or more, got 0"),
+        ("[run]\nthreads = 2\n" + SIM_PIPELINE, "threads"),
+        (
+            SIM_PIPELINE.replace('output = "lowdim.zarr"', 'output = "proxidex.zarr"'),
+            "two training tables write the same output proxidex.zarr",
+        ),
+    ):
+        spoiled = tmp_path / "spoiled.toml"
+        spoiled.write_text(text)
+        r = cli("run", str(spoiled), "--out", str(tmp_path / "spoiled"))
+        assert r.exit_code == 2 and message in r.stderr and "Traceback" not in r.output, r.output
     bad = tmp_path / "bad.toml"
     bad.write_text(SIM_PIPELINE.replace('hand_output = "relocate-assets/hand.xml"\n', ""))
     r = cli("run", str(bad), "--out", str(tmp_path / "bad"))

@@ -188,14 +188,14 @@ def test_transformer_denoiser_recovers_known_sequences() -> None:
 
 
 @pytest.fixture(scope="module")
-def trained_variants(chain_outputs: Path, tmp_path_factory) -> dict[str, Path]:
+def trained_variants(chain_stage1: Path, tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("s2")
     out = {}
     for name in VARIANTS:
         path = root / f"{name}.zarr"
-        stage1 = None if not VARIANTS[name].pretrained else chain_outputs / "stage1.zarr"
+        stage1 = None if not VARIANTS[name].pretrained else chain_stage1 / "stage1.zarr"
         outcome = train_stage2(
-            chain_outputs / "dataset.zarr", path, _tiny(name, epochs=2, max_steps=4), stage1, "cpu", checkpoint_every=1
+            chain_stage1 / "dataset.zarr", path, _tiny(name, epochs=2, max_steps=4), stage1, "cpu", checkpoint_every=1
         )
         assert outcome.metrics and math.isfinite(outcome.metrics[-1]["val_loss"])
         out[name] = path
@@ -227,8 +227,8 @@ def test_each_variant_trains_and_loads_back_bit_identically(trained_variants, na
     assert policy.gate_state.tolist()[0] == art.attrs["schedule"]["alpha"]
 
 
-def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
-    ds, s1 = chain_outputs / "dataset.zarr", chain_outputs / "stage1.zarr"
+def test_resume_is_bit_identical(chain_stage1: Path, tmp_path: Path) -> None:
+    ds, s1 = chain_stage1 / "dataset.zarr", chain_stage1 / "stage1.zarr"
     cfg = _tiny(epochs=2, warmup_steps=5, alpha_steps=10, tau_steps=20)
     straight = train_stage2(ds, tmp_path / "a.zarr", cfg, s1, "cpu", checkpoint_every=1)
     per_epoch = int(straight.metrics[0]["step"])
@@ -236,6 +236,9 @@ def test_resume_is_bit_identical(chain_outputs: Path, tmp_path: Path) -> None:
     train_stage2(ds, tmp_path / "b.zarr", short, s1, "cpu", checkpoint_every=1)
     resumed = train_stage2(ds, tmp_path / "b.zarr", cfg, s1, "cpu", resume=True, force=True, checkpoint_every=1)
     assert [m["val_loss"] for m in resumed.metrics] == [m["val_loss"] for m in straight.metrics]
+    # DDIM samples every optim.sample_every (10) epochs and at the last; they draw on no training generator
+    assert "val_action_mse" not in straight.metrics[0]
+    assert resumed.metrics[-1]["val_action_mse"] == straight.metrics[-1]["val_action_mse"] > 0
     assert [m["sched_alpha"] for m in straight.metrics] == sorted(m["sched_alpha"] for m in straight.metrics)
     a, b = load_policy(tmp_path / "a.zarr").state_dict(), load_policy(tmp_path / "b.zarr").state_dict()
     for key in a:
@@ -332,17 +335,17 @@ def test_runner_and_controller_offer_one_policy_interface(chain_outputs: Path) -
         ctrl.predict_action_chunk({"point_cloud": np.zeros((0, 3, 3)), "state": np.zeros((0, 2))})
 
 
-def test_state_conditioned_policy_sees_the_state(chain_outputs: Path, tmp_path: Path) -> None:
+def test_state_conditioned_policy_sees_the_state(chain_stage1: Path, tmp_path: Path) -> None:
     cfg = _tiny(epochs=1, max_steps=3)
     cfg = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, state_condition=True))
     path = tmp_path / "state.zarr"
-    train_stage2(chain_outputs / "dataset.zarr", path, cfg, chain_outputs / "stage1.zarr", "cpu")
+    train_stage2(chain_stage1 / "dataset.zarr", path, cfg, chain_stage1 / "stage1.zarr", "cpu")
     runner = PolicyRunner.load(path)
     policy = runner.policy
     latent = policy.stage1.cfg.encoder.latent
     state_dim = int(open_artifact(path).attrs["state_dim"])
     assert policy.denoiser.obs_in.in_features == latent + state_dim
-    art = open_artifact(chain_outputs / "dataset.zarr")
+    art = open_artifact(chain_stage1 / "dataset.zarr")
     cloud = torch.as_tensor(art.array("data/point_cloud")[20:24], dtype=torch.float32)
     state = torch.as_tensor(art.array("data/state")[20:24], dtype=torch.float32)
     z_obs, z_prox = runner.latent_conditions(cloud, state)
@@ -370,18 +373,18 @@ def test_cloud_geometry_is_centroids_relative_to_the_hand() -> None:
     assert torch.isnan(g[3:6]).all() and torch.isfinite(g[:3]).all() and torch.isfinite(g[6:]).all()
 
 
-def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_outputs: Path, tmp_path: Path) -> None:
+def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_stage1: Path, tmp_path: Path) -> None:
     cfg = _tiny(epochs=1, max_steps=3)
     cfg = dataclasses.replace(
         cfg, policy=dataclasses.replace(cfg.policy, geometry_condition=True, future_proximity=True)
     )
     path = tmp_path / "geometry.zarr"
-    train_stage2(chain_outputs / "dataset.zarr", path, cfg, chain_outputs / "stage1.zarr", "cpu")
+    train_stage2(chain_stage1 / "dataset.zarr", path, cfg, chain_stage1 / "stage1.zarr", "cpu")
     runner = PolicyRunner.load(path)
     policy = runner.policy
     part = policy.stage1.point_part
     assert policy.denoiser.obs_in.in_features == policy.stage1.cfg.encoder.latent + geometry_dim(part)
-    art = open_artifact(chain_outputs / "dataset.zarr")
+    art = open_artifact(chain_stage1 / "dataset.zarr")
     cloud = torch.as_tensor(art.array("data/point_cloud")[20:24], dtype=torch.float32)
     state = torch.as_tensor(art.array("data/state")[20:24], dtype=torch.float32)
     z_obs, z_prox = runner.latent_conditions(cloud, state)
@@ -408,8 +411,8 @@ def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_outputs: Path
     np.testing.assert_allclose(plan, ref, atol=1e-5)
 
 
-def test_stage2_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:
-    ds, s1 = str(chain_outputs / "dataset.zarr"), str(chain_outputs / "stage1.zarr")
+def test_stage2_cli_and_bad_inputs(cli, chain_stage1: Path, tmp_path: Path) -> None:
+    ds, s1 = str(chain_stage1 / "dataset.zarr"), str(chain_stage1 / "stage1.zarr")
     out = tmp_path / "p.zarr"
     base = ("train", "stage2", ds, "--stage1", s1, "--preset", "tiny", "--device", "cpu")
     r = cli(*base, "--epochs", "1", "--max-steps", "2", "-o", str(out))
@@ -424,6 +427,7 @@ def test_stage2_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> 
         "checkpoint of variant 'proxidex', not 'unet'",
     )
     _one_line_error(cli("train", "stage2", ds, "--stage1", ds, "-o", bad), "stage1-model")
+    _one_line_error(cli(*base, "--set", "optim.sample_every=0", "-o", bad), "optim.sample_every must be 1 or more")
     _one_line_error(
         cli(*base, "--set", "optim.lr=1e30", "--epochs", "3", "-o", str(tmp_path / "n.zarr")), "loss is", "at step"
     )

@@ -26,8 +26,8 @@ def _rows(chunks: list) -> int:
     return sum(c.num_rows for c in chunks if not c.is_static)
 
 
-def test_dataset_episode_recording(cli, chain_outputs: Path, tmp_path: Path) -> None:
-    dataset, out = chain_outputs / "dataset.zarr", tmp_path / "episode.rrd"
+def test_dataset_episode_recording(cli, chain_data: Path, tmp_path: Path) -> None:
+    dataset, out = chain_data / "dataset.zarr", tmp_path / "episode.rrd"
     r = cli("viz", str(dataset), "--episode", "1", "--rerun", str(out))
     assert r.exit_code == 0, r.output
     src = zarr.open_group(str(dataset), mode="r")
@@ -68,11 +68,11 @@ def test_evaluation_recording_adds_the_controller_series(cli, chain_outputs: Pat
     assert f"/episode_{episode}/world/cloud/hand" in got  # the evaluated episode's own data beside it
 
 
-def test_rerun_bad_inputs(cli, chain_outputs: Path, tmp_path: Path, monkeypatch) -> None:
-    dataset, out = chain_outputs / "dataset.zarr", tmp_path / "x.rrd"
+def test_rerun_bad_inputs(cli, chain_data: Path, tmp_path: Path, monkeypatch) -> None:
+    dataset, out = chain_data / "dataset.zarr", tmp_path / "x.rrd"
     _one_line_error(cli("viz", str(dataset), "--episode", "99", "--rerun", str(out)), "--episode 99")
     _one_line_error(
-        cli("viz", str(chain_outputs / "episodes.zarr"), "--rerun", str(out)),
+        cli("viz", str(chain_data / "episodes.zarr"), "--rerun", str(out)),
         "episodes.zarr",
         "expected a 'dataset' or an 'evaluation' artifact",
     )

@@ -12,9 +12,6 @@ from __future__ import annotations
 
 import csv
 import io
-import multiprocessing
-import threading
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +26,7 @@ from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim  # noqa: E402
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
 from pipelines.evaluation.offline import EvalConfig, Progress, evaluate_offline  # noqa: E402
+from pipelines.workers import Call, run_calls  # noqa: E402
 
 COLUMNS = (
     "action_mse",
@@ -179,10 +177,11 @@ def compare_sim(
         for policy, name in zip(policies, names, strict=True)
     ]
     say = progress or (lambda _m: None)
-    if workers == 1 or len(jobs) == 1:
-        headlines = [_evaluate_one(policy, out, cfg, force, strips, say) for policy, out, strips in jobs]
-    else:
-        headlines = _evaluate_in_parallel(jobs, cfg, force, say, min(workers, len(jobs)))
+    calls = [
+        Call(name, _evaluate_one, (policy, out, cfg, force, strips))
+        for name, (policy, out, strips) in zip(names, jobs, strict=True)
+    ]
+    headlines = run_calls(calls, workers, say)
     per_variant: dict[str, list[dict[str, float]]] = {}
     for headline in headlines:
         per_variant.setdefault(str(headline["label"]), []).append(sim_row_values(headline))
@@ -203,49 +202,11 @@ def compare_sim(
     return rows, files
 
 
-_messages: Any = None  # in a worker process of _evaluate_in_parallel: the queue its progress lines go to
-
-
-def _worker_init(messages: Any) -> None:
-    global _messages
-    _messages = messages
-
-
-def _evaluate_one(policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None, say: Progress) -> dict:
-    say(f"evaluating {policy} in {cfg.task}")
-    return evaluate_sim(policy, out, cfg, force=force, progress=say, strips_dir=strips).headline
-
-
-def _evaluate_in_worker(policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None) -> dict:
-    name = policy.name.removesuffix(".zarr")
-    return _evaluate_one(policy, out, cfg, force, strips, lambda m: _messages.put(f"{name}: {m}"))
-
-
-def _evaluate_in_parallel(
-    jobs: list[tuple[Path, Path, Path | None]], cfg: SimEvalConfig, force: bool, say: Progress, workers: int
-) -> list[dict]:
-    """The headlines of ``evaluate_sim`` over ``jobs`` (policy, output, strips folder), ``workers`` at once;
-    the workers' progress lines reach ``say`` through a queue, in the order they come."""
-    # spawn, not fork: torch and MuJoCo hold thread pools and GL state that a forked child would inherit
-    ctx = multiprocessing.get_context("spawn")
-    messages = ctx.Queue()
-
-    def relay() -> None:
-        while (line := messages.get()) is not None:
-            say(line)
-
-    relay_thread = threading.Thread(target=relay, name="compare-sim-progress", daemon=True)
-    relay_thread.start()
-    try:
-        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init, initargs=(messages,))
-        try:
-            futures = [pool.submit(_evaluate_in_worker, pol, out, cfg, force, strips) for pol, out, strips in jobs]
-            return [f.result() for f in futures]
-        finally:  # on an error, the evaluations not yet started do not start
-            pool.shutdown(cancel_futures=True)
-    finally:
-        messages.put(None)
-        relay_thread.join()
+def _evaluate_one(
+    policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None, progress: Progress
+) -> dict:
+    progress(f"evaluating {policy} in {cfg.task}")
+    return evaluate_sim(policy, out, cfg, force=force, progress=progress, strips_dir=strips).headline
 
 
 def _write_tables(

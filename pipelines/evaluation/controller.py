@@ -77,7 +77,7 @@ class DreamController:
         self.device = self.runner.device
         self.tau_dyn, self.dream, self.attention, self.seed = float(tau_dyn), dream, attention, seed
         self.stage1 = self.policy.stage1
-        self.has_fdm = self.stage1 is not None
+        self.has_fdm = self.policy.has_fdm  # no e^dyn from an untrained FDM (w/o FDM)
         self.reset()
 
     def reset(self, episode: int | None = None) -> None:

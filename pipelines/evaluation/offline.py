@@ -281,10 +281,10 @@ def calibrate_tau_dyn(
     - ``percentile-object``: max of the ``cfg.tau_percentile`` percentile of clean e^dyn (Dream off) and
       the median latent change of a ``cfg.tau_shift_m`` object shift.
 
-    ``cfg.tau_dyn`` when set; infinite for a policy without FDM (Normal mode only)."""
+    ``cfg.tau_dyn`` when set; infinite for a policy without a trained FDM (Normal mode only; ``has_fdm``)."""
     if cfg.tau_rule not in TAU_RULES:
         raise PdxError(f"tau rule must be one of {', '.join(TAU_RULES)}, got '{cfg.tau_rule}'")
-    if not policy.variant.pretrained:
+    if not policy.has_fdm:
         return TauCalibration(float("inf"), "none", float("nan"), float("nan"), float("nan"))
     rng = np.random.default_rng(cfg.seed)
     probe = DreamController(policy, float("inf"), dream=False, seed=cfg.seed)
@@ -397,11 +397,7 @@ def evaluate_offline(
         s, t = bounds[int(e)]
         f = store.frames(np.arange(s, t))
         data[int(e)] = f
-    scene = (
-        scene_of_dataset(art)
-        if cfg.tau_rule in EE_TAU_RULES and cfg.tau_dyn is None and policy.variant.pretrained
-        else None
-    )
+    scene = scene_of_dataset(art) if cfg.tau_rule in EE_TAU_RULES and cfg.tau_dyn is None and policy.has_fdm else None
     cal = calibrate_tau_dyn(policy, data, point_part, cfg, say, scene)
     tau = cal.tau
     # --- clean runs (Dream on), action errors, phase, e_dyn

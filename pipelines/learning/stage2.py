@@ -118,6 +118,7 @@ class PolicyOptimConfig(OptimConfig):
     lr_warmup_steps: int = 500  # linear warm-up, then cosine decay (diffusion_policy)
     ema_power: float = 0.75
     top_k: int = 3  # checkpoints kept by validation loss
+    sample_every: int = 10  # epochs between val_action_mse (DDIM samples); always at the last epoch
     episode_fraction: float = 1.0  # share of the training episodes used (data-scalability sweeps)
 
 
@@ -252,6 +253,13 @@ class Stage2Policy(nn.Module):
         self.register_buffer("gate_state", torch.tensor([0.0, cfg.gate.tau_start, 1.0]))
         # action features that never changed in the training data: commanded at their constant value
         self.register_buffer("action_fixed", torch.zeros(action_dim, dtype=torch.bool))
+
+    @property
+    def has_fdm(self) -> bool:
+        """Whether the policy has a trained forward dynamics model, the one Dream mode rolls out: not without
+        stage 1 (``no-pretrain``, ``lowdim``), nor from a stage 1 trained without its loss (w/o FDM,
+        ``loss.forward = 0``)."""
+        return self.stage1 is not None and self.stage1.cfg.loss.forward > 0
 
     def train(self, mode: bool = True) -> Stage2Policy:
         super().train(mode)

@@ -5,7 +5,8 @@ the ``no-pretrain`` variant reads the T_o clouds of each window and trains its e
 ``torchrun`` the model is wrapped in DistributedDataParallel and rank 0 validates and writes, as
 in stage 1. Validation uses the EMA weights: ``val_loss`` is the denoising loss (fixed noise) and
 ``val_action_mse`` the mean squared error, in normalised units ([-1, 1] per joint), of the T_a
-executed actions DDIM samples against the expert's.
+executed actions DDIM samples against the expert's, every ``optim.sample_every`` epochs and at the
+last (ten DDIM passes over 256 windows cost more than a training epoch on a small dataset).
 """
 
 from __future__ import annotations
@@ -152,6 +153,8 @@ def train_stage2(
     ``tracking``: where the scalars go besides ``OUT.metrics.csv`` (:mod:`pipelines.learning.tracking`)."""
     say = progress or (lambda _m: None)
     var = variant(cfg.policy.variant)
+    if cfg.optim.sample_every < 1:
+        raise PdxError(f"optim.sample_every must be 1 or more, got {cfg.optim.sample_every}")
     if not var.point_encoder:  # lowdim: its only conditions
         cfg = dataclasses.replace(
             cfg, policy=dataclasses.replace(cfg.policy, state_condition=True, geometry_condition=True)
@@ -282,7 +285,9 @@ def train_stage2(
             }
             row.update({f"train_{k}": v for k, v in means.means().items()})
             if dist_info.main:
-                row.update({f"val_{k}": v for k, v in validate(ema.model, val, latents, device).items()})
+                last = epoch + 1 >= cfg.optim.epochs or bool(cfg.optim.max_steps and step >= cfg.optim.max_steps)
+                sampled = 256 if last or (epoch + 1) % cfg.optim.sample_every == 0 else 0
+                row.update({f"val_{k}": v for k, v in validate(ema.model, val, latents, device, sampled).items()})
                 say(epoch_line(epoch, cfg.optim.epochs, cfg.policy.variant, row))
             metrics.append(row)
             tracker.epoch(row, step)
@@ -314,8 +319,8 @@ def validate(
     device: torch.device,
     sampled: int = 256,
 ) -> dict[str, float]:
-    """Validation denoising loss (fixed noise) and the executed-action MSE of DDIM samples (first ``sampled``
-    windows), both with ``policy`` (the EMA weights) in eval mode."""
+    """Validation denoising loss (fixed noise) and, unless ``sampled`` is 0, the executed-action MSE of DDIM
+    samples (first ``sampled`` windows), both with ``policy`` (the EMA weights) in eval mode."""
     policy.eval()
     g = torch.Generator(device=device).manual_seed(12345)
     loss_sum, n, mse_sum, m = 0.0, 0, 0.0, 0
@@ -333,7 +338,7 @@ def validate(
             target = policy.normalizer.normalize("action", batch["action"])[:, start : start + p.action_horizon]
             mse_sum += float(((x[:, start : start + p.action_horizon] - target) ** 2).mean()) * B
             m += B
-    return {"loss": loss_sum / max(1, n), "action_mse": mse_sum / max(1, m)}
+    return {"loss": loss_sum / max(1, n), **({"action_mse": mse_sum / m} if m else {})}
 
 
 def write_policy(

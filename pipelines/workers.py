@@ -1,0 +1,92 @@
+"""Calls run at once in spawned worker processes, each once the calls it reads have ended, their progress
+lines relayed to the caller.
+
+Used by ``pdx run`` (``jobs``: the trainings at once, a stage-2 one after its stage 1) and by ``pdx eval
+compare --workers`` (the policies' closed-loop evaluations at once). Each call is the same as in the calling
+process: it takes a ``progress`` keyword, whose lines come back through a queue prefixed by the call's name,
+and returns a picklable result; a call's :class:`~pipelines.errors.PdxError` reaches the caller as itself.
+"""
+
+from __future__ import annotations
+
+import multiprocessing
+import threading
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from typing import Any
+
+Progress = Callable[[str], None]
+
+_messages: Any = None  # in a worker process: the queue its progress lines go to
+
+
+@dataclass(frozen=True)
+class Call:
+    """``fn(*args, progress=..., **kwargs)``, named ``name`` in the relayed progress lines; ``fn`` must be a
+    module-level function (it is pickled into the worker)."""
+
+    name: str
+    fn: Callable[..., Any]
+    args: tuple[Any, ...] = ()
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    after: tuple[str, ...] = ()  # names of the calls whose results this one reads: it starts once they end
+
+
+def _init(messages: Any, threads: int | None) -> None:
+    global _messages
+    _messages = messages
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def _run(call: Call) -> Any:
+    return call.fn(*call.args, progress=lambda m: _messages.put(f"{call.name}: {m}"), **call.kwargs)
+
+
+def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | None = None) -> list[Any]:
+    """The results of ``calls`` in their order, ``workers`` at once, each call once those it comes ``after``
+    have ended (in this process, in order, when there is one worker or one call: the order must then put a
+    call after those it waits for); ``threads``: torch threads of each worker (None: torch's default).
+    On an error the calls not yet started do not start, and the error is raised once the running ones end."""
+    if workers < 1:
+        raise ValueError(f"workers must be 1 or more, got {workers}")
+    names = [c.name for c in calls]
+    if len(set(names)) != len(names) or any(d not in names for c in calls for d in c.after):
+        raise ValueError(f"calls need distinct names and known dependencies: {names}")
+    if workers == 1 or len(calls) <= 1:
+        return [c.fn(*c.args, progress=say, **c.kwargs) for c in calls]
+    # spawn, not fork: torch and MuJoCo hold thread pools and GL state that a forked child would inherit
+    ctx = multiprocessing.get_context("spawn")
+    messages = ctx.Queue()
+
+    def relay() -> None:
+        while (line := messages.get()) is not None:
+            say(line)
+
+    relay_thread = threading.Thread(target=relay, name="worker-progress", daemon=True)
+    relay_thread.start()
+    results: dict[str, Any] = {}
+    try:
+        pool = ProcessPoolExecutor(
+            min(workers, len(calls)), mp_context=ctx, initializer=_init, initargs=(messages, threads)
+        )
+        try:
+            waiting, running = list(calls), {}
+            while waiting or running:
+                for call in [c for c in waiting if all(d in results for d in c.after)]:
+                    running[pool.submit(_run, call)] = call.name
+                    waiting.remove(call)
+                if not running:
+                    raise ValueError(f"calls wait for each other: {[c.name for c in waiting]}")
+                ended, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in ended:
+                    results[running.pop(future)] = future.result()
+            return [results[name] for name in names]
+        finally:
+            pool.shutdown(cancel_futures=True)
+    finally:
+        messages.put(None)
+        relay_thread.join()
