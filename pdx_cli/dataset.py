@@ -65,9 +65,14 @@ def label(
 
 @guarded
 def viz(
-    source: Path = typer.Argument(..., help="Dataset artifact (with --rerun/--spawn also an evaluation artifact)."),
+    source: Path = typer.Argument(
+        ..., help="Dataset artifact (with --rerun/--spawn also an evaluation or a sim-evaluation artifact)."
+    ),
     episode: int | None = typer.Option(
-        None, "--episode", help="Episode index. [default: 0 for the PNGs; every episode with --rerun/--spawn]"
+        None,
+        "--episode",
+        help="Episode index (of a sim-evaluation: its kept rollouts). \\[default: 0 for the PNGs; every episode with "
+        "--rerun/--spawn]",
     ),
     frame: int | None = typer.Option(
         None, "--frame", help="Frame within the episode (default: the frame of highest palm proximity)."
@@ -88,6 +93,8 @@ def viz(
       pdx viz runs/sample/dataset.zarr --rerun runs/sample/dataset.rrd
 
       pdx viz runs/sample/eval.zarr --rerun runs/sample/eval.rrd
+
+      pdx viz runs/sim/eval.zarr --rerun runs/sim/rollouts.rrd
 
       pdx viz dataset.zarr --episode 3 --spawn
     """

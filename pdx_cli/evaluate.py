@@ -49,7 +49,9 @@ EPISODES = typer.Option(20, help="Sim: rollouts per seed.")
 SEEDS = typer.Option([0, 1, 2], "--seeds", help="Sim: evaluation seeds (repeatable).")
 SUCCESS = typer.Option("steps", help="Sim: steps (goal held > 25 steps, mj_envs) or end (goal at the last step, DP3).")
 OCCLUSION_EPISODES = typer.Option(None, help="Sim: rollouts per occlusion setting (default: --episodes).")
-FRAMES = typer.Option(2, help="Sim: rollouts drawn as frame strips in the report folder (0: none).")
+FRAMES = typer.Option(
+    2, help="Sim: rollouts kept frame by frame (for pdx viz --rerun) and drawn as strips in the report (0: none)."
+)
 THREADS = typer.Option(1, help="Sim: torch threads for the batch-1 policy steps.")
 FORCE = typer.Option(False, "--force", help="Replace existing outputs.")
 

@@ -11,8 +11,11 @@ gives seconds from the episode's start) and these entities:
   ``episode_E/action/JOINT``: scalar series, sent as columns (one call per series, not per frame).
 
 An ``evaluation`` artifact adds, for the episodes it evaluated, ``episode_E/eval/e_dyn``, ``eval/tau_dyn``,
-``eval/dream`` (1 in Dream mode), ``eval/p_int`` and ``eval/gate``. Positions are metres in the
-robot base frame. rerun-sdk is the optional extra ``pdx[viz]``.
+``eval/dream`` (1 in Dream mode), ``eval/p_int`` and ``eval/gate``. A ``sim-evaluation`` gives, for each
+rollout it kept (``pdx eval sim --frames``), the same entities under ``rollout_S`` (S its environment seed),
+the clouds rebuilt from the simulator state it kept, with ``eval/e_dyn``, ``eval/dream``, ``eval/tau_dyn``
+and ``eval/goal_achieved``. Positions are metres in the robot base frame. rerun-sdk is the optional extra
+``pdx[viz]``.
 """
 
 from __future__ import annotations
@@ -20,13 +23,18 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from pipelines.artifacts import DATASET, EVALUATION, Artifact, open_artifact, replace_atomic
+from pipelines.artifacts import DATASET, EVALUATION, SIM_EVALUATION, Artifact, open_artifact, replace_atomic
 from pipelines.calibration.step import load_calibrated_object
 from pipelines.errors import PdxError, input_error
 from pipelines.viz import C_OBJECT, proximity_colours
+
+if TYPE_CHECKING:
+    from pipelines.dataset.interaction import Scene
+    from pipelines.evaluation.closed_loop import KeptRollout
 
 Progress = Callable[[str], None]
 TIMELINE = "frame"
@@ -93,39 +101,90 @@ def _points(rr, rec, path: str, frames: np.ndarray, points: np.ndarray, colours:
     )
 
 
-def _log_episode(rr, rec, art: Artifact, e: int, meshes: dict, evaluation: dict[str, np.ndarray] | None) -> int:
+@dataclass(frozen=True)
+class EpisodeFrames:
+    """What the recording shows of one episode, L frames: seconds from its start, the interaction cloud
+    (L, N, 3) m with its point parts (N,), the hand points' η (L, N_h), object poses (L, O, 4, 4), region
+    proximity (L, K), the phase label, frame validity, joint states and commanded actions."""
+
+    time_s: np.ndarray
+    cloud: np.ndarray
+    part: np.ndarray
+    eta: np.ndarray
+    poses: np.ndarray
+    prox: np.ndarray
+    traj: np.ndarray
+    valid: np.ndarray
+    state: np.ndarray
+    action: np.ndarray
+
+
+def _dataset_frames(art: Artifact, e: int) -> EpisodeFrames:
     a, b = _episode_range(art, e)
-    L = b - a
-    frames = np.arange(L)
-    root = f"episode_{e}"
-    meta = art.root["meta"].attrs
     t = art.read("data/timestamp", slice(a, b)).astype(np.float64)
-    _scalars(rr, rec, f"{root}/time", frames, t - t[0])
-    cloud = art.read("data/point_cloud", slice(a, b)).astype(np.float32)
-    part = art.read("meta/point_part")
-    hand = part >= 0
-    eta = art.read("data/hand_eta", slice(a, b))
+    return EpisodeFrames(
+        t - t[0],
+        art.read("data/point_cloud", slice(a, b)).astype(np.float32),
+        art.read("meta/point_part"),
+        art.read("data/hand_eta", slice(a, b)),
+        art.read("data/object_pose", slice(a, b)),
+        art.read("data/prox", slice(a, b)),
+        art.read("data/traj", slice(a, b)),
+        art.read("data/valid", slice(a, b)),
+        art.read("data/state", slice(a, b)),
+        art.read("data/action", slice(a, b)),
+    )
+
+
+def _rollout_frames(scene: Scene, art: Artifact, rollout: KeptRollout) -> EpisodeFrames:
+    """A kept closed-loop rollout's frames, its clouds rebuilt from the simulator state it kept with the
+    code and samples the controller used (``compute_frames`` on the policy's dataset scene)."""
+    from pipelines.dataset.interaction import compute_frames, phase_label  # the hand model: torch, MuJoCo
+
+    T = len(rollout.joint_pos)
+    seen = np.ones(rollout.object_pose.shape[:2], bool)
+    block = compute_frames(scene, rollout.joint_pos.astype(np.float64), rollout.object_pose.astype(np.float64), seen)
+    tau_palm = float(art.meta.params["tau_palm"])
+    return EpisodeFrames(
+        np.arange(T) * rollout.dt_s,
+        block.point_cloud,
+        art.read("meta/point_part"),
+        block.hand_eta,
+        rollout.object_pose,
+        block.prox,
+        phase_label(block.prox, scene.regions.palm, scene.regions.sizes, tau_palm),
+        block.valid,
+        rollout.joint_pos,
+        rollout.action,
+    )
+
+
+def _log_frames(rr, rec, root: str, fr: EpisodeFrames, meta: Any, meshes: dict) -> int:
+    """The entities of one episode under ``root`` (module docstring); returns its frame count."""
+    L = len(fr.time_s)
+    frames = np.arange(L)
+    _scalars(rr, rec, f"{root}/time", frames, fr.time_s)
+    hand = fr.part >= 0
     _points(
         rr,
         rec,
         f"{root}/world/cloud/hand",
         frames,
-        cloud[:, hand],
-        proximity_colours(eta.reshape(-1)).reshape(L, -1, 3),
+        fr.cloud[:, hand],
+        proximity_colours(fr.eta.reshape(-1)).reshape(L, -1, 3),
     )
     objects = list(meta["object_names"]) + list(meta.get("goal_names", []))
-    poses = art.read("data/object_pose", slice(a, b))
     for k, name in enumerate(objects):
-        mine = part == -(k + 1)
+        mine = fr.part == -(k + 1)
         if mine.any():
             grey = np.broadcast_to(C_OBJECT, (L, int(mine.sum()), 3))
-            _points(rr, rec, f"{root}/world/cloud/{name}", frames, cloud[:, mine], grey)
-        if name in meshes and k < poses.shape[1]:
+            _points(rr, rec, f"{root}/world/cloud/{name}", frames, fr.cloud[:, mine], grey)
+        if name in meshes and k < fr.poses.shape[1]:
             v, f = meshes[name]
             rr.log(
                 f"{root}/world/{name}", rr.Mesh3D(vertex_positions=v, triangle_indices=f), static=True, recording=rec
             )
-            T = poses[:, k]
+            T = fr.poses[:, k]
             ok = np.isfinite(T).all((1, 2))
             if ok.any():
                 rr.send_columns(
@@ -134,24 +193,45 @@ def _log_episode(rr, rec, art: Artifact, e: int, meshes: dict, evaluation: dict[
                     columns=rr.Transform3D.columns(translation=T[ok, :3, 3], mat3x3=T[ok, :3, :3]),
                     recording=rec,
                 )
-    prox = art.read("data/prox", slice(a, b)).astype(np.float64)
+    prox = fr.prox.astype(np.float64)
     for r, name in enumerate(meta["region_names"]):
         _scalars(rr, rec, f"{root}/proximity/{name}", frames, prox[:, r])
-    _scalars(rr, rec, f"{root}/phase", frames, art.read("data/traj", slice(a, b)).astype(np.float64))
-    _scalars(rr, rec, f"{root}/valid", frames, art.read("data/valid", slice(a, b)).astype(np.float64))
-    for key, names in (("state", meta["joint_names"]), ("action", meta["action_names"])):
-        values = art.read(f"data/{key}", slice(a, b)).astype(np.float64)
+    _scalars(rr, rec, f"{root}/phase", frames, fr.traj.astype(np.float64))
+    _scalars(rr, rec, f"{root}/valid", frames, fr.valid.astype(np.float64))
+    for values, names, key in ((fr.state, meta["joint_names"], "state"), (fr.action, meta["action_names"], "action")):
         for j, name in enumerate(names):
-            _scalars(rr, rec, f"{root}/{key}/{name}", frames, values[:, j])
+            _scalars(rr, rec, f"{root}/{key}/{name}", frames, values[:, j].astype(np.float64))
+    return L
+
+
+def _log_evaluation(rr, rec, root: str, at: np.ndarray, series: dict[str, np.ndarray], tau_dyn: float) -> None:
+    """The controller's series at frames ``at``: e_dyn, p_int, gate where present, Dream mode (1) and tau_dyn."""
+    for key in ("e_dyn", "p_int", "gate"):
+        if key in series:
+            _scalars(rr, rec, f"{root}/eval/{key}", at, series[key].astype(np.float64))
+    _scalars(rr, rec, f"{root}/eval/dream", at, series["dream"].astype(np.float64))
+    _scalars(rr, rec, f"{root}/eval/tau_dyn", at, np.full(len(at), tau_dyn))
+
+
+def _log_episode(rr, rec, art: Artifact, e: int, meshes: dict, evaluation: dict[str, np.ndarray] | None) -> int:
+    root = f"episode_{e}"
+    L = _log_frames(rr, rec, root, _dataset_frames(art, e), art.root["meta"].attrs, meshes)
     if evaluation is not None:
+        a, _ = _episode_range(art, e)
         mine = evaluation["index"] - a
         inside = (mine >= 0) & (mine < L)
-        at = mine[inside]
-        for key in ("e_dyn", "p_int", "gate"):
-            if key in evaluation:
-                _scalars(rr, rec, f"{root}/eval/{key}", at, evaluation[key][inside].astype(np.float64))
-        _scalars(rr, rec, f"{root}/eval/dream", at, evaluation["mode"][inside].astype(np.float64))
-        _scalars(rr, rec, f"{root}/eval/tau_dyn", at, np.full(len(at), evaluation["tau_dyn"]))
+        series = {k: evaluation[k][inside] for k in ("e_dyn", "p_int", "gate") if k in evaluation}
+        series["dream"] = evaluation["mode"][inside]
+        _log_evaluation(rr, rec, root, mine[inside], series, float(evaluation["tau_dyn"]))
+    return L
+
+
+def _log_rollout(rr, rec, scene: Scene, art: Artifact, rollout: KeptRollout, tau_dyn: float, meshes: dict) -> int:
+    root = f"rollout_{rollout.env_seed}"
+    L = _log_frames(rr, rec, root, _rollout_frames(scene, art, rollout), art.root["meta"].attrs, meshes)
+    frames = np.arange(L)
+    _log_evaluation(rr, rec, root, frames, {"e_dyn": rollout.e_dyn, "dream": rollout.dream}, tau_dyn)
+    _scalars(rr, rec, f"{root}/eval/goal_achieved", frames, rollout.achieved.astype(np.float64))
     return L
 
 
@@ -166,31 +246,50 @@ def _evaluation_frames(ev: Artifact) -> dict[str, np.ndarray]:
 def record(
     source: Path, out: Path | None, episodes: list[int] | None, spawn: bool = False, progress: Progress | None = None
 ) -> RecordingOutcome:
-    """Write the rerun recording of ``source`` (a ``dataset`` or an ``evaluation`` artifact) to ``out`` (.rrd),
-    and/or open it in a live viewer (``spawn``). ``episodes``: default every episode of a dataset, the
-    evaluated ones of an evaluation."""
+    """Write the rerun recording of ``source`` (a ``dataset``, an ``evaluation`` or a ``sim-evaluation``
+    artifact) to ``out`` (.rrd), and/or open it in a live viewer (``spawn``). ``episodes``: default every
+    episode of a dataset, the evaluated ones of an evaluation, the kept rollouts of a sim-evaluation (for
+    which ``episodes`` index the kept rollouts)."""
     rr = _rerun()
     say = progress or (lambda _m: None)
     art = open_artifact(source)
-    evaluation = None
-    if art.meta.kind == EVALUATION.name:
-        roles = {i.role: Path(i.path) for i in art.meta.inputs}
-        if not roles.get("dataset", Path("")).exists():
-            raise input_error(source, f"the evaluation's dataset {roles.get('dataset')} is missing")
-        evaluation = _evaluation_frames(open_artifact(source, EVALUATION))
-        dataset = open_artifact(roles["dataset"], DATASET)
-        default = sorted({int(e) for e in evaluation["episode"]})
-    elif art.meta.kind == DATASET.name:
+    kinds = (DATASET.name, EVALUATION.name, SIM_EVALUATION.name)
+    if art.meta.kind not in kinds:
+        raise input_error(
+            source, f"expected a 'dataset', an 'evaluation' or a 'sim-evaluation' artifact, found '{art.meta.kind}'"
+        )
+    if spawn and out is not None:
+        raise PdxError("--spawn and --rerun: choose one (open a written recording with: rerun OUT.rrd)")
+    evaluation, rollouts = None, []
+    if art.meta.kind == DATASET.name:
         dataset = art
         default = list(range(len(dataset.read("meta/episode_ends"))))
     else:
-        raise input_error(source, f"expected a 'dataset' or an 'evaluation' artifact, found '{art.meta.kind}'")
+        roles = {i.role: Path(i.path) for i in art.meta.inputs}
+        if not roles.get("dataset", Path("")).exists():
+            raise input_error(source, f"the evaluation's dataset {roles.get('dataset')} is missing")
+        dataset = open_artifact(roles["dataset"], DATASET)
+        if art.meta.kind == EVALUATION.name:
+            evaluation = _evaluation_frames(open_artifact(source, EVALUATION))
+            default = sorted({int(e) for e in evaluation["episode"]})
+        else:  # the simulator's code only here: a dataset's recording needs neither torch nor MuJoCo
+            from pipelines.evaluation.closed_loop import read_rollouts
+
+            rollouts = read_rollouts(open_artifact(source, SIM_EVALUATION))
+            default = list(range(len(rollouts)))
     chosen = default if not episodes else list(episodes)
-    for e in chosen:
-        _episode_range(dataset, e)  # a bad --episode before anything is written
+    for e in chosen:  # a bad --episode before anything is written
+        if rollouts and not 0 <= e < len(rollouts):
+            raise PdxError(f"--episode {e}: {source} kept rollouts 0..{len(rollouts) - 1}")
+        if not rollouts:
+            _episode_range(dataset, e)
     meshes = _object_meshes(dataset)
-    if spawn and out is not None:
-        raise PdxError("--spawn and --rerun: choose one (open a written recording with: rerun OUT.rrd)")
+    scene = None
+    if rollouts:
+        from pipelines.evaluation.closed_loop import scene_from_dataset
+
+        scene = scene_from_dataset(dataset, str(art.attrs["task"]))
+    tau_dyn = float(art.attrs["tau_dyn"]) if rollouts and art.attrs.get("tau_dyn") is not None else float("inf")
     rec = rr.RecordingStream("pdx", recording_id=f"{dataset.meta.digest}:{source.name}")
     if spawn:
         rec.spawn()
@@ -201,8 +300,12 @@ def record(
         if path is not None:
             rec.save(str(path))
         for e in chosen:
-            frames += _log_episode(rr, rec, dataset, e, meshes, evaluation)
-            say(f"episode {e}: logged")
+            if rollouts:
+                frames += _log_rollout(rr, rec, scene, dataset, rollouts[e], tau_dyn, meshes)
+                say(f"rollout {rollouts[e].env_seed}: logged")
+            else:
+                frames += _log_episode(rr, rec, dataset, e, meshes, evaluation)
+                say(f"episode {e}: logged")
         rec.flush()
         if path is not None:
             rec.disconnect()

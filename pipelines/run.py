@@ -37,6 +37,7 @@ STEP_ORDER = (
 )
 # the trainings: may be arrays of tables ([[train-stage2]], one training each); with jobs > 1 trained together
 REPEATABLE = ("train-stage1", "train-stage2")
+SETTINGS = "run"  # the [run] table: settings of the run (jobs), not a step
 
 
 @dataclass(frozen=True)
@@ -299,11 +300,11 @@ def _tables(spec: dict[str, Any], step: str, file: Path) -> list[dict[str, Any]]
 
 
 def pipeline_jobs(spec: dict[str, Any], file: Path) -> int:
-    """``[run] jobs`` of a parsed pipeline file (1 when absent): the trainings of one step run that many at once."""
-    table = spec.get("run", {})
+    """``[run] jobs`` of a parsed pipeline file (1 when absent): the trainings run that many at once."""
+    table = spec.get(SETTINGS, {})
     if not isinstance(table, dict):
         raise input_error(file, "[run] must be a table")
-    check_keys(table, "run", {"jobs"}, (), file)
+    check_keys(table, SETTINGS, {"jobs"}, (), file)
     jobs = table.get("jobs", 1)
     if not isinstance(jobs, int) or isinstance(jobs, bool) or jobs < 1:
         raise input_error(file, f"[run] jobs must be a whole number, 1 or more, got {jobs!r}")
@@ -322,10 +323,10 @@ def run_pipeline(
     if not file.is_file():
         raise input_error(file, "no such pipeline file")
     spec = parse_toml(file)
-    unknown = set(spec) - set(STEP_ORDER) - {"run"}
+    unknown = set(spec) - set(STEP_ORDER) - {SETTINGS}
     if unknown:
         raise input_error(file, f"unknown steps {', '.join(sorted(unknown))} (known: {', '.join(STEP_ORDER)})")
-    if not set(spec) - {"run"}:
+    if not set(spec) - {SETTINGS}:
         raise input_error(file, "no steps")
     file_jobs = pipeline_jobs(spec, file)
     jobs = file_jobs if jobs is None else jobs

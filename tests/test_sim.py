@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
 import shutil
 import subprocess
@@ -348,6 +349,24 @@ def test_compare_table_and_frame_strips(sim_chain: dict[str, Path], tmp_path: Pa
     assert files[1].suffix == ".png" and files[1].stat().st_size > 1000
     strip = tmp_path / "table" / "twin_frames" / "rollout_100000.png"
     assert strip.stat().st_size > 1000  # 8 rendered frames of the first rollout
+    # the kept rollout frame by frame, as a rerun time line: its clouds rebuilt from the simulator state
+    pytest.importorskip("rerun")
+    from test_viz_rerun import _entities, _rows
+
+    from pipelines.evaluation.closed_loop import read_rollouts
+    from pipelines.rerun_recording import record
+
+    (kept,) = read_rollouts(b)
+    T = len(kept.joint_pos)
+    assert kept.env_seed == 100000 and T == len(kept.dream) == len(kept.action) and kept.dt_s > 0
+    assert kept.success == bool(b.read("episodes/success")[0, 0])
+    assert int(kept.achieved.sum()) == int(b.read("episodes/goal_steps")[0, 0])
+    outcome = record(tmp_path / "table" / "twin.zarr", tmp_path / "twin.rrd", None)
+    assert outcome.frames == T
+    got = _entities(tmp_path / "twin.rrd")
+    for entity in ("world/cloud/hand", "world/cloud/Object", "world/cloud/target", "eval/dream", "eval/goal_achieved"):
+        assert _rows(got[f"/rollout_100000/{entity}"]) == T, entity
+    assert _rows(got["/rollout_100000/eval/e_dyn"]) == int(np.isfinite(kept.e_dyn).sum()) > 0
 
 
 SIM_PIPELINE = """
@@ -444,6 +463,10 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
         spoiled.write_text(text)
         r = cli("run", str(spoiled), "--out", str(tmp_path / "spoiled"))
         assert r.exit_code == 2 and message in r.stderr and "Traceback" not in r.output, r.output
+    if importlib.util.find_spec("rerun") is not None:  # a sim evaluation with --frames 0 kept no rollout
+        r = cli("viz", str(out / "table" / "lowdim.zarr"), "--rerun", str(tmp_path / "x.rrd"))
+        assert r.exit_code == 2 and "lowdim.zarr: keeps no rollout frame by frame" in r.stderr, r.output
+        assert not (tmp_path / "x.rrd").exists()
     bad = tmp_path / "bad.toml"
     bad.write_text(SIM_PIPELINE.replace('hand_output = "relocate-assets/hand.xml"\n', ""))
     r = cli("run", str(bad), "--out", str(tmp_path / "bad"))

@@ -74,7 +74,7 @@ def test_rerun_bad_inputs(cli, chain_data: Path, tmp_path: Path, monkeypatch) ->
     _one_line_error(
         cli("viz", str(chain_data / "episodes.zarr"), "--rerun", str(out)),
         "episodes.zarr",
-        "expected a 'dataset' or an 'evaluation' artifact",
+        "expected a 'dataset', an 'evaluation' or a 'sim-evaluation' artifact",
     )
     _one_line_error(cli("viz", str(dataset), "--rerun", str(out), "--spawn"), "--spawn and --rerun")
     monkeypatch.setitem(sys.modules, "rerun", None)

@@ -71,7 +71,7 @@ class SimEvalConfig:
     dream: bool = True
     tau_dyn: float | None = None
     tau_rule: str = DEFAULT_TAU_RULE  # as pdx eval's (docs/evaluation.md)
-    frames: int = 2  # rollouts drawn as frame strips (needs rendering); 0: none
+    frames: int = 2  # rollouts kept frame by frame (rollouts/*, for pdx viz --rerun) and drawn as strips; 0: none
     threads: int = 1  # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
 
     def check(self) -> TaskSpec:
@@ -193,6 +193,59 @@ def sim_rollout(
     return SimEpisode(Rollout(np.array(q), np.array(a), np.array(poses), ok), dream, e_dyn, onset, step_s, images)
 
 
+ROLLOUTS = "rollouts"  # group of the kept rollouts' per-frame arrays (docs/artifacts.md)
+
+
+@dataclass(frozen=True)
+class KeptRollout:
+    """One closed-loop rollout frame by frame, as a ``sim-evaluation`` keeps it: T control steps of
+    ``dt_s`` seconds, joint values (rad or m), object poses (base frame, m), commanded joint targets."""
+
+    env_seed: int
+    success: bool
+    dt_s: float
+    joint_pos: np.ndarray  # (T, J)
+    action: np.ndarray  # (T, A)
+    object_pose: np.ndarray  # (T, O, 4, 4)
+    achieved: np.ndarray  # (T,) bool, goal achieved after that step
+    dream: np.ndarray  # (T,) bool
+    e_dyn: np.ndarray  # (T,), NaN where not computed
+
+
+def _write_rollouts(w: ArtifactWriter, kept: list[tuple[int, bool, SimEpisode]], dt_s: float) -> None:
+    """The kept rollouts, concatenated along time, with ``episode_ends`` (R,) and their seeds and outcomes."""
+    eps = [ep for _, _, ep in kept]
+    g = ROLLOUTS
+    w.array(f"{g}/joint_pos", np.concatenate([e.rollout.joint_pos for e in eps]).astype(np.float32))
+    w.array(f"{g}/action", np.concatenate([e.rollout.action for e in eps]).astype(np.float32))
+    w.array(f"{g}/object_pose", np.concatenate([e.rollout.object_pose for e in eps]).astype(np.float32), units="m")
+    w.array(f"{g}/achieved", np.concatenate([e.rollout.achieved for e in eps]))
+    w.array(f"{g}/dream", np.concatenate([e.dream for e in eps]))
+    w.array(f"{g}/e_dyn", np.concatenate([e.e_dyn for e in eps]).astype(np.float32))
+    w.array(f"{g}/episode_ends", np.cumsum([len(e.dream) for e in eps]).astype(np.int64))
+    w.array(f"{g}/env_seed", np.array([s for s, _, _ in kept], np.int64))
+    w.array(f"{g}/success", np.array([ok for _, ok, _ in kept], bool))
+    w.group_attrs(g, dt_s=dt_s)
+
+
+def read_rollouts(art: Artifact) -> list[KeptRollout]:
+    """The rollouts a ``sim-evaluation`` kept (``--frames``); a one-line error when it kept none."""
+    if ROLLOUTS not in art.root:
+        raise input_error(
+            art.path, f"keeps no rollouts frame by frame ('{ROLLOUTS}/'): evaluate with --frames 1 or more"
+        )
+    g = ROLLOUTS
+    ends = art.read(f"{g}/episode_ends")
+    dt_s = float(art.root[g].attrs["dt_s"])
+    arrays = {k: art.read(f"{g}/{k}") for k in ("joint_pos", "action", "object_pose", "achieved", "dream", "e_dyn")}
+    seeds, success = art.read(f"{g}/env_seed"), art.read(f"{g}/success")
+    out = []
+    for r, (a, b) in enumerate(zip(np.r_[0, ends[:-1]], ends, strict=True)):
+        part = {k: v[a:b] for k, v in arrays.items()}
+        out.append(KeptRollout(int(seeds[r]), bool(success[r]), dt_s, **part))
+    return out
+
+
 def _check_robot(policy_art: Artifact, dataset: Artifact, robot: SimRobot) -> None:
     meta = dataset.root["meta"].attrs
     for what, names in (("joint", list(meta["joint_names"])), ("action", list(meta["action_names"]))):
@@ -250,6 +303,7 @@ def evaluate_sim(
         return SimEvalOutcome(out, True, dict(open_artifact(out).attrs))
     scene = scene_from_dataset(dataset, spec.name)
     robot = SimRobot(spec, render=cfg.frames > 0 and strips_dir is not None)
+    dt_s = robot.dt
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
@@ -265,19 +319,22 @@ def evaluate_sim(
         goal_steps = np.zeros((S, E), np.int32)
         seeds = np.zeros((S, E), np.int64)
         dream_frac = np.zeros((S, E), np.float32)
-        step_times, strips_imgs = [], []
+        step_times, strips_imgs, kept = [], [], []
         other_rule = next(r for r in SUCCESS_RULES if r != cfg.success)
         for si, s in enumerate(cfg.seeds):
             ctrl = DreamController(policy, tau, dream=cfg.dream, seed=s)
             for k in range(E):
                 seeds[si, k] = env_seed(s, k)
-                draw = strips_dir is not None and si == 0 and k < cfg.frames
+                keep = si == 0 and k < cfg.frames
+                draw = keep and strips_dir is not None
                 ep = sim_rollout(robot, scene, ctrl, int(seeds[si, k]), tau_palm, render_every=25 if draw else 0)
                 success[si, k] = ep.rollout.success(cfg.success, spec)
                 success_other[si, k] = ep.rollout.success(other_rule, spec)
                 goal_steps[si, k] = int(ep.rollout.achieved.sum())
                 dream_frac[si, k] = float(ep.dream.mean())
                 step_times.append(ep.step_s)
+                if keep:
+                    kept.append((int(seeds[si, k]), bool(success[si, k]), ep))
                 if draw:
                     strips_imgs.append((int(seeds[si, k]), bool(success[si, k]), ep.images))
             say(f"seed {s}: {success[si].mean():.0%} success over {E} episodes")
@@ -349,6 +406,8 @@ def evaluate_sim(
         w.array("episodes/dream_fraction", dream_frac)
         w.array("occlusion/success", occ)
         w.array("occlusion/durations_s", np.asarray(cfg.occlusion_s, np.float64), units="s")
+        if kept:
+            _write_rollouts(w, kept, dt_s)
         w.attrs(**headline)
     strips = _write_strips(strips_imgs, strips_dir, spec.name) if strips_dir is not None and strips_imgs else []
     return SimEvalOutcome(out, False, headline, strips)
