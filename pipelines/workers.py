@@ -13,8 +13,11 @@ import multiprocessing
 import threading
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from typing import Any
+
+from pipelines.errors import PdxError
 
 Progress = Callable[[str], None]
 
@@ -83,7 +86,11 @@ def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | Non
                     raise ValueError(f"calls wait for each other: {[c.name for c in waiting]}")
                 ended, _ = wait(running, return_when=FIRST_COMPLETED)
                 for future in ended:
-                    results[running.pop(future)] = future.result()
+                    name = running.pop(future)
+                    try:
+                        results[name] = future.result()
+                    except BrokenProcessPool:
+                        raise PdxError(f"{name}: its worker process died (killed, or out of memory?)") from None
             return [results[name] for name in names]
         finally:
             pool.shutdown(cancel_futures=True)

@@ -1,0 +1,58 @@
+"""pipelines.workers: calls at once in spawned processes, in dependency order, progress relayed, errors raised."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import pytest
+
+from pipelines.errors import PdxError
+from pipelines.workers import Call, run_calls
+
+
+def _write_after(folder: Path, name: str, needs: str | None, progress) -> str:
+    """Writes ``folder/name`` once ``folder/needs`` is there (it must be: the call runs after it)."""
+    if needs is not None and not (folder / needs).exists():
+        raise PdxError(f"{name} started before {needs} was written")
+    progress(f"writing {name}")
+    time.sleep(0.2)
+    (folder / name).write_text(str(os.getpid()))
+    return name
+
+
+def _fail(message: str, progress) -> None:
+    raise PdxError(message)
+
+
+def _die(progress) -> None:
+    os._exit(3)
+
+
+def test_calls_run_in_their_order_of_needs_with_their_progress_relayed(tmp_path: Path) -> None:
+    lines: list[str] = []
+    calls = [
+        Call("a", _write_after, (tmp_path, "a", None)),
+        Call("b", _write_after, (tmp_path, "b", "a"), after=("a",)),
+        Call("c", _write_after, (tmp_path, "c", None)),
+        Call("d", _write_after, (tmp_path, "d", "b"), after=("b",)),
+    ]
+    assert run_calls(calls, 2, lines.append) == ["a", "b", "c", "d"]
+    assert sorted(lines) == [f"{n}: writing {n}" for n in "abcd"]
+    assert {(tmp_path / n).read_text() for n in "abcd"} - {str(os.getpid())}  # not in this process
+    # one worker: in this process, in order, unprefixed
+    serial: list[str] = []
+    assert run_calls([Call("e", _write_after, (tmp_path, "e", None))], 2, serial.append) == ["e"]
+    assert serial == ["writing e"] and (tmp_path / "e").read_text() == str(os.getpid())
+
+
+def test_errors_reach_the_caller(tmp_path: Path) -> None:
+    with pytest.raises(PdxError, match="bad input"):
+        run_calls([Call("x", _fail, ("bad input",)), Call("y", _write_after, (tmp_path, "y", None))], 2, print)
+    with pytest.raises(PdxError, match="z: its worker process died"):
+        run_calls([Call("z", _die), Call("w", _write_after, (tmp_path, "w", None))], 2, print)
+    with pytest.raises(ValueError, match="known dependencies"):
+        run_calls([Call("p", _fail, ("-",), after=("q",))], 2, print)
+    with pytest.raises(ValueError, match="wait for each other"):
+        run_calls([Call("p", _fail, ("-",), after=("q",)), Call("q", _fail, ("-",), after=("p",))], 2, print)
