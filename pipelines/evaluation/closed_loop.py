@@ -232,7 +232,7 @@ def read_rollouts(art: Artifact) -> list[KeptRollout]:
     """The rollouts a ``sim-evaluation`` kept (``--frames``); a one-line error when it kept none."""
     if ROLLOUTS not in art.root:
         raise input_error(
-            art.path, f"keeps no rollouts frame by frame ('{ROLLOUTS}/'): evaluate with --frames 1 or more"
+            art.path, f"keeps no rollout frame by frame ('{ROLLOUTS}/'): evaluate with --frames 1 or more"
         )
     g = ROLLOUTS
     ends = art.read(f"{g}/episode_ends")
