@@ -53,7 +53,8 @@ def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | Non
     """The results of ``calls`` in their order, ``workers`` at once, each call once those it comes ``after``
     have ended (in this process, in order, when there is one worker or one call: the order must then put a
     call after those it waits for); ``threads``: torch threads of each worker (None: torch's default).
-    On an error the calls not yet started do not start, and the error is raised once the running ones end."""
+    On an error the calls not yet started do not start, and once the running ones end the error of the first
+    failed call in call order is raised (so it does not depend on which ended first)."""
     if workers < 1:
         raise ValueError(f"workers must be 1 or more, got {workers}")
     names = [c.name for c in calls]
@@ -77,9 +78,10 @@ def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | Non
             min(workers, len(calls)), mp_context=ctx, initializer=_init, initargs=(messages, threads)
         )
         try:
-            waiting, running = list(calls), {}
-            while waiting or running:
-                for call in [c for c in waiting if all(d in results for d in c.after)]:
+            waiting, running, errors, broken = list(calls), {}, {}, []
+            while (waiting and not (errors or broken)) or running:
+                ready = [] if errors or broken else [c for c in waiting if all(d in results for d in c.after)]
+                for call in ready:
                     running[pool.submit(_run, call)] = call.name
                     waiting.remove(call)
                 if not running:
@@ -90,7 +92,15 @@ def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | Non
                     try:
                         results[name] = future.result()
                     except BrokenProcessPool:
-                        raise PdxError(f"{name}: its worker process died (killed, or out of memory?)") from None
+                        broken.append(name)
+                    except Exception as exc:  # raised once the running calls end, the first in call order
+                        errors[name] = exc
+            if broken:
+                died = ", ".join(n for n in names if n in broken)
+                raise PdxError(f"a worker process died (killed, or out of memory?) while these ran: {died}")
+            for name in names:
+                if name in errors:
+                    raise errors[name]
             return [results[name] for name in names]
         finally:
             pool.shutdown(cancel_futures=True)

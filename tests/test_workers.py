@@ -26,6 +26,11 @@ def _fail(message: str, progress) -> None:
     raise PdxError(message)
 
 
+def _fail_late(message: str, progress) -> None:
+    time.sleep(0.5)
+    raise PdxError(message)
+
+
 def _die(progress) -> None:
     os._exit(3)
 
@@ -50,7 +55,9 @@ def test_calls_run_in_their_order_of_needs_with_their_progress_relayed(tmp_path:
 def test_errors_reach_the_caller(tmp_path: Path) -> None:
     with pytest.raises(PdxError, match="bad input"):
         run_calls([Call("x", _fail, ("bad input",)), Call("y", _write_after, (tmp_path, "y", None))], 2, print)
-    with pytest.raises(PdxError, match="z: its worker process died"):
+    with pytest.raises(PdxError, match="first"):  # two fail at once: the first in call order, whichever ends first
+        run_calls([Call("s", _fail_late, ("first",)), Call("t", _fail, ("second",))], 2, print)
+    with pytest.raises(PdxError, match="worker process died .* while these ran: z"):
         run_calls([Call("z", _die), Call("w", _write_after, (tmp_path, "w", None))], 2, print)
     with pytest.raises(ValueError, match="known dependencies"):
         run_calls([Call("p", _fail, ("-",), after=("q",))], 2, print)
