@@ -212,20 +212,20 @@ class KeptRollout:
     e_dyn: np.ndarray  # (T,), NaN where not computed
 
 
-def _write_rollouts(w: ArtifactWriter, kept: list[tuple[int, bool, SimEpisode]], dt_s: float) -> None:
+PER_FRAME = ("joint_pos", "action", "object_pose", "achieved", "dream", "e_dyn")  # KeptRollout's (T, ...) fields
+
+
+def _write_rollouts(w: ArtifactWriter, kept: list[KeptRollout]) -> None:
     """The kept rollouts, concatenated along time, with ``episode_ends`` (R,) and their seeds and outcomes."""
-    eps = [ep for _, _, ep in kept]
     g = ROLLOUTS
-    w.array(f"{g}/joint_pos", np.concatenate([e.rollout.joint_pos for e in eps]).astype(np.float32))
-    w.array(f"{g}/action", np.concatenate([e.rollout.action for e in eps]).astype(np.float32))
-    w.array(f"{g}/object_pose", np.concatenate([e.rollout.object_pose for e in eps]).astype(np.float32), units="m")
-    w.array(f"{g}/achieved", np.concatenate([e.rollout.achieved for e in eps]))
-    w.array(f"{g}/dream", np.concatenate([e.dream for e in eps]))
-    w.array(f"{g}/e_dyn", np.concatenate([e.e_dyn for e in eps]).astype(np.float32))
-    w.array(f"{g}/episode_ends", np.cumsum([len(e.dream) for e in eps]).astype(np.int64))
-    w.array(f"{g}/env_seed", np.array([s for s, _, _ in kept], np.int64))
-    w.array(f"{g}/success", np.array([ok for _, ok, _ in kept], bool))
-    w.group_attrs(g, dt_s=dt_s)
+    for name in PER_FRAME:
+        values = np.concatenate([getattr(r, name) for r in kept])
+        units = {"units": "m"} if name == "object_pose" else {}
+        w.array(f"{g}/{name}", values.astype(np.float32) if values.dtype.kind == "f" else values, **units)
+    w.array(f"{g}/episode_ends", np.cumsum([len(r.dream) for r in kept]).astype(np.int64))
+    w.array(f"{g}/env_seed", np.array([r.env_seed for r in kept], np.int64))
+    w.array(f"{g}/success", np.array([r.success for r in kept], bool))
+    w.group_attrs(g, dt_s=kept[0].dt_s)
 
 
 def read_rollouts(art: Artifact) -> list[KeptRollout]:
@@ -237,7 +237,7 @@ def read_rollouts(art: Artifact) -> list[KeptRollout]:
     g = ROLLOUTS
     ends = art.read(f"{g}/episode_ends")
     dt_s = float(art.root[g].attrs["dt_s"])
-    arrays = {k: art.read(f"{g}/{k}") for k in ("joint_pos", "action", "object_pose", "achieved", "dream", "e_dyn")}
+    arrays = {k: art.read(f"{g}/{k}") for k in PER_FRAME}
     seeds, success = art.read(f"{g}/env_seed"), art.read(f"{g}/success")
     out = []
     for r, (a, b) in enumerate(zip(np.r_[0, ends[:-1]], ends, strict=True)):
@@ -334,7 +334,20 @@ def evaluate_sim(
                 dream_frac[si, k] = float(ep.dream.mean())
                 step_times.append(ep.step_s)
                 if keep:
-                    kept.append((int(seeds[si, k]), bool(success[si, k]), ep))
+                    r = ep.rollout
+                    kept.append(
+                        KeptRollout(
+                            int(seeds[si, k]),
+                            bool(success[si, k]),
+                            dt_s,
+                            r.joint_pos,
+                            r.action,
+                            r.object_pose,
+                            r.achieved,
+                            ep.dream,
+                            ep.e_dyn,
+                        )
+                    )
                 if draw:
                     strips_imgs.append((int(seeds[si, k]), bool(success[si, k]), ep.images))
             say(f"seed {s}: {success[si].mean():.0%} success over {E} episodes")
@@ -407,7 +420,7 @@ def evaluate_sim(
         w.array("occlusion/success", occ)
         w.array("occlusion/durations_s", np.asarray(cfg.occlusion_s, np.float64), units="s")
         if kept:
-            _write_rollouts(w, kept, dt_s)
+            _write_rollouts(w, kept)
         w.attrs(**headline)
     strips = _write_strips(strips_imgs, strips_dir, spec.name) if strips_dir is not None and strips_imgs else []
     return SimEvalOutcome(out, False, headline, strips)
