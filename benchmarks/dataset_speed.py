@@ -1,10 +1,19 @@
-"""build-dataset speed and memory: the fast path against a straightforward per-frame reference.
+"""build-dataset speed and memory: the command end to end, the fast path, the floor and a reference.
 
-    python benchmarks/dataset_speed.py [--frames 3000] [--reference-frames 30] [--memory]
+    python benchmarks/dataset_speed.py [--episodes 30] [--baseline DIR] [--frames 3000] [--memory]
 
-Frames come from the sample demonstration (hand approaching, grasping and carrying the can) at
-30 Hz, with 1024 hand points against 1024 object points. The fast path (pytorch-kinematics FK for
-all frames at once, one bounded KD-tree query per chunk, open3d occupancy) and the reference
+First, on a generated 16-joint hand that is not the sample's (pipelines/synthetic/dexterous.py: 30
+top-down grasps of a sphere, about 16,600 frames at 30 Hz, 1024 hand and 1024 object points), three
+figures from the same run and their ratios: ``pdx build-dataset`` end to end (the command in a child
+process, start-up and writing included), the in-memory fast path (``compute_frames`` over all frames),
+and the floor (one bounded KD query of all hand points per frame, nothing else). With ``--baseline
+DIR`` (a checkout of older code, e.g. ``git worktree add /tmp/base COMMIT``) the same command also runs
+from that tree, on the same data, and the script prints the speed-up and whether the arrays agree.
+
+Then the sample demonstration (hand approaching, grasping and carrying the can) at 30 Hz, with 1024
+hand points against 1024 object points: the fast path (pytorch-kinematics FK for all frames at once,
+the nearest sample carried from frame to frame and checked against its Voronoi cell, the KD-tree for
+the points that leave it, open3d occupancy) and the reference
 (yourdfpy FK link by link, an unbounded cKDTree, trimesh's signed distance, one frame at a time)
 run on the same frames; the script prints frames/s of each, the speed-up, and the largest
 differences (hand points; distances within the kernel's bound). With --memory it also builds
@@ -15,6 +24,7 @@ times the whole build-dataset step on the 10x data with --workers 1 and 2.
 from __future__ import annotations
 
 import argparse
+import os
 import subprocess
 import sys
 import tempfile
@@ -23,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.dataset.interaction import Scene, compute_frames, hand_points_base
+from pipelines.dataset.interaction import Scene, build_scene, compute_frames, hand_points_base
 from pipelines.geometry.hand_model import UrdfHand, sample_links
 from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances
 from pipelines.geometry.proximity_reference import reference_distances, reference_hand_points
@@ -52,6 +62,71 @@ def write_hand(folder: Path) -> Path:
     return folder / "hand.urdf"
 
 
+def _command(folder: Path, out: str, tree: Path | None) -> float:
+    """Wall seconds of ``pdx build-dataset`` on the generated data, run from ``tree`` (default: this one)."""
+    env = {**os.environ, "PYTHONPATH": str(tree or Path(__file__).resolve().parents[1])}
+    cmd = [sys.executable, "-m", "pdx_cli", "build-dataset", "episodes.zarr", "--object", "sphere.zarr"]
+    cmd += ["--hand", "hand.urdf", "--hand-points", "1024", "--object-points", "1024", "-o", out, "--force"]
+    t0 = time.perf_counter()
+    subprocess.run(cmd, cwd=folder, env=env, check=True, capture_output=True)
+    return time.perf_counter() - t0
+
+
+def end_to_end(args: argparse.Namespace, folder: Path) -> None:
+    from pipelines.dataset.request import BuildRequest
+    from pipelines.geometry.proximity import to_object_frame
+    from pipelines.ingest.step import load_episodes
+    from pipelines.synthetic.dexterous import write_dexterous_data
+
+    paths = write_dexterous_data(folder, args.episodes)
+    eps = load_episodes(paths["episodes"])
+    frames = len(eps.timestamp)
+    req = BuildRequest(
+        episodes=paths["episodes"],
+        objects=((None, paths["object"]),),
+        hand=paths["hand"],
+        hand_points=1024,
+        object_points=1024,
+    )
+    scene = build_scene(req, eps.joint_names, eps.object_names, query_threads=1)
+    q, poses, valid = eps.joint_pos, eps.object_pose, eps.pose_valid
+    print(
+        f"generated hand: {len(scene.hand.meshes)} links with geometry, {len(eps.joint_names)} joints in the episodes; "
+        f"{args.episodes} episodes, {frames} frames, 1024 hand + 1024 object points"
+    )
+    t0 = time.perf_counter()
+    hand = []
+    for s in range(0, frames, 256):
+        block = compute_frames(scene, q[s : s + 256], poses[s : s + 256], valid[s : s + 256])
+        hand.append(block.point_cloud[:, :1024].astype(np.float64))
+    fast = frames / (time.perf_counter() - t0)
+    ok = valid[:, 0]
+    field, bound = scene.fields[0], scene.prox.bound_m
+    t0 = time.perf_counter()
+    for s in range(0, frames, 256):
+        h = hand[s // 256]
+        local = to_object_frame(h[ok[s : s + 256]], poses[s : s + 256][ok[s : s + 256], 0])
+        field.tree.query(local.reshape(-1, 3), k=1, distance_upper_bound=bound, workers=1)
+    floor = frames / (time.perf_counter() - t0)
+    command = frames / _command(folder, "dataset.zarr", None)
+    print(f"floor (one bounded KD query of all hand points per frame, 1 thread): {floor:,.0f} frames/s")
+    print(f"fast path (compute_frames in memory): {fast:,.0f} frames/s = {fast / floor:.2f}x the floor")
+    print(f"pdx build-dataset end to end: {command:,.0f} frames/s = {command / floor:.2f}x the floor")
+    if args.baseline is not None:
+        base = frames / _command(folder, "baseline.zarr", args.baseline)
+        import zarr
+
+        a, b = (zarr.open_group(str(folder / n), mode="r") for n in ("dataset.zarr", "baseline.zarr"))
+        worst = max(
+            float(np.nanmax(np.abs(a[f"data/{k}"][...] - b[f"data/{k}"][...]), initial=0.0))
+            for k in ("point_cloud", "hand_eta", "prox")
+        )
+        print(
+            f"baseline {args.baseline}: {base:,.0f} frames/s; speed-up {command / base:.2f}x; "
+            f"largest difference in point_cloud, hand_eta, prox: {worst:.1e}"
+        )
+
+
 def speed(args: argparse.Namespace, urdf: Path) -> None:
     hand = UrdfHand(urdf)
     samples = sample_links(hand.meshes, hand.link_names, args.hand_points, 0)
@@ -64,6 +139,7 @@ def speed(args: argparse.Namespace, urdf: Path) -> None:
         ["can"],
         SAMPLE_JOINT_NAMES,
         ProximityConfig(),
+        np.array([0]),
     )
     cycles = int(np.ceil(args.frames / 30 / 7.5))
     demo = Demonstration(0, 0.0, cycles=cycles)
@@ -150,6 +226,8 @@ def memory(urdf: Path) -> None:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=30, help="generated grasps for the end-to-end figures")
+    parser.add_argument("--baseline", type=Path, default=None, help="a checkout of older code to compare with")
     parser.add_argument("--frames", type=int, default=3000)
     parser.add_argument("--reference-frames", type=int, default=60)
     parser.add_argument("--hand-points", type=int, default=1024)
@@ -157,6 +235,7 @@ def main() -> None:
     parser.add_argument("--memory", action="store_true")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
+        end_to_end(args, Path(tmp) / "dexterous")
         urdf = write_hand(Path(tmp))
         speed(args, urdf)
         if args.memory:

@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numcodecs
 import numpy as np
 import zarr
 
@@ -601,9 +602,15 @@ class ArtifactWriter:
     def create(
         self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...], fill_value: Any = 0, **attrs: Any
     ) -> zarr.Array:
-        """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory)."""
+        """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory).
+
+        Compressed with zstd at level 1: on build-dataset's clouds as small as zarr's default level (3),
+        and faster to write (1.3x) and to read (2.5x) (measured, docs/dataset.md)."""
         group, leaf = self._parent(name, np.dtype(dtype))
-        arr = group.create_array(leaf, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value)
+        codec = zarr.codecs.ZstdCodec(level=1) if self._zarr_format == 3 else numcodecs.Zstd(level=1)
+        arr = group.create_array(
+            leaf, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value, compressors=codec
+        )
         if attrs:
             arr.attrs.update(attrs)
         return arr

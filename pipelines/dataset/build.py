@@ -9,9 +9,12 @@ the number of episodes.
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
+import queue
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -56,9 +59,7 @@ def _episode_blocks(scene: Scene, q: np.ndarray, poses: np.ndarray, valid: np.nd
         compute_frames(scene, q[s : s + CHUNK_FRAMES], poses[s : s + CHUNK_FRAMES], valid[s : s + CHUNK_FRAMES])
         for s in range(0, len(q), CHUNK_FRAMES)
     ]
-    return FrameBlock(
-        *(np.concatenate([getattr(b, k) for b in blocks]) for k in ("point_cloud", "hand_eta", "prox", "valid"))
-    )
+    return FrameBlock(*(np.concatenate([getattr(b, k) for b in blocks]) for k in FrameBlock.FIELDS))
 
 
 def shard_episodes(count: int, spec: tuple[int, int] | None, episodes: Path) -> list[int]:
@@ -70,6 +71,81 @@ def shard_episodes(count: int, spec: tuple[int, int] | None, episodes: Path) -> 
     if not chosen:
         raise input_error(episodes, f"--shard {index}/{n}: has no episodes (the artifact holds {count})")
     return chosen
+
+
+@contextlib.contextmanager
+def _one_torch_thread() -> Iterator[None]:
+    """Kinematics on one thread while the block writer compresses on the other core (FK of 256 frames
+    gains nothing from more, and two torch threads beside the writer slowed the build by a third)."""
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+class BlockWriter:
+    """Writes computed blocks, which arrive in frame order, as whole chunks of the output arrays (a block
+    that ends inside a chunk waits for the next, so no chunk is decompressed and written twice), on a
+    thread of its own at most ``depth`` chunks behind the caller: zarr's compression and file writes
+    release the GIL, so on two cores they overlap the next block's geometry. An error in a write is
+    raised in the caller, at its next ``put`` or at the end of the ``with``."""
+
+    def __init__(self, write: Callable[[int, FrameBlock], None], chunk: int, depth: int = 2) -> None:
+        self._write, self._chunk = write, chunk
+        self._pending: list[FrameBlock] = []
+        self._start = self._end = 0
+        self._queue: queue.Queue[tuple[int, FrameBlock] | None] = queue.Queue(depth)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name="pdx-block-writer", daemon=True)
+
+    def _run(self) -> None:
+        while (item := self._queue.get()) is not None:
+            if self._error is None:
+                try:
+                    self._write(*item)
+                except BaseException as exc:  # re-raised in the caller
+                    self._error = exc
+
+    def _check(self) -> None:
+        if self._error is not None:
+            raise self._error
+
+    def _send(self, upto: int) -> None:
+        """Queue frames [start, upto) of the pending blocks; keep the rest pending."""
+        if upto <= self._start:
+            return
+        whole = FrameBlock(*(np.concatenate([getattr(b, k) for b in self._pending]) for k in FrameBlock.FIELDS))
+        n = upto - self._start
+        self._queue.put((self._start, FrameBlock(*(getattr(whole, k)[:n] for k in FrameBlock.FIELDS))))
+        rest = FrameBlock(*(getattr(whole, k)[n:] for k in FrameBlock.FIELDS))
+        self._pending, self._start = ([rest] if len(rest.valid) else []), upto
+
+    def put(self, start: int, block: FrameBlock) -> None:
+        """Take the block of frames [start, start + len(block)); ``start`` continues the previous block."""
+        self._check()
+        if start != self._end:
+            raise ValueError(f"blocks must arrive in frame order: expected frame {self._end}, got {start}")
+        self._pending.append(block)
+        self._end += len(block.valid)
+        self._send(self._end // self._chunk * self._chunk)
+
+    def __enter__(self) -> BlockWriter:
+        self._thread.start()
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        try:
+            if exc_type is None:
+                self._send(self._end)
+        finally:
+            self._queue.put(None)
+            self._thread.join()
+        if exc_type is None:
+            self._check()
 
 
 @dataclass(frozen=True)
@@ -188,16 +264,18 @@ def run_build_dataset(
                 initargs=(req, joint_names, tracked),
             ) as pool:
                 results = pool.map(_worker_episode, (episode_inputs(e) for e in range(len(bounds))))
-                for e, ((a, b), block) in enumerate(zip(bounds, results, strict=True)):
-                    write_block(a, block)
-                    report(e, b - a, a, b)
+                with BlockWriter(write_block, chunk) as writer:
+                    for e, ((a, b), block) in enumerate(zip(bounds, results, strict=True)):
+                        writer.put(a, block)
+                        report(e, b - a, a, b)
         else:  # chunk by chunk: memory does not grow with episode length or count
-            for e, (a, b) in enumerate(bounds):
-                q, poses, pose_valid = episode_inputs(e)
-                for s in range(0, b - a, CHUNK_FRAMES):
-                    sl = slice(s, s + CHUNK_FRAMES)
-                    write_block(a + s, compute_frames(scene, q[sl], poses[sl], pose_valid[sl]))
-                    report(e, min(s + CHUNK_FRAMES, b - a), a, b)
+            with BlockWriter(write_block, chunk) as writer, _one_torch_thread():
+                for e, (a, b) in enumerate(bounds):
+                    q, poses, pose_valid = episode_inputs(e)
+                    for s in range(0, b - a, CHUNK_FRAMES):
+                        sl = slice(s, s + CHUNK_FRAMES)
+                        writer.put(a + s, compute_frames(scene, q[sl], poses[sl], pose_valid[sl]))
+                        report(e, min(s + CHUNK_FRAMES, b - a), a, b)
         w.array("meta/episode_ends", ends.astype(np.int64))
         w.array("meta/split", episodes_art.array("meta/split")[...][chosen], values=["train", "val"])
         w.array("meta/source_episode", np.asarray(chosen, np.int64))

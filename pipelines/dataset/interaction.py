@@ -7,6 +7,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import ClassVar
 
 import numpy as np
 
@@ -102,6 +103,8 @@ def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str], q
 @dataclass
 class FrameBlock:
     """Per-frame outputs for a block of frames."""
+
+    FIELDS: ClassVar[tuple[str, ...]] = ("point_cloud", "hand_eta", "prox", "valid")
 
     point_cloud: np.ndarray  # (F, N, 3) float32
     hand_eta: np.ndarray  # (F, N_h) float32

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -233,6 +234,57 @@ def ingest_recording(path: Path, req: IngestRequest, T_base_cam: np.ndarray | No
         pose_valid=np.stack(valid, axis=1),
         joint_names=joint_names,
         action_names=action_names,
+        summary=summary,
+    )
+
+
+def generated_episode(
+    source: str,
+    dt: float,
+    joint_pos: np.ndarray,
+    action: np.ndarray,
+    object_pose: np.ndarray,
+    pose_valid: np.ndarray,
+    joint_names: list[str],
+    object_names: list[str],
+    **extra: Any,
+) -> Episode:
+    """An episode made by a program (a simulator, a generator) rather than recorded: a clean clock of
+    step ``dt`` seconds, no duplicate or out-of-order stamps, the digest of its arrays; ``extra`` joins
+    the summary."""
+    T = len(joint_pos)
+    h = hashlib.sha256()
+    for arr in (joint_pos, action, object_pose):
+        h.update(np.ascontiguousarray(arr).tobytes())
+    objects = {
+        n: {
+            "samples": T,
+            "outliers": 0,
+            "non_rigid": 0,
+            "repaired": 0,
+            "invalid_frames": int(np.sum(~pose_valid[:, o])),
+        }
+        for o, n in enumerate(object_names)
+    }
+    summary = {
+        "frames": T,
+        "rate_hz": 1.0 / dt,
+        "duration_s": (T - 1) * dt,
+        "duplicates": {},
+        "non_monotonic": {},
+        **extra,
+        "objects": objects,
+    }
+    return Episode(
+        source=source,
+        digest="sha256:" + h.hexdigest(),
+        timestamp=np.arange(T) * dt,
+        joint_pos=joint_pos,
+        action=action,
+        object_pose=object_pose,
+        pose_valid=pose_valid,
+        joint_names=list(joint_names),
+        action_names=list(joint_names),
         summary=summary,
     )
 

@@ -15,7 +15,6 @@ how the expert brings a perturbed arm back (docs/sim.md).
 
 from __future__ import annotations
 
-import hashlib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,7 @@ import numpy as np
 
 from pipelines.artifacts import EPISODES, ArtifactWriter, file_input, plan_output
 from pipelines.errors import PdxError
-from pipelines.ingest.step import Episode, split_flags, write_episodes
+from pipelines.ingest.step import Episode, generated_episode, split_flags, write_episodes
 from pipelines.sim.experts import EXPERTS
 from pipelines.sim.export import SAMPLE_ROOT, export_assets
 from pipelines.sim.robot import SimRobot
@@ -131,33 +130,17 @@ def expert_rollout(robot: SimRobot, expert: Any, seed: int, noise: float = 0.0) 
 
 
 def _episode(spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list[str]) -> Episode:
-    T = len(r.joint_pos)
-    h = hashlib.sha256()
-    for arr in (r.joint_pos, r.action, r.object_pose):
-        h.update(np.ascontiguousarray(arr).tobytes())
-    summary = {
-        "frames": T,
-        "rate_hz": 1.0 / dt,
-        "duration_s": (T - 1) * dt,
-        "duplicates": {},
-        "non_monotonic": {},
-        "seed": seed,
-        "goal_steps": int(r.achieved.sum()),
-        "objects": {
-            n: {"samples": T, "outliers": 0, "non_rigid": 0, "repaired": 0, "invalid_frames": 0} for n in spec.tracked
-        },
-    }
-    return Episode(
-        source=f"sim:{spec.name}:seed={seed}",
-        digest="sha256:" + h.hexdigest(),
-        timestamp=np.arange(T) * dt,
-        joint_pos=r.joint_pos,
-        action=r.action,
-        object_pose=r.object_pose,
-        pose_valid=np.ones((T, len(spec.tracked)), bool),
-        joint_names=list(joint_names),
-        action_names=list(joint_names),
-        summary=summary,
+    return generated_episode(
+        f"sim:{spec.name}:seed={seed}",
+        dt,
+        r.joint_pos,
+        r.action,
+        r.object_pose,
+        np.ones((len(r.joint_pos), len(spec.tracked)), bool),
+        joint_names,
+        list(spec.tracked),
+        seed=seed,
+        goal_steps=int(r.achieved.sum()),
     )
 
 

@@ -9,7 +9,8 @@ from pipelines.synthetic.demos import SAMPLE_JOINT_LOWER, SAMPLE_JOINT_UPPER
 _FINGERS = (("index", 0.03), ("middle", 0.01), ("ring", -0.01), ("pinky", -0.03))
 
 
-def _link(name: str, geometry: str = "", origin: str = "0 0 0") -> str:
+def urdf_link(name: str, geometry: str = "", origin: str = "0 0 0") -> str:
+    """A URDF ``<link>``: with a collision ``geometry`` element (at ``origin``, metres), or empty."""
     if not geometry:
         return f'  <link name="{name}"/>\n'
     return (
@@ -18,7 +19,7 @@ def _link(name: str, geometry: str = "", origin: str = "0 0 0") -> str:
     )
 
 
-def _joint(
+def urdf_joint(
     name: str,
     kind: str,
     parent: str,
@@ -28,7 +29,10 @@ def _joint(
     axis: str = "0 0 1",
     limits: tuple[float, float] | None = None,
     mimic: str | None = None,
+    multiplier: float = 1.0,
 ) -> str:
+    """A URDF ``<joint>`` (origin in metres and radians; ``limits`` in the joint's units; ``mimic`` names
+    the joint it follows at ``multiplier``)."""
     out = (
         f'  <joint name="{name}" type="{kind}">\n    <parent link="{parent}"/>\n    <child link="{child}"/>\n'
         f'    <origin xyz="{xyz}" rpy="{rpy}"/>\n'
@@ -38,7 +42,7 @@ def _joint(
         lo, hi = limits or (-3.1416, 3.1416)
         out += f'    <limit lower="{lo}" upper="{hi}" effort="10" velocity="3"/>\n'
     if mimic:
-        out += f'    <mimic joint="{mimic}" multiplier="1.0" offset="0.0"/>\n'
+        out += f'    <mimic joint="{mimic}" multiplier="{multiplier}" offset="0.0"/>\n'
     return out + "  </joint>\n"
 
 
@@ -51,24 +55,24 @@ def sample_hand_urdf(palm_mesh: str) -> str:
     the intermediate finger joints mimic the proximal ones.
     """
     lo, hi = SAMPLE_JOINT_LOWER, SAMPLE_JOINT_UPPER
-    parts = ['<?xml version="1.0"?>\n<robot name="pdx_sample_hand">\n', _link("base_link")]
+    parts = ['<?xml version="1.0"?>\n<robot name="pdx_sample_hand">\n', urdf_link("base_link")]
     axes = ("1 0 0", "0 1 0", "0 0 1", "0 0 1", "0 1 0", "1 0 0", "0 0 1")
     parent = "base_link"
     for i, axis in enumerate(axes):
         child = f"link_{i + 1}" if i < 6 else "hand_base_link"
         kind = "prismatic" if i < 3 else "revolute"
         if child == "hand_base_link":
-            parts.append(_link(child, f'<mesh filename="{palm_mesh}" scale="0.1 0.1 0.1"/>'))
+            parts.append(urdf_link(child, f'<mesh filename="{palm_mesh}" scale="0.1 0.1 0.1"/>'))
         else:
-            parts.append(_link(child))
-        parts.append(_joint(f"joint_{i + 1}", kind, parent, child, axis=axis, limits=(lo[i], hi[i])))
+            parts.append(urdf_link(child))
+        parts.append(urdf_joint(f"joint_{i + 1}", kind, parent, child, axis=axis, limits=(lo[i], hi[i])))
         parent = child
     for k, (finger, x) in enumerate(_FINGERS):
         prox, inter = f"{finger}_proximal", f"{finger}_intermediate"
-        parts.append(_link(prox, '<cylinder radius="0.008" length="0.045"/>', "0 0 0.0225"))
-        parts.append(_link(inter, '<cylinder radius="0.007" length="0.035"/>', "0 0 0.0175"))
+        parts.append(urdf_link(prox, '<cylinder radius="0.008" length="0.045"/>', "0 0 0.0225"))
+        parts.append(urdf_link(inter, '<cylinder radius="0.007" length="0.035"/>', "0 0 0.0175"))
         parts.append(
-            _joint(
+            urdf_joint(
                 f"{prox}_joint",
                 "revolute",
                 "hand_base_link",
@@ -79,7 +83,7 @@ def sample_hand_urdf(palm_mesh: str) -> str:
             )
         )
         parts.append(
-            _joint(
+            urdf_joint(
                 f"{inter}_joint",
                 "revolute",
                 prox,
@@ -90,11 +94,11 @@ def sample_hand_urdf(palm_mesh: str) -> str:
                 mimic=f"{prox}_joint",
             )
         )
-    parts.append(_link("thumb_proximal_base", '<sphere radius="0.01"/>'))
-    parts.append(_link("thumb_proximal", '<cylinder radius="0.009" length="0.04"/>', "0 0 0.02"))
-    parts.append(_link("thumb_intermediate", '<cylinder radius="0.008" length="0.03"/>', "0 0 0.015"))
+    parts.append(urdf_link("thumb_proximal_base", '<sphere radius="0.01"/>'))
+    parts.append(urdf_link("thumb_proximal", '<cylinder radius="0.009" length="0.04"/>', "0 0 0.02"))
+    parts.append(urdf_link("thumb_intermediate", '<cylinder radius="0.008" length="0.03"/>', "0 0 0.015"))
     parts.append(
-        _joint(
+        urdf_joint(
             "thumb_proximal_yaw_joint",
             "revolute",
             "hand_base_link",
@@ -104,7 +108,7 @@ def sample_hand_urdf(palm_mesh: str) -> str:
         )
     )
     parts.append(
-        _joint(
+        urdf_joint(
             "thumb_proximal_pitch_joint",
             "revolute",
             "thumb_proximal_base",
@@ -115,7 +119,7 @@ def sample_hand_urdf(palm_mesh: str) -> str:
         )
     )
     parts.append(
-        _joint(
+        urdf_joint(
             "thumb_intermediate_joint",
             "revolute",
             "thumb_proximal",
