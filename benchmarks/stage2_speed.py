@@ -1,7 +1,11 @@
 """Stage-2 speed at the seed's sizes (Table 4 stage 1, Table 5 policy): one full policy step at batch 1
-— encoder, IDM, phase head, gate, conditioning and 10 DDIM denoising steps — and training samples/s.
+— encoder, IDM, phase head, gate, conditioning and the DDIM denoising steps — and training samples/s.
 
-    python benchmarks/stage2_speed.py DATASET.zarr [--repeats 50] [--steps 10]
+    python benchmarks/stage2_speed.py DATASET.zarr [--repeats 50] [--denoise-steps 10 4 2]
+
+The ProxiDex step is timed at each ``--denoise-steps`` count and printed against the plain reference
+(10 steps of ``nn.TransformerDecoder``) as a ratio, with its achieved GFLOP/s (torch's FLOP counter)
+against a dense matmul of the denoiser's feed-forward shape measured in the same run.
 
 DATASET is a dataset artifact (e.g. runs/sample/dataset.zarr from the README's main command); it
 gives the dimensions (cloud size, state, actions, regions) and the training windows. Weights are
@@ -19,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from torch.utils.flop_counter import FlopCounterMode
 
 from pipelines.artifacts import open_artifact
 from pipelines.learning.data import FrameStore
 from pipelines.learning.latents import frame_latents
-from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage1 import Stage1Model, stage1_preset
 from pipelines.learning.stage2 import Stage2Policy, stage2_preset
 from pipelines.learning.train_stage2 import PolicyWindows, _Step
@@ -47,66 +51,52 @@ def _plain_decoder_step(repeats: int, steps: int) -> float:
         return _time(lambda: [dec(x, memory) for _ in range(steps)], repeats)
 
 
-def policy_step(name: str, stage1: Stage1Model, norm, point_part, S: int, A: int, art, repeats: int) -> None:
-    """Batch-1 latencies of one variant and its full policy step."""
+def _dense_gflops(repeats: int) -> float:
+    """GFLOP/s of the denoiser's feed-forward matmul at batch 1: (16 tokens x 256) @ (256 x 1024)."""
+    x, w = torch.randn(16, 256), torch.randn(256, 1024)
+    with torch.inference_mode():
+        t = _time(lambda: [x @ w for _ in range(100)], repeats) / 100
+    return 2 * 16 * 256 * 1024 / t / 1e9
+
+
+def policy_step(
+    name: str, stage1: Stage1Model, norm, point_part, S: int, A: int, art, frames: int, steps: int
+) -> float:
+    """The whole Algorithm-1 step at batch 1 (encoder, FDM check, IDM, phase head, policy planning with
+    ``steps`` DDIM steps) of one variant on the dataset's frames, through the controller the loop uses;
+    prints its parts and returns the median planning-frame step (seconds)."""
+    from pipelines.evaluation.controller import DreamController
+
     cfg = stage2_preset("default")
     cfg.policy.variant = name
     policy = Stage2Policy(cfg, A, norm, stage1, point_part, S).eval()
     policy.set_schedule(10**6)
-    runner = PolicyRunner(policy)
-    cloud = torch.as_tensor(art.array("data/point_cloud")[100:101], dtype=torch.float32)
-    state = torch.as_tensor(art.array("data/state")[100:101], dtype=torch.float32)
-    label = name
-    with torch.inference_mode():
-        z = stage1.encode(cloud, state)
-        z_hist = z.expand(4, -1)[None]
-        prox = stage1.idm(z - z)[None].expand(1, 4, -1)
-        t_enc = _time(lambda: stage1.encode(cloud, state), repeats)
-        t_idm = _time(lambda: stage1.idm(z - z), repeats)
-        t_phase = _time(lambda: policy.phase(z), repeats)
-        t_cond = _time(lambda: policy.condition(z_hist, prox), repeats)
-
-        def full_step() -> None:
-            zz = stage1.encode(cloud, state)
-            history = torch.cat([z_hist[:, 1:], zz[None]], dim=1)
-            z_prox = torch.cat([prox[:, 1:], stage1.idm(zz - z)[None]], dim=1)
-            runner.act(history, z_prox)
-
-        t_full = _time(full_step, repeats)
-    t_denoise = t_full - t_enc - t_idm - t_phase - t_cond
-    print(
-        f"[{label}] batch-1 latency: encoder {t_enc * 1e3:.2f} ms, IDM {t_idm * 1e3:.3f} ms, phase head "
-        f"{t_phase * 1e3:.3f} ms, gate + conditioning {t_cond * 1e3:.2f} ms, 10 denoising steps "
-        f"{t_denoise * 1e3:.1f} ms ({t_denoise * 1e2:.2f} ms/step)"
-    )
-    print(
-        f"[{label}] full policy step (encoder + IDM + phase + gate + 10 DDIM steps): {t_full * 1e3:.1f} ms = "
-        f"{1 / t_full:.1f} Hz (target >= 30 Hz)"
-    )
-
-
-def controller_step(stage1: Stage1Model, norm, point_part, S: int, A: int, art, frames: int) -> None:
-    """The whole Algorithm-1 step (encoder, FDM check, IDM, phase head, policy planning) at batch 1."""
-    from pipelines.evaluation.controller import DreamController
-
-    cfg = stage2_preset("default")
-    policy = Stage2Policy(cfg, A, norm, stage1, point_part, S).eval()
-    policy.set_schedule(10**6)
+    policy.set_denoise_steps(steps)
     ctrl = DreamController(policy, tau_dyn=1e9)
     clouds = art.array("data/point_cloud")[100 : 100 + frames]
     states, actions = art.array("data/state")[100 : 100 + frames], art.array("data/action")[100 : 100 + frames]
+    for t in range(9):  # warm-up: two planning frames
+        ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+    ctrl.reset()
     planning, every = [], []
     for t in range(frames):
-        s = ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+        out = ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
         if t >= 8:
-            every.append(s.timings["step"])
-            if s.plan is not None:
-                planning.append(s.timings["step"])
-    step, frame = float(np.median(planning)), float(np.mean(every))
+            every.append(out.timings["step"])
+            if out.plan is not None:
+                planning.append(out.timings)
+    step = float(np.median([p["step"] for p in planning]))
+    parts = ", ".join(f"{k} {np.median([p[k] for p in planning]) * 1e3:.2f} ms" for k in planning[0] if k != "step")
+    with torch.inference_mode(), FlopCounterMode(display=False) as flops:
+        ctrl.reset()
+        for t in range(8):  # T_a = 8: the first frame plans
+            ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+    gflops = flops.get_total_flops() / 8 / np.mean(every) / 1e9
     print(
-        f"[controller] whole Algorithm-1 step on a planning frame: {step * 1e3:.1f} ms = {1 / step:.1f} Hz; "
-        f"average control frame (plans every T_a = 8): {frame * 1e3:.1f} ms = {1 / frame:.0f} Hz"
+        f"[{name}, {steps} DDIM steps] planning frame {step * 1e3:.1f} ms = {1 / step:.1f} Hz ({parts}); "
+        f"average control frame {np.mean(every) * 1e3:.1f} ms; {gflops:.1f} GFLOP/s"
     )
+    return step
 
 
 def training_speed(name: str, stage1: Stage1Model, norm, point_part, S: int, A: int, art, store, steps: int) -> None:
@@ -141,6 +131,7 @@ def main() -> None:
     parser.add_argument("dataset", type=Path)
     parser.add_argument("--repeats", type=int, default=50)
     parser.add_argument("--train-steps", type=int, default=5)
+    parser.add_argument("--denoise-steps", type=int, nargs="+", default=[10, 4, 2])
     args = parser.parse_args()
     torch.manual_seed(0)
     art = open_artifact(args.dataset)
@@ -150,14 +141,18 @@ def main() -> None:
     S, A, K = art.array("data/state").shape[1], art.array("data/action").shape[1], art.array("data/prox").shape[1]
     stage1 = Stage1Model(stage1_preset("default"), point_part, S, A, K, norm).eval()
     print(f"threads {torch.get_num_threads()}, cloud {len(point_part)} points, state {S}, actions {A}, regions {K}")
-    for name in ("proxidex", "transformer", "unet"):
-        policy_step(name, stage1, norm, point_part, S, A, art, args.repeats)
-    controller_step(stage1, norm, point_part, S, A, art, 8 + 8 * max(3, args.repeats // 5))
     t_plain = _plain_decoder_step(max(5, args.repeats // 5), 10)
     print(
         f"plain nn.TransformerDecoder (8 x 256, 8 heads), 10 steps at batch 1: {t_plain * 1e3:.1f} ms "
-        f"({t_plain * 1e2:.2f} ms/step)"
+        f"({t_plain * 1e2:.2f} ms/step); dense matmul (16 x 256) @ (256 x 1024): "
+        f"{_dense_gflops(args.repeats):.1f} GFLOP/s"
     )
+    frames = 8 + 8 * max(3, args.repeats // 5)
+    for steps in args.denoise_steps:
+        t = policy_step("proxidex", stage1, norm, point_part, S, A, art, frames, steps)
+        print(f"[proxidex, {steps} DDIM steps] {t_plain / t:.2f}x the plain reference (10 steps)")
+    for name in ("transformer", "unet"):
+        policy_step(name, stage1, norm, point_part, S, A, art, frames, 10)
     for name in ("proxidex", "no-pretrain"):
         training_speed(name, stage1, norm, point_part, S, A, art, store, args.train_steps)
 

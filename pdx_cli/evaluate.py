@@ -53,6 +53,12 @@ FRAMES = typer.Option(
     2, help="Sim: rollouts kept frame by frame (for pdx viz --rerun) and drawn as strips in the report (0: none)."
 )
 THREADS = typer.Option(1, help="Sim: torch threads for the batch-1 policy steps.")
+DENOISE_STEPS = typer.Option(
+    None, help="Sim: DDIM steps per planned action chunk (default: the policy's own, 10; see docs/sim.md)."
+)
+DENOISE_SPACING = typer.Option(
+    "leading", help="Sim: noise levels the DDIM steps visit: leading (from 100/N - 1 steps below the top) or trailing."
+)
 FORCE = typer.Option(False, "--force", help="Replace existing outputs.")
 
 
@@ -174,6 +180,8 @@ def sim(
     tau_rule: str = TAU_RULE,
     frames: int = FRAMES,
     threads: int = THREADS,
+    denoise_steps: int | None = DENOISE_STEPS,
+    denoise_spacing: str = DENOISE_SPACING,
     report: Path | None = REPORT,
     force: bool = FORCE,
 ) -> None:
@@ -188,6 +196,7 @@ def sim(
     cfg = sim_config(
         task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads
     )
+    cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
     folder = report_folder(report, output)
     outcome = evaluate_sim(
         policy, output, cfg, dataset_path=dataset, force=force, progress=say, strips_dir=folder if frames > 0 else None
@@ -225,6 +234,8 @@ def compare_command(
     occlusion_episodes: int | None = OCCLUSION_EPISODES,
     frames: int = FRAMES,
     threads: int = THREADS,
+    denoise_steps: int | None = DENOISE_STEPS,
+    denoise_spacing: str = DENOISE_SPACING,
     workers: int = typer.Option(
         1, help="Sim: policies evaluated at once, one process each (--threads torch threads each); same table."
     ),
@@ -242,6 +253,7 @@ def compare_command(
         cfg = sim_config(
             task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads
         )
+        cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
         rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say, workers=workers)
     else:
         cfg_offline = offline_config(split, occlusion, occlusion_mode, tau_dyn, tau_rule, arm_joints, seed, dream)

@@ -226,6 +226,8 @@ _COMPARE_SIM_KEYS = {
     "tau_rule",
     "frames",
     "threads",
+    "denoise_steps",
+    "denoise_spacing",
     "workers",
 }
 
@@ -252,6 +254,8 @@ def _compare_sim(
         tau_rule=str(table.get("tau_rule", d.tau_rule)),
         frames=int(table.get("frames", d.frames)),
         threads=int(table.get("threads", d.threads)),
+        denoise_steps=int(table["denoise_steps"]) if "denoise_steps" in table else None,
+        denoise_spacing=str(table.get("denoise_spacing", d.denoise_spacing)),
     )
     folder = out_dir / table["output"]
     _, files = compare_sim(

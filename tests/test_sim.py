@@ -283,6 +283,10 @@ def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch
     )
     assert r.exit_code == 2 and "shorter than the relocate episode (2 s)" in r.stderr
     assert not (tmp_path / "e.zarr").exists()
+    args = ("eval", "sim", str(sim_chain["policy"]), "--task", "relocate", "--denoise-steps", "0")
+    r = cli(*args, "-o", str(tmp_path / "e.zarr"))
+    assert r.exit_code == 2 and "--denoise-steps must lie in 1..100, got 0" in r.stderr and r.stderr.count("\n") == 1
+    assert not (tmp_path / "e.zarr").exists()
     # a policy trained on another robot's joints
     dataset = open_artifact(sim_chain["dataset"])
     other = SimpleNamespace(joint_names=["j1", "j2"], spec=SimpleNamespace(name="relocate"))

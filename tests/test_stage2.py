@@ -145,17 +145,34 @@ def test_ema_decay_follows_diffusion_policy_schedule() -> None:
     assert torch.allclose(ema.model.weight, net.weight - ema_decay(1))
 
 
-def test_ddim_with_an_oracle_noise_estimate_returns_the_clean_sequence() -> None:
-    ns = NoiseSchedule(100, 10)
-    assert ns.timesteps.tolist() == [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]
+@pytest.mark.parametrize(
+    ("steps", "spacing", "timesteps"),
+    [
+        (10, "leading", [90, 80, 70, 60, 50, 40, 30, 20, 10, 0]),
+        (4, "leading", [75, 50, 25, 0]),
+        (2, "leading", [50, 0]),
+        (1, "leading", [0]),
+        (10, "trailing", [99, 89, 79, 69, 59, 49, 39, 29, 19, 9]),
+        (4, "trailing", [99, 74, 49, 24]),
+        (2, "trailing", [99, 49]),
+    ],
+)
+@pytest.mark.parametrize("prediction", ["epsilon", "sample"])
+def test_ddim_with_an_oracle_estimate_returns_the_clean_sequence(
+    steps: int, spacing: str, timesteps: list[int], prediction: str
+) -> None:
+    ns = NoiseSchedule(100, steps, spacing)
+    assert ns.timesteps.tolist() == timesteps
     assert torch.all(ns.alpha_bar[1:] < ns.alpha_bar[:-1]) and ns.alpha_bar[0] > 0.99
     x0 = torch.rand(3, 16, 4) * 1.6 - 0.8
     x = torch.randn(3, 16, 4)
     for i, k in enumerate(ns.timesteps.tolist()):
         ab = ns.alpha_bar[k]
         eps = (x - ab.sqrt() * x0) / (1 - ab).sqrt()
-        x = ns.ddim_step(x, eps, i)
+        x = ns.ddim_step(x, eps if prediction == "epsilon" else x0, i, prediction)
     assert torch.allclose(x, x0, atol=1e-5)
+    with pytest.raises(ValueError, match="spacing must be one of leading, trailing"):
+        NoiseSchedule(100, steps, "middle")
 
 
 def test_transformer_denoiser_recovers_known_sequences() -> None:
@@ -310,6 +327,26 @@ def test_predict_returns_actions_within_the_data_range(chain_outputs: Path) -> N
     assert metrics["val_action_mse"] < 0.5 and metrics["val_loss"] < 0.2
 
 
+def test_fewer_denoising_steps(chain_outputs: Path) -> None:
+    art = open_artifact(chain_outputs / "dataset.zarr")
+    actions = art.array("data/action")[...]
+    history = {k: art.array(f"data/{k}")[150:154] for k in ("point_cloud", "state")}
+    ten = PolicyRunner.load(chain_outputs / "policy.zarr", seed=3)
+    two = PolicyRunner.load(chain_outputs / "policy.zarr", seed=3)
+    two.policy.set_denoise_steps(2)
+    assert two.policy.noise.timesteps.tolist() == [50, 0] and ten.policy.noise.timesteps.tolist()[0] == 90
+    a, b = ten.predict_action_chunk(history), two.predict_action_chunk(history)
+    assert b.shape == a.shape and not np.allclose(a, b)
+    assert np.all(b >= actions.min(0) - 1e-4) and np.all(b <= actions.max(0) + 1e-4)
+    for bad in (0, 101):
+        with pytest.raises(PdxError, match=r"--denoise-steps must lie in 1\.\.100"):
+            two.policy.set_denoise_steps(bad)
+    with pytest.raises(PdxError, match="--denoise-spacing must be one of leading, trailing"):
+        two.policy.set_denoise_steps(2, "middle")
+    two.policy.set_denoise_steps(2, "trailing")
+    assert two.policy.noise.timesteps.tolist() == [99, 49]
+
+
 def test_runner_and_controller_offer_one_policy_interface(chain_outputs: Path) -> None:
     art = open_artifact(chain_outputs / "dataset.zarr")
     runner = PolicyRunner.load(chain_outputs / "policy.zarr", seed=2)
@@ -428,6 +465,9 @@ def test_stage2_cli_and_bad_inputs(cli, chain_stage1: Path, tmp_path: Path) -> N
     )
     _one_line_error(cli("train", "stage2", ds, "--stage1", ds, "-o", bad), "stage1-model")
     _one_line_error(cli(*base, "--set", "optim.sample_every=0", "-o", bad), "optim.sample_every must be 1 or more")
+    _one_line_error(
+        cli(*base, "--set", "policy.prediction=x0", "-o", bad), "policy.prediction must be 'epsilon' or 'sample'"
+    )
     _one_line_error(
         cli(*base, "--set", "optim.lr=1e30", "--epochs", "3", "-o", str(tmp_path / "n.zarr")), "loss is", "at step"
     )

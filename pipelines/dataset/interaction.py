@@ -115,11 +115,12 @@ class FrameBlock:
 def hand_points_base(scene: Scene, joint_pos: np.ndarray) -> np.ndarray:
     """Hand samples (F, N_h, 3) in the base frame, float64, for joint values (F, J)."""
     link_T = scene.hand.link_poses(scene.joint_names, joint_pos, scene.links)  # (F, L, 4, 4)
-    out = np.empty((len(joint_pos), len(scene.samples.points), 3))
-    for li in np.unique(scene.samples.link):
-        sel = scene.samples.link == li
-        T = link_T[:, li]
-        out[:, sel] = np.matmul(scene.samples.points[sel], np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
+    link, points = scene.samples.link, scene.samples.points
+    out = np.empty((len(joint_pos), len(points), 3))
+    starts = np.flatnonzero(np.r_[True, link[1:] != link[:-1]])  # each link's samples are one run
+    for a, b in zip(starts, np.r_[starts[1:], len(link)], strict=True):
+        T = link_T[:, link[a]]
+        out[:, a:b] = np.matmul(points[a:b], np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
     return out
 
 
@@ -134,12 +135,14 @@ def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_
     d = hand_distances(hand, poses[:, c], pose_valid[:, c], [scene.fields[o] for o in c], scene.prox.bound_m)
     eta = kernel(d, scene.prox.sigma_m)
     gamma = region_means(eta, scene.regions.index, len(scene.regions.names))
-    objects = []
+    cloud = np.empty((len(hand), hand.shape[1] + sum(len(f.samples) for f in scene.fields), 3), np.float32)
+    cloud[:, : hand.shape[1]] = hand
+    at = hand.shape[1]
     for o, f in enumerate(scene.fields):
         T = poses[:, o]
-        objects.append(np.matmul(f.samples, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3])
-    cloud = np.concatenate([hand, *objects], axis=1)
-    return FrameBlock(cloud.astype(np.float32), eta.astype(np.float32), gamma.astype(np.float32), valid)
+        cloud[:, at : at + len(f.samples)] = np.matmul(f.samples, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
+        at += len(f.samples)
+    return FrameBlock(cloud, eta.astype(np.float32), gamma.astype(np.float32), valid)
 
 
 def scene_of_dataset(dataset: Artifact) -> Scene:

@@ -73,6 +73,8 @@ class SimEvalConfig:
     tau_rule: str = DEFAULT_TAU_RULE  # as pdx eval's (docs/evaluation.md)
     frames: int = 2  # rollouts kept frame by frame (rollouts/*, for pdx viz --rerun) and drawn as strips; 0: none
     threads: int = 1  # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
+    denoise_steps: int | None = None  # DDIM steps per planned chunk; None: the policy's own (10)
+    denoise_spacing: str = "leading"  # which noise levels those steps visit (learning/diffusion.py)
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
@@ -309,6 +311,8 @@ def evaluate_sim(
     try:
         _check_robot(pol_art, dataset, robot)
         policy = load_policy(policy_path)
+        if cfg.denoise_steps is not None or cfg.denoise_spacing != "leading":
+            policy.set_denoise_steps(cfg.denoise_steps or policy.noise.inference_steps, cfg.denoise_spacing)
         cal = _tau(policy, dataset, scene, cfg, say)
         tau = cal.tau
         tau_palm = float(dataset.meta.params["tau_palm"])

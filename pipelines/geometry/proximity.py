@@ -195,7 +195,10 @@ def hand_distances(
 
 def kernel(d: np.ndarray, sigma_m: float) -> np.ndarray:
     """eta = exp(-(d / sigma)^2 / 2); inf -> 0, NaN stays NaN."""
-    return np.exp(-0.5 * np.square(d / sigma_m))
+    eta = np.zeros(np.shape(d))
+    near = ~np.isinf(d)
+    eta[near] = np.exp(-0.5 * np.square(d[near] / sigma_m))
+    return eta
 
 
 def region_means(eta: np.ndarray, region: np.ndarray, n_regions: int) -> np.ndarray:

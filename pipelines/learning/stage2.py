@@ -9,8 +9,8 @@ action sequence conditioned on the T_o observation latents and the gated proximi
 Choices where the seed is silent (docs/training.md): the gate acts on each observation frame's
 proximity token with that frame's p^int; the policy owns a copy of the stage-1 phase head, frozen
 by default (trained through the gate it drifts away from o^traj; ``gate.train_phase_head`` opts
-in, and only then does L_gate act on a parameter); the policy predicts epsilon (the seed's loss)
-and samples with deterministic DDIM.
+in, and only then does L_gate act on a parameter); the policy predicts epsilon (the seed's loss;
+``policy.prediction = "sample"``: the clean sequence) and samples with deterministic DDIM.
 """
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from torch import nn
 
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
-from pipelines.learning.diffusion import NoiseSchedule
+from pipelines.learning.diffusion import SPACINGS, NoiseSchedule
 from pipelines.learning.latents import rollout_proximity
 from pipelines.learning.models.point_encoder import ObservationEncoder
 from pipelines.learning.models.transformer_denoiser import TransformerDenoiser
@@ -95,6 +95,7 @@ class PolicyConfig:
     proximity_source: str = "idm"  # "idm": train on the IDM estimate the controller computes; "vae": the seed's
     geometry_condition: bool = False  # also condition on the cloud's part centroids (docs/training.md)
     future_proximity: bool = False  # proximity tokens along the action horizon, FDM-predicted (docs/training.md)
+    prediction: str = "epsilon"  # what the denoiser predicts: "epsilon" (the seed's L_stage2) or "sample" (x0, DP3)
 
 
 @dataclass
@@ -192,6 +193,8 @@ class Stage2Policy(nn.Module):
             )
         if p.proximity_source not in ("idm", "vae"):
             raise PdxError(f"policy.proximity_source must be 'idm' or 'vae', got '{p.proximity_source}'")
+        if p.prediction not in ("epsilon", "sample"):
+            raise PdxError(f"policy.prediction must be 'epsilon' or 'sample', got '{p.prediction}'")
         self.normalizer = normalizer
         if self.variant.pretrained:
             if stage1 is None:
@@ -266,6 +269,16 @@ class Stage2Policy(nn.Module):
         if self.stage1 is not None:
             self.stage1.eval()  # frozen: never in training mode
         return self
+
+    def set_denoise_steps(self, steps: int, spacing: str = "leading") -> None:
+        """Sample with ``steps`` DDIM steps from now on, spaced as ``spacing`` says (diffusion.py; training fixed
+        the K = ``train_steps`` noise levels, DDIM may skip any of them); a PdxError outside 1..K."""
+        if not 1 <= steps <= self.noise.train_steps:
+            raise PdxError(f"--denoise-steps must lie in 1..{self.noise.train_steps}, got {steps}")
+        if spacing not in SPACINGS:
+            raise PdxError(f"--denoise-spacing must be one of {', '.join(SPACINGS)}, got '{spacing}'")
+        device = self.noise.alpha_bar.device
+        self.noise = NoiseSchedule(self.noise.train_steps, steps, spacing).to(device)
 
     def set_schedule(self, step: int) -> tuple[float, float, bool]:
         alpha, tau, warm = gate_schedule(step, self.cfg.gate)
@@ -357,7 +370,7 @@ class Stage2Policy(nn.Module):
         eps = torch.randn(x0.shape, generator=generator, device=x0.device)
         c = self.condition(z_obs, z_prox, state, geometry)
         pred, _ = self.denoiser(self.noise.add_noise(x0, eps, k), k, c.cond)
-        diff = F.mse_loss(pred, eps)
+        diff = F.mse_loss(pred, eps if self.cfg.policy.prediction == "epsilon" else x0)
         gate_loss = gate_entropy_loss(c.p_int, self.cfg.gate.eps) if c.p_int is not None else torch.zeros_like(diff)
         parts = {"diffusion": diff, "gate_loss": gate_loss}
         if c.p_int is not None:
@@ -375,11 +388,11 @@ class Stage2Policy(nn.Module):
         weights = None
         for i, k in enumerate(self.noise.timesteps.tolist()):
             last = i == len(self.noise.timesteps) - 1
-            eps, w = self.denoiser(
+            pred, w = self.denoiser(
                 x, torch.full((batch,), k, device=device, dtype=torch.long), c.cond, want_weights and last
             )
             weights = w if w is not None else weights
-            x = self.noise.ddim_step(x, eps, i)
+            x = self.noise.ddim_step(x, pred, i, p.prediction)
         return x, weights
 
     def to_robot(self, x: torch.Tensor) -> torch.Tensor:
