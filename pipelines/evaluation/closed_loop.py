@@ -312,7 +312,8 @@ def evaluate_sim(
         _check_robot(pol_art, dataset, robot)
         policy = load_policy(policy_path)
         if cfg.denoise_steps is not None or cfg.denoise_spacing != "leading":
-            policy.set_denoise_steps(cfg.denoise_steps or policy.noise.inference_steps, cfg.denoise_spacing)
+            steps = cfg.denoise_steps if cfg.denoise_steps is not None else policy.noise.inference_steps
+            policy.set_denoise_steps(steps, cfg.denoise_spacing)
         cal = _tau(policy, dataset, scene, cfg, say)
         tau = cal.tau
         tau_palm = float(dataset.meta.params["tau_palm"])

@@ -149,8 +149,10 @@ class VoronoiCells:
 
 
 def voronoi_cells(samples: np.ndarray) -> VoronoiCells | None:
-    """The samples' Voronoi cells (None where qhull cannot triangulate them, e.g. all in one plane): point
-    p is nearer sample j than sample v iff (s_j - s_v) . p > (|s_j|^2 - |s_v|^2) / 2."""
+    """The samples' Voronoi cells (None where qhull cannot triangulate them, e.g. fewer than five): point
+    p is nearer sample j than sample v iff (s_j - s_v) . p > (|s_j|^2 - |s_v|^2) / 2. Samples that all lie
+    on one sphere or in one plane are degenerate inputs; qhull's triangulation of them still holds every
+    pair of samples whose cells share a face, which is all the test needs (tests/test_frame_distances.py)."""
     try:
         indptr, nbr = Delaunay(samples, qhull_options="Qbb Qc Qz Q12").vertex_neighbor_vertices
     except (QhullError, ValueError):
