@@ -235,6 +235,33 @@ def _log_rollout(rr, rec, scene: Scene, art: Artifact, rollout: KeptRollout, tau
     return L
 
 
+def _layout(roots: list[str], evaluated: bool) -> Any:
+    """The viewer's opening layout, one tab per episode or rollout: the interaction cloud and the posed meshes
+    large on the left; region proximity, the phase label (with the controller's series of an evaluation) and
+    the joint states stacked on the right."""
+    import rerun.blueprint as rrb
+
+    def tab(root: str) -> Any:
+        phase = [f"{root}/phase", f"{root}/valid"] + ([f"{root}/eval/**"] if evaluated else [])
+        return rrb.Horizontal(
+            rrb.Spatial3DView(origin=f"{root}/world", name=f"{root}: interaction cloud (colour: proximity)"),
+            rrb.Vertical(
+                rrb.TimeSeriesView(origin=f"{root}/proximity", name="region proximity"),
+                rrb.TimeSeriesView(origin="/", contents=phase, name="phase" + (", controller" if evaluated else "")),
+                rrb.TimeSeriesView(origin=f"{root}/state", name="joint states"),
+            ),
+            column_shares=[3, 2],
+            name=root,
+        )
+
+    return rrb.Blueprint(
+        rrb.Tabs(*(tab(r) for r in roots)),
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline=TIMELINE),
+    )
+
+
 def _evaluation_frames(ev: Artifact) -> dict[str, np.ndarray]:
     out = {k: ev.read(f"frames/{k}") for k in ("e_dyn", "mode", "p_int", "index", "episode")}
     if "gate" in ev.root["frames"]:
@@ -299,6 +326,8 @@ def record(
         nonlocal frames
         if path is not None:
             rec.save(str(path))
+        roots = [f"rollout_{rollouts[e].env_seed}" if rollouts else f"episode_{e}" for e in chosen]
+        rec.send_blueprint(_layout(roots, evaluation is not None or bool(rollouts)))
         for e in chosen:
             if rollouts:
                 frames += _log_rollout(rr, rec, scene, dataset, rollouts[e], tau_dyn, meshes)
