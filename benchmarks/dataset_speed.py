@@ -88,7 +88,7 @@ def end_to_end(args: argparse.Namespace, folder: Path) -> None:
         hand_points=1024,
         object_points=1024,
     )
-    scene = build_scene(req, eps.joint_names, eps.object_names, query_threads=1)
+    scene = build_scene(req, eps.joint_names, eps.object_names, req.episodes, query_threads=1)
     q, poses, valid = eps.joint_pos, eps.object_pose, eps.pose_valid
     print(
         f"generated hand: {len(scene.hand.meshes)} links with geometry, {len(eps.joint_names)} joints in the episodes; "

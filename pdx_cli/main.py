@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from pdx_cli import calibrate, dataset, evaluate, export, ingest, inspection, run, sim, train
+from pdx_cli import calibrate, dataset, evaluate, export, ingest, inspection, run, sim, stream, train
 from pdx_cli.common import DEBUG
 from pipelines import __version__
 
@@ -23,6 +23,7 @@ app = typer.Typer(
         "  pdx sim record relocate -n 30 -o relocate.zarr\n\n"
         "  pdx export dataset.zarr --format dp3 -o dp3.zarr\n"
         "  pdx export dataset.zarr --format lerobot -o lerobot_folder\n\n"
+        "  pdx stream --dataset dataset.zarr --source mcap:demo0.mcap --publish tcp://*:5556\n\n"
         "  pdx inspect object.zarr --json"
     ),
     no_args_is_help=True,
@@ -56,4 +57,5 @@ app.command("export", no_args_is_help=True)(export.export)
 app.add_typer(train.app, name="train")
 app.add_typer(sim.app, name="sim")
 app.add_typer(evaluate.app, name="eval")
+app.command("stream", no_args_is_help=True)(stream.stream)
 app.command("run", no_args_is_help=True)(run.run)

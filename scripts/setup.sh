@@ -2,7 +2,7 @@
 # Set up pdx on a fresh Debian machine (Python >= 3.11, no GPU): system library, virtual
 # environment in .venv, the CPU build of torch, then pdx itself.
 #   bash scripts/setup.sh          # pdx
-#   bash scripts/setup.sh --dev    # pdx + test tools (pytest, ruff, hypothesis) + the simulator extra (MuJoCo, Adroit)
+#   bash scripts/setup.sh --dev    # pdx + test tools (pytest, ruff, hypothesis, Chromium) + the simulator extra
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
@@ -47,6 +47,16 @@ if [[ -n "$extras" ]] && ! ldconfig -p 2>/dev/null | grep -q 'libEGL.so.1'; then
     apt-get update -qq && apt-get install -y -qq libegl1 libgl1-mesa-dri >/dev/null
   else
     echo "setup: note: without libEGL (sudo apt-get install -y libegl1 libgl1-mesa-dri) pdx eval sim needs --frames 0" >&2
+  fi
+fi
+
+# --dev: the viewer test of pdx stream opens it in a real headless Chromium (Debian's package).
+if [[ -n "$extras" ]] && ! command -v chromium >/dev/null; then
+  if [[ "$(id -u)" == 0 ]] && command -v apt-get >/dev/null; then
+    echo "setup: installing chromium (the pdx stream viewer test)" >&2
+    apt-get update -qq && apt-get install -y -qq chromium >/dev/null
+  else
+    echo "setup: note: without Chromium (sudo apt-get install -y chromium) the viewer test of pdx stream is skipped" >&2
   fi
 fi
 

@@ -104,7 +104,7 @@ def test_hand_root_limits_samples_to_the_hand() -> None:
 def test_fast_path_matches_the_reference(chain_data: Path) -> None:
     ep = load_episodes(chain_data / "episodes.zarr")
     req = BuildRequest(episodes=chain_data / "episodes.zarr", objects=((None, chain_data / "object.zarr"),), hand=HAND)
-    scene = build_scene(req, ep.joint_names, ep.object_names)
+    scene = build_scene(req, ep.joint_names, ep.object_names, req.episodes)
     frames = np.arange(60, 140, 8)  # approach, grasp and carry of episode 0
     block = compute_frames(scene, ep.joint_pos[frames], ep.object_pose[frames], ep.pose_valid[frames])
     n_h = len(scene.samples.points)

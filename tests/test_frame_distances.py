@@ -113,7 +113,7 @@ def test_the_generated_dexterous_hand_and_its_grasps(tmp_path: Path) -> None:
     assert len(ep.episode_ends) == 2 and 480 < ep.episode_ends[0] < 600
     assert 0.9 < ep.pose_valid.mean() < 1.0 and list(ep.split) in ([0, 1], [1, 0])
     req = BuildRequest(episodes=paths["episodes"], objects=((None, paths["object"]),), hand=paths["hand"])
-    scene = build_scene(req, ep.joint_names, ep.object_names)
+    scene = build_scene(req, ep.joint_names, ep.object_names, req.episodes)
     frames = np.flatnonzero(ep.pose_valid[: ep.episode_ends[0], 0])[::12]
     block = compute_frames(scene, ep.joint_pos[frames], ep.object_pose[frames], ep.pose_valid[frames])
     n_h = len(scene.samples.points)

@@ -46,7 +46,7 @@ def _worker_init(req: BuildRequest, joint_names: list[str], tracked: list[str]) 
     import torch
 
     torch.set_num_threads(1)  # one core per worker process
-    _WORKER["scene"] = build_scene(req, joint_names, tracked, query_threads=1)
+    _WORKER["scene"] = build_scene(req, joint_names, tracked, req.episodes, query_threads=1)
 
 
 def _worker_episode(args: tuple[np.ndarray, np.ndarray, np.ndarray]) -> FrameBlock:
@@ -74,7 +74,7 @@ def shard_episodes(count: int, spec: tuple[int, int] | None, episodes: Path) -> 
 
 
 @contextlib.contextmanager
-def _one_torch_thread() -> Iterator[None]:
+def one_torch_thread() -> Iterator[None]:
     """Kinematics on one thread while the block writer compresses on the other core (FK of 256 frames
     gains nothing from more, and two torch threads beside the writer slowed the build by a third)."""
     import torch
@@ -180,12 +180,12 @@ def run_build_dataset(
     chosen = shard_episodes(len(all_ends), req.shard_spec(), req.episodes)
     meta = episodes_art.root["meta"].attrs.asdict()
     joint_names, tracked = list(meta["joint_names"]), list(meta["object_names"])
-    object_paths = match_objects(req, tracked)
+    object_paths = match_objects(req, tracked, req.episodes)
     object_arts = [open_artifact(p, None) for p in object_paths]
     for p, a in zip(object_paths, object_arts, strict=True):
         if a.meta.kind != "calibrated-object":
             raise input_error(p, f"expected a 'calibrated-object' artifact, found '{a.meta.kind}'")
-    scene = build_scene(req, joint_names, tracked)
+    scene = build_scene(req, joint_names, tracked, req.episodes)
     inputs = [artifact_input("episodes", episodes_art)]
     inputs += [artifact_input(f"object[{n}]", a) for n, a in zip(tracked, object_arts, strict=True)]
     inputs.append(file_input("hand", req.hand))
@@ -269,7 +269,7 @@ def run_build_dataset(
                         writer.put(a, block)
                         report(e, b - a, a, b)
         else:  # chunk by chunk: memory does not grow with episode length or count
-            with BlockWriter(write_block, chunk) as writer, _one_torch_thread():
+            with BlockWriter(write_block, chunk) as writer, one_torch_thread():
                 for e, (a, b) in enumerate(bounds):
                     q, poses, pose_valid = episode_inputs(e)
                     for s in range(0, b - a, CHUNK_FRAMES):

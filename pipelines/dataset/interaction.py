@@ -17,7 +17,7 @@ from pipelines.artifacts import (
     open_artifact,
 )
 from pipelines.calibration.step import load_calibrated_object
-from pipelines.dataset.request import BuildRequest
+from pipelines.dataset.request import BuildRequest, SceneOptions
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.hand_model import Hand, LinkSamples, load_hand, sample_links
 from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances, kernel, region_means
@@ -39,7 +39,8 @@ class Scene:
     contact_objects: np.ndarray  # indices of the tracked objects that proximity measures (not the goals)
 
 
-def match_objects(req: BuildRequest, tracked: list[str]) -> list[Path]:
+def match_objects(req: SceneOptions, tracked: list[str], source: Path | str) -> list[Path]:
+    """The calibrated-object artifact of each object ``source`` (episodes, a stream) tracks, in its order."""
     named = {n: p for n, p in req.objects if n is not None}
     positional = [p for n, p in req.objects if n is None]
     if named and positional:
@@ -47,23 +48,24 @@ def match_objects(req: BuildRequest, tracked: list[str]) -> list[Path]:
     if named:
         unknown = sorted(set(named) - set(tracked))
         if unknown:
-            raise PdxError(
-                f"--object: {', '.join(unknown)} not tracked in {req.episodes} (tracked: {', '.join(tracked)})"
-            )
+            raise PdxError(f"--object: {', '.join(unknown)} not tracked in {source} (tracked: {', '.join(tracked)})")
         lacking = [n for n in tracked if n not in named]
         if lacking:
             raise PdxError(f"--object: no calibrated object for tracked {', '.join(lacking)}")
         return [named[n] for n in tracked]
     if len(positional) != len(tracked):
-        raise PdxError(
-            f"--object: {len(positional)} given, but {req.episodes} tracks {len(tracked)} ({', '.join(tracked)})"
-        )
+        raise PdxError(f"--object: {len(positional)} given, but {source} tracks {len(tracked)} ({', '.join(tracked)})")
     return positional
 
 
-def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str], query_threads: int = -1) -> Scene:
-    """Load the hand and the objects, draw the samples, assign regions (deterministic)."""
+def build_scene(
+    req: SceneOptions, joint_names: list[str] | None, tracked: list[str], source: Path | str, query_threads: int = -1
+) -> Scene:
+    """Load the hand and the objects, draw the samples, assign regions (deterministic); ``source`` (the
+    episodes, a stream) names where ``joint_names`` (None: the hand's actuated joints) and the ``tracked``
+    objects come from."""
     hand = load_hand(req.hand, req.geometry, req.package_dirs)
+    joint_names = list(hand.actuated) if joint_names is None else joint_names
     links = hand.subtree(req.hand_root) if req.hand_root else list(hand.link_names)
     sampled = {n: m for n, m in hand.meshes.items() if n in links}
     samples = sample_links(sampled, links, req.hand_points, req.seed)
@@ -77,11 +79,11 @@ def build_scene(req: BuildRequest, joint_names: list[str], tracked: list[str], q
         regions = derived_regions(samples.link, links, hand.parent)
     unknown = sorted(set(req.goals) - set(tracked))
     if unknown:
-        raise PdxError(f"--goal: {', '.join(unknown)} not tracked in {req.episodes} (tracked: {', '.join(tracked)})")
+        raise PdxError(f"--goal: {', '.join(unknown)} not tracked in {source} (tracked: {', '.join(tracked)})")
     if set(req.goals) == set(tracked):
         raise PdxError("--goal: every tracked object is a goal; proximity needs at least one object")
     fields = []
-    for o, (name, path) in enumerate(zip(tracked, match_objects(req, tracked), strict=True)):
+    for o, (name, path) in enumerate(zip(tracked, match_objects(req, tracked, source), strict=True)):
         obj = load_calibrated_object(path)
         fields.append(
             ObjectField(obj.mesh_m, req.object_points, req.seed + 1 + o, req.inside_test, name, query_threads)
@@ -179,7 +181,7 @@ def scene_of_dataset(dataset: Artifact) -> Scene:
         goals=tuple(p.get("goals", ())),
     )
     meta = dataset.root["meta"].attrs
-    scene = build_scene(req, list(meta["joint_names"]), list(meta["object_names"]))
+    scene = build_scene(req, list(meta["joint_names"]), list(meta["object_names"]), req.episodes)
     stored = dataset.array("meta/hand_points_link")[...]
     if stored.shape != scene.samples.points.shape or not np.allclose(stored, scene.samples.points, atol=1e-6):
         raise input_error(

@@ -33,11 +33,12 @@ def objects_from_file(value: Any, resolve: Callable[[str], Path]) -> Objects:
     raise TypeError("a list of paths or a table NAME = path")
 
 
-@dataclass(frozen=True)
-class BuildRequest:
-    """What to build. ``objects`` pairs each tracked object name (None: by position) with its artifact."""
+@dataclass(frozen=True, kw_only=True)
+class SceneOptions:
+    """How the per-frame featuriser sees a scene, shared by ``pdx build-dataset`` and ``pdx stream``: the hand
+    model and its samples, the calibrated objects (``objects`` pairs each tracked object name, None: by
+    position, with its artifact), the regions, sigma and tau."""
 
-    episodes: Path = param(help="Episodes artifact (from pdx ingest).", flag="", relative_to=OUTPUT, recipe=False)
     objects: Objects = param(
         help="Calibrated-object artifact per tracked object, in the episodes' order or as NAME=PATH "
         "(pipeline files: a list, or a table NAME = artifact).",
@@ -78,8 +79,6 @@ class BuildRequest:
         "--no-inside-test skips it).",
     )
     seed: int = param(0, help="Seed of the surface samples.")
-    workers: int = param(1, help="Episodes processed in parallel (same output).", recipe=False)
-    zarr_format: int = param(3, help="3, or 2 for readers on zarr 2.")
     goals: tuple[str, ...] = param(
         (),
         help="A tracked object that is a goal marker (e.g. a target pose): its points enter the cloud, not the "
@@ -88,6 +87,24 @@ class BuildRequest:
         key="goals",
     )
 
+    def check_scene(self) -> None:
+        if not 0 < self.sigma_m <= 1.0:
+            raise PdxError(f"--sigma must be in (0, 1] metres, got {self.sigma_m}")
+        if not 0 < self.tau_palm < 1:
+            raise PdxError(f"--tau must be in (0, 1), got {self.tau_palm}")
+        if self.hand_points < 1 or self.object_points < 1:
+            raise PdxError("--hand-points and --object-points must be positive")
+        if not self.objects:
+            raise PdxError("--object: at least one calibrated object is needed")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BuildRequest(SceneOptions):
+    """What to build: the episodes and a scene."""
+
+    episodes: Path = param(help="Episodes artifact (from pdx ingest).", flag="", relative_to=OUTPUT, recipe=False)
+    workers: int = param(1, help="Episodes processed in parallel (same output).", recipe=False)
+    zarr_format: int = param(3, help="3, or 2 for readers on zarr 2.")
     shard: str | None = param(
         None,
         help="I/N: build only the episodes whose index i has i mod N = I (0 <= I < N), one shard of a build "
@@ -111,16 +128,9 @@ class BuildRequest:
         return {**recipe_params(self), "cutoff_sigmas": ProximityConfig().cutoff_sigmas}
 
     def check(self) -> None:
-        if not 0 < self.sigma_m <= 1.0:
-            raise PdxError(f"--sigma must be in (0, 1] metres, got {self.sigma_m}")
-        if not 0 < self.tau_palm < 1:
-            raise PdxError(f"--tau must be in (0, 1), got {self.tau_palm}")
-        if self.hand_points < 1 or self.object_points < 1:
-            raise PdxError("--hand-points and --object-points must be positive")
+        self.check_scene()
         if self.workers < 1:
             raise PdxError(f"--workers must be 1 or more, got {self.workers}")
         if self.zarr_format not in (2, 3):
             raise PdxError(f"--zarr-format must be 2 or 3, got {self.zarr_format}")
-        if not self.objects:
-            raise PdxError("--object: at least one calibrated object is needed")
         self.shard_spec()

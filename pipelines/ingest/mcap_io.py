@@ -168,11 +168,21 @@ def read_streams(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> d
     return streams
 
 
+def message_values(msg_type: str, msg: Any) -> tuple[np.ndarray, list[str] | None]:
+    """The values of a decoded message: JointState positions (with their names), PoseStamped as
+    (x, y, z, qx, qy, qz, qw), Float64MultiArray data."""
+    if msg_type == JOINT_STATE and hasattr(msg, "position"):
+        return np.asarray(msg.position, dtype=np.float64), list(msg.name)
+    if msg_type == POSE_STAMPED:
+        p, q = msg.pose.position, msg.pose.orientation
+        return np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64), None
+    return np.asarray(msg.data, dtype=np.float64), None
+
+
 def _append(stream: RawStream, msg: Any, log_time_ns: int, path: Path) -> None:
     t = _stamp(msg, log_time_ns)
-    if stream.type == JOINT_STATE and hasattr(msg, "position"):
-        values = np.asarray(msg.position, dtype=np.float64)
-        names = list(msg.name)
+    values, names = message_values(stream.type, msg)
+    if names is not None:
         if stream.names is None:
             stream.names = names
         elif names != stream.names:
@@ -186,11 +196,6 @@ def _append(stream: RawStream, msg: Any, log_time_ns: int, path: Path) -> None:
             raise input_error(
                 path, f"topic {stream.topic}: {len(values)} positions for {len(names)} names at t={t:.3f}s"
             )
-    elif stream.type == POSE_STAMPED:
-        p, q = msg.pose.position, msg.pose.orientation
-        values = np.array([p.x, p.y, p.z, q.x, q.y, q.z, q.w], dtype=np.float64)
-    else:
-        values = np.asarray(msg.data, dtype=np.float64)
     if not np.isfinite(values).all() or not np.isfinite(t):
         raise input_error(path, f"topic {stream.topic}: non-finite value in message {len(stream.t)} at t={t:.3f}s")
     if stream.values and len(values) != len(stream.values[0]):
@@ -201,6 +206,54 @@ def _append(stream: RawStream, msg: Any, log_time_ns: int, path: Path) -> None:
         )
     stream.t.append(t)
     stream.values.append(values)
+
+
+@dataclass(frozen=True)
+class Sample:
+    """One message of a topic that :func:`iter_samples` reads: its role, stamp (header, else log time;
+    seconds), log time (seconds) and values (:func:`message_values`)."""
+
+    role: str
+    stamp: float
+    log_time: float
+    values: np.ndarray
+    names: list[str] | None
+
+
+def iter_samples(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> Iterator[Sample]:
+    """The messages of the topics named by ``roles`` (role -> (topic, accepted types)), one at a time in log-time
+    order, for a replay. A missing topic or one of a wrong type is a PdxError before the first message; the
+    values are not checked (a live consumer counts what it cannot use)."""
+    present = {t.topic: t.type for t in list_topics(path)}
+    by_topic: dict[str, str] = {}
+    for role, (topic, accepted) in roles.items():
+        if topic not in present:
+            listed = ", ".join(f"{t} [{k}]" for t, k in present.items()) or "none"
+            raise input_error(path, f"missing topic {topic} ({role.split(':')[0]}); topics present: {listed}")
+        if present[topic] not in accepted:
+            raise input_error(
+                path,
+                f"topic {topic} has type {present[topic]}, "
+                f"expected {' or '.join(accepted)} for the {role.split(':')[0]}",
+            )
+        by_topic[topic] = role
+    n = 0
+    with _open(path) as f:
+        try:
+            reader = make_reader(f, decoder_factories=[DecoderFactory()])
+            for _, channel, message, decoded in reader.iter_decoded_messages(
+                topics=list(by_topic), log_time_order=True
+            ):
+                n += 1
+                values, names = message_values(present[channel.topic], decoded)
+                stamp = _stamp(decoded, message.log_time)
+                yield Sample(by_topic[channel.topic], stamp, message.log_time * 1e-9, values, names)
+        except PdxError:
+            raise
+        except Exception as exc:  # mcap raises many types on damaged files
+            raise input_error(
+                path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); {n} messages were readable"
+            ) from None
 
 
 def _first_difference(a: list[str], b: list[str]) -> str:

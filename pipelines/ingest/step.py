@@ -139,7 +139,7 @@ class Episode:
     summary: dict[str, Any]
 
 
-def _poses_from_stream(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def poses_from_values(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """PoseStamped values (N, 7: xyz, quaternion xyzw) -> 4x4 matrices and quaternion norms."""
     T = np.zeros((len(values), 4, 4))
     norms = np.linalg.norm(values[:, 3:], axis=1)
@@ -199,7 +199,7 @@ def ingest_recording(path: Path, req: IngestRequest, T_base_cam: np.ndarray | No
             norms = np.ones(len(t_raw))
         else:
             t_raw, vals = streams[f"object:{name}"].arrays()
-            T_raw, norms = _poses_from_stream(vals)
+            T_raw, norms = poses_from_values(vals)
         c = cleaned(f"object:{name}", t_raw, np.concatenate([T_raw.reshape(-1, 16), norms[:, None]], axis=1))
         T = c.values[:, :16].reshape(-1, 4, 4)
         bad_quat = np.abs(c.values[:, 16] - 1.0) > req.sync.rigid_tol
