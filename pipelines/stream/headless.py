@@ -77,8 +77,20 @@ class HeadlessBrowser:
                 return reply.get("result", {})
 
     def evaluate(self, expression: str) -> object:
-        """The value of a JavaScript expression in the page."""
-        return self._call("Runtime.evaluate", expression=expression, returnByValue=True).get("result", {}).get("value")
+        """The value of a JavaScript expression in the page (a promise is awaited)."""
+        reply = self._call("Runtime.evaluate", expression=expression, returnByValue=True, awaitPromise=True)
+        return reply.get("result", {}).get("value")
+
+    def paint_rate(self, seconds: float = 2.0) -> float:
+        """Frames the page paints per second (animation-frame callbacks counted for ``seconds``)."""
+        return float(
+            self.evaluate(
+                "new Promise(done => { let n = 0; const t0 = performance.now();"
+                " const tick = () => { n += 1; const dt = performance.now() - t0;"
+                f" if (dt < {seconds * 1000:.0f}) requestAnimationFrame(tick); else done(n / (dt / 1000)); }};"
+                " requestAnimationFrame(tick); })"
+            )
+        )
 
     def screenshot(self, path: Path) -> Path:
         """The page as a PNG at ``path``."""
