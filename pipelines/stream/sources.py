@@ -129,7 +129,9 @@ def source_spec(spec: str) -> tuple[str, str]:
     """(kind, rest) of ``mcap:FILE.mcap`` or ``zmq:ADDRESS``; a PdxError for anything else or a missing file."""
     kind, sep, rest = spec.partition(":")
     if not sep or not rest or kind not in ("mcap", "zmq"):
-        raise PdxError(f"--source '{spec}': expected mcap:FILE.mcap (a replay) or zmq:ADDRESS (e.g. zmq:tcp://host:5555)")
+        raise PdxError(
+            f"--source '{spec}': expected mcap:FILE.mcap (a replay) or zmq:ADDRESS (e.g. zmq:tcp://host:5555)"
+        )
     if kind == "mcap" and not Path(rest).is_file():
         raise input_error(Path(rest), "no such recording (--source mcap:FILE.mcap)")
     return kind, rest
