@@ -109,9 +109,11 @@ def one_run(req: StreamRequest, seconds: float, browser: bool) -> tuple[StreamSu
     received, start, paint = 0, None, None
     while thread.is_alive():
         try:
-            decode_frame(sub.recv_multipart())
+            parts = sub.recv_multipart()
         except zmq.Again:
             continue
+        if not received:
+            decode_frame(parts)  # the format, checked once: decoding every frame here would load the stream's cores
         received += 1
         start = start or time.monotonic()
         if pages and paint is None and time.monotonic() - start > seconds / 2:

@@ -138,6 +138,7 @@ class UrdfHand:
         chain = chain.to(dtype=torch.float64)
         self._restore_float64(chain)
         self._chain = chain
+        self._frame_index = {name: i for i, name in chain.idx_to_frame.items()}
         self.chain_joints = list(self._chain.get_joint_parameter_names())
         self.actuated = [j for j in self.chain_joints if j not in self.mimics]
 
@@ -233,8 +234,10 @@ class UrdfHand:
     def link_poses(self, names: list[str], q: np.ndarray, links: list[str]) -> np.ndarray:
         """Poses (T, L, 4, 4) of ``links`` in the model root (robot base) frame for joint values (T, J)."""
         th = torch.as_tensor(self.joint_values(names, q), dtype=torch.float64)
-        fk = self._chain.forward_kinematics(th)
-        return np.stack([fk[name].get_matrix().numpy().reshape(len(q), 4, 4) for name in links], axis=1)
+        frames = [self._frame_index[name] for name in links]
+        with torch.inference_mode():  # the stacked transforms, not a Transform3d per link: a third of a 1-frame call
+            poses = self._chain.forward_kinematics_tensor(th)[frames]  # (L, T, 4, 4)
+        return np.ascontiguousarray(poses.permute(1, 0, 2, 3).numpy())
 
 
 def _subtree(link_names: list[str], parent: dict[str, str], root: str, path: Path) -> list[str]:

@@ -22,8 +22,9 @@ from pipelines.stream.live import Counters, LiveFrame
 from pipelines.viz import C_OBJECT, proximity_colours
 
 C_UNKNOWN = np.array([0.72, 0.72, 0.72])  # hand colour while a contact object is not tracked
-VIEW_OFFSET_M = np.array([0.2, -0.2, 0.14])  # the camera, from the hand's centre in the first frame
+VIEW_OFFSET_M = np.array([0.2, -0.2, 0.14])  # the camera, from the centre of the hand and objects in the first frame
 NO_DATA_S = 1.0  # a source silent this long shows "no data for N s"
+STATE_EVERY_S = 0.25  # the state text (source, counters, pose age) is refreshed this often
 
 
 def check_port_free(host: str, port: int) -> None:
@@ -70,7 +71,7 @@ class Viewer:
             C_UNKNOWN,
             point_size=0.004,
             point_shape="circle",
-            precision="float32",
+            precision="float16",  # 0.25 mm at 0.5 m from the base: plenty for the eye, half the bytes
         )
         colour = tuple(int(c * 255) for c in C_OBJECT)
         self.meshes = [
@@ -81,6 +82,7 @@ class Viewer:
         gui.add_markdown("**pdx stream**: the hand points coloured by proximity (blue far, red in contact).")
         self.state_box = gui.add_html("")
         self.prox_box = gui.add_html("")
+        self._sent: dict[str, object] = {}  # what each property was last set to
         self._latest: LiveFrame | None = None
         self._shown_seq = -1
         self._status = "waiting for the first message"
@@ -109,7 +111,7 @@ class Viewer:
 
     def _run(self) -> None:
         period = 1.0 / self.rate_hz
-        next_at = time.perf_counter()
+        next_at = last_state = time.perf_counter()
         while not self._stop.is_set():
             with self._lock:
                 frame, status = self._latest, self._status
@@ -117,23 +119,34 @@ class Viewer:
                 self._draw(frame)
                 self._shown_seq = frame.seq
                 self.updates += 1
-            self.state_box.content = self._state_html(frame, status)
+            if time.perf_counter() - last_state >= STATE_EVERY_S:
+                self._send("state", self.state_box, "content", self._state_html(frame, status))
+                last_state = time.perf_counter()
             next_at += period
             time.sleep(max(0.0, next_at - time.perf_counter()))
+
+    def _send(self, key: str, handle, attr: str, value) -> None:
+        """Set a property unless it already holds ``value``: what did not change is not sent again (a held
+        pose, the same text), which spares this process and every browser the work."""
+        old = self._sent.get(key)
+        if old is not None and np.array_equal(old, value):
+            return
+        setattr(handle, attr, value)
+        self._sent[key] = value
 
     def _draw(self, frame: LiveFrame) -> None:
         known = frame.prox is not None
         colours = proximity_colours(frame.eta) if known else np.broadcast_to(C_UNKNOWN, frame.hand.shape)
         with self.server.atomic():
-            self.cloud.points = frame.hand
-            self.cloud.colors = (np.asarray(colours) * 255).astype(np.uint8)
-            for handle, T, ok in zip(self.meshes, frame.poses, frame.tracked, strict=True):
+            self._send("points", self.cloud, "points", frame.hand)
+            self._send("colours", self.cloud, "colors", (np.asarray(colours) * 255).astype(np.uint8))
+            for k, (handle, T, ok) in enumerate(zip(self.meshes, frame.poses, frame.tracked, strict=True)):
                 if ok:
                     q = matrix_to_quat(T[None, :3, :3])[0]  # x, y, z, w
-                    handle.position = T[:3, 3]
-                    handle.wxyz = np.array([q[3], q[0], q[1], q[2]])
-                handle.visible = bool(ok)
-            self.prox_box.content = self._prox_html(frame)
+                    self._send(f"position{k}", handle, "position", T[:3, 3])
+                    self._send(f"wxyz{k}", handle, "wxyz", np.array([q[3], q[0], q[1], q[2]]))
+                self._send(f"visible{k}", handle, "visible", bool(ok))
+            self._send("prox", self.prox_box, "content", self._prox_html(frame))
         if self._view is None:  # look at the hand and the objects from the front-left, a little above
             centres = [frame.hand.mean(axis=0).astype(np.float64)] + [T[:3, 3] for T in frame.poses[frame.tracked]]
             centre = np.mean(centres, axis=0)
