@@ -6,7 +6,7 @@ a time in file order, so memory is bounded by the extracted streams, not by the 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -89,12 +89,13 @@ def _open(path: Path):
     return path.open("rb")
 
 
-def _iter_raw(path: Path) -> Iterator[tuple[Any, Any, Any]]:
+def _read(path: Path, items: Callable[[Any], Iterator[Any]]) -> Iterator[Any]:
+    """What ``items(reader)`` yields from the recording; a damaged file is a PdxError saying how many messages
+    were readable."""
     n = 0
     with _open(path) as f:
         try:
-            reader = make_reader(f)
-            for item in reader.iter_messages(log_time_order=False):
+            for item in items(make_reader(f, decoder_factories=[DecoderFactory()])):
                 n += 1
                 yield item
         except PdxError:
@@ -103,6 +104,17 @@ def _iter_raw(path: Path) -> Iterator[tuple[Any, Any, Any]]:
             raise input_error(
                 path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); {n} messages were readable"
             ) from None
+
+
+def _iter_raw(path: Path) -> Iterator[tuple[Any, Any, Any]]:
+    return _read(path, lambda reader: reader.iter_messages(log_time_order=False))
+
+
+def _decoded_messages(path: Path, topics: list[str], log_time_order: bool) -> Iterator[tuple[str, str, int, Any]]:
+    """(type, topic, log time in ns, decoded message) of the messages on ``topics``."""
+    items = _read(path, lambda reader: reader.iter_decoded_messages(topics=topics, log_time_order=log_time_order))
+    for schema, channel, message, decoded in items:
+        yield normalise_type(schema.name) if schema else "(no schema)", channel.topic, message.log_time, decoded
 
 
 @dataclass
@@ -128,6 +140,11 @@ def _stamp(msg: Any, log_time_ns: int) -> float:
     return log_time_ns * 1e-9
 
 
+def _wrong_type(path: Path, topic: str, found: str, accepted: tuple[str, ...], role: str) -> PdxError:
+    expected = " or ".join(accepted)
+    return input_error(path, f"topic {topic} has type {found}, expected {expected} for the {role.split(':')[0]}")
+
+
 def read_streams(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> dict[str, RawStream]:
     """Extract the topics named by ``roles`` (role -> (topic, accepted types)).
 
@@ -137,30 +154,12 @@ def read_streams(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> d
     for role, (topic, accepted) in roles.items():
         wanted.setdefault(topic, []).append((role, accepted))
     streams: dict[str, RawStream] = {}
-    n = 0
-    with _open(path) as f:
-        try:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for schema, channel, message, decoded in reader.iter_decoded_messages(
-                topics=list(wanted), log_time_order=False
-            ):
-                n += 1
-                msg_type = normalise_type(schema.name) if schema else "(no schema)"
-                for role, accepted in wanted[channel.topic]:
-                    if msg_type not in accepted:
-                        raise input_error(
-                            path,
-                            f"topic {channel.topic} has type {msg_type}, "
-                            f"expected {' or '.join(accepted)} for the {role.split(':')[0]}",
-                        )
-                    stream = streams.setdefault(role, RawStream(topic=channel.topic, type=msg_type))
-                    _append(stream, decoded, message.log_time, path)
-        except PdxError:
-            raise
-        except Exception as exc:  # mcap raises many types on damaged files
-            raise input_error(
-                path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); {n} messages were readable"
-            ) from None
+    for msg_type, topic, log_time, decoded in _decoded_messages(path, list(wanted), log_time_order=False):
+        for role, accepted in wanted[topic]:
+            if msg_type not in accepted:
+                raise _wrong_type(path, topic, msg_type, accepted, role)
+            stream = streams.setdefault(role, RawStream(topic=topic, type=msg_type))
+            _append(stream, decoded, log_time, path)
     missing = [f"{topic} ({role})" for role, (topic, _) in roles.items() if role not in streams]
     if missing:
         present = ", ".join(f"{t.topic} [{t.type}]" for t in list_topics(path)) or "none"
@@ -231,29 +230,11 @@ def iter_samples(path: Path, roles: dict[str, tuple[str, tuple[str, ...]]]) -> I
             listed = ", ".join(f"{t} [{k}]" for t, k in present.items()) or "none"
             raise input_error(path, f"missing topic {topic} ({role.split(':')[0]}); topics present: {listed}")
         if present[topic] not in accepted:
-            raise input_error(
-                path,
-                f"topic {topic} has type {present[topic]}, "
-                f"expected {' or '.join(accepted)} for the {role.split(':')[0]}",
-            )
+            raise _wrong_type(path, topic, present[topic], accepted, role)
         by_topic[topic] = role
-    n = 0
-    with _open(path) as f:
-        try:
-            reader = make_reader(f, decoder_factories=[DecoderFactory()])
-            for _, channel, message, decoded in reader.iter_decoded_messages(
-                topics=list(by_topic), log_time_order=True
-            ):
-                n += 1
-                values, names = message_values(present[channel.topic], decoded)
-                stamp = _stamp(decoded, message.log_time)
-                yield Sample(by_topic[channel.topic], stamp, message.log_time * 1e-9, values, names)
-        except PdxError:
-            raise
-        except Exception as exc:  # mcap raises many types on damaged files
-            raise input_error(
-                path, f"truncated or corrupt MCAP ({type(exc).__name__}: {exc}); {n} messages were readable"
-            ) from None
+    for msg_type, topic, log_time, decoded in _decoded_messages(path, list(by_topic), log_time_order=True):
+        values, names = message_values(msg_type, decoded)
+        yield Sample(by_topic[topic], _stamp(decoded, log_time), log_time * 1e-9, values, names)
 
 
 def _first_difference(a: list[str], b: list[str]) -> str:
