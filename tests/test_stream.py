@@ -4,7 +4,9 @@ and a real headless Chromium sees the hand's colours change between approach and
 
 from __future__ import annotations
 
+import signal
 import socket
+import subprocess
 import sys
 import threading
 import time
@@ -328,3 +330,22 @@ def test_chromium_sees_the_hand_turn_hot_in_contact(aligned: dict[str, Path], tm
     assert base_before > 200, base_before  # the hand is drawn, at c_base
     assert hot_before < 10, hot_before
     assert hot_after > 100 and hot_after > 10 * max(hot_before, 1), (hot_before, hot_after)
+
+
+def test_ctrl_c_stops_cleanly(chain_data: Path) -> None:
+    pdx = Path(sys.executable).with_name("pdx")
+    args = [str(pdx), "stream", "--dataset", str(chain_data / "dataset.zarr"), "--loop", "--host", "127.0.0.1"]
+    args += ["--source", f"mcap:{REPO / 'sample_data' / 'demos' / 'demo0.mcap'}", "--port", str(_free_port())]
+    proc = subprocess.Popen(args, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in proc.stderr:  # up to the viewer's address: the replay runs
+        lines.append(line)
+        if line.startswith("viewer: "):
+            break
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGINT)
+    rest, out = proc.stderr.read(), proc.stdout.read()
+    assert proc.wait(30) == 0, "".join(lines) + rest
+    assert "Traceback" not in rest + out
+    summary = rest.strip().splitlines()[-1]
+    assert summary.startswith("stopped: ") and "frames/s" in summary, rest
