@@ -158,6 +158,8 @@ def test_without_a_trained_fdm_there_is_no_dream_mode(chain_outputs: Path, frame
     art = open_artifact(chain_outputs / "policy.zarr")
     spoiled = SimpleNamespace(attrs={**art.attrs, "stage1_config": {**art.attrs["stage1_config"], "loss.forward": 0}})
     assert evaluation_label(spoiled, EvalConfig()).endswith("w/o FDM")
+    x0 = SimpleNamespace(attrs={**art.attrs, "config": {**art.attrs["config"], "policy.prediction": "sample"}})
+    assert evaluation_label(x0, EvalConfig()) == evaluation_label(art, EvalConfig()) + " (x0)"  # its own row
 
 
 def test_two_controllers_do_not_interfere(policy, frames) -> None:

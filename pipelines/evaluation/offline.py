@@ -174,14 +174,16 @@ def _finite_or_none(value: Any) -> Any:
 def evaluation_label(policy_art: Artifact, cfg: EvalConfig) -> str:
     """The row a policy belongs to in an ablation table: its variant, plus the stage-1 losses it was
     trained without (w/o FDM: ``loss.forward = 0``; w/o IDM: ``loss.inverse = 0``), + state (conditioned
-    on the robot state, ``policy.state_condition``), + geometry (``policy.geometry_condition``) and
-    w/o closed-loop."""
+    on the robot state, ``policy.state_condition``), + geometry (``policy.geometry_condition``), (x0) (the
+    denoiser predicts the clean chunk, ``policy.prediction = "sample"``) and w/o closed-loop."""
     label = str(policy_art.attrs["variant"])
     config = policy_art.attrs.get("config") or {}
     if config.get("policy.state_condition", False):
         label += " + state"
     if config.get("policy.geometry_condition", False):
         label += " + geometry"
+    if config.get("policy.prediction", "epsilon") == "sample":
+        label += " (x0)"
     s1 = policy_art.attrs.get("stage1_config") or {}
     if s1.get("loss.forward", 1.0) == 0:
         label += " w/o FDM"
