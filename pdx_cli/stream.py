@@ -40,7 +40,7 @@ def _scene_options(request: StreamRequest, values: dict[str, Any]) -> SceneOptio
             )
         return None
     if values["hand"] is None or not values["objects"]:
-        raise PdxError("give the scene: --hand HAND and --object NAME=OBJECT.zarr, or --dataset DATASET.zarr")
+        return None  # no scene at all: run_stream says what to give
     return request_from_cli(SceneOptions, values)
 
 

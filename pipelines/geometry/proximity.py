@@ -46,6 +46,7 @@ class ObjectField:
     def __init__(
         self, mesh_m: Mesh, n_points: int, seed: int, inside_test: bool, name: str = "object", query_threads: int = -1
     ) -> None:
+        self.mesh = mesh_m  # object frame, metres
         tm = trimesh.Trimesh(mesh_m.vertices, mesh_m.faces, process=False)
         samples, _ = trimesh.sample.sample_surface(tm, n_points, seed=seed)
         self.samples = np.asarray(samples, np.float64)

@@ -14,12 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.artifacts import DATASET, EPISODES, open_artifact
-from pipelines.calibration.step import load_calibrated_object
 from pipelines.dataset.build import one_torch_thread
-from pipelines.dataset.interaction import Scene, build_scene, match_objects, scene_of_dataset
+from pipelines.dataset.interaction import Scene, build_scene, scene_of_dataset
 from pipelines.dataset.request import SceneOptions
 from pipelines.errors import PdxError
-from pipelines.geometry.mesh import Mesh
 from pipelines.ingest.extrinsics import load_extrinsics
 from pipelines.ingest.step import DEFAULT_OBJECT_TOPICS, IngestRequest
 from pipelines.stream.live import Counters, LiveFeaturiser
@@ -35,18 +33,17 @@ REPORT_EVERY_S = 5.0
 
 @dataclass
 class StreamScene:
-    """What the featuriser and the viewer need: the scene, tau, the object meshes (object frame, metres), the
+    """What the featuriser and the viewer need: the scene (its object fields hold the meshes), tau, the
     joint-state topic and each object's pose topic (replays), the camera-to-base transform (or None)."""
 
     scene: Scene
     tau_palm: float
-    meshes: list[Mesh]
     state_topic: str
     object_topics: dict[str, str]
     T_base_cam: np.ndarray | None
 
 
-def _ingest_defaults(dataset_path: Path, roles: dict[str, Path]) -> tuple[str | None, dict[str, str], Path | None]:
+def _ingest_defaults(roles: dict[str, Path]) -> tuple[str | None, dict[str, str], Path | None]:
     """The state topic, object topics and extrinsics of the ingest a dataset was built from (where its
     episodes artifact is still there)."""
     episodes = roles.get("episodes")
@@ -66,19 +63,17 @@ def stream_scene(req: StreamRequest, options: SceneOptions | None) -> StreamScen
         art = open_artifact(req.dataset, DATASET)
         scene = scene_of_dataset(art)
         roles = {i.role: Path(i.path) for i in art.meta.inputs}
-        ds_state, ds_topics, ds_extrinsics = _ingest_defaults(req.dataset, roles)
+        ds_state, ds_topics, ds_extrinsics = _ingest_defaults(roles)
         state_topic, topics = ds_state, topics or ds_topics
         extrinsics = extrinsics if extrinsics is not None else ds_extrinsics
         tau = float(art.attrs["tau_palm"])
-        meshes = [load_calibrated_object(roles[f"object[{n}]"]).mesh_m for n in scene.object_names]
     else:
         if options is None:
-            raise PdxError("give the scene: --dataset DATASET.zarr, or --hand HAND and --object NAME=OBJECT.zarr")
+            raise PdxError("give the scene: --hand HAND and --object NAME=OBJECT.zarr, or --dataset DATASET.zarr")
         options.check_scene()
         named = [n for n, _ in options.objects if n is not None]
         tracked = list(topics) or named or list(DEFAULT_OBJECT_TOPICS)
         scene = build_scene(options, None, tracked, req.source)
-        meshes = [load_calibrated_object(p).mesh_m for p in match_objects(options, tracked, req.source)]
         tau = options.tau_palm
     if not topics:
         if len(scene.object_names) > 1 and req.source.startswith("mcap:"):
@@ -89,7 +84,6 @@ def stream_scene(req: StreamRequest, options: SceneOptions | None) -> StreamScen
     return StreamScene(
         scene,
         tau,
-        meshes,
         req.state_topic or state_topic or default_state,
         {n: topics[n] for n in scene.object_names if n in topics},
         load_extrinsics(extrinsics) if extrinsics is not None else None,
@@ -167,7 +161,7 @@ def run_stream(
                 req.host,
                 req.port,
                 scene.object_names,
-                ss.meshes,
+                [f.mesh for f in scene.fields],
                 list(scene.regions.names),
                 source.describe,
                 req.view_rate_hz,
