@@ -11,7 +11,7 @@ DIR`` (a checkout of older code, e.g. ``git worktree add /tmp/base COMMIT``) the
 from that tree, on the same data, and the script prints the speed-up and whether the arrays agree.
 
 Then the sample demonstration (hand approaching, grasping and carrying the can) at 30 Hz, with 1024
-hand points against 1024 object points: the fast path (pytorch-kinematics FK for all frames at once,
+hand points against 1024 object points: the fast path (numpy FK for all frames at once, links culled,
 the nearest sample carried from frame to frame and checked against its Voronoi cell, the KD-tree for
 the points that leave it, open3d occupancy) and the reference
 (yourdfpy FK link by link, an unbounded cKDTree, trimesh's signed distance, one frame at a time)
@@ -74,7 +74,6 @@ def _command(folder: Path, out: str, tree: Path | None) -> float:
 
 def end_to_end(args: argparse.Namespace, folder: Path) -> None:
     from pipelines.dataset.request import BuildRequest
-    from pipelines.geometry.proximity import to_object_frame
     from pipelines.ingest.step import load_episodes
     from pipelines.synthetic.dexterous import write_dexterous_data
 
@@ -105,7 +104,8 @@ def end_to_end(args: argparse.Namespace, folder: Path) -> None:
     t0 = time.perf_counter()
     for s in range(0, frames, 256):
         h = hand[s // 256]
-        local = to_object_frame(h[ok[s : s + 256]], poses[s : s + 256][ok[s : s + 256], 0])
+        T = poses[s : s + 256][ok[s : s + 256], 0]  # base -> object frame: (p - t) R
+        local = np.matmul(h[ok[s : s + 256]] - T[:, None, :3, 3], T[:, :3, :3])
         field.tree.query(local.reshape(-1, 3), k=1, distance_upper_bound=bound, workers=1)
     floor = frames / (time.perf_counter() - t0)
     command = frames / _command(folder, "dataset.zarr", None)
@@ -167,7 +167,9 @@ def speed(args: argparse.Namespace, urdf: Path) -> None:
     print(f"speed-up: {fast_fps / ref_fps:,.0f}x")
 
     hand_fast = hand_points_base(scene, q[pick])
-    d_fast = hand_distances(hand_fast, poses[pick], valid[pick], scene.fields, scene.prox.bound_m)
+    link_T = scene.hand.link_poses(scene.joint_names, q[pick], scene.links)
+    link, points, bound = scene.samples.link, scene.samples.points, scene.prox.bound_m
+    d_fast = hand_distances(link_T, link, points, poses[pick], valid[pick], scene.fields, bound)
     near = d_ref < scene.prox.bound_m
     print(
         f"largest differences: hand points {np.abs(hand_fast - ref_hand).max():.2e} m, distances within the "

@@ -147,24 +147,78 @@ def iter_slabs(arr: zarr.Array) -> Iterator[np.ndarray]:
         yield np.asarray(arr[start : start + step])
 
 
-def _content_digest(root: zarr.Group, meta: Mapping[str, Any]) -> str:
+DIGEST_SCHEME = 2  # 2: each array enters the content digest as the SHA-256 of its values; 1 (artifacts
+# written before 2026-12-18, whose metadata names no scheme): the values themselves, array after array
+
+
+def array_sha256(arr: zarr.Array) -> bytes:
+    """SHA-256 of an array's values (little-endian, C order), read slab by slab."""
+    h = hashlib.sha256()
+    for slab in iter_slabs(arr):
+        h.update(_le_bytes(slab, arr.dtype))
+    return h.digest()
+
+
+def _le_bytes(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
+    """The values' bytes (little-endian, C order) as a flat uint8 array (no copy when they already are)."""
+    return np.ascontiguousarray(values, dtype=dtype.newbyteorder("<")).reshape(-1).view(np.uint8)
+
+
+def _content_digest(root: zarr.Group, meta: Mapping[str, Any], known: Mapping[str, bytes] | None = None) -> str:
     """Digest of an artifact's content: arrays, attributes, and the stable part of its metadata.
 
     ``created`` and ``digest`` are left out, so the same inputs and parameters give the same digest.
-    """
+    ``known`` holds array digests (``array_sha256``) computed while the arrays were written; the others
+    are read back."""
     h = hashlib.sha256()
     stable = {k: v for k, v in meta.items() if k not in ("created", "digest")}
     h.update(_canonical_json(stable))
     root_attrs = {k: v for k, v in root.attrs.asdict().items() if k != META_KEY}
     h.update(_canonical_json(root_attrs))
+    scheme = int(meta.get("digest_scheme", 1))
     for name, member in sorted(root.members(max_depth=None), key=lambda m: m[0]):
         h.update(name.encode() + b"\0")
         h.update(_canonical_json(member.attrs.asdict()))
         if isinstance(member, zarr.Array):
             h.update(f"{member.dtype.str}{tuple(member.shape)}".encode())
-            for slab in iter_slabs(member):
-                h.update(np.ascontiguousarray(slab, dtype=member.dtype.newbyteorder("<")).tobytes())
+            if scheme >= 2:
+                h.update(known[name] if known and name in known else array_sha256(member))
+            else:
+                for slab in iter_slabs(member):
+                    h.update(_le_bytes(slab, member.dtype))
     return DIGEST_PREFIX + h.hexdigest()
+
+
+class SlabArray:
+    """An output array written slab by slab (``a[start:stop] = values``): the SHA-256 of its values is
+    taken as the slabs arrive, in order from row 0, so that the content digest need not read the array
+    back (it does when the writes were not in order or left rows unwritten)."""
+
+    def __init__(self, arr: zarr.Array) -> None:
+        self.array = arr
+        self._hash = hashlib.sha256()
+        self._rows: int | None = 0 if arr.ndim else None  # rows hashed so far; None: not in order
+
+    def __setitem__(self, key: slice, values: Any) -> None:
+        values = np.asarray(values, dtype=self.array.dtype)
+        self.array[key] = values
+        if self._rows is None:
+            return
+        if isinstance(key, slice) and key.start == self._rows and key.step is None and len(values):
+            self._hash.update(_le_bytes(values, self.array.dtype))
+            self._rows += len(values)
+        else:
+            self._rows = None
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        return self.array[key]
+
+    def __getattr__(self, name: str) -> Any:  # shape, dtype, chunks, attrs: the zarr array's
+        return getattr(self.array, name)
+
+    def sha256(self) -> bytes | None:
+        """The array's ``array_sha256``, or None when the writes did not cover it in order."""
+        return self._hash.digest() if self._rows is not None and self._rows == self.array.shape[0] else None
 
 
 # --------------------------------------------------------------------------- metadata
@@ -234,8 +288,10 @@ class ArtifactMeta:
     recipe: str
     digest: str
     code: str = ""  # code_digest() of the library that wrote it ("" before it was recorded)
+    digest_scheme: int = 1  # DIGEST_SCHEME of the code that wrote it (1 when the metadata names none)
 
     def to_json(self) -> dict[str, Any]:
+        scheme = {"digest_scheme": self.digest_scheme} if self.digest_scheme > 1 else {}
         return {
             "kind": self.kind,
             "schema_version": self.schema_version,
@@ -246,6 +302,7 @@ class ArtifactMeta:
             "inputs": [i.to_json() for i in self.inputs],
             "recipe": self.recipe,
             "digest": self.digest,
+            **scheme,
         }
 
     @classmethod
@@ -267,6 +324,7 @@ class ArtifactMeta:
                 recipe=str(raw.get("recipe", "")),
                 digest=str(raw["digest"]),
                 code=str(raw.get("code", "")),
+                digest_scheme=int(raw.get("digest_scheme", 1)),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise input_error(path, f"damaged pdx artifact metadata ({exc})") from None
@@ -577,6 +635,8 @@ class ArtifactWriter:
         self._tmp = sibling(plan.path, "tmp")
         self._zarr_format = zarr_format
         self.root: zarr.Group | None = None
+        self._known: dict[str, bytes] = {}  # array digests taken while writing
+        self._slabs: dict[str, SlabArray] = {}
 
     def __enter__(self) -> ArtifactWriter:
         self.plan.path.parent.mkdir(parents=True, exist_ok=True)
@@ -598,10 +658,12 @@ class ArtifactWriter:
         arr = group.create_array(leaf, data=data, chunks=chunks if chunks is not None else "auto")
         if attrs:
             arr.attrs.update(attrs)
+        h = hashlib.sha256(_le_bytes(data, arr.dtype))
+        self._known[name] = h.digest()
 
     def create(
         self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...], fill_value: Any = 0, **attrs: Any
-    ) -> zarr.Array:
+    ) -> SlabArray:
         """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory).
 
         Compressed with zstd at level 1: on build-dataset's clouds as small as zarr's default level (3),
@@ -613,7 +675,8 @@ class ArtifactWriter:
         )
         if attrs:
             arr.attrs.update(attrs)
-        return arr
+        self._slabs[name] = SlabArray(arr)
+        return self._slabs[name]
 
     def group_attrs(self, group: str, **attrs: Any) -> None:
         """Set JSON attributes on a group (name lists such as ``meta/joint_names``)."""
@@ -649,8 +712,11 @@ class ArtifactWriter:
             "params": plan.params,
             "inputs": [i.to_json() for i in plan.inputs],
             "recipe": plan.recipe,
+            "digest_scheme": DIGEST_SCHEME,
         }
-        meta["digest"] = _content_digest(self.root, meta)
+        known = dict(self._known)
+        known.update({n: d for n, a in self._slabs.items() if (d := a.sha256()) is not None})
+        meta["digest"] = _content_digest(self.root, meta, known)
         self.root.attrs[META_KEY] = meta
         # an existing artifact is only replaced with --force on a checked pdx artifact (plan_output)
         move_into_place(self._tmp, self.plan.path)

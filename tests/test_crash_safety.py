@@ -62,7 +62,7 @@ def test_a_killed_build_dataset_leaves_the_previous_artifact(chain_data: Path, t
     proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     temps = lambda: list(tmp_path.glob(".dataset.zarr.tmp-*"))  # noqa: E731
     _wait_for(lambda: any(_chunks(t) for t in temps()), proc)
-    time.sleep(random.Random(os.getpid()).uniform(0.0, 0.5))
+    time.sleep(random.Random(os.getpid()).uniform(0.0, 0.1))  # the build ends within a second of its first chunk
     _kill(proc)
     assert file_digest(out) == before and open_artifact(out).verify()
     left = temps()

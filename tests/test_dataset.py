@@ -53,10 +53,13 @@ def test_hand_distances_use_the_object_pose_and_mark_invalid_frames() -> None:
     field = ObjectField(_sphere(), 20000, 0, inside_test=True)
     T = np.tile(np.eye(4), (2, 1, 1, 1))
     T[:, 0, :3, 3] = [1.0, 2.0, 3.0]
-    hand = np.array([[[1.0, 2.0, 3.08]], [[1.0, 2.0, 3.0]]])
-    d = hand_distances(hand, T, np.array([[True], [False]]), [field], 0.1)
-    assert d[0, 0] == pytest.approx(0.03, abs=6e-4)
-    assert np.isnan(d[1, 0])
+    link_T = np.tile(np.eye(4), (2, 2, 1, 1))  # link 1 sits 8 cm above the object's centre, link 0 3 m away
+    link_T[:, 0, :3, 3], link_T[:, 1, :3, 3] = [4.0, 2.0, 3.0], [1.0, 2.0, 3.08]
+    samples = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, -0.02]])
+    d = hand_distances(link_T, np.array([0, 1, 1]), samples, T, np.array([[True], [False]]), [field], 0.1)
+    assert np.isinf(d[0, 0])  # culled: the link cannot come within the bound
+    assert d[0, 1] == pytest.approx(0.03, abs=6e-4) and d[0, 2] == pytest.approx(0.01, abs=6e-4)
+    assert np.isnan(d[1]).all()
 
 
 def test_region_means_and_allocation() -> None:
@@ -226,6 +229,13 @@ def test_bad_hand_models(cli, chain_data: Path, tmp_path: Path) -> None:
     renamed = tmp_path / "renamed.urdf"
     renamed.write_text(HAND.read_text().replace("joint_7", "wrist_joint").replace("meshes/", f"{HAND.parent}/meshes/"))
     _bad(cli, chain_data, tmp_path, ["joint names do not match", "joint_7", "wrist_joint"], hand=renamed)
+    floating = tmp_path / "floating.urdf"
+    floating.write_text(renamed.read_text().replace('type="revolute"', 'type="floating"', 1))
+    _bad(cli, chain_data, tmp_path, ["floating.urdf", "type 'floating' has no kinematics here"], hand=floating)
+    loose = tmp_path / "loose.urdf"
+    text = renamed.read_text().replace("wrist_joint", "joint_7")
+    loose.write_text(text.replace("</robot>", '<link name="x"/></robot>'))
+    _bad(cli, chain_data, tmp_path, ["loose.urdf", "link x is not connected to the root link"], hand=loose)
     other = tmp_path / "hand.sdf"
     other.write_text("<sdf/>")
     _bad(cli, chain_data, tmp_path, ["hand.sdf", "unknown hand model format"], hand=other)

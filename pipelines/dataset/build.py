@@ -9,12 +9,11 @@ the number of episodes.
 
 from __future__ import annotations
 
-import contextlib
 import multiprocessing
 import queue
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +24,9 @@ import numpy as np
 from pipelines.artifacts import (
     DATASET,
     EPISODES,
+    Artifact,
     ArtifactWriter,
+    SlabArray,
     artifact_input,
     file_input,
     open_artifact,
@@ -43,9 +44,6 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(req: BuildRequest, joint_names: list[str], tracked: list[str]) -> None:
-    import torch
-
-    torch.set_num_threads(1)  # one core per worker process
     _WORKER["scene"] = build_scene(req, joint_names, tracked, req.episodes, query_threads=1)
 
 
@@ -71,20 +69,6 @@ def shard_episodes(count: int, spec: tuple[int, int] | None, episodes: Path) -> 
     if not chosen:
         raise input_error(episodes, f"--shard {index}/{n}: has no episodes (the artifact holds {count})")
     return chosen
-
-
-@contextlib.contextmanager
-def one_torch_thread() -> Iterator[None]:
-    """Kinematics on one thread while the block writer compresses on the other core (FK of 256 frames
-    gains nothing from more, and two torch threads beside the writer slowed the build by a third)."""
-    import torch
-
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(before)
 
 
 class BlockWriter:
@@ -146,6 +130,27 @@ class BlockWriter:
             self._thread.join()
         if exc_type is None:
             self._check()
+
+
+def copy_rows(art: Artifact, name: str, ranges: list[tuple[int, int]], dst: SlabArray, chunk: int) -> None:
+    """Write the rows ``ranges`` ([a, b) in order) of ``art``'s array ``name`` to ``dst`` from row 0, in
+    whole chunks of ``chunk`` rows and slabs of at most about 32 MB (few, large reads and writes)."""
+    arr = art.array(name)
+    row_bytes = arr.dtype.itemsize * int(np.prod(arr.shape[1:], dtype=np.int64))
+    slab = chunk * max(1, (32 * 2**20) // max(1, chunk * row_bytes))
+    pending: list[np.ndarray] = []
+    held = at = 0
+    for a, b in ranges:
+        for s in range(a, b, slab):
+            pending.append(art.read(name, slice(s, min(s + slab, b))))
+            held += len(pending[-1])
+            if held >= slab:
+                rows = np.concatenate(pending)
+                n = held // chunk * chunk
+                dst[at : at + n] = rows[:n]
+                at, pending, held = at + n, [rows[n:]], held - n
+    if held:
+        dst[at : at + held] = np.concatenate(pending)
 
 
 @dataclass(frozen=True)
@@ -217,23 +222,16 @@ def run_build_dataset(
         prox_arr = w.create("data/prox", (total, K), np.float32, (chunk, K))
         traj_arr = w.create("data/traj", (total,), np.uint8, (chunk,))
         valid_arr = w.create("data/valid", (total,), bool, (chunk,), fill_value=False)
-        src = {
-            k: episodes_art.array(f"data/{k}")
-            for k in ("timestamp", "joint_pos", "action", "object_pose", "pose_valid")
-        }
         for name, key, units in (
             ("data/timestamp", "timestamp", "s"),
             ("data/state", "joint_pos", None),
             ("data/action", "action", None),
             ("data/object_pose", "object_pose", "m"),
         ):
-            a = src[key]
+            a = episodes_art.array(f"data/{key}")
             shape = (total, *a.shape[1:])
             dst = w.create(name, shape, a.dtype, (chunk, *a.shape[1:]), **({"units": units} if units else {}))
-            for (a0, b0), end in zip(source, ends, strict=True):
-                for s in range(a0, b0, chunk):
-                    at = end - (b0 - a0) + (s - a0)
-                    dst[at : at + min(chunk, b0 - s)] = a[s : min(s + chunk, b0)]
+            copy_rows(episodes_art, f"data/{key}", source, dst, chunk)
         bounds = [(int(end) - (b0 - a0), int(end)) for (a0, b0), end in zip(source, ends, strict=True)]
 
         def write_block(start: int, block: FrameBlock) -> None:
@@ -246,7 +244,10 @@ def run_build_dataset(
 
         def episode_inputs(e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             a, b = source[e]  # frames in the episodes artifact
-            return src["joint_pos"][a:b], src["object_pose"][a:b], src["pose_valid"][a:b].astype(bool)
+            q, poses, ok = (
+                episodes_art.read(f"data/{k}", slice(a, b)) for k in ("joint_pos", "object_pose", "pose_valid")
+            )
+            return q, poses, ok.astype(bool)
 
         def report(e: int, done: int, a: int, b: int) -> None:
             fps = (a + done) / max(1e-9, time.perf_counter() - start_time)
@@ -256,7 +257,7 @@ def run_build_dataset(
                 say(f"episode {e + 1}/{len(bounds)}: {b - a} frames ({fps:,.0f} frames/s so far)")
 
         if req.workers > 1:  # whole episodes per worker process; each holds one episode's outputs
-            # spawn, not fork: torch and open3d hold thread pools that a forked child would inherit locked
+            # spawn, not fork: open3d (and torch, where loaded) hold thread pools a forked child would inherit locked
             with ProcessPoolExecutor(
                 req.workers,
                 mp_context=multiprocessing.get_context("spawn"),
@@ -269,7 +270,7 @@ def run_build_dataset(
                         writer.put(a, block)
                         report(e, b - a, a, b)
         else:  # chunk by chunk: memory does not grow with episode length or count
-            with BlockWriter(write_block, chunk) as writer, one_torch_thread():
+            with BlockWriter(write_block, chunk) as writer:
                 for e, (a, b) in enumerate(bounds):
                     q, poses, pose_valid = episode_inputs(e)
                     for s in range(0, b - a, CHUNK_FRAMES):

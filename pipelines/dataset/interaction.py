@@ -20,7 +20,14 @@ from pipelines.calibration.step import load_calibrated_object
 from pipelines.dataset.request import BuildRequest, SceneOptions
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.hand_model import Hand, LinkSamples, load_hand, sample_links
-from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances, kernel, region_means
+from pipelines.geometry.proximity import (
+    ObjectField,
+    ProximityConfig,
+    hand_distances,
+    kernel,
+    moved_points,
+    region_means,
+)
 from pipelines.geometry.regions import Regions, derived_regions, regions_from_file
 
 
@@ -117,13 +124,7 @@ class FrameBlock:
 def hand_points_base(scene: Scene, joint_pos: np.ndarray) -> np.ndarray:
     """Hand samples (F, N_h, 3) in the base frame, float64, for joint values (F, J)."""
     link_T = scene.hand.link_poses(scene.joint_names, joint_pos, scene.links)  # (F, L, 4, 4)
-    link, points = scene.samples.link, scene.samples.points
-    out = np.empty((len(joint_pos), len(points), 3))
-    starts = np.flatnonzero(np.r_[True, link[1:] != link[:-1]])  # each link's samples are one run
-    for a, b in zip(starts, np.r_[starts[1:], len(link)], strict=True):
-        T = link_T[:, link[a]]
-        out[:, a:b] = np.matmul(points[a:b], np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
-    return out
+    return moved_points(link_T, scene.samples.link, scene.samples.points)
 
 
 def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_valid: np.ndarray) -> FrameBlock:
@@ -131,15 +132,18 @@ def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_
 
     Every tracked object's samples enter the cloud; proximity measures only the contact objects
     (a goal marker is seen, never touched)."""
-    hand = hand_points_base(scene, joint_pos)
+    link_T = scene.hand.link_poses(scene.joint_names, joint_pos, scene.links)  # (F, L, 4, 4), base frame
+    link, points = scene.samples.link, scene.samples.points
     valid = pose_valid.all(axis=1)
     c = scene.contact_objects
-    d = hand_distances(hand, poses[:, c], pose_valid[:, c], [scene.fields[o] for o in c], scene.prox.bound_m)
+    fields = [scene.fields[o] for o in c]
+    d = hand_distances(link_T, link, points, poses[:, c], pose_valid[:, c], fields, scene.prox.bound_m)
     eta = kernel(d, scene.prox.sigma_m)
     gamma = region_means(eta, scene.regions.index, len(scene.regions.names))
-    cloud = np.empty((len(hand), hand.shape[1] + sum(len(f.samples) for f in scene.fields), 3), np.float32)
-    cloud[:, : hand.shape[1]] = hand
-    at = hand.shape[1]
+    n_h = len(points)
+    cloud = np.empty((len(link_T), n_h + sum(len(f.samples) for f in scene.fields), 3), np.float32)
+    moved_points(link_T, link, points, out=cloud[:, :n_h])
+    at = n_h
     for o, f in enumerate(scene.fields):
         T = poses[:, o]
         cloud[:, at : at + len(f.samples)] = np.matmul(f.samples, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]

@@ -2,12 +2,11 @@
 
 URDF: yourdfpy parses the model (links, joints, mimic joints, collision/visual geometry); meshes
 are loaded here with trimesh so a missing or unreadable file is an error naming it (yourdfpy only
-logs and drops it). Kinematics: pytorch-kinematics, batched over frames, float64, with mimic
-joints filled in as ``q = multiplier * q_source + offset`` (pytorch-kinematics treats them as free
-joints), with joint origins and axes restored to float64. MJCF: MuJoCo's own compiled model (the
-optional ``mujoco`` package, ``pdx[sim]``): exact kinematics for any joint arrangement, including
-bodies with several joints (Adroit's forearm), which pytorch-kinematics' MJCF loader rejects;
-joint equality constraints (MuJoCo's coupled joints) are filled in like URDF mimic joints.
+logs and drops it). Kinematics: ``kinematics`` (numpy, float64, batched over frames) on yourdfpy's
+joint tree and float64 origins, with mimic joints filled in as ``q = multiplier * q_source + offset``.
+MJCF: MuJoCo's own compiled model (the optional ``mujoco`` package, ``pdx[sim]``): exact kinematics
+for any joint arrangement, including bodies with several joints (Adroit's forearm); joint equality
+constraints (MuJoCo's coupled joints) are filled in like URDF mimic joints.
 
 Frames: link frames as the model defines them; FK gives link poses in the model's root frame,
 which is the robot base frame of the episodes.
@@ -20,12 +19,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytorch_kinematics as pk
-import torch
 import trimesh
 import yourdfpy
 
 from pipelines.errors import PdxError, input_error
+from pipelines.geometry.kinematics import joint_tree, link_poses
 from pipelines.parsing import library_output_captured, parse_xml
 
 GEOMETRY_KINDS = ("collision", "visual")
@@ -102,7 +100,7 @@ def check_urdf_structure(robot: Any, path: Path) -> None:
 
 
 class UrdfHand:
-    """A URDF hand (or arm + hand): geometry per link and batched FK (pytorch-kinematics)."""
+    """A URDF hand (or arm + hand): geometry per link and batched FK (``kinematics``)."""
 
     def __init__(self, path: Path, geometry: str = "collision", package_dirs: dict[str, Path] | None = None) -> None:
         if geometry not in GEOMETRY_KINDS:
@@ -111,7 +109,6 @@ class UrdfHand:
             raise input_error(path, "no such hand model")
         self.path = path
         check_urdf_structure(parse_xml(path, "robot", "URDF"), path)
-        text = path.read_bytes()
         try:
             with library_output_captured():  # yourdfpy and urdf_parser_py print their fallbacks
                 urdf = yourdfpy.URDF.load(
@@ -131,33 +128,12 @@ class UrdfHand:
         }
         self.parent = {j.child: j.parent for j in urdf.robot.joints}
         try:
-            with library_output_captured():
-                chain = pk.build_chain_from_urdf(text)
-        except Exception as exc:
-            raise input_error(path, f"URDF does not parse for kinematics ({type(exc).__name__}: {exc})") from None
-        chain = chain.to(dtype=torch.float64)
-        self._restore_float64(chain)
-        self._chain = chain
-        self._frame_index = {name: i for i, name in chain.idx_to_frame.items()}
-        self.chain_joints = list(self._chain.get_joint_parameter_names())
+            self._tree = joint_tree(self.link_names, urdf.robot.joints)
+        except PdxError as exc:
+            raise input_error(path, str(exc)) from None
+        self._link_index = {name: i for i, name in enumerate(self._tree.links)}
+        self.chain_joints = list(self._tree.joints)
         self.actuated = [j for j in self.chain_joints if j not in self.mimics]
-
-    def _restore_float64(self, chain) -> None:
-        """pytorch-kinematics parses joint origins and axes in float32 (errors of ~1e-7 per joint); put the
-        float64 values from yourdfpy back into its precomputed offsets and axes."""
-        by_child = {j.child: j for j in self._urdf.robot.joints}
-        offsets = []
-        for i in range(len(chain.idx_to_frame)):
-            joint = by_child.get(chain.idx_to_frame[i])
-            origin = joint.origin if joint is not None and joint.origin is not None else np.eye(4)
-            link = chain.link_offsets[i]
-            offsets.append((link[0].numpy() if link is not None else np.eye(4)) @ origin)
-        chain._static_offsets = torch.as_tensor(np.stack(offsets), dtype=torch.float64)
-        names = chain.get_joint_parameter_names()
-        joints = {j.name: j for j in self._urdf.robot.joints}
-        for k, name in enumerate(names):
-            axis = np.asarray(joints[name].axis if joints[name].axis is not None else (1.0, 0.0, 0.0), float)
-            chain.axes[k] = torch.as_tensor(axis / np.linalg.norm(axis), dtype=torch.float64)
 
     def _resolve(self, filename: str) -> Path:
         if filename.startswith("package://"):
@@ -233,11 +209,8 @@ class UrdfHand:
 
     def link_poses(self, names: list[str], q: np.ndarray, links: list[str]) -> np.ndarray:
         """Poses (T, L, 4, 4) of ``links`` in the model root (robot base) frame for joint values (T, J)."""
-        th = torch.as_tensor(self.joint_values(names, q), dtype=torch.float64)
-        frames = [self._frame_index[name] for name in links]
-        with torch.inference_mode():  # the stacked transforms, not a Transform3d per link: a third of a 1-frame call
-            poses = self._chain.forward_kinematics_tensor(th)[frames]  # (L, T, 4, 4)
-        return np.ascontiguousarray(poses.permute(1, 0, 2, 3).numpy())
+        which = np.array([self._link_index[name] for name in links], np.int64)
+        return link_poses(self._tree, self.joint_values(names, q), which)
 
 
 def _subtree(link_names: list[str], parent: dict[str, str], root: str, path: Path) -> list[str]:

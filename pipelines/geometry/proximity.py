@@ -40,6 +40,9 @@ class ProximityConfig:
         return self.sigma_m * self.cutoff_sigmas
 
 
+GROUP_FRAMES = 4  # frames per step of :meth:`ObjectField.frame_distances` (measured, docs/dataset.md)
+
+
 class ObjectField:
     """A calibrated object prepared for queries: surface samples, KD-tree, occupancy test (object frame)."""
 
@@ -70,57 +73,67 @@ class ObjectField:
         """Distance (M,) of object-frame points to the surface samples; inf beyond ``bound_m``, 0 inside."""
         return self.frame_distances(points[None], bound_m)[0]
 
-    def frame_distances(self, points: np.ndarray, bound_m: float) -> np.ndarray:
+    def frame_distances(
+        self, points: np.ndarray, bound_m: float, candidates: np.ndarray | None = None, group: int = GROUP_FRAMES
+    ) -> np.ndarray:
         """Distance (F, N) of object-frame points (F, N, 3), frames in time order, to the surface samples;
-        inf beyond ``bound_m``, 0 inside.
+        inf beyond ``bound_m``, 0 inside. Only ``candidates`` (F, N; default all) are looked at: the others
+        are inf, and their coordinates may be anything (culled by the caller).
 
         Points farther than the bound from the mesh's bounding box cannot be within it of any sample and
         points inside the mesh are at 0: neither is searched (exact culls). Each of the others keeps the
         sample found nearest in an earlier frame while it stays inside a ball known to lie in that sample's
         Voronoi cell, else is tested against the cell (:meth:`VoronoiCells.margin`, exact); the KD-tree
-        takes only the points that left their cell."""
+        takes only the points that left their cell. Frames are taken ``group`` at a time, each group
+        starting from what the one before it found (fewer, larger array operations)."""
         F, N, _ = points.shape
-        flat = points.reshape(-1, 3)
-        gap = np.maximum(np.maximum(self.lo - flat, flat - self.hi), 0.0)
-        need = (np.einsum("ij,ij->i", gap, gap) <= bound_m * bound_m).reshape(F, N)
-        d = np.full((F, N), np.inf)
-        if self.scene is not None:
-            box = np.all((flat >= self.lo) & (flat <= self.hi), axis=1)
-            if box.any():
-                occ = self.scene.compute_occupancy(o3d.core.Tensor(flat[box].astype(np.float32))).numpy() > 0.5
-                inside = np.zeros(F * N, bool)
-                inside[np.flatnonzero(box)[occ]] = True
-                inside = inside.reshape(F, N)
-                d[inside] = 0.0
-                need &= ~inside
-        # per hand point, carried from frame to frame: the sample known nearest (-1: none) and a ball (centre
-        # ``ref``, radius ``room``) inside that sample's Voronoi cell; while the point stays in the ball the
-        # sample stays nearest (motion between frames at 30 Hz is millimetres)
+        idx = np.arange(F * N) if candidates is None else np.flatnonzero(candidates)
+        x = points.reshape(-1, 3)[idx]
+        gap2, box = np.zeros(len(x)), np.ones(len(x), bool)
+        for k in range(3):  # coordinate by coordinate: long inner loops (a (3,) broadcast makes them 3 long)
+            below, above = self.lo[k] - x[:, k], x[:, k] - self.hi[k]
+            gap = np.maximum(np.maximum(below, above), 0.0)
+            gap2 += gap * gap
+            box &= gap == 0.0
+        keep = gap2 <= bound_m * bound_m
+        d = np.full(F * N, np.inf)
+        if self.scene is not None and box.any():
+            test = np.flatnonzero(box)
+            inside = test[self.scene.compute_occupancy(o3d.core.Tensor(x[test].astype(np.float32))).numpy() > 0.5]
+            d[idx[inside]] = 0.0
+            keep[inside] = False
+        idx, x = idx[keep], x[keep]
+        # per hand point, carried from group to group: the sample known nearest (-1: none) and a ball
+        # (centre ``ref``, radius ``room``) inside that sample's Voronoi cell; while the point stays in the
+        # ball the sample stays nearest (motion between frames at 30 Hz is millimetres)
         nearest = np.full(N, -1, np.int64)
         room = np.full(N, -np.inf)
         ref = np.zeros((N, 3))
-        frame_of, point_of = np.nonzero(need)
-        cuts = np.searchsorted(frame_of, np.arange(1, F))
-        for t, sel in enumerate(np.split(point_of, cuts)):
+        cuts = np.searchsorted(idx, np.arange(group, F, group) * N)
+        for sel, xs in zip(np.split(idx, cuts), np.split(x, cuts), strict=True):
             if not len(sel):
                 continue
-            x = points[t, sel]
-            guess = nearest[sel]
-            r, step = room[sel], x - ref[sel]
+            point = sel % N
+            guess, r = nearest[point], room[point]
+            step = xs - ref[point]
             kept = (guess >= 0) & (r > 0) & (np.einsum("ij,ij->i", step, step) < r * r)
+            r, centre = r.copy(), ref[point]
             test = np.flatnonzero(~kept & (guess >= 0))
             if len(test) and self.cells is not None:
-                slack = self.cells.margin(x[test], guess[test])
+                slack = self.cells.margin(xs[test], guess[test])
                 kept[test] = slack >= 0
-                room[sel[test]], ref[sel[test]] = slack, x[test]
+                r[test], centre[test] = slack, xs[test]
             ask = np.flatnonzero(~kept)
             if len(ask):  # unbounded, so that every point has a nearest sample to carry
-                _, iq = self.tree.query(x[ask], k=1, workers=self.query_threads if len(ask) > 4096 else 1)
-                nearest[sel[ask]], room[sel[ask]], ref[sel[ask]] = iq, -np.inf, x[ask]
-            diff = x - self.samples[nearest[sel]]
+                _, iq = self.tree.query(xs[ask], k=1, workers=self.query_threads if len(ask) > 4096 else 1)
+                guess[ask], r[ask], centre[ask] = iq, -np.inf, xs[ask]
+            diff = xs - self.samples[guess]
             dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-            d[t, sel] = np.where(dist <= bound_m, dist, np.inf)
-        return d
+            d[sel] = np.where(dist <= bound_m, dist, np.inf)
+            # the state of the points of the group's last frame (each point once); the others keep theirs
+            last = slice(np.searchsorted(sel, sel[-1] - sel[-1] % N), None)
+            nearest[point[last]], room[point[last]], ref[point[last]] = guess[last], r[last], centre[last]
+        return d.reshape(F, N)
 
 
 class VoronoiCells:
@@ -172,26 +185,62 @@ def voronoi_cells(samples: np.ndarray) -> VoronoiCells | None:
     return VoronoiCells(table_n, table_o, degree)
 
 
-def to_object_frame(points_base: np.ndarray, T_base_obj: np.ndarray) -> np.ndarray:
-    """Points (T, N, 3) in the base frame -> each frame's object frame, given poses (T, 4, 4)."""
-    R, t = T_base_obj[:, :3, :3], T_base_obj[:, :3, 3]
-    return np.matmul(points_base - t[:, None, :], R)
+def link_runs(link: np.ndarray) -> list[tuple[int, int]]:
+    """The runs [a, b) of equal link index in ``link`` (N,) (each link's samples are one run)."""
+    starts = np.flatnonzero(np.r_[True, link[1:] != link[:-1]])
+    return list(zip(starts.tolist(), np.r_[starts[1:], len(link)].tolist(), strict=True))
+
+
+def moved_points(link_T: np.ndarray, link: np.ndarray, points: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Samples ``points`` (N, 3), each in the frame of its ``link`` (N,), moved by the link poses ``link_T``
+    (T, L, 4, 4): (T, N, 3), computed in float64 and written to ``out`` when given (a float32 cloud)."""
+    out = np.empty((len(link_T), len(points), 3)) if out is None else out
+    for a, b in link_runs(link):
+        T = link_T[:, link[a]]
+        out[:, a:b] = np.matmul(points[a:b], np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
+    return out
 
 
 def hand_distances(
-    hand_base: np.ndarray, poses: np.ndarray, valid: np.ndarray, fields: list[ObjectField], bound_m: float
+    link_T: np.ndarray,
+    link: np.ndarray,
+    points: np.ndarray,
+    poses: np.ndarray,
+    valid: np.ndarray,
+    fields: list[ObjectField],
+    bound_m: float,
 ) -> np.ndarray:
-    """Effective distance (T, N_h) of hand points to the nearest object (inf beyond the bound).
+    """Effective distance (T, N) of hand samples to the nearest object (inf beyond the bound): ``points``
+    (N, 3) in the frames of their ``link`` (N,), whose poses ``link_T`` (T, L, 4, 4) are in the base frame;
+    object poses ``poses`` (T, O, 4, 4), base frame.
 
-    Frames whose pose of any object is invalid get NaN (proximity is unknown there)."""
-    T, N, _ = hand_base.shape
+    A link whose samples' bounding sphere stays farther than the bound from an object's bounding box in a
+    frame cannot come within it: its samples are not moved into that object's frame nor searched (an
+    exact cull). Frames whose pose of any object is invalid get NaN (proximity is unknown there)."""
+    T, N = len(link_T), len(points)
+    runs = link_runs(link)
+    centre = np.stack([(points[a:b].min(axis=0) + points[a:b].max(axis=0)) / 2 for a, b in runs])
+    radius = np.array([np.linalg.norm(points[a:b] - c, axis=1).max() for (a, b), c in zip(runs, centre, strict=True)])
+    run_link = link[[a for a, _ in runs]]
     d = np.full((T, N), np.inf)
     for o, field in enumerate(fields):
-        ok = valid[:, o]
-        if not ok.any():
+        ok = np.flatnonzero(valid[:, o])
+        if not len(ok):
             continue
-        local = to_object_frame(hand_base[ok], poses[ok, o])
-        d[ok] = np.minimum(d[ok], field.frame_distances(local, bound_m))
+        inv = np.linalg.inv(poses[ok, o])  # base -> object frame
+        obj_T = np.matmul(inv[:, None], link_T[ok][:, run_link])  # (F, R, 4, 4): each run's link in the object frame
+        c = np.einsum("frij,rj->fri", obj_T[..., :3, :3], centre) + obj_T[..., :3, 3]
+        gap = np.maximum(np.maximum(field.lo - c, c - field.hi), 0.0)
+        near = np.einsum("fri,fri->fr", gap, gap) <= np.square(radius + bound_m)
+        local = np.empty((len(ok), N, 3))
+        candidates = np.zeros((len(ok), N), bool)
+        for r, (a, b) in enumerate(runs):
+            f = np.flatnonzero(near[:, r])
+            if len(f):
+                M = obj_T[f, r]
+                local[f, a:b] = np.matmul(points[a:b], np.swapaxes(M[:, :3, :3], 1, 2)) + M[:, None, :3, 3]
+                candidates[f, a:b] = True
+        d[ok] = np.minimum(d[ok], field.frame_distances(local, bound_m, candidates))
     d[~valid.all(axis=1)] = np.nan
     return d
 

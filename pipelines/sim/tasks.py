@@ -90,8 +90,10 @@ def rendering_error(exc: Exception) -> PdxError:
 
 
 def gl_backend_problem() -> str | None:
-    """Why ``import mujoco`` fails here (it starts the GL back-end named by MUJOCO_GL at import, and
-    pytorch-kinematics imports it), or None: not installed is no problem, a broken back-end is."""
+    """Why ``import mujoco`` fails here (it starts the GL back-end named by MUJOCO_GL at import), or None:
+    not installed is no problem, a broken back-end is; without MUJOCO_GL there is none to break."""
+    if not os.environ.get("MUJOCO_GL"):
+        return None
     try:
         import mujoco  # noqa: F401
     except ImportError:
