@@ -355,15 +355,19 @@ class Artifact:
     root: zarr.Group
     meta: ArtifactMeta
     attrs: dict[str, Any] = field(default_factory=dict)
+    _opened: dict[str, zarr.Array] = field(default_factory=dict, repr=False, compare=False)
 
     def array(self, name: str) -> zarr.Array:
-        """The array ``name`` (a path such as ``views/points_kept``), lazily read."""
+        """The array ``name`` (a path such as ``views/points_kept``), lazily read (opened once)."""
+        if name in self._opened:
+            return self._opened[name]
         try:
             member = self.root[name]
         except KeyError:
             raise input_error(self.path, f"artifact lacks the array '{name}'") from None
         if not isinstance(member, zarr.Array):
             raise input_error(self.path, f"'{name}' is a group, not an array")
+        self._opened[name] = member
         return member
 
     def read(self, name: str, selection: Any = slice(None)) -> np.ndarray:
@@ -670,8 +674,14 @@ class ArtifactWriter:
         and faster to write (1.3x) and to read (2.5x) (measured, docs/dataset.md)."""
         group, leaf = self._parent(name, np.dtype(dtype))
         codec = zarr.codecs.ZstdCodec(level=1) if self._zarr_format == 3 else numcodecs.Zstd(level=1)
-        arr = group.create_array(
-            leaf, shape=shape, dtype=dtype, chunks=chunks, fill_value=fill_value, compressors=codec
+        arr = group.create_array(  # every chunk is written: zarr's test for all-fill chunks is a pass over the data
+            leaf,
+            shape=shape,
+            dtype=dtype,
+            chunks=chunks,
+            fill_value=fill_value,
+            compressors=codec,
+            config={"write_empty_chunks": True},
         )
         if attrs:
             arr.attrs.update(attrs)

@@ -9,17 +9,19 @@ the number of episodes.
 
 from __future__ import annotations
 
+import collections
 import multiprocessing
 import queue
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import Future, ProcessPoolExecutor, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pipelines.artifacts import (
     DATASET,
@@ -32,18 +34,30 @@ from pipelines.artifacts import (
     open_artifact,
     plan_output,
 )
-from pipelines.dataset.interaction import FrameBlock, Scene, build_scene, compute_frames, match_objects, phase_label
+from pipelines.dataset.interaction import (
+    FrameBlock,
+    Scene,
+    build_scene,
+    compute_frames,
+    match_objects,
+    one_blas_thread,
+    phase_label,
+)
 from pipelines.dataset.request import BuildRequest
 from pipelines.errors import PdxError, input_error
 
 Progress = Callable[[str], None]
 CHUNK_FRAMES = 256
+# blocks computed at once on threads (numpy, the KD-tree and open3d release the GIL for most of a block's
+# work): 1.25x on two cores beside the writer thread (measured, docs/dataset.md)
+COMPUTE_THREADS = 2
 
 
 _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(req: BuildRequest, joint_names: list[str], tracked: list[str]) -> None:
+    threadpool_limits(1, user_api="blas")  # one core per worker process (one_blas_thread)
     _WORKER["scene"] = build_scene(req, joint_names, tracked, req.episodes, query_threads=1)
 
 
@@ -102,6 +116,10 @@ class BlockWriter:
         """Queue frames [start, upto) of the pending blocks; keep the rest pending."""
         if upto <= self._start:
             return
+        if len(self._pending) == 1 and len(self._pending[0].valid) == upto - self._start:  # a whole chunk: as is
+            self._queue.put((self._start, self._pending[0]))
+            self._pending, self._start = [], upto
+            return
         whole = FrameBlock(*(np.concatenate([getattr(b, k) for b in self._pending]) for k in FrameBlock.FIELDS))
         n = upto - self._start
         self._queue.put((self._start, FrameBlock(*(getattr(whole, k)[:n] for k in FrameBlock.FIELDS))))
@@ -140,7 +158,13 @@ def copy_rows(art: Artifact, name: str, ranges: list[tuple[int, int]], dst: Slab
     slab = chunk * max(1, (32 * 2**20) // max(1, chunk * row_bytes))
     pending: list[np.ndarray] = []
     held = at = 0
+    merged: list[tuple[int, int]] = []  # adjacent ranges as one (all episodes, unsharded: one range)
     for a, b in ranges:
+        if merged and merged[-1][1] == a:
+            merged[-1] = (merged[-1][0], b)
+        else:
+            merged.append((a, b))
+    for a, b in merged:
         for s in range(a, b, slab):
             pending.append(art.read(name, slice(s, min(s + slab, b))))
             held += len(pending[-1])
@@ -242,11 +266,20 @@ def run_build_dataset(
             valid_arr[start:stop] = block.valid
             traj_arr[start:stop] = phase_label(block.prox, scene.regions.palm, scene.regions.sizes, req.tau_palm)
 
+        inputs = ("joint_pos", "object_pose", "pose_valid")
+        arrays = [episodes_art.array(f"data/{n}") for n in inputs]
+        row_bytes = sum(a.dtype.itemsize * int(np.prod(a.shape[1:])) for a in arrays)
+        span_rows = max(1, (32 * 2**20) // row_bytes)
+        span: dict[str, Any] = {"at": 0, "stop": 0, "values": ()}  # source rows read at once, ~32 MB at most
+
         def episode_inputs(e: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             a, b = source[e]  # frames in the episodes artifact
-            q, poses, ok = (
-                episodes_art.read(f"data/{k}", slice(a, b)) for k in ("joint_pos", "object_pose", "pose_valid")
-            )
+            if not span["at"] <= a < b <= span["stop"]:  # read this episode and the adjacent ones that fit
+                stop, k = b, e
+                while k + 1 < len(source) and source[k + 1][0] == stop and source[k + 1][1] - a <= span_rows:
+                    k, stop = k + 1, source[k + 1][1]
+                span.update(at=a, stop=stop, values=[episodes_art.read(f"data/{n}", slice(a, stop)) for n in inputs])
+            q, poses, ok = (v[a - span["at"] : b - span["at"]] for v in span["values"])
             return q, poses, ok.astype(bool)
 
         def report(e: int, done: int, a: int, b: int) -> None:
@@ -270,13 +303,26 @@ def run_build_dataset(
                         writer.put(a, block)
                         report(e, b - a, a, b)
         else:  # chunk by chunk: memory does not grow with episode length or count
-            with BlockWriter(write_block, chunk) as writer:
+            writer = BlockWriter(write_block, chunk)
+            with writer, ThreadPoolExecutor(COMPUTE_THREADS) as pool, one_blas_thread():
+                running: collections.deque[tuple[int, int, int, Future[FrameBlock]]] = collections.deque()
+
+                def take() -> None:  # the oldest block, in frame order, to the writer
+                    e, s, t, job = running.popleft()
+                    writer.put(s, job.result())
+                    report(e, t - bounds[e][0], *bounds[e])
+
                 for e, (a, b) in enumerate(bounds):
                     q, poses, pose_valid = episode_inputs(e)
-                    for s in range(0, b - a, CHUNK_FRAMES):
-                        sl = slice(s, s + CHUNK_FRAMES)
-                        writer.put(a + s, compute_frames(scene, q[sl], poses[sl], pose_valid[sl]))
-                        report(e, min(s + CHUNK_FRAMES, b - a), a, b)
+                    # blocks end on the output's chunk boundaries, so that most are written as they are
+                    cuts = [a, *range((a // chunk + 1) * chunk, b, chunk), b]
+                    for s, t in zip(cuts[:-1], cuts[1:], strict=True):
+                        sl = slice(s - a, t - a)
+                        running.append((e, s, t, pool.submit(compute_frames, scene, q[sl], poses[sl], pose_valid[sl])))
+                        if len(running) > COMPUTE_THREADS:
+                            take()
+                while running:
+                    take()
         w.array("meta/episode_ends", ends.astype(np.int64))
         w.array("meta/split", episodes_art.array("meta/split")[...][chosen], values=["train", "val"])
         w.array("meta/source_episode", np.asarray(chosen, np.int64))

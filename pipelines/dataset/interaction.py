@@ -5,11 +5,14 @@ and the phase label o^traj = 1[gamma_palm > tau]."""
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import ClassVar
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from pipelines.artifacts import (
     DATASET,
@@ -119,6 +122,15 @@ class FrameBlock:
     hand_eta: np.ndarray  # (F, N_h) float32
     prox: np.ndarray  # (F, K) float32
     valid: np.ndarray  # (F,) bool
+
+
+@contextlib.contextmanager
+def one_blas_thread() -> Iterator[None]:
+    """numpy's BLAS on one thread while frames are computed: the featuriser's products are of small
+    matrices (a link's samples by a 3 x 3 rotation), which OpenBLAS splits over every core and then
+    spins on them (4 s of CPU on the speed benchmark's 16,630 frames, a fifth of the build's wall time)."""
+    with threadpool_limits(1, user_api="blas"):
+        yield
 
 
 def hand_points_base(scene: Scene, joint_pos: np.ndarray) -> np.ndarray:

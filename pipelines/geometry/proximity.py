@@ -40,6 +40,7 @@ class ProximityConfig:
         return self.sigma_m * self.cutoff_sigmas
 
 
+FAR = -2  # the carried "nearest sample" of a point found beyond the bound
 GROUP_FRAMES = 4  # frames per step of :meth:`ObjectField.frame_distances` (measured, docs/dataset.md)
 
 
@@ -105,7 +106,8 @@ class ObjectField:
         idx, x = idx[keep], x[keep]
         # per hand point, carried from group to group: the sample known nearest (-1: none) and a ball
         # (centre ``ref``, radius ``room``) inside that sample's Voronoi cell; while the point stays in the
-        # ball the sample stays nearest (motion between frames at 30 Hz is millimetres)
+        # ball the sample stays nearest (motion between frames at 30 Hz is millimetres); or FAR: no sample
+        # within the bound while the point stays in a ball of its distance less the bound
         nearest = np.full(N, -1, np.int64)
         room = np.full(N, -np.inf)
         ref = np.zeros((N, 3))
@@ -116,7 +118,7 @@ class ObjectField:
             point = sel % N
             guess, r = nearest[point], room[point]
             step = xs - ref[point]
-            kept = (guess >= 0) & (r > 0) & (np.einsum("ij,ij->i", step, step) < r * r)
+            kept = (r > 0) & (np.einsum("ij,ij->i", step, step) < r * r)
             r, centre = r.copy(), ref[point]
             test = np.flatnonzero(~kept & (guess >= 0))
             if len(test) and self.cells is not None:
@@ -124,12 +126,15 @@ class ObjectField:
                 kept[test] = slack >= 0
                 r[test], centre[test] = slack, xs[test]
             ask = np.flatnonzero(~kept)
-            if len(ask):  # unbounded, so that every point has a nearest sample to carry
-                _, iq = self.tree.query(xs[ask], k=1, workers=self.query_threads if len(ask) > 4096 else 1)
-                guess[ask], r[ask], centre[ask] = iq, -np.inf, xs[ask]
-            diff = xs - self.samples[guess]
+            if len(ask):
+                workers = self.query_threads if len(ask) > 4096 else 1
+                dq, iq = self.tree.query(xs[ask], k=1, workers=workers)
+                far = dq > bound_m
+                guess[ask] = np.where(far, FAR, iq)
+                r[ask], centre[ask] = np.where(far, dq - bound_m, -np.inf), xs[ask]
+            diff = xs - self.samples[np.maximum(guess, 0)]
             dist = np.sqrt(np.einsum("ij,ij->i", diff, diff))
-            d[sel] = np.where(dist <= bound_m, dist, np.inf)
+            d[sel] = np.where((dist <= bound_m) & (guess >= 0), dist, np.inf)
             # the state of the points of the group's last frame (each point once); the others keep theirs
             last = slice(np.searchsorted(sel, sel[-1] - sel[-1] % N), None)
             nearest[point[last]], room[point[last]], ref[point[last]] = guess[last], r[last], centre[last]

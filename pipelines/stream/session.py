@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from pipelines.artifacts import DATASET, EPISODES, open_artifact
-from pipelines.dataset.interaction import Scene, build_scene, scene_of_dataset
+from pipelines.dataset.interaction import Scene, build_scene, one_blas_thread, scene_of_dataset
 from pipelines.dataset.request import SceneOptions
 from pipelines.errors import PdxError
 from pipelines.ingest.extrinsics import load_extrinsics
@@ -170,7 +170,7 @@ def run_stream(
             say(f"publishing frames on {req.publish} ({'with' if req.publish_eta else 'without'} per-point eta)")
         if ready is not None:
             ready(viewer)
-        with _quick_thread_switches():
+        with one_blas_thread(), _quick_thread_switches():
             return _loop(req, source, feat, publisher, viewer, stop, say)
     finally:
         if viewer is not None:
