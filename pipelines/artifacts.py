@@ -670,10 +670,13 @@ class ArtifactWriter:
     ) -> SlabArray:
         """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory).
 
-        Compressed with zstd at level 1: on build-dataset's clouds as small as zarr's default level (3),
-        and faster to write (1.3x) and to read (2.5x) (measured, docs/dataset.md)."""
+        Compressed with Blosc's LZ4 after a bit shuffle: on build-dataset's clouds as small as zstd at
+        level 1 (ratio 2.41 vs 2.42) and 1.9x as fast to write, 3.3x to read (measured, docs/dataset.md)."""
         group, leaf = self._parent(name, np.dtype(dtype))
-        codec = zarr.codecs.ZstdCodec(level=1) if self._zarr_format == 3 else numcodecs.Zstd(level=1)
+        if self._zarr_format == 3:
+            codec = zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")
+        else:
+            codec = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE)
         arr = group.create_array(  # every chunk is written: zarr's test for all-fill chunks is a pass over the data
             leaf,
             shape=shape,
