@@ -25,6 +25,8 @@ from __future__ import annotations
 
 import argparse
 import os
+import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -33,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pipelines.dataset.interaction import Scene, build_scene, compute_frames, hand_points_base
+from pipelines.dataset.interaction import Scene, build_scene, compute_frames, hand_points_base, one_blas_thread
 from pipelines.geometry.hand_model import UrdfHand, sample_links
 from pipelines.geometry.proximity import ObjectField, ProximityConfig, hand_distances
 from pipelines.geometry.proximity_reference import reference_distances, reference_hand_points
@@ -53,6 +55,16 @@ out = run_build_dataset(BuildRequest(episodes=d / "episodes.zarr", objects=((Non
                                      workers=workers), d / f"dataset_{points}_{workers}.zarr")
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, out.frames / (time.perf_counter() - t0))
 """
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def write_hand(folder: Path) -> Path:
@@ -95,9 +107,10 @@ def end_to_end(args: argparse.Namespace, folder: Path) -> None:
     )
     t0 = time.perf_counter()
     hand = []
-    for s in range(0, frames, 256):
-        block = compute_frames(scene, q[s : s + 256], poses[s : s + 256], valid[s : s + 256])
-        hand.append(block.point_cloud[:, :1024].astype(np.float64))
+    with one_blas_thread():
+        for s in range(0, frames, 256):
+            block = compute_frames(scene, q[s : s + 256], poses[s : s + 256], valid[s : s + 256])
+            hand.append(block.point_cloud[:, :1024].astype(np.float64))
     fast = frames / (time.perf_counter() - t0)
     ok = valid[:, 0]
     field, bound = scene.fields[0], scene.prox.bound_m
@@ -108,12 +121,21 @@ def end_to_end(args: argparse.Namespace, folder: Path) -> None:
         local = np.matmul(h[ok[s : s + 256]] - T[:, None, :3, 3], T[:, :3, :3])
         field.tree.query(local.reshape(-1, 3), k=1, distance_upper_bound=bound, workers=1)
     floor = frames / (time.perf_counter() - t0)
-    command = frames / _command(folder, "dataset.zarr", None)
+    trees = {"dataset.zarr": None} | ({"baseline.zarr": args.baseline} if args.baseline is not None else {})
+    walls: dict[str, list[float]] = {name: [] for name in trees}
+    for _ in range(args.repeat):  # alternately, so that both see the same machine
+        for name, tree in trees.items():
+            walls[name].append(_command(folder, name, tree))
+    command = frames / statistics.median(walls["dataset.zarr"])
+    runs = lambda name: ", ".join(f"{w:.2f}" for w in walls[name])  # noqa: E731
     print(f"floor (one bounded KD query of all hand points per frame, 1 thread): {floor:,.0f} frames/s")
-    print(f"fast path (compute_frames in memory): {fast:,.0f} frames/s = {fast / floor:.2f}x the floor")
-    print(f"pdx build-dataset end to end: {command:,.0f} frames/s = {command / floor:.2f}x the floor")
+    print(f"fast path (compute_frames in memory, 1 thread): {fast:,.0f} frames/s = {fast / floor:.2f}x the floor")
+    print(
+        f"pdx build-dataset end to end (median of {args.repeat} runs: {runs('dataset.zarr')} s): "
+        f"{command:,.0f} frames/s = {command / floor:.2f}x the floor"
+    )
     if args.baseline is not None:
-        base = frames / _command(folder, "baseline.zarr", args.baseline)
+        base = frames / statistics.median(walls["baseline.zarr"])
         import zarr
 
         a, b = (zarr.open_group(str(folder / n), mode="r") for n in ("dataset.zarr", "baseline.zarr"))
@@ -122,8 +144,8 @@ def end_to_end(args: argparse.Namespace, folder: Path) -> None:
             for k in ("point_cloud", "hand_eta", "prox")
         )
         print(
-            f"baseline {args.baseline}: {base:,.0f} frames/s; speed-up {command / base:.2f}x; "
-            f"largest difference in point_cloud, hand_eta, prox: {worst:.1e}"
+            f"baseline {args.baseline} (runs {runs('baseline.zarr')} s): {base:,.0f} frames/s; "
+            f"speed-up {command / base:.2f}x; largest difference in point_cloud, hand_eta, prox: {worst:.1e}"
         )
 
 
@@ -148,8 +170,9 @@ def speed(args: argparse.Namespace, urdf: Path) -> None:
     valid = np.ones((len(t), 1), bool)
     compute_frames(scene, q[:64], poses[:64], valid[:64])  # warm-up
     t0 = time.perf_counter()
-    for s in range(0, len(t), 256):
-        compute_frames(scene, q[s : s + 256], poses[s : s + 256], valid[s : s + 256])
+    with one_blas_thread():
+        for s in range(0, len(t), 256):
+            compute_frames(scene, q[s : s + 256], poses[s : s + 256], valid[s : s + 256])
     fast_s = time.perf_counter() - t0
     fast_fps = len(t) / fast_s
     print(
@@ -230,12 +253,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=30, help="generated grasps for the end-to-end figures")
     parser.add_argument("--baseline", type=Path, default=None, help="a checkout of older code to compare with")
+    parser.add_argument("--repeat", type=int, default=3, help="end-to-end runs of each command (median)")
     parser.add_argument("--frames", type=int, default=3000)
     parser.add_argument("--reference-frames", type=int, default=60)
     parser.add_argument("--hand-points", type=int, default=1024)
     parser.add_argument("--object-points", type=int, default=1024)
     parser.add_argument("--memory", action="store_true")
     args = parser.parse_args()
+    print(f"cpu: {_cpu_model()}, {os.cpu_count()} cores; python {platform.python_version()}")
     with tempfile.TemporaryDirectory() as tmp:
         end_to_end(args, Path(tmp) / "dexterous")
         urdf = write_hand(Path(tmp))

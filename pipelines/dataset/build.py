@@ -49,8 +49,11 @@ from pipelines.errors import PdxError, input_error
 Progress = Callable[[str], None]
 CHUNK_FRAMES = 256
 # blocks computed at once on threads (numpy, the KD-tree and open3d release the GIL for most of a block's
-# work): 1.25x on two cores beside the writer thread (measured, docs/dataset.md)
+# work): two on two cores, beside the writer thread (docs/dataset.md)
 COMPUTE_THREADS = 2
+# blocks computed ahead of the writer, and blocks queued for it (each ~7 MB at 2,048 points): a deep pipe
+# keeps both cores busy while the writer or a compute thread waits (8 instead of 2: 7.0 -> 6.3 s, benchmark)
+BLOCKS_AHEAD = 8
 
 
 _WORKER: dict[str, Any] = {}
@@ -303,7 +306,7 @@ def run_build_dataset(
                         writer.put(a, block)
                         report(e, b - a, a, b)
         else:  # chunk by chunk: memory does not grow with episode length or count
-            writer = BlockWriter(write_block, chunk)
+            writer = BlockWriter(write_block, chunk, depth=BLOCKS_AHEAD)
             with writer, ThreadPoolExecutor(COMPUTE_THREADS) as pool, one_blas_thread():
                 running: collections.deque[tuple[int, int, int, Future[FrameBlock]]] = collections.deque()
 
@@ -319,7 +322,7 @@ def run_build_dataset(
                     for s, t in zip(cuts[:-1], cuts[1:], strict=True):
                         sl = slice(s - a, t - a)
                         running.append((e, s, t, pool.submit(compute_frames, scene, q[sl], poses[sl], pose_valid[sl])))
-                        if len(running) > COMPUTE_THREADS:
+                        if len(running) > BLOCKS_AHEAD:
                             take()
                 while running:
                     take()
