@@ -48,7 +48,7 @@ from pipelines.errors import PdxError, input_error
 
 Progress = Callable[[str], None]
 CHUNK_FRAMES = 256
-# blocks computed at once on threads (numpy, the KD-tree and open3d release the GIL for most of a block's
+# blocks computed at once on threads (numpy and the KD-tree release the GIL for most of a block's
 # work): two on two cores, beside the writer thread (docs/dataset.md)
 COMPUTE_THREADS = 2
 # blocks computed ahead of the writer, and blocks queued for it (each ~7 MB at 2,048 points): a deep pipe
