@@ -32,6 +32,7 @@ from pipelines.geometry.proximity import (
     region_means,
 )
 from pipelines.geometry.regions import Regions, derived_regions, regions_from_file
+from pipelines.geometry.transforms import moved_by
 
 
 @dataclass
@@ -157,8 +158,7 @@ def compute_frames(scene: Scene, joint_pos: np.ndarray, poses: np.ndarray, pose_
     moved_points(link_T, link, points, out=cloud[:, :n_h])
     at = n_h
     for o, f in enumerate(scene.fields):
-        T = poses[:, o]
-        cloud[:, at : at + len(f.samples)] = np.matmul(f.samples, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
+        cloud[:, at : at + len(f.samples)] = moved_by(f.samples, poses[:, o])
         at += len(f.samples)
     return FrameBlock(cloud, eta.astype(np.float32), gamma.astype(np.float32), valid)
 

@@ -24,6 +24,7 @@ from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from pipelines.errors import PdxError
 from pipelines.geometry.mesh import Mesh
+from pipelines.geometry.transforms import moved_by
 
 
 @dataclass(frozen=True)
@@ -201,8 +202,7 @@ def moved_points(link_T: np.ndarray, link: np.ndarray, points: np.ndarray, out: 
     (T, L, 4, 4): (T, N, 3), computed in float64 and written to ``out`` when given (a float32 cloud)."""
     out = np.empty((len(link_T), len(points), 3)) if out is None else out
     for a, b in link_runs(link):
-        T = link_T[:, link[a]]
-        out[:, a:b] = np.matmul(points[a:b], np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
+        out[:, a:b] = moved_by(points[a:b], link_T[:, link[a]])
     return out
 
 
@@ -242,8 +242,7 @@ def hand_distances(
         for r, (a, b) in enumerate(runs):
             f = np.flatnonzero(near[:, r])
             if len(f):
-                M = obj_T[f, r]
-                local[f, a:b] = np.matmul(points[a:b], np.swapaxes(M[:, :3, :3], 1, 2)) + M[:, None, :3, 3]
+                local[f, a:b] = moved_by(points[a:b], obj_T[f, r])
                 candidates[f, a:b] = True
         d[ok] = np.minimum(d[ok], field.frame_distances(local, bound_m, candidates))
     d[~valid.all(axis=1)] = np.nan

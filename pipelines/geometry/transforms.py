@@ -83,3 +83,8 @@ def rotation_angle(R_a: np.ndarray, R_b: np.ndarray) -> np.ndarray:
     rel = np.swapaxes(R_a, -1, -2) @ R_b
     cos = (np.trace(rel, axis1=-2, axis2=-1) - 1.0) / 2.0
     return np.arccos(np.clip(cos, -1.0, 1.0))
+
+
+def moved_by(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Points (n, 3) moved by each pose T (F, 4, 4): (F, n, 3), ``R p + t`` per pose."""
+    return np.matmul(points, np.swapaxes(T[:, :3, :3], 1, 2)) + T[:, None, :3, 3]
