@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -60,6 +61,52 @@ def test_digest_is_stable_and_content_sensitive(tmp_path: Path) -> None:
     da, db, dc = (open_artifact(tmp_path / f"{n}.zarr").meta.digest for n in "abc")
     assert da == db
     assert da != dc
+
+
+def _slabs(path: Path, order: list[int]) -> None:
+    """A toy artifact whose 'values' (10 rows) are written in slabs of 4 rows, in ``order``."""
+    with ArtifactWriter(plan_output(path, TOY, {"n": 10}, [])) as w:
+        arr = w.create("values", (10, 3), np.float32, (4, 3), units="m")
+        for k in order:
+            arr[4 * k : 4 * k + 4] = np.arange(30.0).reshape(10, 3)[4 * k : 4 * k + 4]
+
+
+def test_digest_taken_while_writing_equals_the_read_back_one(tmp_path: Path) -> None:
+    _slabs(tmp_path / "in_order.zarr", [0, 1, 2])  # hashed as written
+    _slabs(tmp_path / "shuffled.zarr", [2, 0, 1])  # out of order: read back at the end
+    a, b = (open_artifact(tmp_path / n) for n in ("in_order.zarr", "shuffled.zarr"))
+    assert a.meta.digest == b.meta.digest and a.meta.digest_scheme == 2
+    assert a.verify() and b.verify()
+    zarr.open_array(str(tmp_path / "in_order.zarr" / "values"), mode="r+")[9, 2] = -1.0
+    assert not open_artifact(tmp_path / "in_order.zarr").verify()
+
+
+def _canonical(obj) -> bytes:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
+
+
+def test_artifacts_of_the_first_digest_scheme_still_verify(tmp_path: Path) -> None:
+    out = tmp_path / "a.zarr"
+    _write(out, np.arange(5.0))
+    root = zarr.open_group(str(out), mode="r+")
+    meta = dict(root.attrs["pdx"])
+    assert meta.pop("digest_scheme") == 2
+    scheme_2 = meta["digest"]
+    # the digest as pdx wrote it before 2026-12-18: each array's values themselves in the one digest
+    h = hashlib.sha256(_canonical({k: v for k, v in meta.items() if k not in ("created", "digest")}))
+    h.update(_canonical({"total": 10.0}))
+    for name in ("meta", "meta/index", "values"):
+        member = root[name]
+        h.update(name.encode() + b"\0" + _canonical(member.attrs.asdict()))
+        if isinstance(member, zarr.Array):
+            h.update(f"{member.dtype.str}{tuple(member.shape)}".encode())
+            h.update(np.ascontiguousarray(member[...], dtype=member.dtype.newbyteorder("<")).tobytes())
+    meta["digest"] = "sha256:" + h.hexdigest()
+    root.attrs["pdx"] = meta
+    art = open_artifact(out)
+    assert art.meta.digest_scheme == 1 and art.meta.digest != scheme_2 and art.verify()
+    zarr.open_array(str(out / "values"), mode="r+")[0] = 42.0
+    assert not open_artifact(out).verify()
 
 
 def test_tampered_content_fails_verification(tmp_path: Path) -> None:
