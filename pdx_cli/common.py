@@ -10,6 +10,7 @@ from typing import TypeVar
 import typer
 
 from pipelines.errors import PdxError
+from pipelines.output_lock import release_all
 
 F = TypeVar("F", bound=Callable[..., object])
 DEBUG = {"on": False}  # set by the --debug option of the root command
@@ -44,6 +45,8 @@ def guarded(fn: F) -> F:
                 f"pdx: internal error: {type(exc).__name__}: {exc} (run 'pdx --debug ...' for the traceback)", err=True
             )
             raise typer.Exit(1) from None
+        finally:  # outputs claimed and not written (an error on the way) are free again at once
+            release_all()
 
     return wrapper  # type: ignore[return-value]
 

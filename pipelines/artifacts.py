@@ -27,6 +27,7 @@ import zarr
 
 from pipelines import __version__
 from pipelines.errors import PdxError, StaleArtifact, input_error
+from pipelines.output_lock import claim_output, release_output, writing
 
 META_KEY = "pdx"
 DIGEST_PREFIX = "sha256:"
@@ -136,7 +137,7 @@ def code_digest() -> str:
     return DIGEST_PREFIX + h.hexdigest()
 
 
-def iter_slabs(arr: zarr.Array) -> Iterator[np.ndarray]:
+def iter_slabs(arr: zarr.Array | CheckedArray) -> Iterator[np.ndarray]:
     """Yield an array's contents in slabs along axis 0, never the whole array at once."""
     if arr.ndim == 0:
         yield np.asarray(arr[...])
@@ -151,7 +152,7 @@ DIGEST_SCHEME = 2  # 2: each array enters the content digest as the SHA-256 of i
 # written before 2026-12-18, whose metadata names no scheme): the values themselves, array after array
 
 
-def array_sha256(arr: zarr.Array) -> bytes:
+def array_sha256(arr: zarr.Array | CheckedArray) -> bytes:
     """SHA-256 of an array's values (little-endian, C order), read slab by slab."""
     h = hashlib.sha256()
     for slab in iter_slabs(arr):
@@ -164,12 +165,17 @@ def _le_bytes(values: np.ndarray, dtype: np.dtype) -> np.ndarray:
     return np.ascontiguousarray(values, dtype=dtype.newbyteorder("<")).reshape(-1).view(np.uint8)
 
 
-def _content_digest(root: zarr.Group, meta: Mapping[str, Any], known: Mapping[str, bytes] | None = None) -> str:
+def _content_digest(
+    root: zarr.Group,
+    meta: Mapping[str, Any],
+    known: Mapping[str, bytes] | None = None,
+    read: Callable[[str], Any] | None = None,
+) -> str:
     """Digest of an artifact's content: arrays, attributes, and the stable part of its metadata.
 
     ``created`` and ``digest`` are left out, so the same inputs and parameters give the same digest.
     ``known`` holds array digests (``array_sha256``) computed while the arrays were written; the others
-    are read back."""
+    are read back, through ``read(name)`` when given (an artifact's checked arrays)."""
     h = hashlib.sha256()
     stable = {k: v for k, v in meta.items() if k not in ("created", "digest")}
     h.update(_canonical_json(stable))
@@ -181,6 +187,7 @@ def _content_digest(root: zarr.Group, meta: Mapping[str, Any], known: Mapping[st
         h.update(_canonical_json(member.attrs.asdict()))
         if isinstance(member, zarr.Array):
             h.update(f"{member.dtype.str}{tuple(member.shape)}".encode())
+            member = read(name) if read is not None else member
             if scheme >= 2:
                 h.update(known[name] if known and name in known else array_sha256(member))
             else:
@@ -289,9 +296,12 @@ class ArtifactMeta:
     digest: str
     code: str = ""  # code_digest() of the library that wrote it ("" before it was recorded)
     digest_scheme: int = 1  # DIGEST_SCHEME of the code that wrote it (1 when the metadata names none)
+    layout: dict[str, Any] | None = None  # what was written (:func:`written_layout`; None before 2026-12-19)
 
     def to_json(self) -> dict[str, Any]:
         scheme = {"digest_scheme": self.digest_scheme} if self.digest_scheme > 1 else {}
+        if self.layout is not None:
+            scheme["layout"] = self.layout
         return {
             "kind": self.kind,
             "schema_version": self.schema_version,
@@ -325,9 +335,59 @@ class ArtifactMeta:
                 digest=str(raw["digest"]),
                 code=str(raw.get("code", "")),
                 digest_scheme=int(raw.get("digest_scheme", 1)),
+                layout=_checked_layout(raw.get("layout")),
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise input_error(path, f"damaged pdx artifact metadata ({exc})") from None
+
+
+def written_layout(root: zarr.Group) -> dict[str, Any]:
+    """What a writer leaves in an artifact, recorded in its metadata as ``layout``: every group, every array
+    with its dtype, shape and chunks, and whether every chunk of the array was written (then a chunk missing
+    from the store is damage, not an all-fill chunk left out; an array created and never filled, such as the
+    DP3 export's image placeholder, has none). A reader compares the Zarr metadata it finds with this before
+    it reads a value (:func:`open_artifact`)."""
+    groups, arrays = [], {}
+    for name, member in sorted(root.members(max_depth=None), key=lambda m: m[0]):
+        if isinstance(member, zarr.Array):
+            arrays[name] = {
+                "dtype": member.dtype.str,
+                "shape": list(member.shape),
+                "chunks": list(member.chunks),
+                "every_chunk": _missing_chunks(member) == 0,
+            }
+        else:
+            groups.append(name)
+    return {"groups": groups, "arrays": arrays}
+
+
+def _checked_layout(raw: Any) -> dict[str, Any] | None:
+    """A ``layout`` read from metadata, its form checked (TypeError / KeyError when it is not that form)."""
+    if raw is None:
+        return None
+    if not isinstance(raw["groups"], list) or not isinstance(raw["arrays"], Mapping):
+        raise TypeError("layout is not {groups: [...], arrays: {...}}")
+    for name, spec in raw["arrays"].items():
+        if not isinstance(spec, Mapping) or not {"dtype", "shape", "chunks"} <= spec.keys():
+            raise TypeError(f"the layout of '{name}' lacks its dtype, shape or chunks")
+    return dict(raw)
+
+
+def _layout_problem(layout: Mapping[str, Any], members: Mapping[str, Any]) -> str | None:
+    """The first difference between an artifact's recorded layout and the Zarr metadata found, or None."""
+    for name in layout["groups"]:
+        if not isinstance(members.get(name), zarr.Group):
+            return f"lacks the group '{name}' (its zarr.json is missing or damaged)"
+    for name, spec in layout["arrays"].items():
+        arr = members.get(name)
+        if not isinstance(arr, zarr.Array):
+            return f"lacks the array '{name}' (its metadata is missing or damaged)"
+        found = {"dtype": arr.dtype.str, "shape": list(arr.shape), "chunks": list(arr.chunks)}
+        for key in ("dtype", "shape", "chunks"):
+            want = str(spec[key]) if key == "dtype" else [int(n) for n in spec[key]]
+            if found[key] != want:
+                return f"array '{name}' has {key} {found[key]} in its metadata, but was written with {spec[key]}"
+    return None
 
 
 def recipe_digest(kind: ArtifactKind, params: Mapping[str, Any], inputs: Sequence[InputRecord]) -> str:
@@ -347,6 +407,49 @@ def recipe_digest(kind: ArtifactKind, params: Mapping[str, Any], inputs: Sequenc
 # --------------------------------------------------------------------------- reading
 
 
+def decode_error(path: Path, name: str, exc: BaseException) -> PdxError:
+    """The one line for an array of the artifact at ``path`` whose chunks do not decode."""
+    return input_error(path, f"array '{name}' does not decode ({type(exc).__name__}: {exc}); the artifact is damaged")
+
+
+class CheckedArray:
+    """An artifact's Zarr array whose reads turn any failure to decode a chunk (whatever the codec: zstd,
+    Blosc, raw bytes) into one line naming the artifact and the array. Everything else (``shape``,
+    ``dtype``, ``chunks``, ``attrs``) is the Zarr array's."""
+
+    def __init__(self, arr: zarr.Array, path: Path, name: str) -> None:
+        self.zarr = arr
+        self.path, self.name = path, name
+
+    def _read(self, read: Callable[..., Any], selection: Any) -> np.ndarray:
+        try:
+            return read(selection)
+        except (IndexError, TypeError):  # a selection that does not fit the array: the caller's mistake
+            raise
+        except Exception as exc:  # the codecs raise many types on damaged chunks
+            raise decode_error(self.path, self.name, exc) from None
+
+    def __getitem__(self, selection: Any) -> np.ndarray:
+        return self._read(self.zarr.__getitem__, selection)
+
+    def get_orthogonal_selection(self, selection: Any) -> np.ndarray:
+        return self._read(self.zarr.get_orthogonal_selection, selection)
+
+    def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
+        return np.asarray(self[...], dtype=dtype)
+
+    def __len__(self) -> int:
+        return len(self.zarr)
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.zarr, name)
+
+
+def _missing_chunks(arr: zarr.Array) -> int:
+    """How many of the array's chunks are absent from the store."""
+    return int(arr.nchunks) - int(arr.nchunks_initialized)
+
+
 @dataclass
 class Artifact:
     """An opened, checked artifact (read-only)."""
@@ -355,42 +458,47 @@ class Artifact:
     root: zarr.Group
     meta: ArtifactMeta
     attrs: dict[str, Any] = field(default_factory=dict)
-    _opened: dict[str, zarr.Array] = field(default_factory=dict, repr=False, compare=False)
+    members: dict[str, zarr.Array | zarr.Group] = field(default_factory=dict, repr=False, compare=False)
+    _opened: dict[str, CheckedArray] = field(default_factory=dict, repr=False, compare=False)
 
-    def array(self, name: str) -> zarr.Array:
-        """The array ``name`` (a path such as ``views/points_kept``), lazily read (opened once)."""
+    def array(self, name: str) -> CheckedArray:
+        """The array ``name`` (a path such as ``views/points_kept``), lazily read (opened once). Where the
+        artifact says every chunk was written, a chunk missing from the store is one line here."""
         if name in self._opened:
             return self._opened[name]
         try:
-            member = self.root[name]
+            member = self.members[name] if name in self.members else self.root[name]
         except KeyError:
             raise input_error(self.path, f"artifact lacks the array '{name}'") from None
+        except Exception as exc:
+            raise input_error(
+                self.path, f"the metadata of '{name}' does not parse ({exc}); the artifact is damaged"
+            ) from None
         if not isinstance(member, zarr.Array):
             raise input_error(self.path, f"'{name}' is a group, not an array")
-        self._opened[name] = member
-        return member
+        spec = self.meta.layout["arrays"].get(name, {}) if self.meta.layout is not None else {}
+        if spec.get("every_chunk"):
+            missing = _missing_chunks(member)
+            if missing:
+                raise input_error(
+                    self.path, f"array '{name}' lacks {missing} of its {member.nchunks} chunks; the artifact is damaged"
+                )
+        self._opened[name] = CheckedArray(member, self.path, name)
+        return self._opened[name]
 
     def read(self, name: str, selection: Any = slice(None)) -> np.ndarray:
-        """The values of ``array(name)[selection]``; a chunk that does not decode is one line naming the
-        artifact and the array."""
-        arr = self.array(name)
-        try:
-            return np.asarray(arr[selection])
-        except Exception as exc:  # the codecs raise many types on damaged chunks
-            raise input_error(
-                self.path, f"array '{name}' does not decode ({type(exc).__name__}: {exc}); the artifact is damaged"
-            ) from None
+        """The values of ``array(name)[selection]``, as a numpy array."""
+        return np.asarray(self.array(name)[selection])
 
-    def arrays(self) -> list[tuple[str, zarr.Array]]:
+    def arrays(self) -> list[tuple[str, CheckedArray]]:
         """Every array with its path, sorted by path."""
-        return sorted(
-            ((n, m) for n, m in self.root.members(max_depth=None) if isinstance(m, zarr.Array)),
-            key=lambda m: m[0],
-        )
+        members = self.members or dict(self.root.members(max_depth=None))
+        names = sorted(n for n, m in members.items() if isinstance(m, zarr.Array))
+        return [(n, self.array(n)) for n in names]
 
     def verify(self) -> bool:
         """Recompute the content digest and compare it with the stored one."""
-        return _content_digest(self.root, self.meta.to_json()) == self.meta.digest
+        return _content_digest(self.root, self.meta.to_json(), read=self.array) == self.meta.digest
 
 
 @dataclass(frozen=True)
@@ -402,6 +510,28 @@ class EpisodesOutcome:
     up_to_date: bool
     episodes: int = 0
     frames: int = 0
+
+
+_NODE_METADATA = ("zarr.json", ".zarray", ".zgroup")
+
+
+def _members(root: zarr.Group, path: Path) -> dict[str, zarr.Array | zarr.Group]:
+    """Every group and array below ``root`` by path; a node whose metadata does not parse is one line naming it."""
+    try:
+        return dict(root.members(max_depth=None))
+    except Exception:  # zarr raises JSON, value and type errors for damaged metadata
+        pass
+    for meta_file in sorted(f for name in _NODE_METADATA for f in path.rglob(name)):
+        node = meta_file.parent.relative_to(path).as_posix()
+        if node == ".":
+            continue
+        try:
+            zarr.open(store=str(path), path=node, mode="r")
+        except Exception as exc:
+            raise input_error(
+                path, f"the metadata of '{node}' ({meta_file.name}) does not parse ({exc}); the artifact is damaged"
+            ) from None
+    raise input_error(path, "the artifact's metadata does not parse; the artifact is damaged")
 
 
 def open_artifact(path: Path | str, expect: ArtifactKind | None = None) -> Artifact:
@@ -427,13 +557,19 @@ def open_artifact(path: Path | str, expect: ArtifactKind | None = None) -> Artif
                 f"expected '{expect.name}' schema version {expect.schema_version}, found version "
                 f"{meta.schema_version} (rebuild it with this pdx, {__version__})",
             )
+    members = _members(root, p)
+    if meta.layout is not None:
+        problem = _layout_problem(meta.layout, members)
+        if problem is not None:
+            raise input_error(p, f"damaged '{meta.kind}' artifact: {problem}")
     kind = KINDS.get(meta.kind)
     if kind is not None and meta.schema_version == kind.schema_version:
-        present = {n for n, m in root.members(max_depth=None) if isinstance(m, zarr.Array)}
-        lacking = [a for a in kind.required_arrays if a not in present]
+        lacking = [a for a in kind.required_arrays if not isinstance(members.get(a), zarr.Array)]
         if lacking:
             raise input_error(p, f"damaged '{meta.kind}' artifact: lacks {', '.join(lacking)}")
-    return Artifact(path=p, root=root, meta=meta, attrs={k: v for k, v in attrs.items() if k != META_KEY})
+    return Artifact(
+        path=p, root=root, meta=meta, attrs={k: v for k, v in attrs.items() if k != META_KEY}, members=members
+    )
 
 
 # --------------------------------------------------------------------------- writing
@@ -520,13 +656,15 @@ def move_into_place(tmp: Path, path: Path) -> None:
 
 def replace_atomic(path: Path, write: Callable[[Path], object]) -> Path:
     """Write the file or folder ``path`` through a temporary sibling: ``write(tmp)`` builds it there, then
-    :func:`move_into_place`. Whatever fails on the way, the temporary is removed and ``path`` untouched."""
-    tmp = sibling(path, "tmp")
-    try:
-        write(tmp)
-        move_into_place(tmp, path)
-    finally:
-        _remove(tmp)
+    :func:`move_into_place`. Whatever fails on the way, the temporary is removed and ``path`` untouched.
+    While it writes, ``path`` is claimed (:func:`~pipelines.output_lock.writing`)."""
+    with writing(path):
+        tmp = sibling(path, "tmp")
+        try:
+            write(tmp)
+            move_into_place(tmp, path)
+        finally:
+            _remove(tmp)
     return path
 
 
@@ -594,8 +732,26 @@ def plan_output(
       naming what changed unless ``force``;
     - anything else there: an error unless ``force``; with ``force`` only a pdx artifact is
       replaced (a folder that is not one is never deleted).
+
+    The output is claimed first (:func:`~pipelines.output_lock.claim_output`): while another command
+    writes it, this one refuses at once. The claim lasts until the artifact is written (``ArtifactWriter``)
+    and is given back at once when the output is up to date or the check fails.
     """
     p = Path(path)
+    claim_output(p)  # before anything else: a second writer of the same path refuses here, at once
+    try:
+        plan = _plan(p, kind, params, inputs, force)
+    except BaseException:
+        release_output(p)
+        raise
+    if plan.up_to_date:
+        release_output(p)
+    return plan
+
+
+def _plan(
+    p: Path, kind: ArtifactKind, params: Mapping[str, Any], inputs: Sequence[InputRecord], force: bool
+) -> OutputPlan:
     if p.parent.is_dir():
         recover_leftovers(p)
     params = json.loads(_canonical_json(dict(params)))  # JSON-clean copy; fails early on odd values
@@ -659,7 +815,9 @@ class ArtifactWriter:
         """Write an array at ``name`` (``group/name`` creates the group); ``attrs`` describe it."""
         data = np.asarray(data)
         group, leaf = self._parent(name, data.dtype)
-        arr = group.create_array(leaf, data=data, chunks=chunks if chunks is not None else "auto")
+        arr = group.create_array(
+            leaf, data=data, chunks=chunks if chunks is not None else "auto", config={"write_empty_chunks": True}
+        )
         if attrs:
             arr.attrs.update(attrs)
         h = hashlib.sha256(_le_bytes(data, arr.dtype))
@@ -704,14 +862,17 @@ class ArtifactWriter:
         self.root.attrs.update(json.loads(_canonical_json(attrs)))
 
     def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is not None:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            return
         try:
-            self._finish()
-        except BaseException:
-            shutil.rmtree(self._tmp, ignore_errors=True)
-            raise
+            if exc_type is not None:
+                shutil.rmtree(self._tmp, ignore_errors=True)
+                return
+            try:
+                self._finish()
+            except BaseException:
+                shutil.rmtree(self._tmp, ignore_errors=True)
+                raise
+        finally:
+            release_output(self.plan.path)
 
     def _finish(self) -> None:
         assert self.root is not None
@@ -726,6 +887,7 @@ class ArtifactWriter:
             "inputs": [i.to_json() for i in plan.inputs],
             "recipe": plan.recipe,
             "digest_scheme": DIGEST_SCHEME,
+            "layout": written_layout(self.root),
         }
         known = dict(self._known)
         known.update({n: d for n, a in self._slabs.items() if (d := a.sha256()) is not None})

@@ -7,10 +7,10 @@ from typing import Any
 import numpy as np
 import zarr
 
-from pipelines.artifacts import Artifact, code_digest, iter_slabs
+from pipelines.artifacts import Artifact, CheckedArray, code_digest, iter_slabs
 
 
-def array_stats(arr: zarr.Array) -> dict[str, Any]:
+def array_stats(arr: CheckedArray) -> dict[str, Any]:
     """Min, max, mean, std and non-finite count, computed slab by slab (never the whole array)."""
     n = 0
     total = total_sq = 0.0
@@ -34,7 +34,7 @@ def array_stats(arr: zarr.Array) -> dict[str, Any]:
     return {"count": n, "min": lo, "max": hi, "mean": mean, "std": var**0.5, "nonfinite": nonfinite}
 
 
-def _codec_names(arr: zarr.Array) -> list[str]:
+def _codec_names(arr: CheckedArray) -> list[str]:
     codecs = [*arr.filters, arr.serializer, *arr.compressors]
     return [repr(c) for c in codecs if c is not None]
 
@@ -56,7 +56,7 @@ def describe(artifact: Artifact) -> dict[str, Any]:
         )
     groups = {
         name: g.attrs.asdict()
-        for name, g in artifact.root.members(max_depth=None)
+        for name, g in (artifact.members or dict(artifact.root.members(max_depth=None))).items()
         if isinstance(g, zarr.Group) and g.attrs.asdict()
     }
     return {

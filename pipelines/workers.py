@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from pipelines.errors import PdxError
+from pipelines.output_lock import release_all
 
 Progress = Callable[[str], None]
 
@@ -46,7 +47,10 @@ def _init(messages: Any, threads: int | None) -> None:
 
 
 def _run(call: Call) -> Any:
-    return call.fn(*call.args, progress=lambda m: _messages.put(f"{call.name}: {m}"), **call.kwargs)
+    try:
+        return call.fn(*call.args, progress=lambda m: _messages.put(f"{call.name}: {m}"), **call.kwargs)
+    finally:  # the worker lives on for the next call: what this one claimed and did not write is given back
+        release_all()
 
 
 def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | None = None) -> list[Any]:

@@ -13,6 +13,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from fuzz import PER_READER, inspectors, rerun_viz, run_cases
 from typer.testing import CliRunner
 
 pytest.importorskip("mujoco")
@@ -176,6 +177,16 @@ def test_replayed_episode_rebuilds_the_dataset_cloud(sim_chain: dict[str, Path])
             obs = robot.observe()
     finally:
         robot.close()
+
+
+def test_damaged_sim_evaluations_are_one_line_for_every_reader(sim_chain: dict[str, Path], tmp_path: Path) -> None:
+    """The fuzzer of tests/fuzz.py on the one kind the README chain does not make (one kept rollout, so that
+    the rerun view has frames to rebuild)."""
+    cfg = SimEvalConfig(task="relocate", episodes=1, seeds=[0], occlusion_s=[0.25], occlusion_episodes=1, frames=1)
+    art = tmp_path / "sim_eval.zarr"
+    evaluate_sim(sim_chain["policy"], art, cfg)
+    failures = run_cases(art, [*inspectors(), *rerun_viz()], tmp_path / "scratch", PER_READER)
+    assert not failures, "\n".join(failures)
 
 
 def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:

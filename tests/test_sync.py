@@ -16,10 +16,12 @@ from pipelines.geometry.transforms import (
     slerp,
 )
 from pipelines.ingest.sync import (
+    CLOCK_EDGE_TOL_S,
     SyncConfig,
     check_poses,
     clean_timestamps,
     control_clock,
+    median_rate,
     resample_linear,
     resample_poses,
 )
@@ -127,6 +129,26 @@ def test_slow_streams_have_no_outliers_and_valid_frames_are_rigid(steps: list[fl
     assert check.accepted.all()
     grid = np.linspace(t[0] - 0.1, t[-1] + 0.1, 97)
     out, valid = resample_poses(t, check.poses, check.accepted, grid, 0.35)
-    assert not valid[(grid < t[0]) | (grid > t[-1])].any()
+    assert not valid[(grid < t[0] - CLOCK_EDGE_TOL_S) | (grid > t[-1] + CLOCK_EDGE_TOL_S)].any()
     if valid.any():
         assert rigidity_error(out[valid]).max() < 1e-9
+
+
+def test_a_frame_a_rounding_error_past_the_last_pose_sample_is_valid() -> None:
+    """The control clock's last frame can land 2e-13 s after the last pose sample (a sum of rounded
+    intervals): within CLOCK_EDGE_TOL_S it is valid and holds that sample's pose; past it, it is not."""
+    t = np.arange(31) / 30.0
+    T = _trajectory(t)
+    edge = CLOCK_EDGE_TOL_S
+    grid = np.array([t[0] - 2e-13, 0.5, t[-1] + 2e-13, t[-1] + 0.5 * edge, t[-1] + 2 * edge, t[0] - 2 * edge])
+    out, valid = resample_poses(t, T, np.ones(len(t), bool), grid, 0.35)
+    np.testing.assert_array_equal(valid, [True, True, True, True, False, False])
+    np.testing.assert_allclose(out[0], T[0], atol=1e-12)
+    np.testing.assert_allclose(out[2], T[-1], atol=1e-12)
+    np.testing.assert_allclose(out[3], T[-1], atol=1e-12)
+    # the same edge through the real clock: a 30 Hz pose stream over the same span as the control clock
+    ts = 0.1 + np.arange(301) * (1 / 30.0)
+    grid = control_clock(ts, ts, median_rate(ts))
+    tp = np.linspace(ts[0], ts[-1], 151)
+    _, valid = resample_poses(tp, _trajectory(tp), np.ones(len(tp), bool), grid, 0.35)
+    assert valid.all()

@@ -150,14 +150,23 @@ def check_poses(t: np.ndarray, poses: np.ndarray, cfg: SyncConfig) -> PoseCheck:
     )
 
 
+CLOCK_EDGE_TOL_S = 1e-6  # a frame this close outside the first or last pose sample is taken at that sample
+
+
 def resample_poses(
     t: np.ndarray, poses: np.ndarray, accepted: np.ndarray, grid: np.ndarray, max_gap_s: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Poses on the control clock (G, 4, 4) and validity (G,); invalid frames hold NaN."""
+    """Poses on the control clock (G, 4, 4) and validity (G,); invalid frames hold NaN.
+
+    A frame within ``CLOCK_EDGE_TOL_S`` before the first or after the last pose sample is valid (that
+    sample's pose): the control clock's times are sums of a rounded interval and can land a few 1e-13 s
+    past a stream's end that they meet in truth (1 µs is 1 µm of motion at 1 m/s)."""
     out = np.full((len(grid), 4, 4), np.nan)
     valid = np.zeros(len(grid), bool)
     if len(t) == 0:
         return out, valid
+    grid = np.where((grid > t[-1]) & (grid - t[-1] <= CLOCK_EDGE_TOL_S), t[-1], grid)
+    grid = np.where((grid < t[0]) & (t[0] - grid <= CLOCK_EDGE_TOL_S), t[0], grid)
     hi = np.searchsorted(t, grid, side="left")  # first sample at or after the frame
     lo = np.searchsorted(t, grid, side="right") - 1  # last sample at or before the frame
     inside = (lo >= 0) & (hi < len(t))
