@@ -52,7 +52,11 @@ OCCLUSION_EPISODES = typer.Option(None, help="Sim: rollouts per occlusion settin
 FRAMES = typer.Option(
     2, help="Sim: rollouts kept frame by frame (for pdx viz --rerun) and drawn as strips in the report (0: none)."
 )
-THREADS = typer.Option(1, help="Sim: torch threads for the batch-1 policy steps.")
+THREADS = typer.Option(1, help="Sim: torch threads for the policy steps.")
+BATCH = typer.Option(
+    SimEvalConfig.batch,
+    help="Sim: episodes stepped in lockstep, one batched policy call per frame (the results of --batch 1).",
+)
 DENOISE_STEPS = typer.Option(
     None, help="Sim: DDIM steps per planned action chunk (default: the policy's own, 10; see docs/sim.md)."
 )
@@ -96,6 +100,7 @@ def sim_config(
     tau_rule: str,
     frames: int,
     threads: int,
+    batch: int,
 ) -> SimEvalConfig:
     return SimEvalConfig(
         task=task,
@@ -108,6 +113,7 @@ def sim_config(
         occlusion_episodes=occlusion_episodes,
         frames=frames,
         threads=threads,
+        batch=batch,
         **({"occlusion_s": list(occlusion)} if occlusion else {}),
     )
 
@@ -180,6 +186,7 @@ def sim(
     tau_rule: str = TAU_RULE,
     frames: int = FRAMES,
     threads: int = THREADS,
+    batch: int = BATCH,
     denoise_steps: int | None = DENOISE_STEPS,
     denoise_spacing: str = DENOISE_SPACING,
     report: Path | None = REPORT,
@@ -194,7 +201,7 @@ def sim(
       pdx eval sim runs/sim/relocate-policy.zarr --task relocate --episodes 5 --seeds 0 -o runs/sim/quick.zarr
     """
     cfg = sim_config(
-        task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads
+        task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads, batch
     )
     cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
     folder = report_folder(report, output)
@@ -234,6 +241,7 @@ def compare_command(
     occlusion_episodes: int | None = OCCLUSION_EPISODES,
     frames: int = FRAMES,
     threads: int = THREADS,
+    batch: int = BATCH,
     denoise_steps: int | None = DENOISE_STEPS,
     denoise_spacing: str = DENOISE_SPACING,
     workers: int = typer.Option(
@@ -251,7 +259,18 @@ def compare_command(
     """
     if task is not None:
         cfg = sim_config(
-            task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads
+            task,
+            episodes,
+            seeds,
+            success,
+            occlusion,
+            occlusion_episodes,
+            dream,
+            tau_dyn,
+            tau_rule,
+            frames,
+            threads,
+            batch,
         )
         cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
         rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say, workers=workers)

@@ -9,6 +9,7 @@ import typer
 
 from pdx_cli.common import guarded, stdout
 from pipelines.artifacts import open_artifact
+from pipelines.errors import PdxError
 from pipelines.inspection import describe, render_text
 
 
@@ -16,7 +17,9 @@ from pipelines.inspection import describe, render_text
 def inspect(
     path: Path = typer.Argument(..., help="Artifact folder (.zarr)."),
     as_json: bool = typer.Option(False, "--json", help="Print one JSON document (for other programs)."),
-    verify: bool = typer.Option(False, "--verify", help="Recompute the content digest and compare."),
+    verify: bool = typer.Option(
+        False, "--verify", help="Recompute the content digest and compare (a mismatch: exit status 2)."
+    ),
 ) -> None:
     """Show an artifact: kind, version, parameters, lineage, every array with statistics.
 
@@ -37,4 +40,6 @@ def inspect(
         if verify:
             stdout(f"  digest check: {'ok' if desc['digest_ok'] else 'MISMATCH'}")
     if verify and not desc["digest_ok"]:
-        raise typer.Exit(1)
+        raise PdxError(
+            f"{path}: its content does not match the digest it was written with; the artifact was changed or damaged"
+        )

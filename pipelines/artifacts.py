@@ -16,6 +16,7 @@ import os
 import re
 import shutil
 import uuid
+import warnings
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -518,7 +519,9 @@ _NODE_METADATA = ("zarr.json", ".zarray", ".zgroup")
 def _members(root: zarr.Group, path: Path) -> dict[str, zarr.Array | zarr.Group]:
     """Every group and array below ``root`` by path; a node whose metadata does not parse is one line naming it."""
     try:
-        return dict(root.members(max_depth=None))
+        with warnings.catch_warnings():  # a node without metadata: zarr warns, the layout check says it in one line
+            warnings.simplefilter("ignore", zarr.errors.ZarrUserWarning)
+            return dict(root.members(max_depth=None))
     except Exception:  # zarr raises JSON, value and type errors for damaged metadata
         pass
     for meta_file in sorted(f for name in _NODE_METADATA for f in path.rglob(name)):
@@ -816,7 +819,11 @@ class ArtifactWriter:
         data = np.asarray(data)
         group, leaf = self._parent(name, data.dtype)
         arr = group.create_array(
-            leaf, data=data, chunks=chunks if chunks is not None else "auto", config={"write_empty_chunks": True}
+            leaf,
+            data=data,
+            chunks=chunks if chunks is not None else "auto",
+            config={"write_empty_chunks": True},
+            **self._codecs(zarr.codecs.ZstdCodec(), numcodecs.Zstd()),
         )
         if attrs:
             arr.attrs.update(attrs)
@@ -831,23 +838,32 @@ class ArtifactWriter:
         Compressed with Blosc's LZ4 after a bit shuffle: on build-dataset's clouds as small as zstd at
         level 1 (ratio 2.41 vs 2.42) and 1.9x as fast to write, 3.3x to read (measured, docs/dataset.md)."""
         group, leaf = self._parent(name, np.dtype(dtype))
-        if self._zarr_format == 3:
-            codec = zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle")
-        else:
-            codec = numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE)
+        codecs = self._codecs(
+            zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"),
+            numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE),
+        )
         arr = group.create_array(  # every chunk is written: zarr's test for all-fill chunks is a pass over the data
             leaf,
             shape=shape,
             dtype=dtype,
             chunks=chunks,
             fill_value=fill_value,
-            compressors=codec,
             config={"write_empty_chunks": True},
+            **codecs,
         )
         if attrs:
             arr.attrs.update(attrs)
         self._slabs[name] = SlabArray(arr)
         return self._slabs[name]
+
+    def _codecs(self, v3: Any, v2: Any) -> dict[str, Any]:
+        """A compressor and a checksum of every chunk: Zarr 3's crc32c codec after the compressor (of the
+        stored bytes), or in Zarr 2 numcodecs' CRC32 filter (of the values, checked after decompression).
+        Without it some damage decodes silently: Blosc reads a truncated chunk stored uncompressed past its
+        end (found by tests/fuzz.py)."""
+        if self._zarr_format == 3:
+            return {"compressors": [v3, zarr.codecs.Crc32cCodec()]}
+        return {"compressors": v2, "filters": [numcodecs.CRC32()]}
 
     def group_attrs(self, group: str, **attrs: Any) -> None:
         """Set JSON attributes on a group (name lists such as ``meta/joint_names``)."""

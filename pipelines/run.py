@@ -226,6 +226,7 @@ _COMPARE_SIM_KEYS = {
     "tau_rule",
     "frames",
     "threads",
+    "batch",
     "denoise_steps",
     "denoise_spacing",
     "workers",
@@ -254,6 +255,7 @@ def _compare_sim(
         tau_rule=str(table.get("tau_rule", d.tau_rule)),
         frames=int(table.get("frames", d.frames)),
         threads=int(table.get("threads", d.threads)),
+        batch=int(table.get("batch", d.batch)),
         denoise_steps=int(table["denoise_steps"]) if "denoise_steps" in table else None,
         denoise_spacing=str(table.get("denoise_spacing", d.denoise_spacing)),
     )

@@ -27,6 +27,7 @@ import os
 import random
 import re
 import shutil
+import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -280,9 +281,12 @@ def run_cases(artifact: Path, readers: list[Reader], scratch: Path, per_reader: 
     for k, case in enumerate(chosen(cases(artifact, readers, reads, rng), per_reader, rng)):
         output = scratch / f"case{k}" / "out.zarr"
         output.parent.mkdir(parents=True)
-        with damaged(artifact, case, rng):
+        with damaged(artifact, case, rng), warnings.catch_warnings(record=True) as warned:
+            warnings.simplefilter("always")  # a warning is a line on stderr too (pytest would swallow it)
             result = invoke(case.reader.argv(artifact, output))
         problem = check(case, artifact, output, result)
+        if problem is None and warned:
+            problem = f"a warning besides the error: {warned[0].category.__name__}: {warned[0].message}"
         if problem is not None:
             failures.append(f"{case}: {problem}")
         shutil.rmtree(output.parent, ignore_errors=True)

@@ -189,6 +189,24 @@ def test_damaged_sim_evaluations_are_one_line_for_every_reader(sim_chain: dict[s
     assert not failures, "\n".join(failures)
 
 
+def test_batched_closed_loop_gives_each_episode_its_sequential_result(
+    sim_chain: dict[str, Path], tmp_path: Path
+) -> None:
+    """Episodes stepped in lockstep (one batched policy call per frame, a partial last batch) end as they
+    do one at a time: the same successes, goal steps and Dream fractions, the kept rollout's joints within
+    float noise, the occlusion runs alike."""
+    cfg = SimEvalConfig(task="relocate", episodes=3, seeds=[0], occlusion_s=[0.25], occlusion_episodes=3, frames=1)
+    alone = evaluate_sim(sim_chain["policy"], tmp_path / "alone.zarr", dataclasses.replace(cfg, batch=1))
+    batched = evaluate_sim(sim_chain["policy"], tmp_path / "batched.zarr", dataclasses.replace(cfg, batch=2))
+    assert alone.headline["batch"] == 1 and batched.headline["batch"] == 2
+    a, b = open_artifact(tmp_path / "alone.zarr"), open_artifact(tmp_path / "batched.zarr")
+    for name in ("episodes/success", "episodes/goal_steps", "episodes/env_seed", "occlusion/success"):
+        np.testing.assert_array_equal(a.read(name), b.read(name), err_msg=name)
+    np.testing.assert_allclose(a.read("episodes/dream_fraction"), b.read("episodes/dream_fraction"), atol=1e-6)
+    np.testing.assert_allclose(a.read("rollouts/joint_pos"), b.read("rollouts/joint_pos"), atol=1e-4)
+    np.testing.assert_allclose(a.read("rollouts/action"), b.read("rollouts/action"), atol=1e-4)
+
+
 def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:
     cfg = SimEvalConfig(task="relocate", episodes=2, seeds=[0, 1], occlusion_s=[0.25], occlusion_episodes=1, frames=0)
     out = sim_chain["out"] / "eval.zarr"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
 import sys
 from pathlib import Path
 
@@ -14,6 +15,7 @@ from test_cli_calibrate import _one_line_error
 from pipelines.artifacts import open_artifact
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.model_io import load_stage1
+from pipelines.learning.shared_pretraining import SharedVaePhase
 from pipelines.learning.stage1 import stage1_preset
 from pipelines.learning.tracking import Tracking
 from pipelines.learning.train_stage1 import train_stage1
@@ -333,3 +335,46 @@ def test_tiny_model_overfits_a_small_batch_and_logs_its_scalars(chain_data: Path
     assert events.Scalars("train/forward")[-1].value == pytest.approx(out.metrics[-1]["train_forward"], rel=1e-5)
     runs = list((tmp_path / "wandb").glob("offline-run-*/run-*.wandb"))
     assert len(runs) == 1 and runs[0].stat().st_size > 0
+
+
+def test_a_shared_vae_pretraining_gives_the_weights_of_a_training_alone(chain_data: Path, tmp_path: Path) -> None:
+    """Two rows that differ only in their joint stage (the w/o FDM ablation): the second takes the first's
+    VAE epochs from .pdx-shared/ and ends bit-identical to the same row trained in a folder of its own."""
+    ds = chain_data / "dataset.zarr"
+    no_fdm = _tiny(epochs=4, vae_epochs=2)
+    no_fdm = dataclasses.replace(no_fdm, loss=dataclasses.replace(no_fdm.loss, forward=0.0))
+    said: list[str] = []
+    train_stage1(ds, tmp_path / "rows" / "full.zarr", _tiny(epochs=4, vae_epochs=2), "cpu", checkpoint_every=0)
+    assert len(list((tmp_path / "rows" / ".pdx-shared").glob("stage1-vae-*.pt"))) == 1
+    shared = train_stage1(
+        ds, tmp_path / "rows" / "no_fdm.zarr", no_fdm, "cpu", checkpoint_every=0, progress=said.append
+    )
+    assert any(
+        "VAE pre-training shared with an earlier training" in line and "2 epochs skipped" in line for line in said
+    )
+    alone = train_stage1(ds, tmp_path / "alone" / "no_fdm.zarr", no_fdm, "cpu", checkpoint_every=0)
+    assert [m.get("val_inverse") for m in shared.metrics] == [m.get("val_inverse") for m in alone.metrics]
+    a = load_stage1(tmp_path / "rows" / "no_fdm.zarr").state_dict()
+    b = load_stage1(tmp_path / "alone" / "no_fdm.zarr").state_dict()
+    for name in a:
+        if isinstance(a[name], torch.Tensor):
+            assert torch.equal(a[name], b[name]), name
+    # another VAE-phase config (a longer VAE phase) is not shared
+    said.clear()
+    train_stage1(ds, tmp_path / "rows" / "longer.zarr", _tiny(epochs=4, vae_epochs=3), "cpu", progress=said.append)
+    assert not any("shared" in line for line in said)
+    assert len(list((tmp_path / "rows" / ".pdx-shared").glob("stage1-vae-*.pt"))) == 2
+
+
+def test_a_training_waits_for_the_vae_pretraining_another_one_is_running(tmp_path: Path) -> None:
+    holder = (
+        "import sys, time; from pathlib import Path; from pipelines.learning.shared_pretraining import SharedVaePhase\n"
+        "s = SharedVaePhase(Path(sys.argv[1]), 'k'); assert s.acquire(print) is None; print('held', flush=True)\n"
+        "time.sleep(1.5); s.save({'epoch': 7})\n"
+    )
+    first = subprocess.Popen([sys.executable, "-c", holder, str(tmp_path)], stdout=subprocess.PIPE, text=True)
+    assert first.stdout.readline().strip() == "held"
+    said: list[str] = []
+    state = SharedVaePhase(tmp_path, "k").acquire(said.append)
+    assert first.wait(timeout=60) == 0
+    assert state == {"epoch": 7} and said[0].startswith("waiting for another training's VAE pre-training")

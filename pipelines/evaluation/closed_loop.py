@@ -72,7 +72,8 @@ class SimEvalConfig:
     tau_dyn: float | None = None
     tau_rule: str = DEFAULT_TAU_RULE  # as pdx eval's (docs/evaluation.md)
     frames: int = 2  # rollouts kept frame by frame (rollouts/*, for pdx viz --rerun) and drawn as strips; 0: none
-    threads: int = 1  # torch threads during the rollouts (batch-1 steps: see docs/sim.md)
+    threads: int = 1  # torch threads during the rollouts (see docs/sim.md)
+    batch: int = 10  # episodes stepped in lockstep, one batched policy call per frame (the same results)
     denoise_steps: int | None = None  # DDIM steps per planned chunk; None: the policy's own (10)
     denoise_spacing: str = "leading"  # which noise levels those steps visit (learning/diffusion.py)
 
@@ -80,6 +81,8 @@ class SimEvalConfig:
         spec = task_spec(self.task)
         if self.threads < 1:
             raise PdxError(f"--threads must be 1 or more, got {self.threads}")
+        if self.batch < 1:
+            raise PdxError(f"--batch must be 1 or more, got {self.batch}")
         if self.occlusion_episodes is not None and self.occlusion_episodes < 0:
             raise PdxError(f"--occlusion-episodes must be 0 or more, got {self.occlusion_episodes}")
         if self.episodes < 1 or not self.seeds:
@@ -152,47 +155,64 @@ class SimEpisode:
     dream: np.ndarray  # (T,) bool
     e_dyn: np.ndarray  # (T,)
     onset: int | None  # first frame labelled contact
-    step_s: np.ndarray  # (T,) controller time per step
+    step_s: np.ndarray  # (T,) controller time per step (of the batch the episode ran in)
     images: list[np.ndarray] = field(default_factory=list)
 
 
-def sim_rollout(
-    robot: Environment,
+def sim_rollouts(
+    robots: list[Environment],
     scene: Scene,
     controller: DreamController,
-    seed: int,
+    seeds: list[int],
     tau_palm: float,
     occlusion_frames: int = 0,
-    render_every: int = 0,
-) -> SimEpisode:
-    """One closed-loop episode from ``robot.reset(seed)``; with ``occlusion_frames`` the object points freeze
-    for that many frames from contact onset."""
-    obs = robot.reset(seed)
-    controller.reset(episode=seed)  # each episode its own sampling noise, the same in its occlusion runs
-    n_hand = len(scene.samples.points)
-    n_obj = len(scene.fields)
-    T = robot.episode_steps
-    q, a, poses = [], [], []
-    ok, dream, e_dyn, step_s = np.zeros(T, bool), np.zeros(T, bool), np.full(T, np.nan), np.zeros(T)
-    onset, frozen, images = None, None, []
+    render_every: list[int] | None = None,
+) -> list[SimEpisode]:
+    """Closed-loop episodes from ``robots[b].reset(seeds[b])``, stepped in lockstep: each frame, every
+    environment's cloud is rebuilt by its own featuriser call, and one batched controller step plans for all
+    (:meth:`DreamController.step_batch`); each episode keeps its own sampling noise (that of
+    ``reset(episode=seed)``), so it gets the actions it would get alone. With ``occlusion_frames`` an
+    episode's object points freeze for that many frames from its contact onset; ``render_every[b]``: every
+    how many frames robot b renders (0: never)."""
+    robots = robots[: len(seeds)]
+    obs = [r.reset(seed) for r, seed in zip(robots, seeds, strict=True)]
+    controller.reset(episodes=list(seeds))  # each episode its own sampling noise, the same in its occlusion runs
+    n_hand, n_obj, B = len(scene.samples.points), len(scene.fields), len(robots)
+    T = robots[0].episode_steps
+    every = render_every or [0] * B
+    q, a, poses = np.zeros((B, T, len(obs[0].joint_pos))), [], np.zeros((B, T, *obs[0].object_pose.shape))
+    ok, dream, e_dyn, step_s = np.zeros((B, T), bool), np.zeros((B, T), bool), np.full((B, T), np.nan), np.zeros(T)
+    onset: list[int | None] = [None] * B
+    frozen: list[np.ndarray | None] = [None] * B
+    images: list[list[np.ndarray]] = [[] for _ in range(B)]
+    visible = np.ones((1, n_obj), bool)
     for t in range(T):
-        block = compute_frames(scene, obs.joint_pos[None], obs.object_pose[None], np.ones((1, n_obj), bool))
-        cloud = block.point_cloud[0]
-        if onset is None and phase_label(block.prox, scene.regions.palm, scene.regions.sizes, tau_palm)[0]:
-            onset = t
-            frozen = cloud[n_hand:].copy() if occlusion_frames else None
-        if frozen is not None and t < onset + occlusion_frames:
-            cloud[n_hand:] = frozen
-        step = controller.step(cloud, obs.joint_pos)
-        q.append(obs.joint_pos)
-        poses.append(obs.object_pose)
-        a.append(step.action)
-        ok[t] = robot.step(step.action)
-        dream[t], e_dyn[t], step_s[t] = step.mode == DREAM, step.e_dyn, step.timings["step"]
-        if render_every and t % render_every == 0:
-            images.append(robot.render())
-        obs = robot.observe()
-    return SimEpisode(Rollout(np.array(q), np.array(a), np.array(poses), ok), dream, e_dyn, onset, step_s, images)
+        clouds = []
+        for b, o in enumerate(obs):
+            block = compute_frames(scene, o.joint_pos[None], o.object_pose[None], visible)
+            cloud = block.point_cloud[0]
+            if onset[b] is None and phase_label(block.prox, scene.regions.palm, scene.regions.sizes, tau_palm)[0]:
+                onset[b] = t
+                frozen[b] = cloud[n_hand:].copy() if occlusion_frames else None
+            if frozen[b] is not None and t < onset[b] + occlusion_frames:
+                cloud[n_hand:] = frozen[b]
+            clouds.append(cloud)
+        states = np.stack([o.joint_pos for o in obs])
+        steps = controller.step_batch(np.stack(clouds), states)
+        q[:, t], poses[:, t] = states, np.stack([o.object_pose for o in obs])
+        a.append(np.stack([st.action for st in steps]))
+        for b, (robot, st) in enumerate(zip(robots, steps, strict=True)):
+            ok[b, t] = robot.step(st.action)
+            dream[b, t], e_dyn[b, t] = st.mode == DREAM, st.e_dyn
+            if every[b] and t % every[b] == 0:
+                images[b].append(robot.render())
+        step_s[t] = steps[0].timings["step"]
+        obs = [r.observe() for r in robots]
+    actions = np.stack(a, axis=1)
+    return [
+        SimEpisode(Rollout(q[b], actions[b], poses[b], ok[b]), dream[b], e_dyn[b], onset[b], step_s, images[b])
+        for b in range(B)
+    ]
 
 
 ROLLOUTS = "rollouts"  # group of the kept rollouts' per-frame arrays (docs/artifacts.md)
@@ -304,12 +324,14 @@ def evaluate_sim(
     if plan.up_to_date:
         return SimEvalOutcome(out, True, dict(open_artifact(out).attrs))
     scene = scene_from_dataset(dataset, spec.name)
-    robot = SimRobot(spec, render=cfg.frames > 0 and strips_dir is not None)
-    dt_s = robot.dt
+    B = min(cfg.batch, cfg.episodes)
+    # the kept rollouts are the first seed's first episodes: the first robots of the first batch render them
+    robots = [SimRobot(spec, render=b < cfg.frames and strips_dir is not None) for b in range(B)]
+    dt_s = robots[0].dt
     threads = torch.get_num_threads()
     torch.set_num_threads(cfg.threads)
     try:
-        _check_robot(pol_art, dataset, robot)
+        _check_robot(pol_art, dataset, robots[0])
         policy = load_policy(policy_path)
         if cfg.denoise_steps is not None or cfg.denoise_spacing != "leading":
             steps = cfg.denoise_steps if cfg.denoise_steps is not None else policy.noise.inference_steps
@@ -328,11 +350,15 @@ def evaluate_sim(
         other_rule = next(r for r in SUCCESS_RULES if r != cfg.success)
         for si, s in enumerate(cfg.seeds):
             ctrl = DreamController(policy, tau, dream=cfg.dream, seed=s)
-            for k in range(E):
-                seeds[si, k] = env_seed(s, k)
+            seeds[si] = [env_seed(s, k) for k in range(E)]
+            episodes: list[SimEpisode] = []
+            for first in range(0, E, B):
+                batch = [int(x) for x in seeds[si, first : first + B]]
+                draws = [25 if si == 0 and first + b < cfg.frames and strips_dir is not None else 0 for b in range(B)]
+                episodes += sim_rollouts(robots, scene, ctrl, batch, tau_palm, render_every=draws)
+            for k, ep in enumerate(episodes):
                 keep = si == 0 and k < cfg.frames
                 draw = keep and strips_dir is not None
-                ep = sim_rollout(robot, scene, ctrl, int(seeds[si, k]), tau_palm, render_every=25 if draw else 0)
                 success[si, k] = ep.rollout.success(cfg.success, spec)
                 success_other[si, k] = ep.rollout.success(other_rule, spec)
                 goal_steps[si, k] = int(ep.rollout.achieved.sum())
@@ -363,7 +389,7 @@ def evaluate_sim(
         occ = np.zeros((len(windows), 2, n_occ), bool)
         occ_rows = []
         for di, d in enumerate(windows):
-            frames = round(d / robot.dt)
+            frames = round(d / dt_s)
             for mi, dream in enumerate((False, True)):
                 if dream and not np.isfinite(tau):
                     # no FDM (tau infinite): Dream mode never starts, so the Dream-on pass would be the
@@ -373,8 +399,11 @@ def evaluate_sim(
                     continue
                 ctrl = DreamController(policy, tau, dream=dream, seed=cfg.seeds[0])
                 inside = []
-                for k in range(n_occ):
-                    ep = sim_rollout(robot, scene, ctrl, env_seed(cfg.seeds[0], k), tau_palm, occlusion_frames=frames)
+                occluded: list[SimEpisode] = []
+                for first in range(0, n_occ, B):
+                    batch = [env_seed(cfg.seeds[0], k) for k in range(first, min(n_occ, first + B))]
+                    occluded += sim_rollouts(robots, scene, ctrl, batch, tau_palm, occlusion_frames=frames)
+                for k, ep in enumerate(occluded):
                     occ[di, mi, k] = ep.rollout.success(cfg.success, spec)
                     if ep.onset is not None:
                         inside.append(float(ep.dream[ep.onset : ep.onset + frames].mean()))
@@ -389,7 +418,8 @@ def evaluate_sim(
                 )
             say(f"occlusion {d:g} s: success {occ[di, 0].mean():.0%} (Dream off) / {occ[di, 1].mean():.0%} (on)")
     finally:
-        robot.close()
+        for robot in robots:
+            robot.close()
         torch.set_num_threads(threads)
     per_seed = success.mean(axis=1)
     steps = np.concatenate(step_times)
@@ -414,7 +444,8 @@ def evaluate_sim(
         "occlusion": occ_rows,
         "wall_s": wall,
         "wall_s_per_episode": wall / (S * E),
-        "controller_step_ms_median": float(np.median(steps) * 1e3),
+        "controller_step_ms_median": float(np.median(steps) * 1e3),  # one step of a batch of episodes
+        "batch": B,
     }
     with ArtifactWriter(plan) as w:
         w.array("episodes/success", success)

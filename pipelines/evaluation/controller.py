@@ -61,7 +61,12 @@ class ControllerStep:
 
 class DreamController:
     """Algorithm 1 around a trained policy; ``step(cloud, state)`` once per control frame. It is a
-    :class:`~pipelines.learning.policy.Policy`: ``select_action(observation)`` is ``step(...).action``."""
+    :class:`~pipelines.learning.policy.Policy`: ``select_action(observation)`` is ``step(...).action``.
+
+    ``step_batch`` runs B episodes in lockstep (a batched closed-loop evaluation): one encoder, FDM, IDM and
+    policy call per frame for all of them, each episode with its own histories, mode, plan and noise
+    generator, so that each gets the actions it would get alone (up to floating-point summation order).
+    ``reset(episodes=[...])`` starts B episodes; ``step`` is ``step_batch`` with B = 1."""
 
     def __init__(
         self,
@@ -80,25 +85,39 @@ class DreamController:
         self.has_fdm = self.policy.has_fdm  # no e^dyn from an untrained FDM (w/o FDM)
         self.reset()
 
-    def reset(self, episode: int | None = None) -> None:
-        """Start a new episode: histories, plan, prediction and mode forgotten, the noise generator reseeded.
+    def reset(self, episode: int | None = None, episodes: list[int] | None = None) -> None:
+        """Start a new episode (or B episodes, ``episodes``): histories, plans, predictions and modes forgotten,
+        the noise generators reseeded.
 
-        Without ``episode`` it is reseeded with the controller's seed (the same observations give the same
-        actions in every episode); with it, from the seed and ``episode`` together, so that the episodes of
-        an evaluation draw independent noise while an episode run again draws the same."""
-        seed = self.seed if episode is None else int(np.random.SeedSequence([self.seed, episode]).generate_state(1)[0])
-        self.runner.generator.manual_seed(seed)
-        self.mode = NORMAL
-        self._z_in: list[torch.Tensor] = []
-        self._z_prox: list[torch.Tensor] = []
-        self._states: list[torch.Tensor] = []
-        self._geometry: list[torch.Tensor] = []
-        self._plan: list[np.ndarray] = []
+        Without ``episode`` the one generator is reseeded with the controller's seed (the same observations
+        give the same actions in every episode); with it, from the seed and ``episode`` together, so that the
+        episodes of an evaluation draw independent noise while an episode run again draws the same. Each of
+        ``episodes`` gets the generator ``reset(episode=e)`` would give it."""
+        keys = [episode] if episodes is None else list(episodes)
+        if not keys:
+            raise PdxError("reset(episodes=...): no episode")
+        self._generators = []
+        for key in keys:
+            seed = self.seed if key is None else int(np.random.SeedSequence([self.seed, key]).generate_state(1)[0])
+            g = self.runner.generator if len(keys) == 1 else torch.Generator(device=self.device)
+            self._generators.append(g.manual_seed(seed))
+        self.batch = len(keys)
+        self._dreaming = np.zeros(self.batch, bool)
+        self._z_in: list[torch.Tensor] = []  # per frame (B, D)
+        self._z_prox: list[torch.Tensor] = []  # per frame (B, P)
+        self._states: list[torch.Tensor] = []  # per frame (B, S)
+        self._geometry: list[torch.Tensor] = []  # per frame (B, G)
+        self._plan: list[np.ndarray] = []  # per planned frame still to execute (B, A)
         self._predicted: torch.Tensor | None = None
-        self._last_action: np.ndarray | None = None
+        self._last_action: np.ndarray | None = None  # (B, A)
         self._last_z_in: torch.Tensor | None = None
         self._last_z_obs: torch.Tensor | None = None
-        self._att: tuple[float | None, float | None] = (None, None)
+        self._att: list[tuple[float | None, float | None]] = [(None, None)] * self.batch
+
+    @property
+    def mode(self) -> str:
+        """The mode of a batch-1 controller's episode (``NORMAL`` or ``DREAM``)."""
+        return DREAM if self._dreaming[0] else NORMAL
 
     def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
         """The action (A,) to execute now for an observation (``point_cloud`` (N, 3) m, ``state`` (S,) rad)."""
@@ -120,13 +139,14 @@ class DreamController:
         return np.asarray(out.plan)
 
     def _history(self, items: list[torch.Tensor]) -> torch.Tensor:
+        """The last T_o frames (B, T_o, ...) of a per-frame history, the first frame repeated before it."""
         n = self.runner.obs_horizon
         padded = [items[0]] * (n - len(items)) + items[-n:]
-        return torch.stack(padded)[None]
+        return torch.stack(padded, dim=1)
 
     @torch.inference_mode()
     def _fdm(self, z: torch.Tensor, action: np.ndarray) -> torch.Tensor:
-        """One-step FDM predictions (B, D) from latents (B, D) under the same executed action."""
+        """One-step FDM predictions (B, D) from latents (B, D) under executed actions (B, A)."""
         fdm = self.stage1.fdm
         a = self.stage1.normalizer.normalize("action", torch.as_tensor(action, dtype=torch.float32, device=self.device))
         actions = torch.zeros(len(z), fdm.horizon, a.shape[-1], device=self.device)
@@ -138,70 +158,97 @@ class DreamController:
         """One control frame: ``cloud`` (N, 3) metres in the robot base frame (NaN rows: untracked object
         points), ``state`` (S,) radians; ``executed``: the action actually executed since the last call
         (default: the one returned then). Returns the action to execute now."""
+        if self.batch != 1:
+            raise PdxError(f"step: this controller runs {self.batch} episodes; use step_batch")
+        return self.step_batch(cloud[None], state[None], None if executed is None else np.asarray(executed)[None])[0]
+
+    @torch.inference_mode()
+    def step_batch(
+        self, clouds: np.ndarray, states: np.ndarray, executed: np.ndarray | None = None
+    ) -> list[ControllerStep]:
+        """One control frame of each of the B episodes: ``clouds`` (B, N, 3) metres in the robot base frame,
+        ``states`` (B, S) radians, ``executed`` (B, A) or None (as in ``step``). The timings are the batch's."""
         t = {}
         t0 = time.perf_counter()
+        if len(clouds) != self.batch or len(states) != self.batch:
+            raise PdxError(f"step_batch: {len(clouds)} clouds and {len(states)} states for {self.batch} episodes")
         if executed is not None:
             self._last_action = np.asarray(executed, dtype=np.float32)
         check = None
         if self.has_fdm and self._last_z_in is not None and self._last_action is not None:
             t1 = time.perf_counter()
-            if self.mode == DREAM:
-                check, self._predicted = self._fdm(
-                    torch.stack([self._last_z_obs, self._last_z_in]), self._last_action
-                ).unbind()
-            else:
-                check = self._predicted = self._fdm(self._last_z_obs[None], self._last_action)[0]
+            # the check from the last observation; the dreaming episodes also roll their z^in forward
+            rolled = np.flatnonzero(self._dreaming)
+            z = torch.cat([self._last_z_obs, self._last_z_in[rolled]])
+            pred = self._fdm(z, np.concatenate([self._last_action, self._last_action[rolled]]))
+            check, self._predicted = pred[: self.batch], pred[: self.batch].clone()
+            self._predicted[rolled] = pred[self.batch :]
             t["fdm"] = time.perf_counter() - t1
         t1 = time.perf_counter()
-        c = torch.as_tensor(np.asarray(cloud, dtype=np.float32), device=self.device)[None]
-        s = torch.as_tensor(np.asarray(state, dtype=np.float32), device=self.device)[None]
-        z_obs = self.policy.encode(c, s)[0]
+        c = torch.as_tensor(np.asarray(clouds, dtype=np.float32), device=self.device)
+        s = torch.as_tensor(np.asarray(states, dtype=np.float32), device=self.device)
+        z_obs = self.policy.encode(c, s)
         t["encoder"] = time.perf_counter() - t1
-        e_dyn = float("nan")
+        e_dyn = np.full(self.batch, np.nan)
         if check is not None:
-            e_dyn = float(torch.linalg.vector_norm(z_obs - check))
+            e_dyn = torch.linalg.vector_norm(z_obs - check, dim=-1).cpu().numpy().astype(np.float64)
             # an object that is not seen (NaN rows: the tracker lost it) is an occlusion whatever e_dyn says:
             # consecutive object-less latents agree with each other, so the check alone would end Dream mode
-            unseen = bool(torch.isnan(c).any())
-            self.mode = DREAM if (self.dream and (e_dyn > self.tau_dyn or unseen)) else NORMAL
-        z_in = self._predicted if self.mode == DREAM else z_obs
+            unseen = torch.isnan(c).flatten(1).any(dim=1).cpu().numpy()
+            self._dreaming = self.dream & ((e_dyn > self.tau_dyn) | unseen)
+        z_in = (
+            torch.where(torch.as_tensor(self._dreaming)[:, None], self._predicted, z_obs)
+            if check is not None
+            else z_obs
+        )
         if self.policy.variant.proximity:
             t1 = time.perf_counter()
             before = self._last_z_in if self._last_z_in is not None else z_in
             self._z_prox.append(self.policy.proximity_from_idm(z_in, before))
             t["idm"] = time.perf_counter() - t1
         self._z_in.append(z_in)
-        self._states.append(s[0])
-        geometry = self.policy.observation_geometry(c[0])
+        self._states.append(s)
+        geometry = self.policy.observation_geometry(c)
         if geometry is not None:
             self._geometry.append(geometry)
         n = self.runner.obs_horizon
         self._z_in, self._z_prox, self._states = self._z_in[-n:], self._z_prox[-n:], self._states[-n:]
         self._geometry = self._geometry[-n:]
-        plan = None
+        planned = None
         if not self._plan:
             t1 = time.perf_counter()
-            z_prox = (
-                self.policy.with_future_proximity(self._history(self._z_prox), z_in[None]) if self._z_prox else None
-            )
-            out = self.runner.act(
+            z_prox = self.policy.with_future_proximity(self._history(self._z_prox), z_in) if self._z_prox else None
+            outs = self.runner.act_batch(
                 self._history(self._z_in),
                 z_prox,
+                self._generators,
                 self.attention,
                 self._history(self._states),
                 self._history(self._geometry) if self._geometry else None,
             )
             t["policy"] = time.perf_counter() - t1
-            plan = out.actions
-            self._plan = list(out.actions)
-            self._att = (out.attention_obs, out.attention_prox)
-        p_int = gate = float("nan")
+            planned = np.stack([o.actions for o in outs])  # (B, T_a, A)
+            self._plan = list(planned.transpose(1, 0, 2))
+            self._att = [(o.attention_obs, o.attention_prox) for o in outs]
+        p_int = gate = np.full(self.batch, np.nan)
         if self.policy.variant.gate:
             t1 = time.perf_counter()
             p, g = self.policy.interaction_gate(z_in)
-            p_int, gate = float(p), float(g)
+            p_int, gate = p.reshape(self.batch).cpu().numpy(), g.reshape(self.batch).cpu().numpy()
             t["phase"] = time.perf_counter() - t1
         action = self._plan.pop(0)
         self._last_action, self._last_z_in, self._last_z_obs = action, z_in, z_obs
         t["step"] = time.perf_counter() - t0
-        return ControllerStep(action, self.mode, e_dyn, p_int, gate, plan, *self._att, timings=t)
+        return [
+            ControllerStep(
+                action[b],
+                DREAM if self._dreaming[b] else NORMAL,
+                float(e_dyn[b]),
+                float(p_int[b]),
+                float(gate[b]),
+                None if planned is None else planned[b],
+                *self._att[b],
+                timings=t,
+            )
+            for b in range(self.batch)
+        ]

@@ -122,25 +122,47 @@ class PolicyRunner:
         geometry: torch.Tensor | None = None,
     ) -> PolicyOutput:
         """Actions from latent conditions (1, T_o, D) / (1, T_o, P), the states (1, T_o, S) and the cloud
-        geometry (1, T_o, G) (used by policies conditioned on them): the step Algorithm 1 takes."""
+        geometry (1, T_o, G) (used by policies conditioned on them): the step Algorithm 1 takes; the initial
+        noise is drawn from the runner's generator."""
+        return self.act_batch(z_obs, z_prox, [self.generator], attention, state, geometry)[0]
+
+    @torch.inference_mode()
+    def act_batch(
+        self,
+        z_obs: torch.Tensor,
+        z_prox: torch.Tensor | None,
+        generators: list[torch.Generator],
+        attention: bool = False,
+        state: torch.Tensor | None = None,
+        geometry: torch.Tensor | None = None,
+    ) -> list[PolicyOutput]:
+        """``act`` for B episodes at once (conditions (B, T_o, ...)), one denoising pass: episode b's initial
+        noise is drawn from ``generators[b]`` alone, so its actions are those of a batch-1 call with that
+        generator (up to floating-point summation order)."""
         c = self.policy.condition(z_obs, z_prox, state, geometry)
-        x, weights = self.policy.sample(c, self.generator, 1, want_weights=attention)
+        noise = torch.cat([self.policy.initial_noise(g) for g in generators])
+        x, weights = self.policy.sample(c, noise=noise, want_weights=attention)
         n = self.obs_horizon
-        share_obs = share_prox = None
-        if weights is not None:
-            mass = weights[0].sum(dim=0)  # (M,) summed over action steps
-            total = float(mass.sum())
-            share_obs = float(mass[:n].sum()) / total
-            share_prox = float(mass[n:].sum()) / total if mass.shape[0] > n else 0.0
-        seq = self.policy.to_robot(x)[0]
-        return PolicyOutput(
-            actions=self.policy.executed(x)[0].cpu().numpy(),
-            sequence=seq.cpu().numpy(),
-            p_int=c.p_int[0].cpu().numpy() if c.p_int is not None else None,
-            gate=c.gate[0].cpu().numpy() if c.gate is not None else None,
-            attention_obs=share_obs,
-            attention_prox=share_prox,
-        )
+        actions, seq = self.policy.executed(x).cpu().numpy(), self.policy.to_robot(x).cpu().numpy()
+        out = []
+        for b in range(len(generators)):
+            share_obs = share_prox = None
+            if weights is not None:
+                mass = weights[b].sum(dim=0)  # (M,) summed over action steps
+                total = float(mass.sum())
+                share_obs = float(mass[:n].sum()) / total
+                share_prox = float(mass[n:].sum()) / total if mass.shape[0] > n else 0.0
+            out.append(
+                PolicyOutput(
+                    actions=actions[b],
+                    sequence=seq[b],
+                    p_int=c.p_int[b].cpu().numpy() if c.p_int is not None else None,
+                    gate=c.gate[b].cpu().numpy() if c.gate is not None else None,
+                    attention_obs=share_obs,
+                    attention_prox=share_prox,
+                )
+            )
+        return out
 
     def predict_detailed(self, history: Mapping[str, np.ndarray], attention: bool = False) -> PolicyOutput:
         cloud, state = self._check(history)

@@ -377,14 +377,25 @@ class Stage2Policy(nn.Module):
             parts["p_int"] = c.p_int.mean()
         return diff + self.cfg.gate.weight * gate_loss, parts
 
+    def initial_noise(self, generator: torch.Generator | None = None, batch: int = 1) -> torch.Tensor:
+        """The DDIM start (B, T, A): standard normal noise drawn from ``generator``."""
+        shape = (batch, self.cfg.policy.horizon, self.action_dim)
+        return torch.randn(shape, generator=generator, device=self.gate_state.device)
+
     def sample(
-        self, c: Conditioning, generator: torch.Generator | None = None, batch: int = 1, want_weights: bool = False
+        self,
+        c: Conditioning,
+        generator: torch.Generator | None = None,
+        batch: int = 1,
+        want_weights: bool = False,
+        noise: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """DDIM: normalised action sequences (B, T, A) for a prepared condition; with ``want_weights``
-        the last denoising step's cross-attention weights (B, T, M) (transformer backbones)."""
-        p = self.cfg.policy
+        """DDIM: normalised action sequences (B, T, A) for a prepared condition, from ``noise`` (B, T, A) or
+        from noise drawn from ``generator``; with ``want_weights`` the last denoising step's cross-attention
+        weights (B, T, M) (transformer backbones). The steps are deterministic (DDIM with eta 0)."""
         device = self.gate_state.device
-        x = torch.randn((batch, p.horizon, self.action_dim), generator=generator, device=device)
+        x = self.initial_noise(generator, batch) if noise is None else noise
+        batch = len(x)
         weights = None
         for i, k in enumerate(self.noise.timesteps.tolist()):
             last = i == len(self.noise.timesteps) - 1
@@ -392,7 +403,7 @@ class Stage2Policy(nn.Module):
                 x, torch.full((batch,), k, device=device, dtype=torch.long), c.cond, want_weights and last
             )
             weights = w if w is not None else weights
-            x = self.noise.ddim_step(x, pred, i, p.prediction)
+            x = self.noise.ddim_step(x, pred, i, self.cfg.policy.prediction)
         return x, weights
 
     def to_robot(self, x: torch.Tensor) -> torch.Tensor:

@@ -30,6 +30,7 @@ from pipelines.errors import PdxError
 from pipelines.learning.config import flatten
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.model_io import dataset_names, load_weights
+from pipelines.learning.shared_pretraining import SharedVaePhase, vae_phase_key
 from pipelines.learning.stage1 import Stage1Config, Stage1Model, joint_step_loss, vae_step_loss
 from pipelines.learning.tracking import Tracker, Tracking
 from pipelines.learning.training import (
@@ -109,6 +110,22 @@ def train_stage1(
         epoch, step, metrics = state["epoch"], state["step"], state["metrics"]
         say(f"resumed from {ckpt} at epoch {epoch}")
 
+    # the VAE epochs of another training of the same inputs and VAE-phase config, when one kept them
+    vae_steps = vae_epochs * steps_per_epoch
+    shared = None
+    if not resume and dist_info.world == 1 and not (0 < cfg.optim.max_steps < vae_steps) and vae_epochs > 0:
+        key = vae_phase_key(art.meta.digest, flatten(cfg), vae_epochs, steps_per_epoch)
+        shared = SharedVaePhase(out.parent, key)
+        kept = shared.acquire(say)
+        if kept is not None:
+            model.load_state_dict(kept["model"])
+            vae_opt.load_state_dict(kept["vae_opt"])
+            vae_sched.load_state_dict(kept["vae_sched"])
+            generator.set_state(kept["generator"])
+            torch.set_rng_state(kept["torch_rng"])
+            epoch, step, metrics = kept["epoch"], kept["step"], list(kept["metrics"])
+            shared = None
+
     def save_checkpoint() -> None:
         if dist_info.main:
             state = {
@@ -168,11 +185,27 @@ def train_stage1(
             metrics.append(row)
             tracker.epoch(row, step)
             epoch += 1
+            if shared is not None and epoch == vae_epochs:
+                shared.save(
+                    {
+                        "model": model.state_dict(),
+                        "vae_opt": vae_opt.state_dict(),
+                        "vae_sched": vae_sched.state_dict(),
+                        "generator": generator.get_state(),
+                        "torch_rng": torch.get_rng_state(),
+                        "epoch": epoch,
+                        "step": step,
+                        "metrics": metrics,
+                    }
+                )
             if checkpoint_every and epoch % checkpoint_every == 0:
                 save_checkpoint()
     except KeyboardInterrupt:
         save_checkpoint()
         raise
+    finally:
+        if shared is not None:
+            shared.release()
     return finish_run(
         out,
         metrics,

@@ -1,0 +1,239 @@
+"""The benchmark loop's speed: a short stage-1 and stage-2 training and a closed-loop evaluation, end to end.
+
+    python benchmarks/loop_speed.py [--baseline DIR] [--repeat 3] [--episodes 20] [--steps 200] [--batch 10]
+
+Set-up (once, with this tree): 10 Relocate expert demonstrations, their dataset (the parameters of
+``benchmarks/sim/relocate.toml``), a tiny stage-1 model and a ProxiDex policy (state and geometry
+conditions, as the benchmark's row) trained briefly. Then, each ``--repeat`` times and alternating with the
+``--baseline`` tree (a checkout of older code, e.g. ``git worktree add /tmp/base COMMIT``) when given, three
+commands in child processes, start-up included:
+
+- ``pdx train stage1`` at the tiny preset for ``--steps`` optimiser steps: steps/s;
+- ``pdx train stage2`` (ProxiDex, tiny, the benchmark's conditions) for ``--steps`` steps: steps/s;
+- ``pdx eval sim`` of the policy on ``--episodes`` Relocate episodes (one seed, no occlusion rows, no
+  kept frames): episodes/s; this tree with ``--batch`` (a baseline without the option steps one episode at
+  a time).
+
+It prints the CPU model, each run's seconds, the medians and the ratios (this tree / baseline) and, for
+the evaluation, both trees' success rate (the same episodes: it should agree).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parents[1]
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def _pdx(tree: Path, args: list[str], cwd: Path) -> float:
+    """Wall seconds of ``pdx ARGS`` run from ``tree``'s sources (one torch thread per process, as the
+    benchmark files' trainings have at two jobs)."""
+    env = {**os.environ, "PYTHONPATH": str(tree), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
+    start = time.perf_counter()
+    done = subprocess.run([sys.executable, "-m", "pdx_cli", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - start
+    if done.returncode != 0:
+        raise SystemExit(f"pdx {' '.join(args)} failed (from {tree}):\n{done.stderr[-2000:]}")
+    return wall
+
+
+def _knows(tree: Path, command: list[str], option: str, cwd: Path) -> bool:
+    env = {**os.environ, "PYTHONPATH": str(tree)}
+    shown = subprocess.run(
+        [sys.executable, "-m", "pdx_cli", *command, "--help"], cwd=cwd, env=env, capture_output=True, text=True
+    )
+    return option in shown.stdout
+
+
+def set_up(d: Path, tree: Path) -> None:
+    """Demonstrations, dataset, stage-1 model and policy for the timed commands."""
+    _pdx(
+        tree,
+        ["sim", "record", "relocate", "-n", "10", "--val-fraction", "0.2", "--assets", "assets", "-o", "rel.zarr"],
+        d,
+    )
+    _pdx(
+        tree,
+        [
+            "build-dataset",
+            "rel.zarr",
+            "--object",
+            "Object=assets/Object.zarr",
+            "--object",
+            "target=assets/target.zarr",
+            "--goal",
+            "target",
+            "--hand",
+            "assets/hand.xml",
+            "--hand-root",
+            "palm",
+            "--tau",
+            "0.05",
+            "-o",
+            "ds.zarr",
+        ],
+        d,
+    )
+    _pdx(tree, ["train", "stage1", "ds.zarr", "--preset", "tiny", "--max-steps", "100", "-o", "s1.zarr"], d)
+    conditions = ["--set", "policy.state_condition=true", "--set", "policy.geometry_condition=true"]
+    _pdx(
+        tree,
+        [
+            "train",
+            "stage2",
+            "ds.zarr",
+            "--stage1",
+            "s1.zarr",
+            "--preset",
+            "tiny",
+            *conditions,
+            "--max-steps",
+            "200",
+            "-o",
+            "policy.zarr",
+        ],
+        d,
+    )
+
+
+def timed(d: Path, tree: Path, steps: int, episodes: int, batch: int | None, tag: str) -> dict[str, float]:
+    """One run of the three timed commands from ``tree``; outputs named by ``tag`` (replaced each run)."""
+    conditions = ["--set", "policy.state_condition=true", "--set", "policy.geometry_condition=true"]
+    s1 = _pdx(
+        tree,
+        [
+            "train",
+            "stage1",
+            "ds.zarr",
+            "--preset",
+            "tiny",
+            "--epochs",
+            "1000",
+            "--max-steps",
+            str(steps),
+            "-o",
+            f"t1-{tag}.zarr",
+            "--force",
+        ],
+        d,
+    )
+    s2 = _pdx(
+        tree,
+        [
+            "train",
+            "stage2",
+            "ds.zarr",
+            "--stage1",
+            "s1.zarr",
+            "--preset",
+            "tiny",
+            *conditions,
+            "--epochs",
+            "1000",
+            "--max-steps",
+            str(steps),
+            "-o",
+            f"t2-{tag}.zarr",
+            "--force",
+        ],
+        d,
+    )
+    extra = ["--batch", str(batch)] if batch is not None else []
+    ev = _pdx(
+        tree,
+        [
+            "eval",
+            "sim",
+            "policy.zarr",
+            "--task",
+            "relocate",
+            "--episodes",
+            str(episodes),
+            "--seeds",
+            "0",
+            "--occlusion-episodes",
+            "0",
+            "--frames",
+            "0",
+            *extra,
+            "-o",
+            f"e-{tag}.zarr",
+            "--force",
+        ],
+        d,
+    )
+    attrs = json.loads((d / f"e-{tag}.zarr" / "zarr.json").read_text())["attributes"]
+    return {
+        "stage1": steps / s1,
+        "stage2": steps / s2,
+        "eval": episodes / ev,
+        "success": attrs["success_mean"],
+        "s": (s1, s2, ev),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--baseline", type=Path, help="a checkout of older code to compare with, run alternately")
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--batch", type=int, default=10)
+    ap.add_argument("--work", type=Path, help="a folder for the data (default: a temporary one)")
+    args = ap.parse_args()
+    d = args.work or Path(tempfile.mkdtemp(prefix="pdx-loop-"))
+    d.mkdir(parents=True, exist_ok=True)
+    print(f"CPU: {_cpu_model()}, {os.cpu_count()} cores; data in {d}")
+    if not (d / "policy.zarr").exists():
+        set_up(d, HERE)
+    trees = {"this": HERE} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
+    batch = {name: args.batch if _knows(t, ["eval", "sim"], "--batch", d) else None for name, t in trees.items()}
+    runs: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
+    for r in range(args.repeat):
+        for name, tree in trees.items():
+            out = timed(d, tree, args.steps, args.episodes, batch[name], name)
+            runs[name].append(out)
+            s1, s2, ev = out["s"]
+            print(
+                f"run {r + 1} {name}: stage 1 {s1:.1f} s, stage 2 {s2:.1f} s, eval {ev:.1f} s "
+                f"(success {out['success']:.0%})",
+                flush=True,
+            )
+    med = {
+        name: {k: statistics.median(x[k] for x in rs) for k in ("stage1", "stage2", "eval")}
+        for name, rs in runs.items()
+    }
+    for name, m in med.items():
+        print(
+            f"{name} (batch {batch[name] or 1}): stage 1 {m['stage1']:.2f} steps/s, "
+            f"stage 2 {m['stage2']:.2f} steps/s, eval {m['eval']:.3f} episodes/s"
+        )
+    if "baseline" in med:
+        ratio = {k: med["this"][k] / med["baseline"][k] for k in ("stage1", "stage2", "eval")}
+        print(
+            f"this / baseline: stage 1 {ratio['stage1']:.2f}x, stage 2 {ratio['stage2']:.2f}x, "
+            f"eval {ratio['eval']:.2f}x"
+        )
+
+
+if __name__ == "__main__":
+    main()
