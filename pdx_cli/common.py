@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import logging
 import sys
 from collections.abc import Callable
 from typing import TypeVar
@@ -32,6 +33,9 @@ def guarded(fn: F) -> F:
             if DEBUG["on"]:
                 raise
             typer.echo(f"pdx: error: {exc}", err=True)
+            # zarr's reads still in flight when one chunk failed are abandoned; asyncio would report each
+            # of them on stderr as the interpreter ends, after the one line that says what is wrong
+            logging.getLogger("asyncio").setLevel(logging.CRITICAL)
             raise typer.Exit(2) from None
         except KeyboardInterrupt:
             typer.echo("pdx: interrupted (no artifact was written)", err=True)

@@ -836,11 +836,11 @@ class ArtifactWriter:
         """Create an empty array at ``name`` to be filled slab by slab (for outputs larger than memory).
 
         Compressed with Blosc's LZ4 after a bit shuffle: on build-dataset's clouds as small as zstd at
-        level 1 (ratio 2.41 vs 2.42) and 1.9x as fast to write, 3.3x to read (measured, docs/dataset.md)."""
+        level 1 (ratio 2.41 vs 2.42) and 1.9x as fast to write, 3.3x to read (measured, docs/dataset.md);
+        Zstandard level 1 in Zarr 2 outputs (:meth:`_codecs`)."""
         group, leaf = self._parent(name, np.dtype(dtype))
         codecs = self._codecs(
-            zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"),
-            numcodecs.Blosc(cname="lz4", clevel=5, shuffle=numcodecs.Blosc.BITSHUFFLE),
+            zarr.codecs.BloscCodec(cname="lz4", clevel=5, shuffle="bitshuffle"), numcodecs.Zstd(level=1)
         )
         arr = group.create_array(  # every chunk is written: zarr's test for all-fill chunks is a pass over the data
             leaf,
@@ -858,9 +858,11 @@ class ArtifactWriter:
 
     def _codecs(self, v3: Any, v2: Any) -> dict[str, Any]:
         """A compressor and a checksum of every chunk: Zarr 3's crc32c codec after the compressor (of the
-        stored bytes), or in Zarr 2 numcodecs' CRC32 filter (of the values, checked after decompression).
-        Without it some damage decodes silently: Blosc reads a truncated chunk stored uncompressed past its
-        end (found by tests/fuzz.py)."""
+        stored bytes, checked before they are decompressed), or in Zarr 2 numcodecs' CRC32 filter (of the
+        values, checked after decompression: Zarr 2 has no place after the compressor). Without it some
+        damage decodes silently: Blosc reads a truncated chunk it stored uncompressed past its end (found by
+        tests/fuzz.py; it can also crash), which is why Zarr 2 outputs are Zstandard, never Blosc: Zstandard
+        checks a frame's length itself."""
         if self._zarr_format == 3:
             return {"compressors": [v3, zarr.codecs.Crc32cCodec()]}
         return {"compressors": v2, "filters": [numcodecs.CRC32()]}

@@ -44,10 +44,10 @@ def visualise(dataset: Path, episode: int, frame: int | None, out: Path) -> list
         frame = int(np.argmax(np.where(valid, np.nan_to_num(prox[:, palm], nan=0.0).mean(axis=1), -1.0)))
     if not 0 <= frame < b - a:
         raise PdxError(f"--frame {frame}: episode {episode} has frames 0..{b - a - 1}")
-    out.mkdir(parents=True, exist_ok=True)
     cloud = art.array("data/point_cloud")[a + frame].astype(np.float64)
     eta = art.array("data/hand_eta")[a + frame].astype(np.float64)
     part = art.array("meta/point_part")[...]
+    out.mkdir(parents=True, exist_ok=True)  # once everything is read: a damaged dataset leaves no folder
     hand = part >= 0
     colours = np.tile(C_OBJECT, (len(cloud), 1))
     colours[hand] = proximity_colours(eta)

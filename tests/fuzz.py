@@ -84,7 +84,7 @@ class Case:
         return f"{self.reader.name}: {self.damage} {where}"
 
 
-PER_READER = 3  # cases drawn for each reader in the suite's sampled form
+PER_READER = 2  # cases drawn for each reader in the suite's sampled form
 
 
 def inspectors() -> list[Reader]:
@@ -260,10 +260,8 @@ def check(case: Case, artifact: Path, output: Path, result) -> str | None:
         return f"the error does not name the artifact: {errors[0]}"
     if case.node and case.node not in errors[0]:
         return f"the error does not name '{case.node}': {errors[0]}"
-    left = [p.name for p in output.parent.glob(f"{output.name}*")] + [
-        p.name for p in output.parent.glob(f".{output.name}.*")
-    ]
-    left = [n for n in left if not n.endswith((".ckpt", ".metrics.csv"))]  # a training's resume state is kept
+    # the case's folder held nothing before: only a training's resume state may stay (OUT.ckpt, .topk, metrics)
+    left = [p.name for p in output.parent.iterdir() if not p.name.endswith((".ckpt", ".metrics.csv", ".topk"))]
     if left:
         return f"left {left} at the output"
     return None

@@ -31,7 +31,7 @@ def readers(kind: str, chain: Path) -> list[Reader]:
             ),
             Reader(
                 "stream",
-                lambda a, o: ["stream", "--hand", str(HAND), "--object", f"object={a}", *stream, f"ipc://{o}.ipc"],
+                lambda a, o: ["stream", "--hand", str(HAND), "--object", f"object={a}", *stream, f"ipc://@{o}"],
             ),
         ],
         "episodes": [
@@ -56,7 +56,7 @@ def readers(kind: str, chain: Path) -> list[Reader]:
             Reader("export-dp3", lambda a, o: ["export", str(a), "--format", "dp3", "-o", str(o)]),
             Reader("export-lerobot", lambda a, o: ["export", str(a), "--format", "lerobot", "-o", str(o)]),
             Reader("viz", lambda a, o: ["viz", str(a), "--episode", "0", "--out", str(o)]),
-            Reader("stream", lambda a, o: ["stream", "--dataset", str(a), *stream, f"ipc://{o}.ipc"]),
+            Reader("stream", lambda a, o: ["stream", "--dataset", str(a), *stream, f"ipc://@{o}"]),
             *rerun_viz(),
         ],
         "stage1-model": [

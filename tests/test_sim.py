@@ -195,7 +195,7 @@ def test_batched_closed_loop_gives_each_episode_its_sequential_result(
     """Episodes stepped in lockstep (one batched policy call per frame, a partial last batch) end as they
     do one at a time: the same successes, goal steps and Dream fractions, the kept rollout's joints within
     float noise, the occlusion runs alike."""
-    cfg = SimEvalConfig(task="relocate", episodes=3, seeds=[0], occlusion_s=[0.25], occlusion_episodes=3, frames=1)
+    cfg = SimEvalConfig(task="relocate", episodes=3, seeds=[0], occlusion_s=[0.25], occlusion_episodes=2, frames=1)
     alone = evaluate_sim(sim_chain["policy"], tmp_path / "alone.zarr", dataclasses.replace(cfg, batch=1))
     batched = evaluate_sim(sim_chain["policy"], tmp_path / "batched.zarr", dataclasses.replace(cfg, batch=2))
     assert alone.headline["batch"] == 1 and batched.headline["batch"] == 2

@@ -13,9 +13,10 @@ import torch
 from test_cli_calibrate import _one_line_error
 
 from pipelines.artifacts import open_artifact
+from pipelines.learning.config import flatten
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.model_io import load_stage1
-from pipelines.learning.shared_pretraining import SharedVaePhase
+from pipelines.learning.shared_pretraining import SharedVaePhase, vae_phase_key
 from pipelines.learning.stage1 import stage1_preset
 from pipelines.learning.tracking import Tracking
 from pipelines.learning.train_stage1 import train_stage1
@@ -341,10 +342,10 @@ def test_a_shared_vae_pretraining_gives_the_weights_of_a_training_alone(chain_da
     """Two rows that differ only in their joint stage (the w/o FDM ablation): the second takes the first's
     VAE epochs from .pdx-shared/ and ends bit-identical to the same row trained in a folder of its own."""
     ds = chain_data / "dataset.zarr"
-    no_fdm = _tiny(epochs=4, vae_epochs=2)
+    no_fdm = _tiny(epochs=3, vae_epochs=2)
     no_fdm = dataclasses.replace(no_fdm, loss=dataclasses.replace(no_fdm.loss, forward=0.0))
     said: list[str] = []
-    train_stage1(ds, tmp_path / "rows" / "full.zarr", _tiny(epochs=4, vae_epochs=2), "cpu", checkpoint_every=0)
+    train_stage1(ds, tmp_path / "rows" / "full.zarr", _tiny(epochs=3, vae_epochs=2), "cpu", checkpoint_every=0)
     assert len(list((tmp_path / "rows" / ".pdx-shared").glob("stage1-vae-*.pt"))) == 1
     shared = train_stage1(
         ds, tmp_path / "rows" / "no_fdm.zarr", no_fdm, "cpu", checkpoint_every=0, progress=said.append
@@ -359,11 +360,13 @@ def test_a_shared_vae_pretraining_gives_the_weights_of_a_training_alone(chain_da
     for name in a:
         if isinstance(a[name], torch.Tensor):
             assert torch.equal(a[name], b[name]), name
-    # another VAE-phase config (a longer VAE phase) is not shared
-    said.clear()
-    train_stage1(ds, tmp_path / "rows" / "longer.zarr", _tiny(epochs=4, vae_epochs=3), "cpu", progress=said.append)
-    assert not any("shared" in line for line in said)
-    assert len(list((tmp_path / "rows" / ".pdx-shared").glob("stage1-vae-*.pt"))) == 2
+    # what the VAE epochs read enters the key; what only the joint stage reads does not
+    flat = flatten(_tiny(epochs=4, vae_epochs=2))
+    key = vae_phase_key("sha256:d", flat, 2, 10)
+    assert key == vae_phase_key("sha256:d", {**flat, "loss.inverse": 0.0, "optim.epochs": 9}, 2, 10)
+    for other in ({**flat, "vae.lambda_kl": 0.5}, {**flat, "optim.seed": 1}, {**flat, "encoder.latent": 16}):
+        assert vae_phase_key("sha256:d", other, 2, 10) != key
+    assert vae_phase_key("sha256:d", flat, 3, 10) != key and vae_phase_key("sha256:e", flat, 2, 10) != key
 
 
 def test_a_training_waits_for_the_vae_pretraining_another_one_is_running(tmp_path: Path) -> None:

@@ -169,7 +169,7 @@ def sim_rollouts(
     render_every: list[int] | None = None,
 ) -> list[SimEpisode]:
     """Closed-loop episodes from ``robots[b].reset(seeds[b])``, stepped in lockstep: each frame, every
-    environment's cloud is rebuilt by its own featuriser call, and one batched controller step plans for all
+    environment's cloud is rebuilt (one featuriser call for all), and one batched controller step plans for all
     (:meth:`DreamController.step_batch`); each episode keeps its own sampling noise (that of
     ``reset(episode=seed)``), so it gets the actions it would get alone. With ``occlusion_frames`` an
     episode's object points freeze for that many frames from its contact onset; ``render_every[b]``: every
@@ -185,21 +185,22 @@ def sim_rollouts(
     onset: list[int | None] = [None] * B
     frozen: list[np.ndarray | None] = [None] * B
     images: list[list[np.ndarray]] = [[] for _ in range(B)]
-    visible = np.ones((1, n_obj), bool)
+    visible = np.ones((B, n_obj), bool)
     for t in range(T):
-        clouds = []
-        for b, o in enumerate(obs):
-            block = compute_frames(scene, o.joint_pos[None], o.object_pose[None], visible)
-            cloud = block.point_cloud[0]
-            if onset[b] is None and phase_label(block.prox, scene.regions.palm, scene.regions.sizes, tau_palm)[0]:
+        states, at = np.stack([o.joint_pos for o in obs]), np.stack([o.object_pose for o in obs])
+        # the B environments' frames in one featuriser call: the same values as one call each (its per-frame
+        # results do not depend on the other frames of a block; measured equal), 3-4x faster at B = 10
+        block = compute_frames(scene, states, at, visible)
+        contact = phase_label(block.prox, scene.regions.palm, scene.regions.sizes, tau_palm)
+        clouds = block.point_cloud
+        for b in range(B):
+            if onset[b] is None and contact[b]:
                 onset[b] = t
-                frozen[b] = cloud[n_hand:].copy() if occlusion_frames else None
+                frozen[b] = clouds[b, n_hand:].copy() if occlusion_frames else None
             if frozen[b] is not None and t < onset[b] + occlusion_frames:
-                cloud[n_hand:] = frozen[b]
-            clouds.append(cloud)
-        states = np.stack([o.joint_pos for o in obs])
-        steps = controller.step_batch(np.stack(clouds), states)
-        q[:, t], poses[:, t] = states, np.stack([o.object_pose for o in obs])
+                clouds[b, n_hand:] = frozen[b]
+        steps = controller.step_batch(clouds, states)
+        q[:, t], poses[:, t] = states, at
         a.append(np.stack([st.action for st in steps]))
         for b, (robot, st) in enumerate(zip(robots, steps, strict=True)):
             ok[b, t] = robot.step(st.action)

@@ -562,6 +562,11 @@ def evaluate_offline(
         "runtime_ms": {k: v * 1e3 for k, v in med.items()},
     }
     headline = _finite_or_none(headline)
+    figures = None
+    if report is not None:  # the report's dataset pictures first: a dataset that fails to read writes nothing
+        from pipelines.evaluation.report import dataset_figures
+
+        figures = dataset_figures(dataset_path, int(next(iter(data))), report)
     with ArtifactWriter(plan) as w:
         w.array("frames/e_dyn", all_e.astype(np.float32))
         w.array("frames/mode", all_dream.astype(np.int8))
@@ -589,5 +594,5 @@ def evaluate_offline(
     if report is not None:
         from pipelines.evaluation.report import write_evaluation_report
 
-        write_evaluation_report(out, dataset_path, report)
+        write_evaluation_report(out, dataset_path, report, figures)
     return EvalOutcome(out, False, headline)

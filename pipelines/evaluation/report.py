@@ -32,8 +32,18 @@ def _shade(ax, t: np.ndarray, flags: np.ndarray, colour: str, label: str) -> Non
         first = False
 
 
-def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> list[Path]:
-    """Write report.md and the figures into ``folder``; returns the files written."""
+def dataset_figures(dataset: Path, episode: int, folder: Path) -> list[Path]:
+    """The report's pictures of the dataset (a frame's cloud, the episode's proximity), into ``folder``
+    (made once the dataset is read)."""
+    return [f for f in visualise(dataset, episode, None, folder) if f.suffix == ".png"]
+
+
+def write_evaluation_report(
+    evaluation: Path, dataset: Path, folder: Path, figures: list[Path] | None = None
+) -> list[Path]:
+    """Write report.md and the figures into ``folder``; returns the files written. ``figures``: the
+    dataset's, drawn already (:func:`dataset_figures`, before the evaluation was written, so that a dataset
+    that fails to read fails the evaluation, not its report)."""
     art = open_artifact(evaluation, EVALUATION)
     a = art.attrs
     folder.mkdir(parents=True, exist_ok=True)
@@ -108,7 +118,7 @@ def write_evaluation_report(evaluation: Path, dataset: Path, folder: Path) -> li
     files.append(replace_atomic(folder / "e_dyn.png", edyn_png))
     files.append(replace_atomic(folder / "occlusion.png", occlusion_png))
     files.append(replace_atomic(folder / "p_int_attention.png", pint_png))
-    files += [f for f in visualise(dataset, first_ep, None, folder) if f.suffix == ".png"]
+    files += figures if figures is not None else dataset_figures(dataset, first_ep, folder)
 
     rt = a.get("runtime_ms") or {}
     lines = [

@@ -72,8 +72,13 @@ class SharedVaePhase:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            if os.pread(fd, 32, 0).decode(errors="replace").strip() == str(os.getpid()):
+                os.close(fd)  # this process holds it (a training of it that failed early): no one to wait for
+                return None
             say(f"waiting for another training's VAE pre-training of the same inputs ({self.path.name})")
             fcntl.flock(fd, fcntl.LOCK_EX)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, str(os.getpid()).encode(), 0)
         if self.path.is_file():
             state = torch.load(self.path, weights_only=False)
             os.close(fd)

@@ -110,22 +110,6 @@ def train_stage1(
         epoch, step, metrics = state["epoch"], state["step"], state["metrics"]
         say(f"resumed from {ckpt} at epoch {epoch}")
 
-    # the VAE epochs of another training of the same inputs and VAE-phase config, when one kept them
-    vae_steps = vae_epochs * steps_per_epoch
-    shared = None
-    if not resume and dist_info.world == 1 and not (0 < cfg.optim.max_steps < vae_steps) and vae_epochs > 0:
-        key = vae_phase_key(art.meta.digest, flatten(cfg), vae_epochs, steps_per_epoch)
-        shared = SharedVaePhase(out.parent, key)
-        kept = shared.acquire(say)
-        if kept is not None:
-            model.load_state_dict(kept["model"])
-            vae_opt.load_state_dict(kept["vae_opt"])
-            vae_sched.load_state_dict(kept["vae_sched"])
-            generator.set_state(kept["generator"])
-            torch.set_rng_state(kept["torch_rng"])
-            epoch, step, metrics = kept["epoch"], kept["step"], list(kept["metrics"])
-            shared = None
-
     def save_checkpoint() -> None:
         if dist_info.main:
             state = {
@@ -145,7 +129,22 @@ def train_stage1(
     tracker = Tracker(tracking, out.name, flatten(cfg), dist_info.main)
     started, seen = time.perf_counter(), 0
     out.parent.mkdir(parents=True, exist_ok=True)
+    # the VAE epochs of another training of the same inputs and VAE-phase config, when one kept them
+    vae_steps = vae_epochs * steps_per_epoch
+    shared = None
     try:
+        if not resume and dist_info.world == 1 and not (0 < cfg.optim.max_steps < vae_steps) and vae_epochs > 0:
+            key = vae_phase_key(art.meta.digest, flatten(cfg), vae_epochs, steps_per_epoch)
+            shared = SharedVaePhase(out.parent, key)
+            kept = shared.acquire(say)
+            if kept is not None:
+                model.load_state_dict(kept["model"])
+                vae_opt.load_state_dict(kept["vae_opt"])
+                vae_sched.load_state_dict(kept["vae_sched"])
+                generator.set_state(kept["generator"])
+                torch.set_rng_state(kept["torch_rng"])
+                epoch, step, metrics = kept["epoch"], kept["step"], list(kept["metrics"])
+                shared = None
         while epoch < cfg.optim.epochs and not (cfg.optim.max_steps and step >= cfg.optim.max_steps):
             in_vae = epoch < vae_epochs
             model.train()
