@@ -34,6 +34,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_model
 
 from pipelines.dataset.interaction import Scene, build_scene, compute_frames, hand_points_base, one_blas_thread
 from pipelines.geometry.hand_model import UrdfHand, sample_links
@@ -55,16 +56,6 @@ out = run_build_dataset(BuildRequest(episodes=d / "episodes.zarr", objects=((Non
                                      workers=workers), d / f"dataset_{points}_{workers}.zarr")
 print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024, out.frames / (time.perf_counter() - t0))
 """
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def write_hand(folder: Path) -> Path:
@@ -260,7 +251,7 @@ def main() -> None:
     parser.add_argument("--object-points", type=int, default=1024)
     parser.add_argument("--memory", action="store_true")
     args = parser.parse_args()
-    print(f"cpu: {_cpu_model()}, {os.cpu_count()} cores; python {platform.python_version()}")
+    print(f"cpu: {cpu_model()}, {os.cpu_count()} cores; python {platform.python_version()}")
     with tempfile.TemporaryDirectory() as tmp:
         end_to_end(args, Path(tmp) / "dexterous")
         urdf = write_hand(Path(tmp))

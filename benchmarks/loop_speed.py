@@ -23,7 +23,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -31,17 +30,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from machine import cpu_model
+
 HERE = Path(__file__).resolve().parents[1]
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def _pdx(tree: Path, args: list[str], cwd: Path) -> float:
@@ -93,95 +84,32 @@ def set_up(d: Path, tree: Path) -> None:
         ],
         d,
     )
-    _pdx(tree, ["train", "stage1", "ds.zarr", "--preset", "tiny", "--max-steps", "100", "-o", "s1.zarr"], d)
+    _pdx(tree, _stage1("s1.zarr", 100), d)
+    _pdx(tree, _stage2("policy.zarr", 200), d)
+
+
+def _stage1(out: str, steps: int) -> list[str]:
+    """``pdx train stage1`` at the tiny preset for ``steps`` optimiser steps."""
+    return ["train", "stage1", "ds.zarr", "--preset", "tiny", "--epochs", "1000", "--max-steps", str(steps), "-o", out]
+
+
+def _stage2(out: str, steps: int) -> list[str]:
+    """``pdx train stage2`` of the benchmark's ProxiDex row (tiny, state and geometry conditions)."""
     conditions = ["--set", "policy.state_condition=true", "--set", "policy.geometry_condition=true"]
-    _pdx(
-        tree,
-        [
-            "train",
-            "stage2",
-            "ds.zarr",
-            "--stage1",
-            "s1.zarr",
-            "--preset",
-            "tiny",
-            *conditions,
-            "--max-steps",
-            "200",
-            "-o",
-            "policy.zarr",
-        ],
-        d,
-    )
+    train = ["train", "stage2", "ds.zarr", "--stage1", "s1.zarr", "--preset", "tiny", *conditions, "--epochs", "1000"]
+    return [*train, "--max-steps", str(steps), "-o", out]
 
 
 def timed(d: Path, tree: Path, steps: int, episodes: int, batch: int | None, tag: str) -> dict[str, float]:
-    """One run of the three timed commands from ``tree``; outputs named by ``tag`` (replaced each run)."""
-    conditions = ["--set", "policy.state_condition=true", "--set", "policy.geometry_condition=true"]
-    s1 = _pdx(
-        tree,
-        [
-            "train",
-            "stage1",
-            "ds.zarr",
-            "--preset",
-            "tiny",
-            "--epochs",
-            "1000",
-            "--max-steps",
-            str(steps),
-            "-o",
-            f"t1-{tag}.zarr",
-            "--force",
-        ],
-        d,
-    )
-    s2 = _pdx(
-        tree,
-        [
-            "train",
-            "stage2",
-            "ds.zarr",
-            "--stage1",
-            "s1.zarr",
-            "--preset",
-            "tiny",
-            *conditions,
-            "--epochs",
-            "1000",
-            "--max-steps",
-            str(steps),
-            "-o",
-            f"t2-{tag}.zarr",
-            "--force",
-        ],
-        d,
-    )
+    """One run of the three timed commands from ``tree``, into the fresh folder ``tag`` (a folder of its own
+    for each run: no stage-1 training finds a VAE pre-training of another run's to share)."""
+    (d / tag).mkdir()
+    s1 = _pdx(tree, _stage1(f"{tag}/t1.zarr", steps), d)
+    s2 = _pdx(tree, _stage2(f"{tag}/t2.zarr", steps), d)
     extra = ["--batch", str(batch)] if batch is not None else []
-    ev = _pdx(
-        tree,
-        [
-            "eval",
-            "sim",
-            "policy.zarr",
-            "--task",
-            "relocate",
-            "--episodes",
-            str(episodes),
-            "--seeds",
-            "0",
-            "--occlusion-episodes",
-            "0",
-            "--frames",
-            "0",
-            *extra,
-            "-o",
-            f"e-{tag}.zarr",
-            "--force",
-        ],
-        d,
-    )
-    attrs = json.loads((d / f"e-{tag}.zarr" / "zarr.json").read_text())["attributes"]
+    evaluation = ["eval", "sim", "policy.zarr", "--task", "relocate", "--episodes", str(episodes), "--seeds", "0"]
+    ev = _pdx(tree, [*evaluation, "--occlusion-episodes", "0", "--frames", "0", *extra, "-o", f"{tag}/e.zarr"], d)
+    attrs = json.loads((d / tag / "e.zarr" / "zarr.json").read_text())["attributes"]
     return {
         "stage1": steps / s1,
         "stage2": steps / s2,
@@ -202,7 +130,7 @@ def main() -> None:
     args = ap.parse_args()
     d = args.work or Path(tempfile.mkdtemp(prefix="pdx-loop-"))
     d.mkdir(parents=True, exist_ok=True)
-    print(f"CPU: {_cpu_model()}, {os.cpu_count()} cores; data in {d}")
+    print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; data in {d}")
     if not (d / "policy.zarr").exists():
         set_up(d, HERE)
     trees = {"this": HERE} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
@@ -210,7 +138,7 @@ def main() -> None:
     runs: dict[str, list[dict[str, float]]] = {name: [] for name in trees}
     for r in range(args.repeat):
         for name, tree in trees.items():
-            out = timed(d, tree, args.steps, args.episodes, batch[name], name)
+            out = timed(d, tree, args.steps, args.episodes, batch[name], f"run{r}-{name}-{time.time_ns()}")
             runs[name].append(out)
             s1, s2, ev = out["s"]
             print(

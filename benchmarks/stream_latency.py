@@ -29,6 +29,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from machine import cpu_model
 
 from pipelines.ingest.extrinsics import load_extrinsics
 from pipelines.stream.headless import HeadlessBrowser, find_chromium
@@ -134,9 +135,7 @@ def main() -> None:
     parser.add_argument("--points", type=int, default=1024, help="hand and object points")
     parser.add_argument("--no-browser", action="store_true", help="leave out runs 3 and 4")
     args = parser.parse_args()
-    lines = Path("/proc/cpuinfo").read_text().splitlines()
-    cpu = next((ln.split(":", 1)[1].strip() for ln in lines if ln.startswith("model name")), "?")
-    print(f"machine: {cpu}")
+    print(f"machine: {cpu_model()}")
     with tempfile.TemporaryDirectory() as tmp:
         dataset, rec = prepare(Path(tmp), args.points, args.seconds, args.speed)
         runs = [("as fast as it goes, no viewer", 0.0, False, False)]

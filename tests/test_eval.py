@@ -126,7 +126,7 @@ def test_controller_switches_exactly_at_tau_and_dreams_with_fdm_latents(policy, 
     s = ctrl.step(clouds[5], states[5], executed=actions[0])
     assert s.mode == DREAM
     with torch.inference_mode():
-        expected_z = ctrl._fdm(z_before[None], actions[0])[0]
+        expected_z = ctrl._fdm(z_before, actions[0][None])  # (1, D): the controller holds one episode
     assert torch.allclose(ctrl._last_z_in, expected_z, atol=1e-6)  # z^in is the FDM latent, not E(P)
 
 

@@ -177,7 +177,6 @@ def train_stage2(
     state = load_checkpoint(ckpt, flatten(cfg), {"variant": cfg.policy.variant}) if resume else None
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
-    stage1 = load_stage1(stage1_path, str(device)) if s1_art is not None else None  # its damage: before any work
     p = cfg.policy
     train = PolicyWindows(
         art,
@@ -196,6 +195,8 @@ def train_stage2(
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
     normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=point_part)
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
+    # after the seed: building the stage-1 modules draws from torch's generator before the policy's own init
+    stage1 = load_stage1(stage1_path, str(device)) if s1_art is not None else None
     policy = Stage2Policy(cfg, action_dim, normalizer, stage1, point_part, state_dim).to(device)
     moved = train.actions[np.unique(train.windows.frames)]
     policy.action_fixed.copy_(torch.as_tensor(np.ptp(moved, axis=0) <= 1e-9))
