@@ -346,7 +346,7 @@ def written_layout(root: zarr.Group) -> dict[str, Any]:
     """What a writer leaves in an artifact, recorded in its metadata as ``layout``: every group, every array
     with its dtype, shape and chunks, and whether every chunk of the array was written (then a chunk missing
     from the store is damage, not an all-fill chunk left out; an array created and never filled, such as the
-    DP3 export's image placeholder, has none). A reader compares the Zarr metadata it finds with this before
+    DP3 export's all-zero image array, has none). A reader compares the Zarr metadata it finds with this before
     it reads a value (:func:`open_artifact`)."""
     groups, arrays = [], {}
     for name, member in sorted(root.members(max_depth=None), key=lambda m: m[0]):
