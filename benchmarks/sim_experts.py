@@ -1,7 +1,8 @@
 """Success rate and speed of the scripted experts (docs/sim.md): each task's expert from ``env.reset(seed)``
-for seeds 0..N-1, scored by both success rules.
+for seeds S..S+N-1 (S = ``--first-seed``, 0 by default; seeds an expert was not tuned on are fresh), scored
+by both success rules.
 
-    python benchmarks/sim_experts.py [--episodes 100] [--tasks relocate] [--noise 0 0.01 0.02]
+    python benchmarks/sim_experts.py [--episodes 100] [--first-seed 100] [--tasks relocate] [--noise 0 0.01 0.02]
 
 Prints one line per task and noise level: success under the ``steps`` rule (goal achieved on more
 than 25 steps, mj_envs / VRL3) and the ``end`` rule (achieved after the last step, DP3), mean goal
@@ -28,20 +29,25 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=100)
     ap.add_argument("--tasks", nargs="+", default=sorted(EXPERTS))
     ap.add_argument("--noise", nargs="+", type=float, default=[0.0])
+    ap.add_argument("--first-seed", type=int, default=0)
     args = ap.parse_args()
     for task in args.tasks:
         spec = task_spec(task)
         robot, expert = SimRobot(spec), EXPERTS[task]()
         for noise in args.noise:
             start = time.perf_counter()
-            runs = [expert_rollout(robot, expert, seed, noise) for seed in range(args.episodes)]
+            runs = [
+                expert_rollout(robot, expert, seed, noise)
+                for seed in range(args.first_seed, args.first_seed + args.episodes)
+            ]
             seconds = (time.perf_counter() - start) / args.episodes
             steps = np.mean([r.success("steps", spec) for r in runs])
             end = np.mean([r.success("end", spec) for r in runs])
             goal = np.mean([r.achieved.sum() for r in runs])
             print(
                 f"{task}, noise {noise:g} rad: success {steps:.0%} (steps rule) / {end:.0%} (end rule) over "
-                f"{args.episodes} episodes, {goal:.0f} goal steps of {spec.episode_steps} on average, "
+                f"{args.episodes} episodes from seed {args.first_seed}, {goal:.0f} goal steps of "
+                f"{spec.episode_steps} on average, "
                 f"{seconds:.2f} s per episode"
             )
         robot.close()

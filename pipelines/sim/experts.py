@@ -164,4 +164,71 @@ class DoorExpert:
         return q
 
 
-EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert}
+class HammerExpert:
+    """Hammer: lower the palm onto the handle (the hammer lies under it), close a power grasp, lift and
+    turn the held hammer until its striking face is 4 cm in front of the nail head, then swing the
+    forearm's yaw (``ARRy``) to its limit and back, every 14 steps, until the episode ends.
+
+    Only two arm joints exist (``ARRx`` pitches the forearm, ``ARRy`` yaws it); the nail sits near the
+    edge of what the held hammer can reach, so the aim solves position IK of the hammer's face
+    (its ``tool`` site, held where the palm's frame last saw it) over both arm joints and both wrist
+    joints. The grip is re-measured every 5 steps while the hand lifts, so a hammer that droops in
+    the hand is still aimed at the nail. The swing is a fixed joint motion, not IK: the strike must
+    pass through the nail, which no reachable target does."""
+
+    REACH_STEPS, GRIP_STEPS, AIM_STEPS, SWING_PERIOD = 25, 50, 90, 14  # phase ends / period, control steps
+    GRIP_PITCH = 0.34  # rad of ARRx while gripping: past the joint's 0.25 limit, so the servo presses the palm down
+    GRIP_FLEX = 0.4  # rad of wrist flexion (WRJ0) while gripping
+    CLOSE, THUMB_ROTATION, THUMB_FLEX = 1.0, 0.3, 0.8  # the grip: closure, THJ4 and THJ3 (rad)
+    STANDOFF_M = 0.04  # the face's aim point, metres out from the nail head along the nail
+    REGRIP_EVERY = 5  # control steps between re-measurements of the grip while aiming
+    AIM_JOINTS = ("ARRx", "ARRy", "WRJ1", "WRJ0")
+
+    def reset(self, robot: SimRobot) -> None:
+        mj, m, d = robot.mujoco, robot.model, robot.data
+        self.tool = robot.site_id("tool")
+        self.palm = int(mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, "palm"))
+        nail = int(mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, "nail"))
+        head = d.site_xpos[robot.site_id("S_target")]
+        self.aim = head + self.STANDOFF_M * d.xmat[nail].reshape(3, 3)[:, 2]  # the nail's axis points out
+        self.index = [robot.joint_names.index(j) for j in self.AIM_JOINTS]
+        self.yaw = robot.joint_names.index("ARRy")
+        self.yaw_limit = float(robot.lo[self.yaw])
+        self.grip = np.zeros(len(self.AIM_JOINTS))
+        self.grip[[0, 3]] = self.GRIP_PITCH, self.GRIP_FLEX
+        self.aimed = self.grip.copy()
+        self.t = 0
+
+    def _held_face(self, robot: SimRobot) -> np.ndarray:
+        """Where the hammer's face is in the palm's frame now (3,), metres."""
+        d = robot.data
+        return d.xmat[self.palm].reshape(3, 3).T @ (d.site_xpos[self.tool] - d.xpos[self.palm])
+
+    def act(self, robot: SimRobot) -> np.ndarray:
+        t = self.t
+        arm, close = self.grip.copy(), self.CLOSE
+        if t < self.REACH_STEPS:
+            arm[0] *= smoothstep(t / self.REACH_STEPS)
+            close = 0.0
+        elif t < self.GRIP_STEPS:
+            close *= (t - self.REACH_STEPS) / (self.GRIP_STEPS - self.REACH_STEPS)
+        elif t < self.AIM_STEPS:
+            if (t - self.GRIP_STEPS) % self.REGRIP_EVERY == 0:
+                face = self._held_face(robot)
+                self.aimed = robot.reach_point(self.palm, face, self.aim, self.AIM_JOINTS, start=self.grip)
+            arm += (self.aimed - self.grip) * smoothstep((t - self.GRIP_STEPS) / (self.AIM_STEPS - self.GRIP_STEPS))
+        else:
+            k, half = (t - self.AIM_STEPS) % self.SWING_PERIOD, self.SWING_PERIOD // 2
+            s = smoothstep(k / half) if k < half else 1.0 - smoothstep((k - half) / half)
+            arm = self.aimed.copy()
+            arm[1] += s * (self.yaw_limit - self.aimed[1])
+        self.t += 1
+        q = np.zeros(len(robot.joint_names))
+        q[self.index] = arm
+        for name, value in hand_targets(robot.joint_names, close, self.THUMB_ROTATION).items():
+            q[robot.joint_names.index(name)] = value
+        q[robot.joint_names.index("THJ3")] = self.THUMB_FLEX * close / self.CLOSE
+        return q
+
+
+EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert, "hammer": HammerExpert}

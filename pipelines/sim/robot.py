@@ -131,13 +131,31 @@ class SimRobot:
     def reach(self, site: int, target: np.ndarray, joints: tuple[str, ...] | None = None) -> np.ndarray:
         """Joint targets that bring ``site`` to ``target`` (3,) metres (position IK): one per arm joint
         (n_arm,), or one per name in ``joints`` (the others stay where they are)."""
+        m = self.model
+        return self.reach_point(int(m.site_bodyid[site]), m.site_pos[site], target, joints)
+
+    def reach_point(
+        self,
+        body: int,
+        point: np.ndarray,
+        target: np.ndarray,
+        joints: tuple[str, ...] | None = None,
+        start: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Joint targets that bring ``point`` (3,) metres in ``body``'s frame to ``target`` (3,) metres,
+        world frame: one per arm joint (n_arm,), or one per name in ``joints``; the search starts from
+        ``start`` (one value per joint) or from where the joints are now."""
         idx = self.arm if joints is None else np.array([self.joint_names.index(j) for j in joints])
+        qpos = self.data.qpos.copy()
+        if start is not None:
+            qpos[self.qadr[idx]] = start
         return position_ik(
             self.mujoco,
             self.model,
             self.scratch,
-            self.data.qpos.copy(),
-            site,
+            qpos,
+            body,
+            np.asarray(point, dtype=np.float64),
             target,
             self.qadr[idx],
             self.dofadr[idx],

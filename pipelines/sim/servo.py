@@ -34,7 +34,8 @@ def position_ik(
     model: Any,
     scratch: Any,
     qpos: np.ndarray,
-    site: int,
+    body: int,
+    point: np.ndarray,
     target: np.ndarray,
     qadr: np.ndarray,
     dofadr: np.ndarray,
@@ -44,9 +45,9 @@ def position_ik(
     damping: float = 0.05,
     tol_m: float = 1e-4,
 ) -> np.ndarray:
-    """Damped-least-squares IK: joint values (n,) of the joints at ``qadr`` / ``dofadr`` that bring ``site``
-    to ``target`` (3,) metres, world frame, starting from ``qpos``; position only, within [lo, hi].
-    Works on ``scratch`` (an MjData of ``model``), never on the simulation's own data."""
+    """Damped-least-squares IK: joint values (n,) of the joints at ``qadr`` / ``dofadr`` that bring ``point``
+    (3,) metres in ``body``'s frame to ``target`` (3,) metres, world frame, starting from ``qpos``; position
+    only, within [lo, hi]. Works on ``scratch`` (an MjData of ``model``), never on the simulation's own data."""
     scratch.qpos[:] = qpos
     q = qpos[qadr].copy()
     jac = np.zeros((3, model.nv))
@@ -54,10 +55,11 @@ def position_ik(
         scratch.qpos[qadr] = q
         mujoco.mj_kinematics(model, scratch)
         mujoco.mj_comPos(model, scratch)
-        err = target - scratch.site_xpos[site]
+        world = scratch.xpos[body] + scratch.xmat[body].reshape(3, 3) @ point
+        err = target - world
         if np.linalg.norm(err) < tol_m:
             break
-        mujoco.mj_jacSite(model, scratch, jac, None, site)
+        mujoco.mj_jac(model, scratch, jac, None, world, body)
         J = jac[:, dofadr]
-        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(3), err), lo, hi)
+        q = np.clip(q + J.T @ np.linalg.solve(J @ J.T + damping**2 * np.eye(len(err)), err), lo, hi)
     return q

@@ -53,6 +53,12 @@ TASKS: dict[str, TaskSpec] = {
         {"ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL},
         tau_palm=0.01,
     ),
+    "hammer": TaskSpec(
+        "hammer",
+        "AdroitHandHammer-v1",
+        ("Object", "nail_board", "nail"),
+        {"ARRx": _HINGE, "ARRy": _HINGE},
+    ),
 }
 
 
