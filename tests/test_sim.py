@@ -27,7 +27,7 @@ from pipelines.dataset.request import BuildRequest  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
 from pipelines.ingest.step import load_episodes  # noqa: E402
-from pipelines.sim.experts import EXPERTS, DoorExpert  # noqa: E402
+from pipelines.sim.experts import EXPERTS, DoorExpert, HammerExpert  # noqa: E402
 from pipelines.sim.export import SAMPLE_ROOT  # noqa: E402
 from pipelines.sim.record import RecordRequest, expert_rollout, run_record  # noqa: E402
 from pipelines.sim.robot import SimRobot  # noqa: E402
@@ -114,6 +114,33 @@ def test_ik_reaches_a_reachable_point() -> None:
         robot.scratch.qpos[robot.qadr[robot.arm]] = q
         robot.mujoco.mj_kinematics(robot.model, robot.scratch)
         assert np.linalg.norm(robot.scratch.site_xpos[site] - target) < 1e-3
+    finally:
+        robot.close()
+
+
+def test_ik_brings_a_point_held_in_a_body_to_a_target() -> None:
+    """The IK of a point fixed in a body's frame (a tool held in the palm) puts it where known joint values
+    put it, and a site's IK is the IK of its point in its body."""
+    robot = SimRobot(task_spec("hammer"))
+    try:
+        robot.reset(0)
+        m, mj, s = robot.model, robot.mujoco, robot.scratch
+        palm = mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, "palm")
+        point, joints = np.array([0.02, -0.05, 0.1]), ("ARRx", "ARRy", "WRJ1", "WRJ0")
+        adr = [robot.qadr[robot.joint_names.index(j)] for j in joints]
+
+        def held(q: np.ndarray) -> np.ndarray:
+            s.qpos[:] = robot.data.qpos
+            s.qpos[adr] = q
+            mj.mj_kinematics(m, s)
+            return s.xpos[palm] + s.xmat[palm].reshape(3, 3) @ point
+
+        target = held(np.array([0.1, -0.15, -0.2, 0.3]))
+        assert np.linalg.norm(held(robot.reach_point(palm, point, target, joints)) - target) < 1e-3
+        site = robot.site_id("S_grasp")
+        by_site = robot.reach(site, target, joints)
+        by_point = robot.reach_point(int(m.site_bodyid[site]), m.site_pos[site], target, joints)
+        np.testing.assert_allclose(by_site, by_point)
     finally:
         robot.close()
 
@@ -261,6 +288,30 @@ def test_door_expert_opens_the_door_and_records_both_bodies(tmp_path: Path) -> N
     assert 'name="ARTz"' in rec.assets["hand"].read_text()
 
 
+def test_hammer_expert_drives_the_nail_and_records_hammer_board_and_nail(tmp_path: Path) -> None:
+    """One Hammer episode end to end: the expert drives the nail home (both rules; the nail slides the
+    8.1 cm the goal needs), and the hammer, the board and the nail are tracked objects with their meshes."""
+    spec = task_spec("hammer")
+    robot = SimRobot(spec)
+    try:
+        roll = expert_rollout(robot, HammerExpert(), 5)
+        mj, m = robot.mujoco, robot.model
+        slide = robot.data.qpos[m.jnt_qposadr[mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, "nail_dir")]]
+    finally:
+        robot.close()
+    assert roll.success("steps", spec) and roll.success("end", spec) and slide > 0.081
+    episodes, assets = tmp_path / "hammer.zarr", tmp_path / "assets"
+    rec = run_record(RecordRequest("hammer", episodes=1, seed=5, val_fraction=0.0), episodes, assets)
+    ep = load_episodes(episodes)
+    assert ep.object_names == ["Object", "nail_board", "nail"] and ep.joint_names[:2] == ["ARRx", "ARRy"]
+    np.testing.assert_allclose(ep.joint_pos, roll.joint_pos)
+    lifted = ep.object_pose[:, 0, 2, 3].max() - ep.object_pose[0, 0, 2, 3]
+    assert lifted > 0.05  # the hammer left the table
+    extent = np.ptp(open_artifact(rec.assets["Object"]).array("vertices")[...], axis=0)
+    assert extent[0] == pytest.approx(0.335, abs=1e-3)  # handle end to the head's far side
+    assert 'name="ARRy"' in rec.assets["hand"].read_text()
+
+
 def test_expert_success_is_measured_by_both_rules() -> None:
     from pipelines.sim.record import Rollout
 
@@ -295,7 +346,7 @@ def test_noise_perturbs_what_is_executed_not_what_is_recorded() -> None:
 
 def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch) -> None:
     r = cli("sim", "record", "juggle", "-n", "1", "-o", str(tmp_path / "x.zarr"))
-    assert r.exit_code == 2 and "unknown task 'juggle' (tasks: door, relocate)" in r.stderr
+    assert r.exit_code == 2 and "unknown task 'juggle' (tasks: door, hammer, relocate)" in r.stderr
     assert not (tmp_path / "x.zarr").exists()
     r = cli("eval", "sim", str(sim_chain["policy"]), "--task", "juggle", "-o", str(tmp_path / "e.zarr"))
     assert r.exit_code == 2 and "unknown task 'juggle'" in r.stderr
