@@ -40,6 +40,8 @@ app.command("record", no_args_is_help=True)(
       pdx sim record door -n 30 --seed 100 -o runs/sim/door.zarr --assets runs/sim/door-assets
 
       pdx sim record door -n 30 --noise 0.02 -o runs/sim/door-noisy.zarr
+
+      pdx sim record pen -n 30 --workers 2 -o runs/sim/pen.zarr
     """,
         )
     )

@@ -8,6 +8,7 @@ import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -310,6 +311,44 @@ def test_hammer_expert_drives_the_nail_and_records_hammer_board_and_nail(tmp_pat
     extent = np.ptp(open_artifact(rec.assets["Object"]).array("vertices")[...], axis=0)
     assert extent[0] == pytest.approx(0.335, abs=1e-3)  # handle end to the head's far side
     assert 'name="ARRy"' in rec.assets["hand"].read_text()
+
+
+def test_record_with_workers_is_the_one_process_recording(tmp_path: Path) -> None:
+    """``--workers 2`` runs the episodes in two processes and writes what one process writes."""
+    one, two = tmp_path / "one.zarr", tmp_path / "two.zarr"
+    run_record(RecordRequest("hammer", episodes=3, val_fraction=0.0), one, tmp_path / "assets")
+    outcome = run_record(RecordRequest("hammer", episodes=3, val_fraction=0.0, workers=2), two, tmp_path / "assets")
+    assert outcome.kept == 3 and outcome.tries == 3
+    a, b = load_episodes(one), load_episodes(two)
+    for field in ("joint_pos", "action", "object_pose"):
+        np.testing.assert_allclose(getattr(b, field), getattr(a, field), atol=1e-9)
+    assert open_artifact(two).meta.params == open_artifact(one).meta.params  # the same recipe
+
+
+def test_a_recording_that_loses_a_worker_names_the_seeds_and_writes_nothing(tmp_path: Path) -> None:
+    import psutil
+
+    out = tmp_path / "pen.zarr"
+    pdx = str(Path(sys.executable).with_name("pdx"))
+    cmd = [pdx, "sim", "record", "pen", "-n", "4", "--workers", "2", "-o", str(out)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        workers: list[psutil.Process] = []
+        deadline = time.monotonic() + 180
+        while len(workers) < 2:
+            assert proc.poll() is None and time.monotonic() < deadline, "the workers never started"
+            kids = psutil.Process(proc.pid).children(recursive=True)
+            workers = [k for k in kids if "spawn_main" in " ".join(k.cmdline())]
+            time.sleep(0.2)
+        time.sleep(3.0)  # both are inside an episode (a Pen episode takes tens of seconds)
+        workers[0].kill()
+        _, err = proc.communicate(timeout=180)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 2 and err.count("\n") == 1, err
+    assert "a worker process died" in err and "seed 0" in err and "seed 1" in err
+    assert not out.exists()
 
 
 def test_expert_success_is_measured_by_both_rules() -> None:

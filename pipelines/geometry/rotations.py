@@ -17,6 +17,17 @@ def rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
     return np.eye(3) + np.sin(theta) * kx + (1.0 - np.cos(theta)) * kx @ kx
 
 
+def axis_rotations(axis: int, angles: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) by ``angles`` (...) rad about coordinate axis ``axis`` (0 x, 1 y, 2 z)."""
+    c, s = np.cos(angles), np.sin(angles)
+    i, j = ((1, 2), (2, 0), (0, 1))[axis]
+    out = np.zeros(np.shape(angles) + (3, 3))
+    out[..., axis, axis] = 1.0
+    out[..., i, i], out[..., j, j] = c, c
+    out[..., i, j], out[..., j, i] = -s, s
+    return out
+
+
 def proper_signed_permutations() -> list[np.ndarray]:
     """The 24 rotation matrices that map coordinate axes onto signed coordinate axes."""
     out = []

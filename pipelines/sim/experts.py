@@ -9,8 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from pipelines.geometry.rotations import rotvec_to_matrix
+from pipelines.geometry.rotations import axis_rotations, rotvec_to_matrix
 from pipelines.sim.robot import SimRobot
+from pipelines.sim.sampling_mpc import SamplingConfig, SamplingPlanner
 
 FINGERS = ("FF", "MF", "RF", "LF")
 
@@ -231,4 +232,59 @@ class HammerExpert:
         return q
 
 
-EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert, "hammer": HammerExpert}
+class FreeBodyPose:
+    """Position and one axis of a body on six chained joints (slides along, then hinges about, the body's
+    own x, y, z; Adroit's objects), computed from qpos for many states at once."""
+
+    JOINTS = ("OBJTx", "OBJTy", "OBJTz", "OBJRx", "OBJRy", "OBJRz")
+
+    def __init__(self, robot: SimRobot, body: str) -> None:
+        mj, m = robot.mujoco, robot.model
+        b = int(mj.mj_name2id(m, mj.mjtObj.mjOBJ_BODY, body))
+        self.adr = [int(m.jnt_qposadr[mj.mj_name2id(m, mj.mjtObj.mjOBJ_JOINT, j)]) for j in self.JOINTS]
+        rot = np.zeros(9)
+        mj.mju_quat2Mat(rot, m.body_quat[b])
+        self.rest, self.origin = rot.reshape(3, 3), m.body_pos[b].copy()
+
+    def __call__(self, qpos: np.ndarray, axis: int = 2) -> tuple[np.ndarray, np.ndarray]:
+        """World position (..., 3) metres and the body's ``axis`` in the world (..., 3) for qpos (..., nq)."""
+        slide, hinge = qpos[..., self.adr[:3]], qpos[..., self.adr[3:]]
+        rot = self.rest @ axis_rotations(0, hinge[..., 0]) @ axis_rotations(1, hinge[..., 1])
+        rot = rot @ axis_rotations(2, hinge[..., 2])
+        return self.origin + slide @ self.rest.T, rot[..., :, axis]
+
+
+class PenExpert:
+    """Pen: predictive-sampling MPC (:mod:`pipelines.sim.sampling_mpc`) over the wrist and finger targets,
+    privileged: it plans on copies of the full simulator state. The cost of a rollout, summed over its
+    control steps: ``10 · |pen − goal ball centre| − ORIENTATION_WEIGHT · (pen axis · target axis) +
+    5 · [pen below 7.5 cm]`` (the environment's success is the pen within 7.5 cm of that centre and the
+    axes' dot product above 0.95; below 7.5 cm the pen has fallen)."""
+
+    CONFIG = SamplingConfig(samples=24, horizon=12, knots=3, sigma=0.3)
+    DISTANCE_WEIGHT, ORIENTATION_WEIGHT, DROP_COST, DROP_Z_M = 10.0, 1.0, 5.0, 0.075
+    THREADS = 1  # rollout threads; recordings run several experts at once (``pdx sim record --workers``)
+
+    def reset(self, robot: SimRobot) -> None:
+        sim, d = robot.sim, robot.data
+        self.planner = SamplingPlanner(robot.mujoco, robot.model, int(sim.frame_skip), self.CONFIG, self.THREADS)
+        self.planner.reset(d.ctrl.copy())
+        self.pose = FreeBodyPose(robot, "Object")
+        self.goal = d.site_xpos[sim.eps_ball_site_id].copy()
+        axis = d.site_xpos[sim.tar_t_site_id] - d.site_xpos[sim.tar_b_site_id]
+        self.target_axis = axis / np.linalg.norm(axis)
+        self.rng = np.random.default_rng(robot.seed)  # the episode's seed: a recording is reproducible
+
+    def cost(self, qpos: np.ndarray) -> np.ndarray:
+        """Cost (S,) of S rollouts from their qpos (S, H, nq) after each control step."""
+        position, axis = self.pose(qpos)
+        cost = self.DISTANCE_WEIGHT * np.linalg.norm(position - self.goal, axis=-1)
+        cost -= self.ORIENTATION_WEIGHT * (axis @ self.target_axis)
+        cost += self.DROP_COST * (position[..., 2] < self.DROP_Z_M)
+        return cost.sum(axis=1)
+
+    def act(self, robot: SimRobot) -> np.ndarray:
+        return self.planner.plan(robot.data, self.cost, self.rng)
+
+
+EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert, "hammer": HammerExpert, "pen": PenExpert}

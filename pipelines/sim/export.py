@@ -4,8 +4,9 @@
   tendons, actuators), collision geometry only (primitives: no mesh files), in the world frame
   of the task, which is the robot base frame of the recorded episodes.
 - ``<object>.zarr``: one ``calibrated-object`` artifact per tracked body: its collision geoms as one
-  mesh in the body frame, metres (κ = 1, method ``known-geometry``); one per goal site too: the
-  site's marker sphere (Relocate's target, radius its ``size``) in the site frame.
+  mesh in the body frame, metres (κ = 1, method ``known-geometry``); one per goal marker too: a goal
+  site's marker sphere (Relocate's target, radius its ``size``) in the site frame, or a goal body's
+  collision geoms in its frame (Pen's target pen).
 """
 
 from __future__ import annotations
@@ -89,9 +90,10 @@ def export_assets(robot: SimRobot, out: Path, force: bool = False) -> dict[str, 
         (name, body_mesh(mj, robot.model, body), "body")
         for name, body in zip(robot.spec.objects, robot.object_ids, strict=True)
     ]
+    kind = robot.spec.goal_kind
     meshes += [
-        (name, site_mesh(robot.model, site), "site")
-        for name, site in zip(robot.spec.goals, robot.goal_ids, strict=True)
+        (name, body_mesh(mj, robot.model, i) if kind == "body" else site_mesh(robot.model, i), kind)
+        for name, i in zip(robot.spec.goals, robot.goal_ids, strict=True)
     ]
     for name, mesh, element in meshes:
         path = out / f"{name}.zarr"

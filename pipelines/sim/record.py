@@ -15,7 +15,7 @@ how the expert brings a perturbed arm back (docs/sim.md).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,6 +30,7 @@ from pipelines.sim.export import SAMPLE_ROOT, export_assets
 from pipelines.sim.robot import SimRobot
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
 from pipelines.step_params import OUTPUT, param, recipe_params
+from pipelines.workers import Call, run_calls
 
 Progress = Callable[[str], None]
 POSES_FRAME = "base (simulator world)"
@@ -52,6 +53,11 @@ class RecordRequest:
         "action stays the expert's.",
         recipe=False,
     )
+    workers: int = param(
+        1,
+        help="Expert episodes run at once, each in a process of its own (the recording is the same).",
+        recipe=False,
+    )
     assets: Path | None = param(
         None,
         help="Folder for the exported hand model and object artifacts (default: TASK-assets beside the output).",
@@ -71,6 +77,8 @@ class RecordRequest:
             raise PdxError(f"-n must be 1 or more, got {self.episodes}")
         if not 0 <= self.val_fraction < 1:
             raise PdxError(f"--val-fraction must be in [0, 1), got {self.val_fraction}")
+        if self.workers < 1:
+            raise PdxError(f"--workers must be 1 or more, got {self.workers}")
         if not 0 <= self.noise <= 0.2:
             raise PdxError(f"--noise must be in [0, 0.2] rad, got {self.noise}")
         return spec
@@ -110,7 +118,7 @@ def expert_rollout(robot: SimRobot, expert: Any, seed: int, noise: float = 0.0) 
     obs = robot.reset(seed)
     expert.reset(robot)
     rng = np.random.default_rng(seed)
-    drift = np.zeros(len(robot.arm))
+    drift = np.zeros(len(robot.perturbed))
     q, a, poses, ok = [], [], [], []
     for _ in range(robot.spec.episode_steps):
         target = expert.act(robot)
@@ -123,10 +131,40 @@ def expert_rollout(robot: SimRobot, expert: Any, seed: int, noise: float = 0.0) 
                 len(drift)
             )
             executed = target.copy()
-            executed[robot.arm] += drift
+            executed[robot.perturbed] += drift
         ok.append(robot.step(executed))
         obs = robot.observe()
     return Rollout(np.array(q), np.array(a), np.array(poses), np.array(ok))
+
+
+_worker_sims: dict[str, tuple[SimRobot, Any]] = {}  # in a worker process: its robot and expert per task
+
+
+def _worker_rollout(task: str, seed: int, noise: float, progress: Progress) -> Rollout:
+    """One expert episode in a ``--workers`` process; its robot and expert are made once per process."""
+    if task not in _worker_sims:
+        _worker_sims[task] = (SimRobot(task_spec(task)), EXPERTS[task]())
+    robot, expert = _worker_sims[task]
+    return expert_rollout(robot, expert, seed, noise)
+
+
+def _rollouts(
+    robot: SimRobot, req: RecordRequest, remaining: Callable[[], int], say: Progress
+) -> Iterator[tuple[int, Rollout]]:
+    """(seed, expert episode) for the seeds from ``req.seed`` on, in order, for as long as it is asked; with
+    ``req.workers`` > 1 run in rounds of at least ``remaining()`` seeds, ``req.workers`` at once (each
+    episode depends only on its seed, so the rounds give what one process would)."""
+    seed = req.seed
+    if req.workers == 1:
+        expert = EXPERTS[req.task]()
+        while True:
+            yield seed, expert_rollout(robot, expert, seed, req.noise)
+            seed += 1
+    while True:
+        seeds = range(seed, seed + max(req.workers, remaining()))
+        calls = [Call(f"seed {s}", _worker_rollout, (req.task, s, req.noise)) for s in seeds]
+        yield from zip(seeds, run_calls(calls, req.workers, say), strict=True)
+        seed = seeds.stop
 
 
 def _episode(spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list[str]) -> Episode:
@@ -166,24 +204,23 @@ def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Pro
         paths = export_assets(robot, assets, force)
         if plan.up_to_date:
             return RecordOutcome(out, True, paths)
-        expert = EXPERTS[spec.name]()
         kept: list[Episode] = []
         seed = req.seed
-        while len(kept) < req.episodes:
-            r = expert_rollout(robot, expert, seed, req.noise)
+        for seed, r in _rollouts(robot, req, lambda: req.episodes - len(kept), say):
             if r.success("steps", spec):
                 kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names))
                 say(f"seed {seed}: solved ({int(r.achieved.sum())} goal steps) — {len(kept)}/{req.episodes}")
             else:
                 say(f"seed {seed}: the expert failed; not recorded")
-            seed += 1
-            tries = seed - req.seed
+            tries = seed + 1 - req.seed
             if tries >= 4 and len(kept) < tries / 2:
                 raise PdxError(
                     f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes; "
                     "not recording (see docs/sim.md)"
                 )
-        tries = seed - req.seed
+            if len(kept) == req.episodes:
+                break
+        tries = seed + 1 - req.seed
         flags = split_flags([], len(kept), req.val_fraction, req.split_seed)
         with ArtifactWriter(plan) as w:
             write_episodes(w, kept, flags, list(spec.tracked), POSES_FRAME)

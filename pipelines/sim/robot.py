@@ -42,13 +42,19 @@ class SimRobot:
         self.qadr = np.array([m.jnt_qposadr[j] for j in joints])
         self.dofadr = np.array([m.jnt_dofadr[j] for j in joints])
         self.lo, self.hi = m.jnt_range[joints].T.copy()
-        self.arm = np.array([self.joint_names.index(j) for j in spec.arm_gains])
+        self.arm = np.array([self.joint_names.index(j) for j in spec.arm_gains], dtype=int)
+        # what recording noise perturbs: the arm's targets, or every target of a hand without an arm (Pen)
+        self.perturbed = self.arm if len(self.arm) else np.arange(len(self.joint_names))
         self.kp = np.array([g[0] for g in spec.arm_gains.values()])
         self.kd = np.array([g[1] for g in spec.arm_gains.values()])
         self.object_ids = self._ids(mj.mjtObj.mjOBJ_BODY, spec.objects, "body")
-        self.goal_ids = self._ids(mj.mjtObj.mjOBJ_SITE, spec.goals, "site")
+        goal_body = spec.goal_kind == "body"
+        self.goal_ids = self._ids(
+            mj.mjtObj.mjOBJ_BODY if goal_body else mj.mjtObj.mjOBJ_SITE, spec.goals, spec.goal_kind
+        )
         self.scratch = mj.MjData(m)
         self.steps = 0
+        self.seed = 0
 
     def _ids(self, kind: Any, names: tuple[str, ...], what: str) -> list[int]:
         """MuJoCo ids of named bodies or sites; a PdxError naming one the model lacks."""
@@ -83,7 +89,7 @@ class SimRobot:
     def reset(self, seed: int) -> Observation:
         """A new episode from the environment's seeded initial state distribution."""
         self.env.reset(seed=int(seed))
-        self.steps = 0
+        self.steps, self.seed = 0, int(seed)
         return self.observe()
 
     def observe(self) -> Observation:
@@ -94,8 +100,9 @@ class SimRobot:
         poses[:, 3, 3] = 1.0
         poses[:n, :3, :3] = d.xmat[self.object_ids].reshape(-1, 3, 3)
         poses[:n, :3, 3] = d.xpos[self.object_ids]
-        poses[n:, :3, :3] = d.site_xmat[self.goal_ids].reshape(-1, 3, 3)
-        poses[n:, :3, 3] = d.site_xpos[self.goal_ids]
+        goal_body = self.spec.goal_kind == "body"
+        poses[n:, :3, :3] = (d.xmat if goal_body else d.site_xmat)[self.goal_ids].reshape(-1, 3, 3)
+        poses[n:, :3, 3] = (d.xpos if goal_body else d.site_xpos)[self.goal_ids]
         return Observation(d.qpos[self.qadr].copy(), poses)
 
     def step(self, targets: np.ndarray) -> bool:

@@ -26,7 +26,8 @@ class TaskSpec:
     success_steps: int = 25  # "steps" rule: goal achieved on more than this many steps
     episode_steps: int = 200  # env steps (100 Hz)
     tau_palm: float = 0.05  # phase threshold suggested for build-dataset (docs/sim.md)
-    goals: tuple[str, ...] = ()  # MuJoCo sites tracked as goal markers, after the objects
+    goals: tuple[str, ...] = ()  # MuJoCo sites (or bodies, see goal_kind) tracked as goal markers, after the objects
+    goal_kind: str = "site"  # "site": a marker sphere of the site's radius; "body": the body's collision geoms
 
     @property
     def tracked(self) -> tuple[str, ...]:
@@ -58,6 +59,14 @@ TASKS: dict[str, TaskSpec] = {
         "AdroitHandHammer-v1",
         ("Object", "nail_board", "nail"),
         {"ARRx": _HINGE, "ARRy": _HINGE},
+    ),
+    "pen": TaskSpec(
+        "pen",
+        "AdroitHandPen-v1",
+        ("Object",),
+        {},  # no arm: the forearm is fixed, the wrist and fingers are position servos
+        goals=("target",),
+        goal_kind="body",
     ),
 }
 
