@@ -612,3 +612,33 @@ def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies
     build = spec["build-dataset"]
     assert sorted(build["objects"]) == sorted(task.tracked) and build.get("goals", []) == list(task.goals)
     assert build["episodes"] == spec["sim-record"]["output"]
+
+
+def test_sampling_planner_drives_a_slider_to_its_target_and_replans_on_schedule() -> None:
+    """Predictive sampling on a 1-D slider under a position servo: the cost (distance to 0.3 m) brings it
+    there, from the planner's own samples only, and a plan is made every ``replan_every`` steps."""
+    import mujoco
+
+    from pipelines.sim.sampling_mpc import SamplingConfig, SamplingPlanner
+
+    model = mujoco.MjModel.from_xml_string(
+        """<mujoco><option timestep="0.002"/><worldbody><body><joint name="x" type="slide" axis="1 0 0"
+        damping="5"/><geom type="sphere" size="0.02" mass="0.1"/></body></worldbody><actuator>
+        <position joint="x" kp="50" ctrlrange="-0.5 0.5"/></actuator></mujoco>"""
+    )
+    data = mujoco.MjData(model)
+    plans = []
+
+    def cost(qpos: np.ndarray) -> np.ndarray:
+        plans.append(len(qpos))
+        return np.abs(qpos[..., 0] - 0.3).sum(axis=1)
+
+    config = SamplingConfig(samples=16, horizon=10, knots=2, sigma=0.5, replan_every=3)
+    planner = SamplingPlanner(mujoco, model, 5, config)
+    planner.reset(np.zeros(1))
+    rng = np.random.default_rng(0)
+    for _ in range(150):
+        data.ctrl[:] = planner.plan(data, cost, rng)
+        mujoco.mj_step(model, data, 5)
+    assert abs(data.qpos[0] - 0.3) < 0.02
+    assert len(plans) == 50 and set(plans) == {16}
