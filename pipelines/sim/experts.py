@@ -261,7 +261,7 @@ class PenExpert:
     5 · [pen below 7.5 cm]`` (the environment's success is the pen within 7.5 cm of that centre and the
     axes' dot product above 0.95; below 7.5 cm the pen has fallen)."""
 
-    CONFIG = SamplingConfig(samples=24, horizon=12, knots=3, sigma=0.3)
+    CONFIG = SamplingConfig(samples=24, horizon=24, knots=4, sigma=0.3, replan_every=2)
     DISTANCE_WEIGHT, ORIENTATION_WEIGHT, DROP_COST, DROP_Z_M = 10.0, 1.0, 5.0, 0.075
     THREADS = 1  # rollout threads; recordings run several experts at once (``pdx sim record --workers``)
 
