@@ -67,6 +67,7 @@ TASKS: dict[str, TaskSpec] = {
         {},  # no arm: the forearm is fixed, the wrist and fingers are position servos
         goals=("target",),
         goal_kind="body",
+        tau_palm=0.01,
     ),
 }
 
