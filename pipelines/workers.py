@@ -10,6 +10,9 @@ and returns a picklable result; a call's :class:`~pipelines.errors.PdxError` rea
 from __future__ import annotations
 
 import multiprocessing
+import os
+import signal
+import sys
 import threading
 from collections.abc import Callable
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
@@ -37,8 +40,24 @@ class Call:
     after: tuple[str, ...] = ()  # names of the calls whose results this one reads: it starts once they end
 
 
+def end_with_parent() -> None:
+    """Have the kernel end this worker process (SIGTERM) when the process that spawned it dies, however it
+    dies (Linux's ``PR_SET_PDEATHSIG``): a pdx killed by SIGTERM or SIGKILL, which runs no clean-up, leaves
+    no worker running on. Elsewhere a no-op. Call it first in a worker's initializer."""
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+
+    pr_set_pdeathsig = 1
+    ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, signal.SIGTERM)
+    parent = multiprocessing.parent_process()
+    if parent is not None and os.getppid() != parent.pid:  # it died before the request was made
+        os._exit(1)
+
+
 def _init(messages: Any, threads: int | None) -> None:
     global _messages
+    end_with_parent()
     _messages = messages
     if threads is not None:
         import torch

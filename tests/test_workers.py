@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import os
+import signal
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -63,3 +66,49 @@ def test_errors_reach_the_caller(tmp_path: Path) -> None:
         run_calls([Call("p", _fail, ("-",), after=("q",))], 2, print)
     with pytest.raises(ValueError, match="wait for each other"):
         run_calls([Call("p", _fail, ("-",), after=("q",)), Call("q", _fail, ("-",), after=("p",))], 2, print)
+
+
+PARENT = """
+import os, sys, time
+from pathlib import Path
+from pipelines.workers import Call, run_calls
+
+def nap(folder, name, progress):
+    (Path(folder) / f"{name}.pid").write_text(str(os.getpid()))
+    time.sleep(120)
+
+if __name__ == "__main__":
+    run_calls([Call("a", nap, (sys.argv[1], "a")), Call("b", nap, (sys.argv[1], "b"))], 2, print)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_workers_end_when_their_parent_is_killed(tmp_path: Path) -> None:
+    """A parent killed by SIGKILL runs no clean-up; its workers end with it instead of sleeping on."""
+    import psutil
+
+    script = tmp_path / "parent.py"
+    script.write_text(PARENT)
+    proc = subprocess.Popen([sys.executable, str(script), str(tmp_path)])
+    try:
+        deadline = time.monotonic() + 120
+        while not all((tmp_path / f"{n}.pid").exists() for n in "ab"):
+            assert proc.poll() is None and time.monotonic() < deadline, "the workers never started"
+            time.sleep(0.1)
+        pids = [int((tmp_path / f"{n}.pid").read_text()) for n in "ab"]
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+
+        def alive(pid: int) -> bool:
+            try:
+                return psutil.Process(pid).status() != psutil.STATUS_ZOMBIE
+            except psutil.NoSuchProcess:
+                return False
+
+        deadline = time.monotonic() + 20
+        while any(alive(p) for p in pids) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not any(alive(p) for p in pids), "a worker outlived its killed parent"
+    finally:
+        if proc.poll() is None:
+            proc.kill()

@@ -45,6 +45,7 @@ from pipelines.dataset.interaction import (
 )
 from pipelines.dataset.request import BuildRequest
 from pipelines.errors import PdxError, input_error
+from pipelines.workers import end_with_parent
 
 Progress = Callable[[str], None]
 CHUNK_FRAMES = 256
@@ -60,6 +61,7 @@ _WORKER: dict[str, Any] = {}
 
 
 def _worker_init(req: BuildRequest, joint_names: list[str], tracked: list[str]) -> None:
+    end_with_parent()
     threadpool_limits(1, user_api="blas")  # one core per worker process (one_blas_thread)
     _WORKER["scene"] = build_scene(req, joint_names, tracked, req.episodes, query_threads=1)
 
