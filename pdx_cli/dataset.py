@@ -99,13 +99,13 @@ def viz(
       pdx viz dataset.zarr --episode 3 --spawn
     """
     if rerun is not None or spawn:
-        from pipelines.rerun_recording import record
+        from pipelines.viz.timeline import record
 
         outcome = record(source, rerun, None if episode is None else [episode], spawn, progress=say)
         where = f" -> {outcome.path}" if outcome.path is not None else " (live viewer)"
         say(f"{len(outcome.episodes)} episodes, {outcome.frames} frames{where}")
         return
-    from pipelines.viz import visualise
+    from pipelines.viz.pictures import visualise
 
     for path in visualise(source, 0 if episode is None else episode, frame, out):
         say(f"wrote {path}")

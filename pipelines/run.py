@@ -122,7 +122,7 @@ def _build_dataset(
 def _viz(
     table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
 ) -> StepResult:
-    from pipelines.viz import visualise
+    from pipelines.viz.pictures import visualise
 
     check_keys(table, "viz", {"dataset", "episode", "frame", "output"}, ("dataset",), file)
     folder = out_dir / table.get("output", "viz")

@@ -17,7 +17,7 @@ from pipelines.artifacts import open_artifact
 from pipelines.dataset.build import relabel
 from pipelines.geometry.hand_model import load_hand
 from pipelines.run import run_pipeline
-from pipelines.viz import visualise
+from pipelines.viz.pictures import visualise
 
 HAND = SAMPLE / "hand" / "hand.urdf"
 _QUICK = '{ "optim.epochs" = 2, "vae.epochs" = 1, "optim.max_steps" = 6 }'

@@ -477,7 +477,7 @@ def test_compare_table_and_frame_strips(sim_chain: dict[str, Path], tmp_path: Pa
     from test_viz_rerun import _entities, _rows
 
     from pipelines.evaluation.closed_loop import read_rollouts
-    from pipelines.rerun_recording import record
+    from pipelines.viz.timeline import record
 
     (kept,) = read_rollouts(b)
     T = len(kept.joint_pos)

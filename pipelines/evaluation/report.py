@@ -13,7 +13,7 @@ import numpy as np  # noqa: E402
 
 from pipelines.artifacts import EVALUATION, open_artifact, replace_atomic  # noqa: E402
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
-from pipelines.viz import visualise  # noqa: E402
+from pipelines.viz.pictures import visualise  # noqa: E402
 
 
 def _fmt(v: Any) -> str:

@@ -19,7 +19,7 @@ from pipelines.errors import PdxError
 from pipelines.geometry.mesh import Mesh
 from pipelines.geometry.transforms import matrix_to_quat
 from pipelines.stream.live import Counters, LiveFrame
-from pipelines.viz import C_OBJECT, proximity_colours
+from pipelines.viz.pictures import C_OBJECT, proximity_colours
 
 C_UNKNOWN = np.array([0.72, 0.72, 0.72])  # hand colour while a contact object is not tracked
 VIEW_OFFSET_M = np.array([0.2, -0.2, 0.14])  # the camera, from the centre of the hand and objects in the first frame

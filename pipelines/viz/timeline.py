@@ -30,7 +30,7 @@ import numpy as np
 from pipelines.artifacts import DATASET, EVALUATION, SIM_EVALUATION, Artifact, open_artifact, replace_atomic
 from pipelines.calibration.step import load_calibrated_object
 from pipelines.errors import PdxError, input_error
-from pipelines.viz import C_OBJECT, proximity_colours
+from pipelines.viz.pictures import C_OBJECT, proximity_colours
 
 if TYPE_CHECKING:
     from pipelines.dataset.interaction import Scene
