@@ -385,7 +385,7 @@ def test_noise_perturbs_what_is_executed_not_what_is_recorded() -> None:
 
 def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch) -> None:
     r = cli("sim", "record", "juggle", "-n", "1", "-o", str(tmp_path / "x.zarr"))
-    assert r.exit_code == 2 and "unknown task 'juggle' (tasks: door, hammer, relocate)" in r.stderr
+    assert r.exit_code == 2 and "unknown task 'juggle' (tasks: door, hammer, pen, relocate)" in r.stderr
     assert not (tmp_path / "x.zarr").exists()
     r = cli("eval", "sim", str(sim_chain["policy"]), "--task", "juggle", "-o", str(tmp_path / "e.zarr"))
     assert r.exit_code == 2 and "unknown task 'juggle'" in r.stderr

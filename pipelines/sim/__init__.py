@@ -1,4 +1,4 @@
-"""Simulation (``pdx sim``): MuJoCo Adroit tasks, pdx's servo and scripted experts; the policy in the loop
+"""Simulation (``pdx sim``): MuJoCo Adroit tasks, pdx's servo and privileged experts; the policy in the loop
 is run by ``pipelines.evaluation.closed_loop``, and nothing here imports evaluation or learning.
 
 Needs the optional extra ``pdx[sim]`` (mujoco, gymnasium-robotics). The simulated robot is an Adroit

@@ -1,4 +1,5 @@
-"""Privileged-state scripted experts: they read simulator state and return joint targets for ``SimRobot.step``.
+"""Privileged-state experts: they read simulator state and return joint targets for ``SimRobot.step``
+(Relocate, Door, Hammer: scripted phases; Pen: sampling MPC on copies of the simulator state).
 
 An expert is stateful per episode: ``reset(robot)`` after the robot's reset, then ``act(robot)``
 once per control step. Phases are timed in control steps (100 Hz). Measured success rates:

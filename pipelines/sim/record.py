@@ -1,6 +1,6 @@
 """``pdx sim record``: expert demonstrations in the simulator -> an ``episodes`` artifact + exported assets.
 
-Each episode runs the task's scripted expert from ``env.reset(seed)`` for the task's full length and
+Each episode runs the task's expert from ``env.reset(seed)`` for the task's full length and
 records, per control step (100 Hz), the joint positions before the step, the joint targets sent
 (the action) and the tracked bodies' poses — what ``pdx ingest`` makes of a real recording. Only
 episodes the expert solves are kept (a failed demonstration is not a demonstration); seeds are
@@ -42,7 +42,7 @@ class RecordRequest:
     """What to record, declared once (:mod:`pipelines.step_params`: the CLI options, the pipeline-file keys
     and the recipe come from here)."""
 
-    task: str = param(help=f"Task with a scripted expert ({', '.join(sorted(EXPERTS))}).", flag="")
+    task: str = param(help=f"Task with an expert ({', '.join(sorted(EXPERTS))}).", flag="")
     episodes: int = param(30, help="Successful expert episodes to record.", flag="-n --episodes")
     seed: int = param(0, help="First environment seed; seeds are tried in order.")
     val_fraction: float = param(0.2, help="Share of episodes held out for validation.")
@@ -72,7 +72,7 @@ class RecordRequest:
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
         if self.task not in EXPERTS:
-            raise PdxError(f"task '{self.task}' has no scripted expert (experts: {', '.join(sorted(EXPERTS))})")
+            raise PdxError(f"task '{self.task}' has no expert (experts: {', '.join(sorted(EXPERTS))})")
         if self.episodes < 1:
             raise PdxError(f"-n must be 1 or more, got {self.episodes}")
         if not 0 <= self.val_fraction < 1:
