@@ -272,12 +272,12 @@ def _hot_and_base_pixels(path: Path) -> tuple[int, int]:
     return int(hot.sum()), int(base.sum())
 
 
-HOLD_FRAMES = 300  # 10 s at 30 Hz
+HOLD_FRAMES = 450  # 15 s at 30 Hz: a screenshot can take 8 s on a loaded 2-core machine, and must end in its hold
 
 
 def _hold_recording(path: Path) -> None:
-    """10 s held at the sample demonstration's pose at 0.5 s (approaching, the hand far from the can), then
-    10 s at its pose at 3.5 s (grasping it): poses and joint states on one 30 Hz clock, base frame."""
+    """15 s held at the sample demonstration's pose at 0.5 s (approaching, the hand far from the can), then
+    15 s at its pose at 3.5 s (grasping it): poses and joint states on one 30 Hz clock, base frame."""
     demo = Demonstration(0, 1000.0)
     with RecordingWriter(path) as w:
         for k in range(2 * HOLD_FRAMES):
