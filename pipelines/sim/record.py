@@ -7,10 +7,10 @@ episodes the expert solves are kept (a failed demonstration is not a demonstrati
 tried in order from ``seed`` until ``episodes`` succeed, and a task whose expert succeeds on fewer
 than half of its tries is refused.
 
-``noise`` > 0 records DART-style recoveries: the arm joint targets that are *executed* carry smooth
-Gaussian noise (standard deviation ``noise`` rad or m, correlation ``NOISE_CORRELATION`` per step),
-while the recorded action stays the expert's own target for the state it saw, so the data show
-how the expert brings a perturbed arm back (docs/sim.md).
+``noise`` > 0 records DART-style recoveries: the arm joint targets (Pen, which has no arm: every target)
+that are *executed* carry smooth Gaussian noise (standard deviation ``noise`` rad or m, correlation
+``NOISE_CORRELATION`` per step), while the recorded action stays the expert's own target for the state
+it saw, so the data show how the expert brings a perturbed arm back (docs/sim.md).
 """
 
 from __future__ import annotations
