@@ -381,6 +381,8 @@ def test_noise_perturbs_what_is_executed_not_what_is_recorded() -> None:
         robot.close()
     with pytest.raises(PdxError, match=r"--noise must be in \[0, 0.2\] rad, got 0.5"):
         RecordRequest(task="relocate", noise=0.5).check()
+    with pytest.raises(PdxError, match="--workers must be 1 or more, got 0"):
+        RecordRequest(task="hammer", workers=0).check()
 
 
 def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch) -> None:
