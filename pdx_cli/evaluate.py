@@ -11,11 +11,13 @@ from pathlib import Path
 import typer
 
 from pdx_cli.common import guarded, say
+from pdx_cli.options import with_group
 from pipelines.errors import PdxError
 from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim
 from pipelines.evaluation.compare import compare, compare_sim
 from pipelines.evaluation.offline import DEFAULT_TAU_RULE, EvalConfig, evaluate_offline
 from pipelines.sim.tasks import TASKS
+from pipelines.sim.tracker import TrackerModel
 
 app = typer.Typer(
     help="Evaluate policies: offline on a dataset, in the loop of a simulated task, or side by side.",
@@ -42,7 +44,12 @@ DREAM = typer.Option(
 )
 SEED = typer.Option(0, help="Noise seed of the policy's sampler (offline).")
 SPLIT = typer.Option("val", help="Offline: episodes to evaluate on, val or train.")
-OCCLUSION_MODE = typer.Option("freeze", help="Offline: freeze (object points keep their last pose) or remove.")
+OCCLUSION_MODE = typer.Option(
+    "freeze",
+    help="freeze (the object keeps its last pose), remove (the object is lost) or, in the loop, drift (its pose "
+    "moves at --drift-speed).",
+)
+DRIFT_SPEED = typer.Option(SimEvalConfig.drift_m_s, help="Sim: the drift occlusion's speed, m/s.")
 ARM_JOINTS = typer.Option(None, help="Offline: leading action features of the arm (default: from names).")
 REPORT = typer.Option(None, help="Report folder (default: OUTPUT without .zarr + _report).")
 EPISODES = typer.Option(20, help="Sim: rollouts per seed.")
@@ -101,9 +108,15 @@ def sim_config(
     frames: int,
     threads: int,
     batch: int,
+    occlusion_mode: str,
+    drift_speed: float,
+    tracker: TrackerModel,
 ) -> SimEvalConfig:
     return SimEvalConfig(
         task=task,
+        occlusion_mode=occlusion_mode,
+        drift_m_s=drift_speed,
+        tracker=tracker,
         episodes=episodes,
         seeds=list(seeds),
         success=success,
@@ -171,6 +184,7 @@ def offline(
 
 @app.command("sim", no_args_is_help=True)
 @guarded
+@with_group(TrackerModel, "tracker")
 def sim(
     policy: Path = typer.Argument(..., help="The policy artifact."),
     task: str = typer.Option(..., "--task", help=f"The simulated task: {', '.join(TASKS)}."),
@@ -181,6 +195,8 @@ def sim(
     success: str = SUCCESS,
     occlusion: list[float] | None = OCCLUSION,
     occlusion_episodes: int | None = OCCLUSION_EPISODES,
+    occlusion_mode: str = OCCLUSION_MODE,
+    drift_speed: float = DRIFT_SPEED,
     dream: bool = DREAM,
     tau_dyn: float | None = TAU_DYN,
     tau_rule: str = TAU_RULE,
@@ -191,6 +207,7 @@ def sim(
     denoise_spacing: str = DENOISE_SPACING,
     report: Path | None = REPORT,
     force: bool = FORCE,
+    tracker: TrackerModel = TrackerModel(),
 ) -> None:
     """A policy in the loop of a simulated task: success rates, occlusion with Dream mode on and off.
 
@@ -199,9 +216,27 @@ def sim(
       pdx eval sim runs/sim/relocate-policy.zarr --task relocate -o runs/sim/relocate-eval.zarr
 
       pdx eval sim runs/sim/relocate-policy.zarr --task relocate --episodes 5 --seeds 0 -o runs/sim/quick.zarr
+
+      pdx eval sim runs/sim/door-policy.zarr --task door --occlusion 1 --occlusion-mode remove -o runs/sim/lost.zarr
+
+      pdx eval sim runs/sim/door-policy.zarr --task door --exact-poses -o runs/sim/door-exact.zarr
     """
     cfg = sim_config(
-        task, episodes, seeds, success, occlusion, occlusion_episodes, dream, tau_dyn, tau_rule, frames, threads, batch
+        task,
+        episodes,
+        seeds,
+        success,
+        occlusion,
+        occlusion_episodes,
+        dream,
+        tau_dyn,
+        tau_rule,
+        frames,
+        threads,
+        batch,
+        occlusion_mode,
+        drift_speed,
+        tracker,
     )
     cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
     folder = report_folder(report, output)
@@ -222,6 +257,7 @@ def sim(
 
 @app.command("compare", no_args_is_help=True)
 @guarded
+@with_group(TrackerModel, "tracker")
 def compare_command(
     policies: list[Path] = typer.Argument(..., help="The policy artifacts (one row per variant)."),
     output: Path = OUTPUT,
@@ -230,6 +266,7 @@ def compare_command(
     split: str = SPLIT,
     occlusion: list[float] | None = OCCLUSION,
     occlusion_mode: str = OCCLUSION_MODE,
+    drift_speed: float = DRIFT_SPEED,
     tau_dyn: float | None = TAU_DYN,
     tau_rule: str = TAU_RULE,
     arm_joints: int | None = ARM_JOINTS,
@@ -248,6 +285,7 @@ def compare_command(
         1, help="Sim: policies evaluated at once, one process each (--threads torch threads each); same table."
     ),
     force: bool = FORCE,
+    tracker: TrackerModel = TrackerModel(),
 ) -> None:
     """Several policies in one table (table.md, .csv, .png): offline, or with --task in the loop of a task.
 
@@ -271,6 +309,9 @@ def compare_command(
             frames,
             threads,
             batch,
+            occlusion_mode,
+            drift_speed,
+            tracker,
         )
         cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
         rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say, workers=workers)

@@ -8,6 +8,7 @@ their own (named ``GROUP__FIELD`` inside, flagged as declared)."""
 from __future__ import annotations
 
 import dataclasses
+import functools
 import inspect
 import typing
 from collections.abc import Callable, Iterator
@@ -186,6 +187,28 @@ def command(
     cmd.__doc__ = doc
     cmd.__name__ = run.__name__
     return cmd
+
+
+def with_group(cls: type, name: str) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """A decorator for a hand-written typer command: it also takes the declared fields of ``cls`` as options
+    (declared once, as :func:`command`'s are) and receives them as one instance, its parameter ``name``."""
+    extra = [q.replace(name=name + SEP + q.name) for q in cli_parameters(cls)]
+    prefix = name + SEP
+
+    def wrap(fn: Callable[..., Any]) -> Callable[..., Any]:
+        kept = [q for q in inspect.signature(fn).parameters.values() if q.name != name]
+
+        @functools.wraps(fn)
+        def cmd(**kwargs: Any) -> Any:
+            flat = {k[len(prefix) :]: kwargs.pop(k) for k in list(kwargs) if k.startswith(prefix)}
+            return fn(**kwargs, **{name: _build(cls, _nest(cls, flat))})
+
+        params = kept + extra
+        cmd.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+        cmd.__annotations__ = {q.name: q.annotation for q in params}
+        return cmd
+
+    return wrap
 
 
 def option_parameter(name: str, annotation: Any, info: Any) -> inspect.Parameter:

@@ -221,6 +221,8 @@ _COMPARE_SIM_KEYS = {
     "success",
     "occlusion",
     "occlusion_episodes",
+    "occlusion_mode",
+    "drift_speed",
     "dream",
     "tau_dyn",
     "tau_rule",
@@ -239,8 +241,9 @@ def _compare_sim(
     """``pdx eval compare POLICIES --task TASK``: closed loop for each policy, one table (``output`` folder)."""
     from pipelines.evaluation.closed_loop import SimEvalConfig
     from pipelines.evaluation.compare import compare_sim
+    from pipelines.sim.tracker import TrackerModel
 
-    check_keys(table, "compare-sim", _COMPARE_SIM_KEYS, ("output", "policies", "task"), file)
+    check_keys(table, "compare-sim", _COMPARE_SIM_KEYS | file_keys(TrackerModel), ("output", "policies", "task"), file)
     d = SimEvalConfig(task=str(table["task"]))
     occ_episodes = table.get("occlusion_episodes")
     cfg = SimEvalConfig(
@@ -250,6 +253,9 @@ def _compare_sim(
         success=str(table.get("success", d.success)),
         occlusion_s=[float(v) for v in table.get("occlusion", d.occlusion_s)],
         occlusion_episodes=int(occ_episodes) if occ_episodes is not None else None,
+        occlusion_mode=str(table.get("occlusion_mode", d.occlusion_mode)),
+        drift_m_s=float(table.get("drift_speed", d.drift_m_s)),
+        tracker=request_from_table(TrackerModel, table, base, out_dir, file, "compare-sim"),
         dream=bool(table.get("dream", d.dream)),
         tau_dyn=float(table["tau_dyn"]) if "tau_dyn" in table else None,
         tau_rule=str(table.get("tau_rule", d.tau_rule)),

@@ -141,6 +141,35 @@ def test_an_unseen_object_is_dream_mode_whatever_e_dyn_says(policy, frames, chai
     assert {off.step(clouds[t], states[t]).mode for t in range(6)} == {NORMAL}
 
 
+def test_dream_mode_holds_the_geometry_of_the_last_trusted_frame(policy, frames, chain_outputs: Path) -> None:
+    """In Dream mode the geometry condition comes from the last trusted frame (the part centroids held,
+    the hand's centroid measured now), not from the corrupted cloud; without Dream it is the observation's."""
+    from pipelines.learning.cloud_features import held_geometry, part_touches_hand
+
+    part = torch.as_tensor(open_artifact(chain_outputs / "dataset.zarr").array("meta/point_part")[...])
+    clouds, states, actions = frames["point_cloud"].copy(), frames["state"], frames["action"]
+    ctrl = DreamController(policy, float("inf"))
+    off = DreamController(policy, float("inf"), dream=False)
+    clouds[3:6, part.numpy() < 0] = np.nan  # the tracker lost the objects: Dream mode whatever e_dyn says
+    seen = []
+    for t in range(8):
+        ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+        off.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+        seen.append((ctrl.mode, ctrl._geometry[-1][0].clone(), off._geometry[-1][0].clone()))
+    assert [m for m, _, _ in seen] == [NORMAL] * 3 + [DREAM] * 3 + [NORMAL] * 2
+    c = torch.as_tensor(clouds)
+    trusted = policy.observation_geometry(c[2])
+    parts = trusted[3:].reshape(-1, 3)
+    touching = part_touches_hand(c[2], part, 0.02)
+    for t in (3, 4, 5):
+        hand_now = policy.observation_geometry(torch.nan_to_num(c[t]))[:3]
+        expected = held_geometry(hand_now, parts + trusted[:3], parts, touching)
+        torch.testing.assert_close(seen[t][1], expected)
+        assert torch.isfinite(seen[t][1]).all() and torch.isnan(seen[t][2][3:]).all()  # w/o Dream: the NaN observation
+    for t in (0, 1, 2, 6, 7):  # trusted frames: the observation itself
+        torch.testing.assert_close(seen[t][1], policy.observation_geometry(c[t]))
+
+
 def test_without_a_trained_fdm_there_is_no_dream_mode(chain_outputs: Path, frames) -> None:
     """w/o FDM (stage 1 trained with loss.forward = 0): its FDM is untrained, so no e^dyn, no Dream mode,
     an infinite tau_dyn, even for an unseen object, and the ablation's label says so."""

@@ -153,7 +153,7 @@ def test_recording_is_what_ingest_would_write(sim_chain: dict[str, Path]) -> Non
     assert list(ep.episode_ends) == [200, 400] and sorted(ep.split) == [0, 1]
     np.testing.assert_allclose(np.diff(ep.timestamp[:200]), 0.01)
     ball = ep.object_pose[:, 0, :3, 3]
-    assert abs(ball[0, 2] - 0.035) < 2e-3  # resting on the table
+    assert abs(ball[0, 2] - 0.035) < 0.01  # resting on the table (as the tracker measures it: 3 mm error)
     assert ball[150:200, 2].min() > 0.1  # carried up towards the target
     art = open_artifact(sim_chain["episodes"])
     assert art.attrs["expert_success"] == 1.0 and art.attrs["task"] == "relocate"
@@ -167,6 +167,25 @@ def test_recording_is_what_ingest_would_write(sim_chain: dict[str, Path]) -> Non
     assert 0.15 <= goal[0, 2] <= 0.35
     target = open_artifact(sim_chain["target"])
     np.testing.assert_allclose(np.linalg.norm(target.array("vertices")[...], axis=1), 0.07, rtol=1e-6)
+
+
+def test_a_recording_holds_the_tracked_poses_and_exact_ones_on_request(tmp_path: Path) -> None:
+    """The default recording's object poses are the tracker model's (millimetres off the truth, 10 Hz samples
+    interpolated by ingest's synchronisation); ``--exact-poses`` records the simulator's; goals are exact in both."""
+    from pipelines.sim.tracker import TrackerModel
+
+    exact = run_record(
+        RecordRequest("relocate", episodes=1, val_fraction=0.0, tracker=TrackerModel(exact=True)),
+        tmp_path / "exact.zarr",
+        tmp_path / "assets",
+    )
+    tracked = run_record(RecordRequest("relocate", episodes=1, val_fraction=0.0), tmp_path / "tracked.zarr", exact.assets)
+    a, b = load_episodes(tmp_path / "exact.zarr"), load_episodes(tmp_path / "tracked.zarr")
+    np.testing.assert_array_equal(a.joint_pos, b.joint_pos)  # the same episode
+    np.testing.assert_array_equal(a.object_pose[:, 1], b.object_pose[:, 1])  # the goal: known, not tracked
+    err = (b.object_pose[:, 0, :3, 3] - a.object_pose[:, 0, :3, 3])[b.pose_valid[:, 0]]
+    assert b.pose_valid[:, 0].mean() > 0.95 and 0.001 < err.std() < 0.004 and np.abs(err).max() < 0.03
+    assert open_artifact(tmp_path / "tracked.zarr").meta.params["tracker"]["rate_hz"] == 10.0
 
 
 def test_goal_points_enter_the_cloud_not_the_proximity(sim_chain: dict[str, Path]) -> None:
@@ -199,7 +218,8 @@ def test_replayed_episode_rebuilds_the_dataset_cloud(sim_chain: dict[str, Path])
         obs = robot.reset(int(ep.episodes[0]["seed"]))
         for t in (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10):
             np.testing.assert_allclose(obs.joint_pos, ep.joint_pos[t], atol=1e-9)
-            block = compute_frames(scene, obs.joint_pos[None], obs.object_pose[None], np.ones((1, 2), bool))
+            # the recorded object poses are the tracker's: rebuilt from them, the cloud is the dataset's
+            block = compute_frames(scene, obs.joint_pos[None], ep.object_pose[t][None], np.ones((1, 2), bool))
             np.testing.assert_allclose(block.point_cloud[0], dataset.array("data/point_cloud")[t], atol=1e-6)
             robot.step(ep.action[t])
             obs = robot.observe()

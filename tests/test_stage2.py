@@ -16,7 +16,7 @@ from test_cli_calibrate import _one_line_error
 from pipelines.artifacts import open_artifact
 from pipelines.errors import PdxError
 from pipelines.evaluation.controller import DreamController
-from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
+from pipelines.learning.cloud_features import cloud_geometry, geometry_dim, held_geometry, part_touches_hand
 from pipelines.learning.data import FrameStore
 from pipelines.learning.diffusion import NoiseSchedule
 from pipelines.learning.ema import EMA, ema_decay
@@ -408,6 +408,21 @@ def test_cloud_geometry_is_centroids_relative_to_the_hand() -> None:
     cloud[0, 3:5] = float("nan")  # an untracked object: its features are NaN, the others stay
     g = cloud_geometry(cloud, part)[0]
     assert torch.isnan(g[3:6]).all() and torch.isfinite(g[:3]).all() and torch.isfinite(g[6:]).all()
+
+
+def test_held_geometry_moves_a_touching_part_with_the_hand() -> None:
+    part = torch.tensor([0, 0, -1, -2])
+    cloud = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.115, 0, 0], [1, 0, 0]])  # part 1 at 1.5 cm, part 2 at 0.9 m
+    assert part_touches_hand(cloud, part, 0.02).tolist() == [True, False]
+    assert part_touches_hand(cloud, part, 0.01).tolist() == [False, False]
+    cloud[2] = float("nan")
+    assert part_touches_hand(cloud, part, 0.02).tolist() == [False, False]  # an unseen part touches nothing
+    # last trusted: hand at (0.05, 0, 0), part 1 at (0.115, 0, 0), part 2 at (1, 0, 0); the hand moved by (0, 0.2, 0)
+    base = torch.tensor([[0.115, 0, 0], [1.0, 0, 0]])
+    rel = base - torch.tensor([0.05, 0, 0])
+    hand = torch.tensor([0.05, 0.2, 0])
+    g = held_geometry(hand, base, rel, torch.tensor([True, False]))
+    torch.testing.assert_close(g, torch.tensor([0.05, 0.2, 0, 0.065, 0, 0, 0.95, -0.2, 0]))
 
 
 def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_stage1: Path, tmp_path: Path) -> None:

@@ -10,9 +10,10 @@ Protocol (docs/sim.md): ``episodes`` rollouts per seed, each seed its own block 
 seeds (``EVAL_SEED_BASE + 1000·seed + k``, disjoint from recorded seeds) and its own sampler noise
 seed; success by the ``steps`` rule (goal achieved on more than ``TaskSpec.success_steps`` steps,
 mj_envs / VRL3) or the ``end`` rule (achieved after the last step, the DP3 runner) — both stored,
-the chosen one is the headline. Occlusion in the loop (first seed's episodes): from the first
-frame the rollout's own phase label says contact, the object points freeze at their last pose
-for the window, Dream mode on and off.
+the chosen one is the headline. The objects' poses come from a tracker model (``sim.tracker``: rate, error,
+dropouts, latency; ``exact`` for the true ones). Occlusion in the loop (first seed's episodes): from the first
+frame the rollout's own phase label says contact, the tracker's poses freeze, are lost or drift for the
+window (``occlusion_mode``), Dream mode on and off.
 """
 
 from __future__ import annotations
@@ -55,6 +56,7 @@ from pipelines.learning.stage2 import Stage2Policy
 from pipelines.sim.record import Rollout
 from pipelines.sim.robot import Observation, SimRobot
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, task_spec
+from pipelines.sim.tracker import OCCLUSION_MODES, TRACKER_STREAM, LoopTracker, TrackerModel
 
 Progress = Callable[[str], None]
 EVAL_SEED_BASE = 100_000
@@ -68,6 +70,9 @@ class SimEvalConfig:
     success: str = "steps"
     occlusion_s: list[float] = field(default_factory=lambda: [0.25, 0.5, 0.75])
     occlusion_episodes: int | None = None  # default: all of the first seed's episodes
+    occlusion_mode: str = "freeze"  # what the tracker reports during a window (sim/tracker.py)
+    drift_m_s: float = 0.05  # the drift mode's speed, m/s
+    tracker: TrackerModel = field(default_factory=TrackerModel)  # how object poses are measured in the loop
     dream: bool = True
     tau_dyn: float | None = None
     tau_rule: str = DEFAULT_TAU_RULE  # as pdx eval's (docs/evaluation.md)
@@ -87,13 +92,18 @@ class SimEvalConfig:
             raise PdxError(f"--occlusion-episodes must be 0 or more, got {self.occlusion_episodes}")
         if self.episodes < 1 or not self.seeds:
             raise PdxError("--episodes must be 1 or more and --seeds must name at least one seed")
+        if self.occlusion_mode not in OCCLUSION_MODES:
+            raise PdxError(f"--occlusion-mode must be one of {', '.join(OCCLUSION_MODES)}, got '{self.occlusion_mode}'")
+        if not 0 <= self.drift_m_s <= 1:
+            raise PdxError(f"--drift-speed must be in [0, 1] m/s, got {self.drift_m_s:g}")
+        self.tracker.check(spec.control_dt)
         if self.success not in SUCCESS_RULES:
             raise PdxError(f"--success must be one of {', '.join(SUCCESS_RULES)}, got '{self.success}'")
-        long = [d for d in self.occlusion_s if not 0 < d < spec.episode_steps * 0.01]
+        long = [d for d in self.occlusion_s if not 0 < d < spec.episode_steps * spec.control_dt]
         if long:
             raise PdxError(
                 f"--occlusion {long[0]:g} s: must be positive and shorter than the {spec.name} episode "
-                f"({spec.episode_steps * 0.01:g} s)"
+                f"({spec.episode_steps * spec.control_dt:g} s)"
             )
         return spec
 
@@ -159,47 +169,59 @@ class SimEpisode:
     images: list[np.ndarray] = field(default_factory=list)
 
 
+@dataclass(frozen=True)
+class Occlusion:
+    """An occlusion window in the loop: from an episode's contact onset, ``frames`` control frames in which the
+    tracker's object poses are frozen, removed or drifting (``drift_m_s``; :meth:`LoopTracker.occlude`)."""
+
+    frames: int
+    mode: str = "freeze"
+    drift_m_s: float = 0.0
+
+
 def sim_rollouts(
     robots: list[Environment],
     scene: Scene,
     controller: DreamController,
     seeds: list[int],
     tau_palm: float,
-    occlusion_frames: int = 0,
+    tracker: TrackerModel,
+    tracked: np.ndarray,
+    occlusion: Occlusion | None = None,
     render_every: list[int] | None = None,
 ) -> list[SimEpisode]:
     """Closed-loop episodes from ``robots[b].reset(seeds[b])``, stepped in lockstep: each frame, every
-    environment's cloud is rebuilt (one featuriser call for all), and one batched controller step plans for all
-    (:meth:`DreamController.step_batch`); each episode keeps its own sampling noise (that of
-    ``reset(episode=seed)``), so it gets the actions it would get alone. With ``occlusion_frames`` an
-    episode's object points freeze for that many frames from its contact onset; ``render_every[b]``: every
-    how many frames robot b renders (0: never)."""
+    environment's object poses go through its tracker (``tracker``, for the objects ``tracked`` (O,) bool; its
+    own random stream per seed), every cloud is rebuilt (one featuriser call for all), and one batched
+    controller step plans for all (:meth:`DreamController.step_batch`); each episode keeps its own sampling noise
+    (that of ``reset(episode=seed)``), so it gets the actions it would get alone. With ``occlusion`` each
+    episode's tracker is occluded from its contact onset; ``render_every[b]``: every how many frames robot b
+    renders (0: never)."""
     robots = robots[: len(seeds)]
     obs = [r.reset(seed) for r, seed in zip(robots, seeds, strict=True)]
     controller.reset(episodes=list(seeds))  # each episode its own sampling noise, the same in its occlusion runs
-    n_hand, n_obj, B = len(scene.samples.points), len(scene.fields), len(robots)
-    T = robots[0].episode_steps
+    B, T = len(robots), robots[0].episode_steps
+    trackers = [
+        LoopTracker(tracker, tracked, robots[0].dt, T, np.random.default_rng([seed, TRACKER_STREAM])) for seed in seeds
+    ]
     every = render_every or [0] * B
     q, a, poses = np.zeros((B, T, len(obs[0].joint_pos))), [], np.zeros((B, T, *obs[0].object_pose.shape))
     ok, dream, e_dyn, step_s = np.zeros((B, T), bool), np.zeros((B, T), bool), np.full((B, T), np.nan), np.zeros(T)
     onset: list[int | None] = [None] * B
-    frozen: list[np.ndarray | None] = [None] * B
     images: list[list[np.ndarray]] = [[] for _ in range(B)]
-    visible = np.ones((B, n_obj), bool)
     for t in range(T):
         states, at = np.stack([o.joint_pos for o in obs]), np.stack([o.object_pose for o in obs])
+        seen = [tr.observe(t, pose) for tr, pose in zip(trackers, at, strict=True)]
         # the B environments' frames in one featuriser call: the same values as one call each (its per-frame
         # results do not depend on the other frames of a block; measured equal), 3-4x faster at B = 10
-        block = compute_frames(scene, states, at, visible)
+        block = compute_frames(scene, states, np.stack([p for p, _ in seen]), np.stack([v for _, v in seen]))
         contact = phase_label(block.prox, scene.regions.palm, scene.regions.sizes, tau_palm)
-        clouds = block.point_cloud
         for b in range(B):
             if onset[b] is None and contact[b]:
                 onset[b] = t
-                frozen[b] = clouds[b, n_hand:].copy() if occlusion_frames else None
-            if frozen[b] is not None and t < onset[b] + occlusion_frames:
-                clouds[b, n_hand:] = frozen[b]
-        steps = controller.step_batch(clouds, states)
+                if occlusion is not None:
+                    trackers[b].occlude(t, occlusion.frames, occlusion.mode, occlusion.drift_m_s)
+        steps = controller.step_batch(block.point_cloud, states)
         q[:, t], poses[:, t] = states, at
         a.append(np.stack([st.action for st in steps]))
         for b, (robot, st) in enumerate(zip(robots, steps, strict=True)):
@@ -340,6 +362,7 @@ def evaluate_sim(
         cal = _tau(policy, dataset, scene, cfg, say)
         tau = cal.tau
         tau_palm = float(dataset.meta.params["tau_palm"])
+        tracked = np.array([name in spec.objects for name in spec.tracked])
         start = time.perf_counter()
         S, E = len(cfg.seeds), cfg.episodes
         success = np.zeros((S, E), bool)
@@ -356,7 +379,7 @@ def evaluate_sim(
             for first in range(0, E, B):
                 batch = [int(x) for x in seeds[si, first : first + B]]
                 draws = [25 if si == 0 and first + b < cfg.frames and strips_dir is not None else 0 for b in range(B)]
-                episodes += sim_rollouts(robots, scene, ctrl, batch, tau_palm, render_every=draws)
+                episodes += sim_rollouts(robots, scene, ctrl, batch, tau_palm, cfg.tracker, tracked, render_every=draws)
             for k, ep in enumerate(episodes):
                 keep = si == 0 and k < cfg.frames
                 draw = keep and strips_dir is not None
@@ -391,6 +414,7 @@ def evaluate_sim(
         occ_rows = []
         for di, d in enumerate(windows):
             frames = round(d / dt_s)
+            window = Occlusion(frames, cfg.occlusion_mode, cfg.drift_m_s)
             for mi, dream in enumerate((False, True)):
                 if dream and not np.isfinite(tau):
                     # no FDM (tau infinite): Dream mode never starts, so the Dream-on pass would be the
@@ -403,7 +427,7 @@ def evaluate_sim(
                 occluded: list[SimEpisode] = []
                 for first in range(0, n_occ, B):
                     batch = [env_seed(cfg.seeds[0], k) for k in range(first, min(n_occ, first + B))]
-                    occluded += sim_rollouts(robots, scene, ctrl, batch, tau_palm, occlusion_frames=frames)
+                    occluded += sim_rollouts(robots, scene, ctrl, batch, tau_palm, cfg.tracker, tracked, window)
                 for k, ep in enumerate(occluded):
                     occ[di, mi, k] = ep.rollout.success(cfg.success, spec)
                     if ep.onset is not None:
@@ -411,6 +435,7 @@ def evaluate_sim(
                 occ_rows.append(
                     {
                         "duration_s": d,
+                        "mode": cfg.occlusion_mode,
                         "dream": dream,
                         "success": float(occ[di, mi].mean()),
                         "occluded_episodes": len(inside),
@@ -443,6 +468,7 @@ def evaluate_sim(
         "tau_dyn_object_1cm": _finite(cal.object_1cm),
         "tau_dyn_ee_1cm": _finite(cal.ee_1cm),
         "occlusion": occ_rows,
+        "object_poses": "exact" if cfg.tracker.exact else "tracker",
         "wall_s": wall,
         "wall_s_per_episode": wall / (S * E),
         "controller_step_ms_median": float(np.median(steps) * 1e3),  # one step of a batch of episodes

@@ -22,6 +22,11 @@ batched FDM call when they differ). A frame whose cloud lacks an object (NaN row
 it) is Dream mode whenever a prediction exists: consecutive object-less latents agree with each
 other, so the check alone ended Dream mode inside such occlusions (measured, docs/evaluation.md).
 
+In Dream mode no input the policy reads comes from the untrusted cloud: z^in is the FDM's, the robot
+state is measured (the joints are not occluded), and a ``geometry_condition`` policy's part centroids
+are held from the last trusted frame (Normal mode, every point seen) — moving with the hand for a part
+that touched it then (within ``CONTACT_RADIUS_M``), fixed in the base frame otherwise (docs/evaluation.md).
+
 Dream mode can be switched off (``dream=False``: the observation is always used, e^dyn is still
 measured — the seed's "w/o closed-loop" ablation). A policy without stage 1 (``no-pretrain``) has
 no FDM: it always runs in Normal mode and e^dyn is NaN. All state lives in the instance (two
@@ -38,10 +43,12 @@ import numpy as np
 import torch
 
 from pipelines.errors import PdxError
+from pipelines.learning.cloud_features import held_geometry, part_touches_hand
 from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage2 import Stage2Policy
 
 NORMAL, DREAM = "normal", "dream"
+CONTACT_RADIUS_M = 0.02  # a part this close to a hand point is held, and so moves with the hand in Dream mode
 
 
 @dataclass
@@ -113,6 +120,8 @@ class DreamController:
         self._last_z_in: torch.Tensor | None = None
         self._last_z_obs: torch.Tensor | None = None
         self._att: list[tuple[float | None, float | None]] = [(None, None)] * self.batch
+        self._held: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # last trusted parts per episode
+        self._has_held = torch.zeros(self.batch, dtype=torch.bool, device=self.device)
 
     @property
     def mode(self) -> str:
@@ -152,6 +161,29 @@ class DreamController:
         actions = torch.zeros(len(z), fdm.horizon, a.shape[-1], device=self.device)
         actions[:, 0] = a
         return fdm.predict(z, actions, torch.ones(len(z), dtype=torch.long, device=self.device))
+
+    def _trusted_geometry(self, cloud: torch.Tensor, geometry: torch.Tensor) -> torch.Tensor:
+        """This frame's geometry condition (B, G): the observed one (``geometry``, from ``cloud`` (B, N, 3)),
+        remembered, in a trusted frame (Normal mode, no NaN); in Dream mode the last trusted one, held as
+        :func:`~pipelines.learning.cloud_features.held_geometry` does. An episode with no trusted frame yet
+        keeps its observation."""
+        B = len(geometry)
+        hand, parts = geometry[:, :3], geometry[:, 3:].reshape(B, -1, 3)
+        dreaming = torch.as_tensor(self._dreaming, device=self.device)
+        trusted = ~dreaming & torch.isfinite(geometry).all(dim=-1)
+        if self._held is None:
+            touching = torch.zeros(parts.shape[:2], dtype=torch.bool, device=self.device)
+            self._held = (torch.zeros_like(parts), torch.zeros_like(parts), touching)
+        base, rel, touching = self._held
+        if trusted.any():
+            base[trusted] = parts[trusted] + hand[trusted, None]
+            rel[trusted] = parts[trusted]
+            touching[trusted] = part_touches_hand(cloud[trusted], self.policy.geometry_part, CONTACT_RADIUS_M)
+            self._has_held |= trusted
+        hold = dreaming & self._has_held
+        if not hold.any():
+            return geometry
+        return torch.where(hold[:, None], held_geometry(hand, base, rel, touching), geometry)
 
     @torch.inference_mode()
     def step(self, cloud: np.ndarray, state: np.ndarray, executed: np.ndarray | None = None) -> ControllerStep:
@@ -210,7 +242,7 @@ class DreamController:
         self._states.append(s)
         geometry = self.policy.observation_geometry(c)
         if geometry is not None:
-            self._geometry.append(geometry)
+            self._geometry.append(self._trusted_geometry(c, geometry) if self.dream and self.has_fdm else geometry)
         n = self.runner.obs_horizon
         self._z_in, self._z_prox, self._states = self._z_in[-n:], self._z_prox[-n:], self._states[-n:]
         self._geometry = self._geometry[-n:]

@@ -64,6 +64,15 @@ def quat_to_matrix(q: np.ndarray) -> np.ndarray:
     )
 
 
+def rotvec_to_matrix(v: np.ndarray) -> np.ndarray:
+    """Rotation vectors (..., 3) (axis times angle, radians) to rotation matrices (..., 3, 3)."""
+    v = np.asarray(v, dtype=np.float64)
+    angle = np.linalg.norm(v, axis=-1, keepdims=True)
+    axis = np.divide(v, angle, out=np.zeros_like(v), where=angle > 0)
+    q = np.concatenate([axis * np.sin(angle / 2), np.cos(angle / 2)], axis=-1)
+    return quat_to_matrix(q)
+
+
 def slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
     """Spherical linear interpolation between unit quaternions (N, 4) at fractions u (N,), shortest arc."""
     dot = np.sum(q0 * q1, axis=-1)

@@ -24,6 +24,29 @@ def cloud_geometry(cloud: torch.Tensor, point_part: torch.Tensor) -> torch.Tenso
     return torch.cat([hand, part_centroids(cloud, point_part).flatten(-2)], dim=-1)
 
 
+def part_touches_hand(cloud: torch.Tensor, point_part: torch.Tensor, radius: float) -> torch.Tensor:
+    """Whether each tracked part has a point within ``radius`` metres of a hand point, (..., O) bool,
+    from clouds (..., N, 3); False where a part's points are NaN."""
+    hand = cloud[..., point_part >= 0, :]
+    near = []
+    for o in range(-int(point_part.min())):
+        d = torch.cdist(cloud[..., point_part == -1 - o, :], hand)  # (..., N_o, N_h)
+        near.append((torch.nan_to_num(d, nan=float("inf")) <= radius).flatten(-2).any(dim=-1))
+    return torch.stack(near, dim=-1)
+
+
+def held_geometry(
+    hand: torch.Tensor, parts_base: torch.Tensor, parts_hand: torch.Tensor, touching: torch.Tensor
+) -> torch.Tensor:
+    """:func:`cloud_geometry` (..., 3 + 3 O) of a frame whose object points are not trusted: the hand's
+    centroid (..., 3) as measured now, each part where it was last trusted — relative to the hand when it
+    touched the hand then (``touching`` (..., O): it moves with the hand), else fixed in the base frame.
+    ``parts_base`` and ``parts_hand`` (..., O, 3): the last trusted part centroids, in the base frame and
+    minus the hand's centroid (metres)."""
+    parts = torch.where(touching[..., None], parts_hand, parts_base - hand[..., None, :])
+    return torch.cat([hand, parts.flatten(-2)], dim=-1)
+
+
 def geometry_dim(point_part: torch.Tensor) -> int:
     """Features of :func:`cloud_geometry` for clouds of this point layout."""
     return 3 + 3 * max(0, -int(point_part.min()))

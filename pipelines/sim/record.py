@@ -2,7 +2,8 @@
 
 Each episode runs the task's expert from ``env.reset(seed)`` for the task's full length and
 records, per control step (100 Hz), the joint positions before the step, the joint targets sent
-(the action) and the tracked bodies' poses — what ``pdx ingest`` makes of a real recording. Only
+(the action) and the tracked bodies' poses — what ``pdx ingest`` makes of a real recording: the objects' poses
+as a tracker measures them, synchronised as ingest does (``sim.tracker``; ``--exact-poses``: the true ones). Only
 episodes the expert solves are kept (a failed demonstration is not a demonstration); seeds are
 tried in order from ``seed`` until ``episodes`` succeed, and a task whose expert succeeds on fewer
 than half of its tries is refused.
@@ -29,6 +30,7 @@ from pipelines.sim.experts import EXPERTS
 from pipelines.sim.export import SAMPLE_ROOT, export_assets
 from pipelines.sim.robot import SimRobot
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
+from pipelines.sim.tracker import TRACKER_STREAM, TrackerModel, synchronised_poses
 from pipelines.step_params import OUTPUT, param, recipe_params
 from pipelines.workers import Call, run_calls
 
@@ -58,6 +60,9 @@ class RecordRequest:
         help="Expert episodes run at once, each in a process of its own (the recording is the same).",
         recipe=False,
     )
+    tracker: TrackerModel = param(
+        default_factory=TrackerModel, help="How the object poses are measured (docs/sim.md).", key=""
+    )
     assets: Path | None = param(
         None,
         help="Folder for the exported hand model and object artifacts (default: TASK-assets beside the output).",
@@ -81,6 +86,7 @@ class RecordRequest:
             raise PdxError(f"--workers must be 1 or more, got {self.workers}")
         if not 0 <= self.noise <= 0.2:
             raise PdxError(f"--noise must be in [0, 0.2] rad, got {self.noise}")
+        self.tracker.check(spec.control_dt)
         return spec
 
     def params(self) -> dict[str, Any]:
@@ -167,14 +173,20 @@ def _rollouts(
         seed = seeds.stop
 
 
-def _episode(spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list[str]) -> Episode:
+def _episode(
+    spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list[str], tracker: TrackerModel
+) -> Episode:
+    """The recorded episode of a rollout: its object poses as the tracker measured them (the goals exact)."""
+    tracked = np.array([name in spec.objects for name in spec.tracked])
+    rng = np.random.default_rng([seed, TRACKER_STREAM])
+    poses, valid = synchronised_poses(tracker, r.object_pose, tracked, dt, rng)
     return generated_episode(
         f"sim:{spec.name}:seed={seed}",
         dt,
         r.joint_pos,
         r.action,
-        r.object_pose,
-        np.ones((len(r.joint_pos), len(spec.tracked)), bool),
+        poses,
+        valid,
         joint_names,
         list(spec.tracked),
         seed=seed,
@@ -208,7 +220,7 @@ def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Pro
         seed = req.seed
         for seed, r in _rollouts(robot, req, lambda: req.episodes - len(kept), say):
             if r.success("steps", spec):
-                kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names))
+                kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names, req.tracker))
                 say(f"seed {seed}: solved ({int(r.achieved.sum())} goal steps) — {len(kept)}/{req.episodes}")
             else:
                 say(f"seed {seed}: the expert failed; not recorded")

@@ -25,6 +25,7 @@ class TaskSpec:
     arm_gains: dict[str, tuple[float, float]]  # joints driven by the gravity-compensated PD servo
     success_steps: int = 25  # "steps" rule: goal achieved on more than this many steps
     episode_steps: int = 200  # env steps (100 Hz)
+    control_dt: float = 0.01  # s, one env step (the Adroit environments' 100 Hz; SimRobot.dt is the simulator's)
     tau_palm: float = 0.05  # phase threshold suggested for build-dataset (docs/sim.md)
     goals: tuple[str, ...] = ()  # MuJoCo sites (or bodies, see goal_kind) tracked as goal markers, after the objects
     goal_kind: str = "site"  # "site": a marker sphere of the site's radius; "body": the body's collision geoms
