@@ -428,6 +428,19 @@ def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch
     r = cli(*args, "-o", str(tmp_path / "e.zarr"))
     assert r.exit_code == 2 and "--denoise-steps must lie in 1..100, got 0" in r.stderr and r.stderr.count("\n") == 1
     assert not (tmp_path / "e.zarr").exists()
+    # tracker and occlusion options out of range: one line naming the option, nothing written
+    for bad, says in (
+        (("--tracker-rate", "0"), "--tracker-rate must be in (0, 100] Hz"),
+        (("--tracker-dropout", "1"), "--tracker-dropout must be in [0, 1)"),
+        (("--occlusion-mode", "blink"), "--occlusion-mode must be one of freeze, remove, drift"),
+        (("--drift-speed", "-1"), "--drift-speed must be in [0, 1] m/s"),
+    ):
+        r = cli("eval", "sim", str(sim_chain["policy"]), "--task", "relocate", *bad, "-o", str(tmp_path / "e.zarr"))
+        assert r.exit_code == 2 and says in r.stderr and r.stderr.count("\n") == 1, (bad, r.stderr)
+        assert not (tmp_path / "e.zarr").exists()
+    r = cli("sim", "record", "relocate", "-n", "1", "--tracker-position-error", "0.5", "-o", str(tmp_path / "x.zarr"))
+    assert r.exit_code == 2 and "--tracker-position-error must be in [0, 0.05] m" in r.stderr
+    assert not (tmp_path / "x.zarr").exists()
     # a policy trained on another robot's joints
     dataset = open_artifact(sim_chain["dataset"])
     other = SimpleNamespace(joint_names=["j1", "j2"], spec=SimpleNamespace(name="relocate"))
