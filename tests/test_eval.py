@@ -391,3 +391,19 @@ def test_eval_refuses_actions_in_other_units(cli, chain_outputs: Path, tmp_path:
         "other units",
     )
     assert not (tmp_path / "x.zarr").exists()
+
+
+def test_a_gap_smaller_than_its_spread_is_marked_as_no_gap(tmp_path: Path) -> None:
+    from pipelines.evaluation.compare import _write_tables, mark_gaps
+
+    rows = [
+        {"variant": "proxidex", "artifacts": 2, "success": 80.0, "success_std": 6.0},
+        {"variant": "no-prox", "artifacts": 2, "success": 75.0, "success_std": 8.0},
+        {"variant": "dp3", "artifacts": 2, "success": 40.0, "success_std": 5.0},
+    ]
+    mark_gaps(rows, "success")
+    assert rows[1]["success_gap"] == -5.0 and rows[1]["success_gap_spread"] == pytest.approx(10.0)
+    assert rows[1]["success_gap_within_spread"] and not rows[2]["success_gap_within_spread"]
+    table = _write_tables(rows, tmp_path, ("success",), gap="success").read_text()
+    assert "| success | success gap to proxidex |" in table
+    assert "| no-prox | 2 | 75 ± 8 | -5 (within ±10: no gap) |" in table and "| dp3 | 2 | 40 ± 5 | -40 |" in table

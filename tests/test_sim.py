@@ -179,7 +179,7 @@ def test_a_recording_holds_the_tracked_poses_and_exact_ones_on_request(tmp_path:
         tmp_path / "exact.zarr",
         tmp_path / "assets",
     )
-    tracked = run_record(RecordRequest("relocate", episodes=1, val_fraction=0.0), tmp_path / "tracked.zarr", exact.assets)
+    run_record(RecordRequest("relocate", episodes=1, val_fraction=0.0), tmp_path / "tracked.zarr", exact.assets)
     a, b = load_episodes(tmp_path / "exact.zarr"), load_episodes(tmp_path / "tracked.zarr")
     np.testing.assert_array_equal(a.joint_pos, b.joint_pos)  # the same episode
     np.testing.assert_array_equal(a.object_pose[:, 1], b.object_pose[:, 1])  # the goal: known, not tracked

@@ -4,8 +4,10 @@ Offline (``compare``) or closed loop in a simulated task (``compare_sim``: succe
 
 Each policy is evaluated into ``TABLE_DIR/<name>.zarr`` (reused when up to date); rows group the
 artifacts by label — the variant plus the ablations it was trained or evaluated with
-(``evaluation_label``) — with mean ± std where several share one (e.g. seeds); written as
-``table.md``, ``table.csv`` and ``table.png`` (bar chart of the chunk action error).
+(``evaluation_label``) — with mean ± std where several share one (trainings with other seeds); written as
+``table.md``, ``table.csv`` and ``table.png`` (bar chart of the chunk action error). In the loop, a label's
+spread is the std over its trainings (over the evaluation seeds for a single training; both are kept), and
+every row's gap to the first row is marked when it is smaller than the spread of that gap.
 """
 
 from __future__ import annotations
@@ -187,10 +189,13 @@ def compare_sim(
         per_variant.setdefault(str(headline["label"]), []).append(sim_row_values(headline))
     rows = _rows(per_variant, SIM_COLUMNS)
     for r, values in zip(rows, per_variant.values(), strict=True):
-        if r["artifacts"] == 1:  # one policy: the spread is over its evaluation seeds
-            r["success_std"] = values[0]["success_seed_std"]
+        # the spread over evaluation seeds, within a training (the mean over the trainings of a label)
+        r["success_seed_std"] = float(np.mean([v["success_seed_std"] for v in values]))
+        if r["artifacts"] == 1:  # one training: the only spread there is is over its evaluation seeds
+            r["success_std"] = r["success_seed_std"]
+    mark_gaps(rows, "success")
     files = [
-        _write_tables(rows, out_dir, SIM_COLUMNS, always_std=("success",)),
+        _write_tables(rows, out_dir, SIM_COLUMNS, always_std=("success",), gap="success"),
         _bar_chart(
             rows,
             out_dir / "table.png",
@@ -202,6 +207,17 @@ def compare_sim(
     return rows, files
 
 
+def mark_gaps(rows: list[dict[str, Any]], key: str) -> None:
+    """Each row's gap to the first row in ``key`` (``KEY_gap``), the spread of that gap (``KEY_gap_spread``: the
+    two rows' spreads ``KEY_std`` added in quadrature, the std of a difference of independent figures) and
+    whether the gap is within it (``KEY_gap_within_spread``: then it is no gap)."""
+    first = rows[0]
+    for r in rows:
+        r[f"{key}_gap"] = float(r[key] - first[key])
+        r[f"{key}_gap_spread"] = float(np.hypot(r[f"{key}_std"], first[f"{key}_std"]))
+        r[f"{key}_gap_within_spread"] = bool(abs(r[f"{key}_gap"]) <= r[f"{key}_gap_spread"])
+
+
 def _evaluate_one(
     policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None, progress: Progress
 ) -> dict:
@@ -210,8 +226,14 @@ def _evaluate_one(
 
 
 def _write_tables(
-    rows: list[dict[str, Any]], out_dir: Path, columns: tuple[str, ...], always_std: tuple[str, ...] = ()
+    rows: list[dict[str, Any]],
+    out_dir: Path,
+    columns: tuple[str, ...],
+    always_std: tuple[str, ...] = (),
+    gap: str | None = None,
 ) -> Path:
+    """table.csv (every field of the rows) and table.md (``columns``, mean ± std; with ``gap`` a last column:
+    each row's gap to the first in that figure, marked when it is within the spread, :func:`mark_gaps`)."""
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(rows[0]))
     w.writeheader()
@@ -221,8 +243,20 @@ def _write_tables(
     def cell(r: dict[str, Any], k: str) -> str:
         return f"{r[k]:.4g}" + (f" ± {r[k + '_std']:.2g}" if r["artifacts"] > 1 or k in always_std else "")
 
-    lines = ["| variant | n | " + " | ".join(columns) + " |", "| --- | --- |" + " --- |" * len(columns)]
-    lines += [f"| {r['variant']} | {r['artifacts']} | " + " | ".join(cell(r, k) for k in columns) + " |" for r in rows]
+    def gap_cell(r: dict[str, Any]) -> str:
+        if r is rows[0]:
+            return "—"
+        text = f"{r[gap + '_gap']:+.3g}"
+        return text + (f" (within ±{r[gap + '_gap_spread']:.2g}: no gap)" if r[gap + "_gap_within_spread"] else "")
+
+    head = list(columns) + ([f"{gap} gap to {rows[0]['variant']}"] if gap else [])
+    lines = ["| variant | n | " + " | ".join(head) + " |", "| --- | --- |" + " --- |" * len(head)]
+    lines += [
+        f"| {r['variant']} | {r['artifacts']} | "
+        + " | ".join([cell(r, k) for k in columns] + ([gap_cell(r)] if gap else []))
+        + " |"
+        for r in rows
+    ]
     return replace_atomic(out_dir / "table.md", lambda p: p.write_text("\n".join(lines) + "\n"))
 
 
