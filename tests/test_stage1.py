@@ -17,7 +17,7 @@ from pipelines.learning.config import flatten
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.model_io import load_stage1
 from pipelines.learning.shared_pretraining import SharedVaePhase, vae_phase_key
-from pipelines.learning.stage1 import stage1_preset
+from pipelines.learning.stage1 import Stage1Config, negative_margin, stage1_preset
 from pipelines.learning.tracking import Tracking
 from pipelines.learning.train_stage1 import train_stage1
 
@@ -381,3 +381,14 @@ def test_a_training_waits_for_the_vae_pretraining_another_one_is_running(tmp_pat
     state = SharedVaePhase(tmp_path, "k").acquire(said.append)
     assert first.wait(timeout=60) == 0
     assert state == {"epoch": 7} and said[0].startswith("waiting for another training's VAE pre-training")
+
+
+def test_the_hinge_margin_is_the_batch_median_one_step_latent_change() -> None:
+    step = torch.tensor([[0.1, 0.1], [0.2, 0.2], [0.3, 0.3], [5.0, 5.0]])  # mean squares 0.01, 0.04, 0.09, 25
+    valid = torch.tensor([True, True, True, False])  # the last pair spans an invalid frame
+    cfg = Stage1Config()
+    assert negative_margin(cfg, step, valid).item() == pytest.approx(0.04)
+    double = dataclasses.replace(cfg, negative_margin_steps=2.0)
+    assert negative_margin(double, step, valid).item() == pytest.approx(0.08)
+    fixed = dataclasses.replace(cfg, negative_margin_steps=0.0)
+    assert negative_margin(fixed, step, valid).item() == pytest.approx(cfg.negative_margin)

@@ -127,8 +127,14 @@ SIM_COLUMNS = (
     "occlusion_success_dream",
     "occlusion_success_no_dream",
     "dream_fraction",
+    "e_dyn_clean_p99",
+    "latent_change_1cm",
     "controller_step_ms",
 )
+
+
+def _number(v: Any) -> float:
+    return float(v) if v is not None else float("nan")
 
 
 def sim_row_values(attrs: dict[str, Any]) -> dict[str, float]:
@@ -147,6 +153,9 @@ def sim_row_values(attrs: dict[str, Any]) -> dict[str, float]:
         "occlusion_success_dream": occ_mean(True),
         "occlusion_success_no_dream": occ_mean(False),
         "dream_fraction": attrs["dream_fraction"],
+        # clean e^dyn's 99th percentile beside the latent change of a 1 cm end-effector shift (docs/evaluation.md)
+        "e_dyn_clean_p99": _number(attrs.get("tau_dyn_percentile")),
+        "latent_change_1cm": _number(attrs.get("tau_dyn_ee_1cm")),
         "controller_step_ms": attrs["controller_step_ms_median"],
     }
 

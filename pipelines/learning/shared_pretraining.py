@@ -39,6 +39,7 @@ JOINT_ONLY = (
     "action_dropout",
     "negative_sampling",
     "negative_margin",
+    "negative_margin_steps",
     "target_ema",
     "optim.epochs",
     "optim.max_steps",

@@ -13,8 +13,8 @@ Choices where the seed is silent (docs/training.md):
   learns the action-free prior and does not rely on every command being present;
 - negative sampling (p = 0.1): a sample's actions are swapped with another sample's in the batch
   and the FDM's prediction for them (at the last diffusion step, from fresh noise) is pushed at
-  least ``negative_margin`` (mean squared error, latent units) away from the true future: the
-  dynamics must depend on the actions.
+  least a margin away from the true future: the dynamics must depend on the actions. The margin is
+  ``negative_margin_steps`` batch-median one-step latent changes (the fixed ``negative_margin`` when 0).
 
 Deviations from the seed, each measured (docs/training.md, "Deviations from the seed"):
 - half of the FDM's training samples (``fdm.inference_share``) sit at the last diffusion step, the
@@ -105,7 +105,8 @@ class Stage1Config:
     optim: OptimConfig = field(default_factory=OptimConfig)
     action_dropout: float = 0.1
     negative_sampling: float = 0.1
-    negative_margin: float = 0.01
+    negative_margin: float = 0.01  # fixed margin (mean squared error per latent dim), used when the next is 0
+    negative_margin_steps: float = 1.0  # margin in the batch's median one-step latent change (docs/training.md)
     target_ema: float = 0.99
 
 
@@ -195,6 +196,16 @@ def vae_step_loss(model: Stage1Model, batch: dict[str, torch.Tensor]) -> tuple[t
     return loss, {"vae": loss.item()}
 
 
+def negative_margin(cfg: Stage1Config, step: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The hinge's margin (mean squared error per latent dimension): ``negative_margin_steps`` times the median
+    over the batch's valid samples of the true one-step latent change ``step`` (B, D) (mean square per
+    dimension), so that a swapped action must move the prediction about as far as one frame of real motion
+    does; with ``negative_margin_steps`` 0 the fixed ``negative_margin``."""
+    if cfg.negative_margin_steps <= 0 or not bool(valid.any()):
+        return torch.full((), cfg.negative_margin, device=step.device)
+    return cfg.negative_margin_steps * (step[valid] ** 2).mean(-1).median().detach()
+
+
 def joint_step_loss(
     model: Stage1Model, batch: dict[str, torch.Tensor], generator: torch.Generator
 ) -> tuple[torch.Tensor, dict[str, float]]:
@@ -242,6 +253,7 @@ def joint_step_loss(
 
     neg = (torch.rand(B, generator=generator, device=device) < cfg.negative_sampling) & valid[:, 0] & valid[:, 1]
     loss_neg = torch.zeros((), device=device)
+    margin = negative_margin(cfg, targets[:, 0] - z_t.detach(), valid[:, 0] & valid[:, 1])
     if neg.any() and B > 1:
         perm = torch.randperm(B, generator=generator, device=device)
         h1 = torch.ones(B, dtype=torch.long, device=device)
@@ -251,7 +263,7 @@ def joint_step_loss(
         eps = torch.randn(targets[:, 0].shape, generator=generator, device=device)
         wrong = model.fdm(model.fdm.noise(targets[:, 0], last, eps), last, z_t, actions[perm], h1)
         err = ((wrong - targets[:, 0]) ** 2).mean(-1)  # per dimension: the margin's unit
-        loss_neg = _masked_mean(F.relu(cfg.negative_margin - err), neg & (perm != torch.arange(B, device=device)))
+        loss_neg = _masked_mean(F.relu(margin - err), neg & (perm != torch.arange(B, device=device)))
 
     logit = model.phase(z_t)
     loss_traj = _masked_mean(
@@ -270,6 +282,7 @@ def joint_step_loss(
         "traj": loss_traj,
         "geometry": loss_geo,
         "negative": loss_neg,
+        "negative_margin": margin,
         "phase_acc": acc,
         "z_std": z_std,
     }
