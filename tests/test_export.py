@@ -11,7 +11,8 @@ import pytest
 import zarr
 from test_cli_calibrate import _one_line_error
 
-from pipelines.export.dp3 import farthest_point_indices, hold_last_valid
+from pipelines.export.dp3 import farthest_point_indices
+from pipelines.export.fill import hold_last_valid
 
 DP3_KEYS = ("state", "action", "point_cloud", "img")  # AdroitDataset's ReplayBuffer keys
 
@@ -105,6 +106,37 @@ def test_dp3_export_loads_as_dp3_does(cli, chain_data: Path, tmp_path: Path) -> 
             assert d.max() < 1e-6
     again = cli("export", str(dataset), "--format", "dp3", "--points", "256", "-o", str(out))
     assert again.exit_code == 0 and "up to date" in again.stderr
+
+
+def test_dp3_export_gives_each_part_its_point_budget(cli, chain_data: Path, tmp_path: Path) -> None:
+    """--points-per-part: each part's budget exactly, in the order given, every point one of its part's (or
+    its held copy); a part not named is left out; a name the dataset lacks, a zero budget: one line."""
+    dataset, out = chain_data / "dataset.zarr", tmp_path / "parts.zarr"
+    source = zarr.open_group(str(dataset), mode="r")
+    names = list(source["meta"].attrs["object_names"])
+    part = source["meta/point_part"][:]
+    r = cli("export", str(dataset), "--format", "dp3", "--points-per-part", f"{names[0]}=40", "--points-per-part",
+            "hand=100", "-o", str(out))  # fmt: skip
+    assert r.exit_code == 0, r.output
+    root = zarr.open_group(str(out), mode="r")
+    exported = root["data/point_cloud"]
+    assert exported.shape[1:] == (140, 3) and root.attrs["points_per_part"] == {names[0]: 40, "hand": 100}
+    valid = source["data/valid"][:]
+    t = int(np.flatnonzero(valid)[-1])
+    frame, got = source["data/point_cloud"][t], exported[t]
+    for sl, code in ((slice(0, 40), part == -1), (slice(40, 140), part >= 0)):
+        d = np.linalg.norm(got[sl][:, None] - frame[code][None], axis=-1).min(1)
+        assert d.max() < 1e-6  # the budget's points are that part's
+    assert len(np.unique(got[40:], axis=0)) == 100  # 100 distinct hand points (fewer than the part has)
+    bad = tmp_path / "bad.zarr"
+    _one_line_error(
+        cli("export", str(dataset), "--format", "dp3", "--points-per-part", "ball=10", "-o", str(bad)),
+        "--points-per-part ball: no such part (parts: hand, " + ", ".join(names),
+    )
+    _one_line_error(
+        cli("export", str(dataset), "--format", "dp3", "--points-per-part", "hand=0", "-o", str(bad)), "hand=0"
+    )
+    assert not bad.exists()
 
 
 def test_export_bad_input(cli, chain_data: Path, tmp_path: Path) -> None:

@@ -78,6 +78,11 @@ def test_lerobot_export_has_the_v3_layout(exported: tuple[Path, Path]) -> None:
     assert state.value_type == pa.float32()
     cloud_type = table.schema.field("observation.point_cloud").type
     assert cloud_type.list_size == N and cloud_type.value_type.list_size == 3
+    # every observation feature is float32, so LeRobot's normaliser can take any of them
+    for name in ("observation.phase", "observation.valid"):
+        assert features[name]["dtype"] == "float32" and table.schema.field(name).type == pa.float32()
+    first = source["meta"].attrs["object_names"][0]
+    assert features["observation.environment_state"]["names"][:3] == [f"{first}.{c}" for c in "xyz"]
     np.testing.assert_array_equal(table["index"].to_numpy(), np.arange(table.num_rows))
     # the episodes table: LeRobot's columns, ranges that tile the frames, statistics per episode
     episodes = pq.read_table(out / "meta" / "episodes" / "chunk-000" / "file-000.parquet").to_pydict()
@@ -103,8 +108,9 @@ def test_lerobot_export_has_the_v3_layout(exported: tuple[Path, Path]) -> None:
 
 
 def test_lerobot_export_holds_the_dataset_values(exported: tuple[Path, Path]) -> None:
-    """Each exported episode equals its source episode; NaN object points stay NaN (the mask is
-    ``observation.valid``); stats.json are NaN-free statistics of every finite value."""
+    """Each exported episode equals its source episode where the dataset is finite; where an object was not
+    tracked its points hold their last seen value (the mask is ``observation.valid``); no exported value is
+    NaN; stats.json are LeRobot's statistics (count (1,), quantiles) of the exported values."""
     dataset, out = exported
     source = zarr.open_group(str(dataset), mode="r")
     table = pa.concat_tables([pq.read_table(f) for f in sorted((out / "data").glob("chunk-*/file-*.parquet"))])
@@ -122,23 +128,47 @@ def test_lerobot_export_holds_the_dataset_values(exported: tuple[Path, Path]) ->
         flat = rows["observation.point_cloud"].combine_chunks().flatten().flatten().to_numpy(zero_copy_only=False)
         cloud = flat.reshape(b - a, N, 3)
         expected = source["data/point_cloud"][s:t]
-        np.testing.assert_array_equal(np.isnan(cloud), np.isnan(expected))
-        np.testing.assert_allclose(cloud, expected, atol=1e-7)
+        assert np.isfinite(cloud).all()
+        seen = np.isfinite(expected)
+        np.testing.assert_allclose(cloud[seen], expected[seen], atol=1e-7)
+        for f, p in zip(*np.nonzero(~seen.all(-1)), strict=True):  # a lost point: its last seen value
+            before = np.flatnonzero(seen[: f + 1, p].all(-1))
+            if len(before):
+                np.testing.assert_allclose(cloud[f, p], expected[before[-1], p], atol=1e-7)
         valid = rows["observation.valid"].to_numpy(zero_copy_only=False)
-        np.testing.assert_array_equal(valid, source["data/valid"][s:t])
+        np.testing.assert_array_equal(valid, source["data/valid"][s:t].astype(np.float32))
         np.testing.assert_array_equal(rows["observation.phase"].to_numpy(), source["data/traj"][s:t])
+        env = np.stack(rows["observation.environment_state"].to_numpy(zero_copy_only=False))
+        pose = source["data/object_pose"][s:t]
+        ok = np.isfinite(pose).all((-1, -2))
+        np.testing.assert_allclose(env.reshape(b - a, -1, 9)[..., :3][ok], pose[..., :3, 3][ok], atol=1e-6)
     stats = json.loads((out / "meta" / "stats.json").read_text())
-    cloud = source["data/point_cloud"][:].reshape(-1, 3).astype(np.float64)
+    exported = flat_cloud(table).reshape(-1, 3).astype(np.float64)
     st = stats["observation.point_cloud"]
-    assert np.asarray(st["mean"]).shape == (1, 3)
-    np.testing.assert_allclose(np.asarray(st["mean"])[0], np.nanmean(cloud, axis=0), rtol=1e-5)
-    np.testing.assert_allclose(np.asarray(st["max"])[0], np.nanmax(cloud, axis=0), rtol=1e-6)
-    assert np.asarray(st["count"])[0].tolist() == [int(np.isfinite(cloud[:, 0]).sum())] * 3
-    prox = source["data/prox"][:].astype(np.float64)
-    np.testing.assert_allclose(stats["observation.proximity"]["std"], np.nanstd(prox, axis=0), rtol=1e-4, atol=1e-7)
+    assert np.asarray(st["mean"]).shape == (1, 3) and st["count"] == [table.num_rows]  # LeRobot's: (1,), frames
+    np.testing.assert_allclose(np.asarray(st["mean"])[0], exported.mean(axis=0), rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(st["max"])[0], exported.max(axis=0), rtol=1e-6)
+    state = np.stack(table["observation.state"].to_numpy(zero_copy_only=False)).astype(np.float64)
+    np.testing.assert_allclose(stats["observation.state"]["std"], state.std(axis=0), rtol=1e-4, atol=1e-7)
+    # quantiles: each episode's exact ones; the dataset's their frame-weighted mean (LeRobot's aggregate_stats)
+    lengths = np.asarray(episodes["length"], float)
+    q50 = np.stack(
+        [
+            np.quantile(state[a:b], 0.5, axis=0)
+            for a, b in zip(episodes["dataset_from_index"], episodes["dataset_to_index"], strict=True)
+        ]
+    )
+    np.testing.assert_allclose(np.asarray(episodes["stats/observation.state/q50"]), q50, atol=1e-6)
+    np.testing.assert_allclose(stats["observation.state"]["q50"], lengths @ q50 / lengths.sum(), atol=1e-6)
     for feature in stats.values():
+        assert {"q01", "q10", "q50", "q90", "q99"} <= set(feature) and len(feature["count"]) == 1
         for values in feature.values():
             assert np.isfinite(np.asarray(values, float)).all()
+
+
+def flat_cloud(table) -> np.ndarray:
+    """The exported clouds of a table, flat (frames · points · 3)."""
+    return table["observation.point_cloud"].combine_chunks().flatten().flatten().to_numpy(zero_copy_only=False)
 
 
 def test_lerobot_export_reruns_and_bad_inputs(cli, exported: tuple[Path, Path], tmp_path: Path, monkeypatch) -> None:
@@ -165,3 +195,19 @@ def test_lerobot_export_reruns_and_bad_inputs(cli, exported: tuple[Path, Path], 
     monkeypatch.setitem(sys.modules, "pyarrow", None)
     _one_line_error(cli("export", str(dataset), "--format", "lerobot", "-o", str(new)), "pip install 'pdx[lerobot]'")
     assert not new.exists()
+
+
+def test_lerobot_itself_loads_merges_normalises_and_trains_on_the_export(exported: tuple[Path, Path], tmp_path) -> None:
+    """scripts/check_lerobot_export.py with the real LeRobot, in its own environment (LeRobot 0.4 pins torch
+    < 2.11): set PDX_LEROBOT_PYTHON to that environment's python (README, "Checking the exports")."""
+    import os
+    import subprocess
+
+    python = os.environ.get("PDX_LEROBOT_PYTHON")
+    if not python:
+        pytest.skip("PDX_LEROBOT_PYTHON is not set (an environment with lerobot installed)")
+    script = Path(__file__).resolve().parent.parent / "scripts" / "check_lerobot_export.py"
+    r = subprocess.run([python, str(script), str(exported[1]), str(tmp_path / "work")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    for step in ("1. LeRobotDataset", "2. MultiLeRobotDataset", "3. aggregate_datasets", "QUANTILES", "5. ACT"):
+        assert step in r.stdout, r.stdout

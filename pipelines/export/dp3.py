@@ -35,7 +35,8 @@ from pipelines.artifacts import (
     open_artifact,
     plan_output,
 )
-from pipelines.errors import PdxError
+from pipelines.errors import PdxError, input_error
+from pipelines.export.fill import hold_last_valid
 from pipelines.step_params import param, recipe_params
 
 Progress = Callable[[str], None]
@@ -50,28 +51,47 @@ class Dp3Options:
 
     points: int = param(512, help="dp3: points per cloud, by farthest-point sampling (DP3's configs: 512 or 1024).")
     split: str = param("all", help="dp3: episodes to export, all, train or val (DP3 draws its own validation split).")
+    points_per_part: dict[str, int] = param(
+        default_factory=dict,
+        help="dp3: PART=COUNT, repeatable: COUNT points of each part (hand, or a tracked object's name) by "
+        "farthest-point sampling within it, in the order given; parts not named are left out. Replaces --points.",
+    )
 
     def check(self) -> None:
         if self.points < 1:
             raise PdxError(f"--points must be 1 or more, got {self.points}")
         if self.split not in SPLITS:
             raise PdxError(f"--split must be one of {', '.join(SPLITS)}, got '{self.split}'")
+        bad = [f"{name}={n}" for name, n in self.points_per_part.items() if n < 1]
+        if bad:
+            raise PdxError(f"--points-per-part {bad[0]}: a part's points must be 1 or more")
+        if self.points_per_part and self.points not in (512, self.total):
+            raise PdxError(
+                f"--points {self.points} and --points-per-part (together {self.total}) disagree: give one of them"
+            )
+
+    @property
+    def total(self) -> int:
+        """Points per exported cloud."""
+        return sum(self.points_per_part.values()) if self.points_per_part else self.points
+
+    def part_codes(self, art: Artifact) -> list[tuple[str, np.ndarray]]:
+        """(part name, its point indices in the dataset's cloud) of each ``points_per_part`` entry; a PdxError
+        naming the parts there are for a name the dataset lacks."""
+        part = art.read("meta/point_part")
+        names = list(art.root["meta"].attrs["object_names"])
+        out = []
+        for name in self.points_per_part:
+            if name == "hand":
+                out.append((name, np.flatnonzero(part >= 0)))
+            elif name in names:
+                out.append((name, np.flatnonzero(part == -1 - names.index(name))))
+            else:
+                raise input_error(art.path, f"--points-per-part {name}: no such part (parts: hand, {', '.join(names)})")
+        return out
 
     def params(self) -> dict[str, Any]:
         return {**recipe_params(self), "sampling": "fps-from-first-hand-point", "fill": "hold-last-valid"}
-
-
-def hold_last_valid(values: np.ndarray) -> np.ndarray:
-    """(L, ...) per-frame values of one episode with NaN entries replaced along time: by the last finite
-    value before them, or the first one after them when none came before; entries NaN in every frame stay NaN.
-    An entry is the first axis after time (a point, a region); it is NaN when any of its components is."""
-    L = values.shape[0]
-    finite = np.isfinite(values.reshape(L, values.shape[1], -1)).all(-1)  # (L, N)
-    frame = np.where(finite, np.arange(L)[:, None], -1)
-    last = np.maximum.accumulate(frame, axis=0)
-    first = np.where(finite.any(0), finite.argmax(0), 0)
-    source = np.where(last < 0, first[None], last)
-    return values[source, np.arange(values.shape[1])[None]]
 
 
 def farthest_point_indices(points: np.ndarray, count: int) -> np.ndarray:
@@ -107,6 +127,14 @@ def sample_cloud(cloud: np.ndarray, count: int) -> np.ndarray:
     return np.take_along_axis(safe, idx[..., None], axis=1).astype(np.float32)
 
 
+def sample_parts(cloud: np.ndarray, parts: list[tuple[np.ndarray, int]]) -> np.ndarray:
+    """(L, N, 3) clouds -> (L, sum of counts, 3) float32: each part's points (indices, count) farthest-point
+    sampled within the part, the parts one after another. A part never seen in an episode is copies of point 0
+    (a hand point), as in :func:`sample_cloud`."""
+    safe = np.where(np.isfinite(cloud).all(-1, keepdims=True), cloud, cloud[:, :1])
+    return np.concatenate([sample_cloud(safe[:, idx], count) for idx, count in parts], axis=1)
+
+
 def _episodes(art: Artifact, split: str) -> list[tuple[int, int, int]]:
     """(start, end, split flag) of the episodes to export, in the dataset's order."""
     ends = art.read("meta/episode_ends").astype(np.int64)
@@ -130,6 +158,8 @@ def run_export_dp3(
     if plan.up_to_date:
         return EpisodesOutcome(out, True)
     total = sum(b - a for a, b, _ in ranges)
+    M = req.total
+    parts = [(idx, req.points_per_part[name]) for name, idx in req.part_codes(art)]
     S, A = art.array("data/state").shape[1], art.array("data/action").shape[1]
     K = art.array("data/prox").shape[1]
     with ArtifactWriter(plan, zarr_format=2) as w:
@@ -138,7 +168,7 @@ def run_export_dp3(
             "data/state": w.create("data/state", (total, S), np.float32, (c, S)),
             "data/action": w.create("data/action", (total, A), np.float32, (c, A)),
             "data/point_cloud": w.create(
-                "data/point_cloud", (total, req.points, 3), np.float32, (c, req.points, 3), units="m", frame="base"
+                "data/point_cloud", (total, M, 3), np.float32, (c, M, 3), units="m", frame="base"
             ),
             "data/img": w.create("data/img", (total, *IMG_SHAPE), np.uint8, (c, *IMG_SHAPE)),
             "data/prox": w.create("data/prox", (total, K), np.float32, (c, K)),
@@ -147,12 +177,11 @@ def run_export_dp3(
         }
         at, ends = 0, []
         for e, (a, b, _) in enumerate(ranges):
+            held = hold_last_valid(art.read("data/point_cloud", slice(a, b)))
             block = {
                 "data/state": art.read("data/state", slice(a, b)),
                 "data/action": art.read("data/action", slice(a, b)),
-                "data/point_cloud": sample_cloud(
-                    hold_last_valid(art.read("data/point_cloud", slice(a, b))), req.points
-                ),
+                "data/point_cloud": sample_parts(held, parts) if parts else sample_cloud(held, M),
                 "data/prox": np.nan_to_num(hold_last_valid(art.read("data/prox", slice(a, b)))),
                 "data/traj": art.read("data/traj", slice(a, b)),
                 "data/valid": art.read("data/valid", slice(a, b)),
@@ -165,5 +194,5 @@ def run_export_dp3(
         w.array("meta/episode_ends", np.array(ends, np.int64))
         w.array("meta/split", np.array([f for _, _, f in ranges], np.uint8))
         w.group_attrs("meta", **{k: art.root["meta"].attrs[k] for k in ("joint_names", "action_names", "region_names")})
-        w.attrs(points=req.points, frames=total, episodes=len(ranges))
+        w.attrs(points=M, points_per_part=dict(req.points_per_part), frames=total, episodes=len(ranges))
     return EpisodesOutcome(out, False, len(ranges), total)

@@ -5,19 +5,23 @@ The layout (docs/export.md) is LeRobot's v3.0 one:
 - ``data/chunk-CCC/file-FFF.parquet``: one row per frame, many episodes per file (a file is closed
   once it passes ``info.json``'s ``data_files_size_in_mb``; 1000 files per chunk folder);
 - ``meta/info.json``: codebase version, fps, totals, splits, path templates and the feature schema;
-- ``meta/stats.json``: per feature min, max, mean, std, count over every frame (NaN ignored, pdx's
-  streaming statistics);
+- ``meta/stats.json``: per feature min, max, mean, std, count (frames, shape (1,)) and the quantiles
+  q01, q10, q50, q90, q99 (each episode's own, aggregated as LeRobot's ``aggregate_stats`` does);
 - ``meta/tasks.parquet``: the task strings (the pandas index ``task``) and their ``task_index``;
 - ``meta/episodes/chunk-000/file-000.parquet``: per episode its length, tasks, frame range, data file
   and statistics (``stats/FEATURE/STAT``).
 
-Beside LeRobot's standard ``observation.state`` and ``action``, the rows carry pdx's own features:
-``observation.point_cloud`` (N, 3) float32 metres in the robot base frame (NaN where an object was
-not tracked: no fill, the mask is ``observation.valid``), ``observation.proximity`` (R,) region
-proximity, ``observation.phase`` (the o^traj label, 0/1) and ``observation.valid``. Training episodes
-come first, so the splits are index ranges as LeRobot's are. ``meta/pdx.json`` keeps what LeRobot has
-no field for (the point layout, the source dataset and its digest, the measured frame rate).
-Episodes are read one at a time, never the whole dataset.
+Beside LeRobot's standard ``observation.state`` and ``action``, the rows carry
+``observation.environment_state`` (each tracked object's pose in the robot base frame: position and the
+first two rotation columns, what stock ACT and Diffusion policies take as the environment) and pdx's
+own features: ``observation.point_cloud`` (N, 3) float32 metres in the robot base frame (nested fixed-size
+lists, which LeRobot casts to its Array2D: docs/export.md), ``observation.proximity`` (R,)
+region proximity, ``observation.phase`` (the o^traj label) and ``observation.valid`` (1 where the frame's
+object poses were measured), all float32. No value is NaN: where an object was not tracked its points,
+proximity and pose hold their last seen value (``export.fill``), and ``observation.valid`` says so.
+Training episodes come first, so the splits are index ranges as LeRobot's are. ``meta/pdx.json`` keeps
+what LeRobot has no field for (the point layout, the source dataset and its digest, the measured frame
+rate). Episodes are read one at a time, never the whole dataset.
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ import numpy as np
 from pipelines import __version__
 from pipelines.artifacts import DATASET, Artifact, EpisodesOutcome, code_digest, open_artifact, replace_atomic
 from pipelines.errors import PdxError, input_error
+from pipelines.export.fill import hold_last_valid
 from pipelines.learning.normalizer import StreamingStats
 from pipelines.step_params import param, recipe_params
 
@@ -52,7 +57,8 @@ INDEX_FEATURES = {
     "index": "int64",
     "task_index": "int64",
 }
-STAT_NAMES = ("min", "max", "mean", "std", "count")
+QUANTILES = {"q01": 0.01, "q10": 0.10, "q50": 0.50, "q90": 0.90, "q99": 0.99}  # LeRobot's default quantiles
+STAT_NAMES = ("min", "max", "mean", "std", "count", *QUANTILES)
 
 
 def _pa():
@@ -77,48 +83,73 @@ class LeRobotOptions:
 
 @dataclass(frozen=True)
 class _Feature:
-    """One per-frame column: the dataset array it comes from, its LeRobot dtype, shape and names."""
+    """One per-frame column: its LeRobot dtype, shape and names (all float32)."""
 
     key: str
-    source: str
-    dtype: str
     shape: tuple[int, ...]
     names: Any
+    dtype: str = "float32"
 
 
 def _features(art: Artifact) -> list[_Feature]:
     meta = art.root["meta"].attrs
     S, A = art.array("data/state").shape[1], art.array("data/action").shape[1]
     N, R = art.array("data/point_cloud").shape[1], art.array("data/prox").shape[1]
+    pose_names = [f"{o}.{c}" for o in meta["object_names"] for c in POSE_COMPONENTS]  # goal markers included
     return [
-        _Feature("observation.state", "data/state", "float32", (S,), list(meta["joint_names"])),
-        _Feature("action", "data/action", "float32", (A,), list(meta["action_names"])),
-        _Feature("observation.point_cloud", "data/point_cloud", "float32", (N, 3), ["points", "xyz"]),
-        _Feature("observation.proximity", "data/prox", "float32", (R,), list(meta["region_names"])),
-        _Feature("observation.phase", "data/traj", "int64", (1,), None),
-        _Feature("observation.valid", "data/valid", "bool", (1,), None),
+        _Feature("observation.state", (S,), list(meta["joint_names"])),
+        _Feature("action", (A,), list(meta["action_names"])),
+        _Feature("observation.environment_state", (len(pose_names),), pose_names),
+        _Feature("observation.point_cloud", (N, 3), ["points", "xyz"]),
+        _Feature("observation.proximity", (R,), list(meta["region_names"])),
+        _Feature("observation.phase", (1,), None),
+        _Feature("observation.valid", (1,), None),
     ]
 
 
+# an object's pose as environment state: position (m), then the first two columns of its rotation
+# (a continuous representation, unlike a quaternion's sign flip or Euler angles' wrap)
+POSE_COMPONENTS = ("x", "y", "z", "r00", "r10", "r20", "r01", "r11", "r21")
+
+
+def _episode_values(art: Artifact, a: int, b: int) -> dict[str, np.ndarray]:
+    """Every feature's values (L, *shape) float32 of frames a..b, finite (``export.fill``): NaN points,
+    proximity and poses hold their last seen value; a point never seen in the episode stands in as point 0
+    (a hand point), a pose never seen as the identity at the origin, a proximity as 0."""
+    cloud = hold_last_valid(art.read("data/point_cloud", slice(a, b)))
+    cloud = np.where(np.isfinite(cloud).all(-1, keepdims=True), cloud, cloud[:, :1])
+    pose = hold_last_valid(art.read("data/object_pose", slice(a, b)).astype(np.float64))
+    pose = np.where(np.isfinite(pose), pose, np.eye(4))
+    env = np.concatenate([pose[..., :3, 3], pose[..., :3, 0], pose[..., :3, 1]], axis=-1)  # (L, O, 9)
+    values = {
+        "observation.state": art.read("data/state", slice(a, b)),
+        "action": art.read("data/action", slice(a, b)),
+        "observation.environment_state": env.reshape(len(env), -1),
+        "observation.point_cloud": cloud,
+        "observation.proximity": np.nan_to_num(hold_last_valid(art.read("data/prox", slice(a, b)))),
+        "observation.phase": art.read("data/traj", slice(a, b)).reshape(-1, 1),
+        "observation.valid": art.read("data/valid", slice(a, b)).reshape(-1, 1),
+    }
+    return {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in values.items()}
+
+
 def _arrow_type(pa, f: _Feature):
-    scalar = {"float32": pa.float32(), "int64": pa.int64(), "bool": pa.bool_()}[f.dtype]
     if f.shape == (1,):
-        return scalar  # LeRobot keeps (1,) features as plain columns
-    t = scalar
-    for n in reversed(f.shape):
-        t = pa.list_(t, n)
-    return t
+        return pa.float32()  # LeRobot keeps (1,) features as plain columns
+    if len(f.shape) == 1:
+        return pa.list_(pa.float32(), f.shape[0])
+    return pa.list_(pa.list_(pa.float32(), f.shape[1]), f.shape[0])
 
 
 def _column(pa, f: _Feature, values: np.ndarray):
-    """A column of ``values`` (L, *shape) as a (nested) fixed-size list array, without Python lists."""
-    flat = np.ascontiguousarray(values, dtype={"float32": np.float32, "int64": np.int64, "bool": np.bool_}[f.dtype])
-    arr = pa.array(flat.reshape(-1))
+    """A column of ``values`` (L, *shape) float32, without Python lists."""
+    flat = pa.array(values.reshape(-1))
     if f.shape == (1,):
-        return arr
-    for n in reversed(f.shape):
-        arr = pa.FixedSizeListArray.from_arrays(arr, n)
-    return arr
+        return flat
+    if len(f.shape) == 1:
+        return pa.FixedSizeListArray.from_arrays(flat, f.shape[0])
+    N, C = f.shape
+    return pa.FixedSizeListArray.from_arrays(pa.FixedSizeListArray.from_arrays(flat, C), N)
 
 
 def _episode_ranges(art: Artifact) -> tuple[list[tuple[int, int, int]], int]:
@@ -139,18 +170,38 @@ def _frame_rate(art: Artifact) -> float:
     return float(1.0 / np.median(np.diff(t)))
 
 
-def _stats(stats: StreamingStats, shape: tuple[int, ...]) -> dict[str, list]:
-    """LeRobot's per-feature statistics, each shaped like the feature (a point cloud's per axis: (1, 3))."""
-    out_shape = (1, 3) if len(shape) == 2 else shape
-    values = {"min": stats.lo, "max": stats.hi, "mean": stats.mean, "std": stats.std, "count": stats.count}
-    return {k: np.asarray(v, int if k == "count" else float).reshape(out_shape).tolist() for k, v in values.items()}
+def _stat_rows(f: _Feature, values: np.ndarray) -> np.ndarray:
+    """``values`` as rows of statistics: a point cloud's per axis (its points are not a fixed layout)."""
+    return values.reshape(-1, 3) if len(f.shape) == 2 else values.reshape(len(values), -1)
 
 
-def _feature_rows(f: _Feature, values: np.ndarray) -> np.ndarray:
-    """``values`` as rows of statistics features: a point cloud per axis, a scalar as one feature."""
-    if len(f.shape) == 2:
-        return values.reshape(-1, 3)
-    return values.reshape(len(values), -1).astype(np.float64)
+def _shaped(f: _Feature, v: np.ndarray) -> list:
+    """A statistic shaped as LeRobot reads it: like the feature; a point cloud's per axis, (1, 3)."""
+    return np.asarray(v, float).reshape((1, 3) if len(f.shape) == 2 else f.shape).tolist()
+
+
+def _episode_stats(f: _Feature, values: np.ndarray) -> dict[str, list]:
+    """One episode's statistics of a feature, its quantiles exact."""
+    rows = _stat_rows(f, values).astype(np.float64)
+    one = StreamingStats(rows.shape[1])
+    one.update(rows)
+    q = np.quantile(rows, list(QUANTILES.values()), axis=0)
+    stats = {"min": one.lo, "max": one.hi, "mean": one.mean, "std": one.std}
+    out = {k: _shaped(f, v) for k, v in stats.items()} | {k: _shaped(f, q[i]) for i, k in enumerate(QUANTILES)}
+    return out | {"count": [len(values)]}
+
+
+def _dataset_stats(f: _Feature, total: StreamingStats, episodes: list[dict[str, list]]) -> dict[str, list]:
+    """The dataset's statistics of a feature: min, max, mean and std over every frame (``total``), count the
+    frames; each quantile the frame-weighted mean of the episodes' (``aggregate_stats`` of LeRobot, so that a
+    LeRobot aggregation of pdx exports gives what one export of all their episodes does)."""
+    counts = np.array([e["count"][0] for e in episodes], float)
+    moments = {"min": total.lo, "max": total.hi, "mean": total.mean, "std": total.std}
+    out = {k: _shaped(f, v) for k, v in moments.items()}
+    for k in QUANTILES:
+        q = np.stack([np.asarray(e[k], float) for e in episodes])
+        out[k] = (np.tensordot(counts, q, axes=1) / counts.sum()).tolist()
+    return out | {"count": [int(counts.sum())]}
 
 
 def _info(features: list[_Feature], fps: int, episodes: int, frames: int, train: int, robot: str) -> dict:
@@ -238,6 +289,7 @@ def run_export_lerobot(
     def write(tmp: Path) -> None:
         (tmp / "meta").mkdir(parents=True)
         totals = {f.key: StreamingStats(3 if len(f.shape) == 2 else int(np.prod(f.shape))) for f in features}
+        per_episode: dict[str, list[dict[str, list]]] = {f.key: [] for f in features}
         episode_rows: dict[str, list] = {}
         chunk = file = 0
         writer, file_bytes, at = None, 0, 0
@@ -253,14 +305,12 @@ def run_export_lerobot(
                 path.parent.mkdir(parents=True, exist_ok=True)
                 writer = pq.ParquetWriter(path, schema, compression="snappy")
             columns, ep_stats = {}, {}
+            block = _episode_values(art, a, b)
             for f in features:
-                values = art.read(f.source, slice(a, b))
-                columns[f.key] = _column(pa, f, values)
-                one = StreamingStats(totals[f.key].count.shape[0])
-                rows = _feature_rows(f, values)
-                one.update(rows)
-                totals[f.key].update(rows)
-                ep_stats[f.key] = _stats(one, f.shape)
+                columns[f.key] = _column(pa, f, block[f.key])
+                ep_stats[f.key] = _episode_stats(f, block[f.key])
+                totals[f.key].update(_stat_rows(f, block[f.key]))
+                per_episode[f.key].append(ep_stats[f.key])
             frame = np.arange(L)
             columns |= {
                 "timestamp": pa.array((frame / fps).astype(np.float32)),
@@ -295,7 +345,7 @@ def run_export_lerobot(
         episodes_path.parent.mkdir(parents=True)
         pq.write_table(pa.table(episode_rows), episodes_path)
         _write_tasks(pa, pq, tmp / TASKS_PATH, task)
-        stats = {f.key: _stats(totals[f.key], f.shape) for f in features}
+        stats = {f.key: _dataset_stats(f, totals[f.key], per_episode[f.key]) for f in features}
         info = _info(features, fps, len(ranges), at, train, req.robot_type)
         (tmp / "meta" / "info.json").write_text(json.dumps(info, indent=2))
         (tmp / "meta" / "stats.json").write_text(json.dumps(stats, indent=2))
