@@ -7,6 +7,7 @@ this release: :func:`legacy_argv` rewrites it and says the new form."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -95,39 +96,28 @@ def offline_config(
     )
 
 
-def sim_config(
-    task: str,
-    episodes: int,
-    seeds: list[int],
-    success: str,
-    occlusion: list[float] | None,
-    occlusion_episodes: int | None,
-    dream: bool,
-    tau_dyn: float | None,
-    tau_rule: str,
-    frames: int,
-    threads: int,
-    batch: int,
-    occlusion_mode: str,
-    drift_speed: float,
-    tracker: TrackerModel,
-) -> SimEvalConfig:
+def sim_config(task: str, options: dict[str, Any]) -> SimEvalConfig:
+    """The closed-loop settings of ``pdx eval sim`` and ``pdx eval compare --task`` from the command's
+    parameters by name (``options``: its ``locals()``)."""
+    o = options
     return SimEvalConfig(
         task=task,
-        occlusion_mode=occlusion_mode,
-        drift_m_s=drift_speed,
-        tracker=tracker,
-        episodes=episodes,
-        seeds=list(seeds),
-        success=success,
-        dream=dream,
-        tau_dyn=tau_dyn,
-        tau_rule=tau_rule,
-        occlusion_episodes=occlusion_episodes,
-        frames=frames,
-        threads=threads,
-        batch=batch,
-        **({"occlusion_s": list(occlusion)} if occlusion else {}),
+        episodes=o["episodes"],
+        seeds=list(o["seeds"]),
+        success=o["success"],
+        occlusion_episodes=o["occlusion_episodes"],
+        occlusion_mode=o["occlusion_mode"],
+        drift_m_s=o["drift_speed"],
+        tracker=o["tracker"],
+        dream=o["dream"],
+        tau_dyn=o["tau_dyn"],
+        tau_rule=o["tau_rule"],
+        frames=o["frames"],
+        threads=o["threads"],
+        batch=o["batch"],
+        denoise_steps=o["denoise_steps"],
+        denoise_spacing=o["denoise_spacing"],
+        **({"occlusion_s": list(o["occlusion"])} if o["occlusion"] else {}),
     )
 
 
@@ -221,24 +211,7 @@ def sim(
 
       pdx eval sim runs/sim/door-policy.zarr --task door --exact-poses -o runs/sim/door-exact.zarr
     """
-    cfg = sim_config(
-        task,
-        episodes,
-        seeds,
-        success,
-        occlusion,
-        occlusion_episodes,
-        dream,
-        tau_dyn,
-        tau_rule,
-        frames,
-        threads,
-        batch,
-        occlusion_mode,
-        drift_speed,
-        tracker,
-    )
-    cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
+    cfg = sim_config(task, locals())
     folder = report_folder(report, output)
     outcome = evaluate_sim(
         policy, output, cfg, dataset_path=dataset, force=force, progress=say, strips_dir=folder if frames > 0 else None
@@ -296,24 +269,7 @@ def compare_command(
       pdx eval compare runs/sim/relocate-*.zarr --task relocate --workers 2 -o runs/sim/table
     """
     if task is not None:
-        cfg = sim_config(
-            task,
-            episodes,
-            seeds,
-            success,
-            occlusion,
-            occlusion_episodes,
-            dream,
-            tau_dyn,
-            tau_rule,
-            frames,
-            threads,
-            batch,
-            occlusion_mode,
-            drift_speed,
-            tracker,
-        )
-        cfg.denoise_steps, cfg.denoise_spacing = denoise_steps, denoise_spacing
+        cfg = sim_config(task, locals())
         rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say, workers=workers)
     else:
         cfg_offline = offline_config(split, occlusion, occlusion_mode, tau_dyn, tau_rule, arm_joints, seed, dream)
