@@ -120,7 +120,7 @@ def test_dp3_export_gives_each_part_its_point_budget(cli, chain_data: Path, tmp_
     assert r.exit_code == 0, r.output
     root = zarr.open_group(str(out), mode="r")
     exported = root["data/point_cloud"]
-    assert exported.shape[1:] == (140, 3) and root.attrs["points_per_part"] == {names[0]: 40, "hand": 100}
+    assert exported.shape[1:] == (140, 3) and root.attrs["points_per_part"] == [[names[0], 40], ["hand", 100]]
     valid = source["data/valid"][:]
     t = int(np.flatnonzero(valid)[-1])
     frame, got = source["data/point_cloud"][t], exported[t]
@@ -137,6 +137,27 @@ def test_dp3_export_gives_each_part_its_point_budget(cli, chain_data: Path, tmp_
         cli("export", str(dataset), "--format", "dp3", "--points-per-part", "hand=0", "-o", str(bad)), "hand=0"
     )
     assert not bad.exists()
+
+
+def test_dp3_itself_loads_the_export(cli, chain_data: Path, tmp_path: Path) -> None:
+    """scripts/check_dp3_export.py with DP3's own AdroitDataset and normaliser (zarr 2.12), in an environment
+    of its own: PDX_DP3_PYTHON names its python, PDX_DP3_PYTHONPATH what it needs on its path (README)."""
+    import os
+    import subprocess
+
+    python = os.environ.get("PDX_DP3_PYTHON")
+    if not python:
+        pytest.skip("PDX_DP3_PYTHON is not set (an environment with DP3's diffusion_policy_3d and zarr 2.12)")
+    out, dataset = tmp_path / "parts.zarr", chain_data / "dataset.zarr"
+    first = zarr.open_group(str(dataset), mode="r")["meta"].attrs["object_names"][0]
+    parts = ("--points-per-part", "hand=100", "--points-per-part", f"{first}=40")
+    r = cli("export", str(dataset), "--format", "dp3", *parts, "-o", str(out))
+    assert r.exit_code == 0, r.output
+    env = {**os.environ, "PYTHONPATH": os.environ.get("PDX_DP3_PYTHONPATH", "")}
+    script = Path(__file__).resolve().parent.parent / "scripts" / "check_dp3_export.py"
+    done = subprocess.run([python, str(script), str(out)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "3. windows: (4, 140, 3)" in done.stdout and "hand 100" in done.stdout, done.stdout
 
 
 def test_export_bad_input(cli, chain_data: Path, tmp_path: Path) -> None:

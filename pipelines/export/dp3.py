@@ -194,5 +194,7 @@ def run_export_dp3(
         w.array("meta/episode_ends", np.array(ends, np.int64))
         w.array("meta/split", np.array([f for _, _, f in ranges], np.uint8))
         w.group_attrs("meta", **{k: art.root["meta"].attrs[k] for k in ("joint_names", "action_names", "region_names")})
-        w.attrs(points=M, points_per_part=dict(req.points_per_part), frames=total, episodes=len(ranges))
+        # the budget as [part, count] pairs in the clouds' order (a mapping's key order is not kept by zarr)
+        budget = [[name, count] for name, count in req.points_per_part.items()]
+        w.attrs(points=M, points_per_part=budget, frames=total, episodes=len(ranges))
     return EpisodesOutcome(out, False, len(ranges), total)
