@@ -112,7 +112,9 @@ def test_controller_switches_exactly_at_tau_and_dreams_with_fdm_latents(policy, 
     probe = DreamController(policy, float("inf"), dream=False)
     e = np.array([probe.step(clouds[t], states[t], executed=actions[t - 1] if t else None).e_dyn for t in range(12)])
     assert np.isnan(e[0]) and np.isfinite(e[1:]).all()
-    tau = float(np.median(e[1:]))
+    # halfway between two measured values, so that no frame's e_dyn sits on tau (the controller's FDM call
+    # batches the dreaming episodes' roll-out with the check, which moves e_dyn in its last float digits)
+    tau = float(np.mean(np.sort(e[1:])[5:7]))
     ctrl = DreamController(policy, tau)
     for t in range(12):
         s = ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
