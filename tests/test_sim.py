@@ -606,7 +606,8 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     r = cli("run", str(file), "--out", str(out), "--jobs", "2")
     assert r.exit_code == 0, r.output
     assert "proxidex: epoch 1/1" in r.stderr and "lowdim: epoch 1/1" in r.stderr
-    assert r.stderr.index("stage1: ") < r.stderr.index("lowdim: ")  # started first, in file order
+    # proxidex needs stage 1: it starts once stage 1 is written (which of stage1 and lowdim prints first is a race)
+    assert r.stderr.rindex("stage1: ") < r.stderr.index("proxidex: ")
     for name, v in val.items():
         assert v and validation(name) == pytest.approx(v, rel=1e-4, abs=1e-7), name
     for text, message in (
