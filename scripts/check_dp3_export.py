@@ -15,7 +15,6 @@ What DP3's training does with a dataset, each step one line of output, exit 1 at
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 
@@ -49,9 +48,6 @@ def main(path: Path) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 2:
-        sys.exit("usage: python scripts/check_dp3_export.py EXPORT.zarr")
-    try:
-        sys.exit(main(Path(sys.argv[1])))
-    except AssertionError as exc:
-        sys.exit(f"check failed: {exc}")
+    from check_common import run_check
+
+    run_check(main, "usage: python scripts/check_dp3_export.py EXPORT.zarr")

@@ -20,7 +20,6 @@ WORK_FOLDER receives the copies and the merged dataset (it must not exist).
 from __future__ import annotations
 
 import shutil
-import sys
 from pathlib import Path
 
 
@@ -118,9 +117,6 @@ def main(folder: Path, work: Path) -> int:
 
 
 if __name__ == "__main__":
-    if len(sys.argv) != 3:
-        sys.exit("usage: python scripts/check_lerobot_export.py EXPORT_FOLDER WORK_FOLDER")
-    try:
-        sys.exit(main(Path(sys.argv[1]), Path(sys.argv[2])))
-    except AssertionError as exc:
-        sys.exit(f"check failed: {exc}")
+    from check_common import run_check
+
+    run_check(main, "usage: python scripts/check_lerobot_export.py EXPORT_FOLDER WORK_FOLDER")
