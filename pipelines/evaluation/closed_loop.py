@@ -362,7 +362,7 @@ def evaluate_sim(
         cal = _tau(policy, dataset, scene, cfg, say)
         tau = cal.tau
         tau_palm = float(dataset.meta.params["tau_palm"])
-        tracked = np.array([name in spec.objects for name in spec.tracked])
+        tracked = np.array(spec.measured)
         start = time.perf_counter()
         S, E = len(cfg.seeds), cfg.episodes
         success = np.zeros((S, E), bool)

@@ -120,7 +120,7 @@ class DreamController:
         self._last_z_in: torch.Tensor | None = None
         self._last_z_obs: torch.Tensor | None = None
         self._att: list[tuple[float | None, float | None]] = [(None, None)] * self.batch
-        self._held: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None  # last trusted parts per episode
+        self._trusted_cloud: torch.Tensor | None = None  # (B, N, 3) each episode's last trusted cloud
         self._has_held = torch.zeros(self.batch, dtype=torch.bool, device=self.device)
 
     @property
@@ -163,27 +163,28 @@ class DreamController:
         return fdm.predict(z, actions, torch.ones(len(z), dtype=torch.long, device=self.device))
 
     def _trusted_geometry(self, cloud: torch.Tensor, geometry: torch.Tensor) -> torch.Tensor:
-        """This frame's geometry condition (B, G): the observed one (``geometry``, from ``cloud`` (B, N, 3)),
-        remembered, in a trusted frame (Normal mode, no NaN); in Dream mode the last trusted one, held as
-        :func:`~pipelines.learning.cloud_features.held_geometry` does. An episode with no trusted frame yet
-        keeps its observation."""
-        B = len(geometry)
-        hand, parts = geometry[:, :3], geometry[:, 3:].reshape(B, -1, 3)
+        """This frame's geometry condition (B, G): the observed one (``geometry``, from ``cloud`` (B, N, 3)) in a
+        trusted frame (Normal mode, no NaN), whose cloud is remembered; in Dream mode the last trusted cloud's,
+        held as :func:`~pipelines.learning.cloud_features.held_geometry` does. An episode with no trusted frame
+        yet keeps its observation."""
         dreaming = torch.as_tensor(self._dreaming, device=self.device)
         trusted = ~dreaming & torch.isfinite(geometry).all(dim=-1)
-        if self._held is None:
-            touching = torch.zeros(parts.shape[:2], dtype=torch.bool, device=self.device)
-            self._held = (torch.zeros_like(parts), torch.zeros_like(parts), touching)
-        base, rel, touching = self._held
-        if trusted.any():
-            base[trusted] = parts[trusted] + hand[trusted, None]
-            rel[trusted] = parts[trusted]
-            touching[trusted] = part_touches_hand(cloud[trusted], self.policy.geometry_part, CONTACT_RADIUS_M)
-            self._has_held |= trusted
+        if self._trusted_cloud is None:
+            self._trusted_cloud = torch.full_like(cloud, float("nan"))
+        self._trusted_cloud[trusted] = cloud[trusted]
+        self._has_held |= trusted
         hold = dreaming & self._has_held
         if not hold.any():
             return geometry
-        return torch.where(hold[:, None], held_geometry(hand, base, rel, touching), geometry)
+        part = self.policy.geometry_part
+        last = self._trusted_cloud[hold]
+        then = self.policy.observation_geometry(last)
+        parts = then[:, 3:].reshape(len(last), -1, 3)  # relative to the hand's centroid then
+        touching = part_touches_hand(last, part, CONTACT_RADIUS_M)
+        out = geometry.clone()
+        hand = geometry[hold, :3]
+        out[hold] = held_geometry(hand, parts + then[:, None, :3], parts, touching)
+        return out
 
     @torch.inference_mode()
     def step(self, cloud: np.ndarray, state: np.ndarray, executed: np.ndarray | None = None) -> ControllerStep:

@@ -180,15 +180,15 @@ def _shaped(f: _Feature, v: np.ndarray) -> list:
     return np.asarray(v, float).reshape((1, 3) if len(f.shape) == 2 else f.shape).tolist()
 
 
-def _episode_stats(f: _Feature, values: np.ndarray) -> dict[str, list]:
-    """One episode's statistics of a feature, its quantiles exact."""
-    rows = _stat_rows(f, values).astype(np.float64)
+def _episode_stats(f: _Feature, rows: np.ndarray, frames: int) -> dict[str, list]:
+    """One episode's statistics of a feature from its ``_stat_rows`` (of ``frames`` frames), quantiles exact."""
+    rows = rows.astype(np.float64)
     one = StreamingStats(rows.shape[1])
     one.update(rows)
     q = np.quantile(rows, list(QUANTILES.values()), axis=0)
     stats = {"min": one.lo, "max": one.hi, "mean": one.mean, "std": one.std}
     out = {k: _shaped(f, v) for k, v in stats.items()} | {k: _shaped(f, q[i]) for i, k in enumerate(QUANTILES)}
-    return out | {"count": [len(values)]}
+    return out | {"count": [frames]}
 
 
 def _dataset_stats(f: _Feature, total: StreamingStats, episodes: list[dict[str, list]]) -> dict[str, list]:
@@ -308,8 +308,9 @@ def run_export_lerobot(
             block = _episode_values(art, a, b)
             for f in features:
                 columns[f.key] = _column(pa, f, block[f.key])
-                ep_stats[f.key] = _episode_stats(f, block[f.key])
-                totals[f.key].update(_stat_rows(f, block[f.key]))
+                rows = _stat_rows(f, block[f.key])
+                ep_stats[f.key] = _episode_stats(f, rows, L)
+                totals[f.key].update(rows)
                 per_episode[f.key].append(ep_stats[f.key])
             frame = np.arange(L)
             columns |= {

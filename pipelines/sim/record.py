@@ -177,9 +177,8 @@ def _episode(
     spec: TaskSpec, r: Rollout, seed: int, dt: float, joint_names: list[str], tracker: TrackerModel
 ) -> Episode:
     """The recorded episode of a rollout: its object poses as the tracker measured them (the goals exact)."""
-    tracked = np.array([name in spec.objects for name in spec.tracked])
     rng = np.random.default_rng([seed, TRACKER_STREAM])
-    poses, valid = synchronised_poses(tracker, r.object_pose, tracked, dt, rng)
+    poses, valid = synchronised_poses(tracker, r.object_pose, np.array(spec.measured), dt, rng)
     return generated_episode(
         f"sim:{spec.name}:seed={seed}",
         dt,

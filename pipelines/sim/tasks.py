@@ -35,6 +35,11 @@ class TaskSpec:
         """Every tracked name in episodes' order: the objects, then the goal markers."""
         return self.objects + self.goals
 
+    @property
+    def measured(self) -> tuple[bool, ...]:
+        """Per tracked name, whether a pose tracker measures it: the objects yes, the goal markers (known) no."""
+        return tuple(name in self.objects for name in self.tracked)
+
 
 # Servo gains: translations Kp 800 / Kd 80; rotations Kp 800 / Kd 10; the last forearm rotation Kp 200
 # (stiffer gains there oscillate with the hand's inertia; see docs/sim.md).
