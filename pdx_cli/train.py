@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from pathlib import Path
 
 import typer
@@ -133,12 +134,12 @@ def stage2(
 
       pdx train stage2 dataset.zarr --stage1 stage1.zarr --variant no-prox -o no_prox.zarr
 
-      pdx train stage2 dataset.zarr --variant no-pretrain --set optim.batch_size=64 -o dp3.zarr
+      pdx train stage2 dataset.zarr --variant dp3 --preset tiny -o dp3.zarr   # needs sim record --scene-cloud
 
       torchrun --nproc_per_node 2 -m pdx_cli train stage2 dataset.zarr --stage1 stage1.zarr -o policy.zarr
     """
     extra = {"policy.variant": variant} if variant is not None else None
-    cfg = resolve_config(stage2_preset, preset, config, _sets(set_, epochs, max_steps, extra))
+    cfg = resolve_config(partial(stage2_preset, variant=variant), preset, config, _sets(set_, epochs, max_steps, extra))
     _report(
         train_stage2(
             dataset,

@@ -85,6 +85,9 @@ DATASET = ArtifactKind(
     ),
 )
 
+SCENE_CLOUD = "data/scene_cloud"  # optional in episodes and dataset artifacts: a depth camera's scene cloud
+# (T, points, 3) float32, base frame, metres; its attributes say how it was made (sim/scene_camera.py)
+
 STAGE1_MODEL = ArtifactKind("stage1-model", 2, ("meta/point_part", "metrics/epoch"))
 
 POLICY = ArtifactKind("policy", 2, ("meta/point_part", "metrics/epoch", "metrics/val_loss"))

@@ -8,6 +8,7 @@ The format is documented in docs/pipeline.md.
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -141,9 +142,10 @@ def _train(
     check_keys(table, step, allowed, ("output", "dataset"), file)
     sets = dict(table.get("set", {}))
     if stage2:
-        from pipelines.learning.stage2 import stage2_preset as preset
+        from pipelines.learning.stage2 import stage2_preset
         from pipelines.learning.train_stage2 import train_stage2 as trainer
 
+        preset = functools.partial(stage2_preset, variant=table.get("variant"))
         if "variant" in table:
             sets["policy.variant"] = table["variant"]
     else:

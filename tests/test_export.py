@@ -11,8 +11,8 @@ import pytest
 import zarr
 from test_cli_calibrate import _one_line_error
 
-from pipelines.export.dp3 import farthest_point_indices
 from pipelines.export.fill import hold_last_valid
+from pipelines.geometry.point_sampling import farthest_point_indices
 
 DP3_KEYS = ("state", "action", "point_cloud", "img")  # AdroitDataset's ReplayBuffer keys
 

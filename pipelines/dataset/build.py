@@ -26,6 +26,7 @@ from threadpoolctl import threadpool_limits
 from pipelines.artifacts import (
     DATASET,
     EPISODES,
+    SCENE_CLOUD,
     Artifact,
     ArtifactWriter,
     SlabArray,
@@ -261,6 +262,10 @@ def run_build_dataset(
             shape = (total, *a.shape[1:])
             dst = w.create(name, shape, a.dtype, (chunk, *a.shape[1:]), **({"units": units} if units else {}))
             copy_rows(episodes_art, f"data/{key}", source, dst, chunk)
+        if SCENE_CLOUD in episodes_art.root:  # a depth camera's cloud, passed through (the dp3 variant reads it)
+            a = episodes_art.array(SCENE_CLOUD)
+            dst = w.create(SCENE_CLOUD, (total, *a.shape[1:]), a.dtype, (chunk, *a.shape[1:]), **a.attrs.asdict())
+            copy_rows(episodes_art, SCENE_CLOUD, source, dst, chunk)
         bounds = [(int(end) - (b0 - a0), int(end)) for (a0, b0), end in zip(source, ends, strict=True)]
 
         def write_block(start: int, block: FrameBlock) -> None:

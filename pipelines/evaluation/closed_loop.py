@@ -31,6 +31,7 @@ import torch
 from pipelines.artifacts import (
     DATASET,
     POLICY,
+    SCENE_CLOUD,
     SIM_EVALUATION,
     Artifact,
     ArtifactWriter,
@@ -55,6 +56,7 @@ from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
 from pipelines.sim.record import Rollout
 from pipelines.sim.robot import Observation, SimRobot
+from pipelines.sim.scene_camera import SceneCamera, SceneCameraSetup
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, task_spec
 from pipelines.sim.tracker import OCCLUSION_MODES, TRACKER_STREAM, LoopTracker, TrackerModel
 
@@ -136,6 +138,18 @@ def scene_from_dataset(dataset: Artifact, task: str) -> Scene:
     return scene_of_dataset(dataset)
 
 
+def scene_camera_of(dataset: Artifact, policy_art: Artifact) -> SceneCameraSetup:
+    """The depth camera a scene-cloud policy's dataset was recorded with (its ``SCENE_CLOUD`` array's
+    attributes); a one-line error when the dataset has no scene cloud."""
+    if SCENE_CLOUD not in dataset.root:
+        raise input_error(
+            dataset.path,
+            f"policy {policy_art.path} (variant {policy_art.attrs.get('variant')}) reads a scene cloud, but this "
+            f"dataset has none ({SCENE_CLOUD}); evaluate it with the dataset it was trained on",
+        )
+    return SceneCameraSetup.from_json(dataset.array(SCENE_CLOUD).attrs.asdict())
+
+
 class Environment(Protocol):
     """What the closed-loop runner needs of an environment (``pipelines.sim.robot.SimRobot`` is one; a
     real robot's bridge can be another). It knows nothing of policies: joint targets in, observations out."""
@@ -189,6 +203,7 @@ def sim_rollouts(
     tracked: np.ndarray,
     occlusion: Occlusion | None = None,
     render_every: list[int] | None = None,
+    cameras: list[SceneCamera] | None = None,
 ) -> list[SimEpisode]:
     """Closed-loop episodes from ``robots[b].reset(seeds[b])``, stepped in lockstep: each frame, every
     environment's object poses go through its tracker (``tracker``, for the objects ``tracked`` (O,) bool; its
@@ -196,7 +211,9 @@ def sim_rollouts(
     controller step plans for all (:meth:`DreamController.step_batch`); each episode keeps its own sampling noise
     (that of ``reset(episode=seed)``), so it gets the actions it would get alone. With ``occlusion`` each
     episode's tracker is occluded from its contact onset; ``render_every[b]``: every how many frames robot b
-    renders (0: never)."""
+    renders (0: never). With ``cameras`` (one per robot) the controller sees each robot's scene cloud instead of
+    its interaction cloud (the ``dp3`` variant); an occlusion window then holds the camera's cloud of the
+    window's first frame, whatever ``occlusion.mode`` (a stalled camera: remove and drift are tracker failures)."""
     robots = robots[: len(seeds)]
     obs = [r.reset(seed) for r, seed in zip(robots, seeds, strict=True)]
     controller.reset(episodes=list(seeds))  # each episode its own sampling noise, the same in its occlusion runs
@@ -208,6 +225,7 @@ def sim_rollouts(
     q, a, poses = np.zeros((B, T, len(obs[0].joint_pos))), [], np.zeros((B, T, *obs[0].object_pose.shape))
     ok, dream, e_dyn, step_s = np.zeros((B, T), bool), np.zeros((B, T), bool), np.full((B, T), np.nan), np.zeros(T)
     onset: list[int | None] = [None] * B
+    held: list[np.ndarray | None] = [None] * B  # a scene cloud held over an occlusion window
     images: list[list[np.ndarray]] = [[] for _ in range(B)]
     for t in range(T):
         states, at = np.stack([o.joint_pos for o in obs]), np.stack([o.object_pose for o in obs])
@@ -221,7 +239,14 @@ def sim_rollouts(
                 onset[b] = t
                 if occlusion is not None:
                     trackers[b].occlude(t, occlusion.frames, occlusion.mode, occlusion.drift_m_s)
-        steps = controller.step_batch(block.point_cloud, states)
+        clouds = block.point_cloud
+        if cameras is not None:
+            clouds = np.stack([camera.cloud() for camera in cameras[:B]])
+            for b in range(B):
+                if occlusion is not None and onset[b] is not None and t < onset[b] + occlusion.frames:
+                    held[b] = clouds[b] if held[b] is None else held[b]
+                    clouds[b] = held[b]
+        steps = controller.step_batch(clouds, states)
         q[:, t], poses[:, t] = states, at
         a.append(np.stack([st.action for st in steps]))
         for b, (robot, st) in enumerate(zip(robots, steps, strict=True)):
@@ -356,6 +381,10 @@ def evaluate_sim(
     try:
         _check_robot(pol_art, dataset, robots[0])
         policy = load_policy(policy_path)
+        cameras = None
+        if policy.variant.cloud != "point_cloud":  # dp3: the scene cloud of the camera its dataset was recorded with
+            setup = scene_camera_of(dataset, pol_art)
+            cameras = [robot.scene_camera(setup) for robot in robots]
         if cfg.denoise_steps is not None or cfg.denoise_spacing != "leading":
             steps = cfg.denoise_steps if cfg.denoise_steps is not None else policy.noise.inference_steps
             policy.set_denoise_steps(steps, cfg.denoise_spacing)
@@ -379,7 +408,9 @@ def evaluate_sim(
             for first in range(0, E, B):
                 batch = [int(x) for x in seeds[si, first : first + B]]
                 draws = [25 if si == 0 and first + b < cfg.frames and strips_dir is not None else 0 for b in range(B)]
-                episodes += sim_rollouts(robots, scene, ctrl, batch, tau_palm, cfg.tracker, tracked, render_every=draws)
+                episodes += sim_rollouts(
+                    robots, scene, ctrl, batch, tau_palm, cfg.tracker, tracked, render_every=draws, cameras=cameras
+                )
             for k, ep in enumerate(episodes):
                 keep = si == 0 and k < cfg.frames
                 draw = keep and strips_dir is not None
@@ -427,7 +458,9 @@ def evaluate_sim(
                 occluded: list[SimEpisode] = []
                 for first in range(0, n_occ, B):
                     batch = [env_seed(cfg.seeds[0], k) for k in range(first, min(n_occ, first + B))]
-                    occluded += sim_rollouts(robots, scene, ctrl, batch, tau_palm, cfg.tracker, tracked, window)
+                    occluded += sim_rollouts(
+                        robots, scene, ctrl, batch, tau_palm, cfg.tracker, tracked, window, cameras=cameras
+                    )
                 for k, ep in enumerate(occluded):
                     occ[di, mi, k] = ep.rollout.success(cfg.success, spec)
                     if ep.onset is not None:

@@ -20,12 +20,12 @@ KEYS = ("point_cloud", "state", "action", "prox", "traj", "valid")
 
 
 class FrameStore:
-    """Random access to the per-frame arrays of a dataset artifact, chunk by chunk (LRU cache)."""
+    """Random access to the per-frame arrays ``data/KEY`` of a dataset artifact, chunk by chunk (LRU cache)."""
 
-    def __init__(self, artifact: Artifact, cache_bytes: int = 1 << 30) -> None:
-        self.art = artifact
-        self.arrays = {k: artifact.array(f"data/{k}") for k in KEYS}
-        self.chunk = int(self.arrays["point_cloud"].chunks[0])
+    def __init__(self, artifact: Artifact, cache_bytes: int = 1 << 30, keys: tuple[str, ...] = KEYS) -> None:
+        self.art, self.keys = artifact, keys
+        self.arrays = {k: artifact.array(f"data/{k}") for k in keys}
+        self.chunk = int(self.arrays[keys[0]].chunks[0])
         row = sum(int(np.prod(a.shape[1:])) * a.dtype.itemsize for a in self.arrays.values())
         self.max_chunks = max(2, cache_bytes // max(1, row * self.chunk))
         self._cache: OrderedDict[int, dict[str, np.ndarray]] = OrderedDict()
@@ -42,7 +42,7 @@ class FrameStore:
         return block
 
     def frames(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        """Arrays for frame indices ``idx`` (any shape), keyed as KEYS."""
+        """Arrays for frame indices ``idx`` (any shape), keyed as the store's ``keys``."""
         flat = idx.reshape(-1)
         out = {k: np.empty((len(flat), *a.shape[1:]), dtype=a.dtype) for k, a in self.arrays.items()}
         chunks = flat // self.chunk
@@ -50,7 +50,7 @@ class FrameStore:
             sel = chunks == c
             block = self._chunk(int(c))
             local = flat[sel] - c * self.chunk
-            for k in KEYS:
+            for k in self.keys:
                 out[k][sel] = block[k][local]
         return {k: v.reshape(*idx.shape, *v.shape[1:]) for k, v in out.items()}
 

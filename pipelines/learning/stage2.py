@@ -24,9 +24,10 @@ from torch import nn
 
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
+from pipelines.learning.config import override
 from pipelines.learning.diffusion import SPACINGS, NoiseSchedule
 from pipelines.learning.latents import rollout_proximity
-from pipelines.learning.models.point_encoder import ObservationEncoder
+from pipelines.learning.models.point_encoder import ObservationEncoder, SceneEncoder
 from pipelines.learning.models.transformer_denoiser import TransformerDenoiser
 from pipelines.learning.models.unet_denoiser import UnetDenoiser
 from pipelines.learning.normalizer import Normalizer
@@ -44,6 +45,7 @@ class Variant:
     pretrained: bool
     summary: str
     point_encoder: bool = True  # False: no latent at all, the robot state and the cloud geometry only
+    cloud: str = "point_cloud"  # the dataset array the encoder reads: the interaction cloud, or SCENE_CLOUD's
 
 
 VARIANTS: dict[str, Variant] = {
@@ -56,7 +58,21 @@ VARIANTS: dict[str, Variant] = {
     "unet": Variant("unet", False, True, True, True, "1-D temporal U-Net with FiLM conditioning (ProxiDex-1)"),
     "no-prox": Variant("transformer", True, False, False, True, "proximity tokens removed (w/o Prox)"),
     "no-pretrain": Variant(
-        "unet", False, False, False, False, "no stage 1: encoder trained end to end with a U-Net policy (DP3-style)"
+        "unet",
+        False,
+        False,
+        False,
+        False,
+        "no stage 1: the interaction-cloud encoder trained end to end with a U-Net policy",
+    ),
+    "dp3": Variant(
+        "unet",
+        False,
+        False,
+        False,
+        False,
+        "DP3 as published: a depth camera's scene cloud, DP3's encoder, U-Net, x0 prediction, 2 observation steps",
+        cloud="scene_cloud",
     ),
     "lowdim": Variant(
         "transformer",
@@ -131,18 +147,37 @@ class Stage2Config:
     optim: PolicyOptimConfig = field(default_factory=PolicyOptimConfig)
 
 
-def stage2_preset(name: str) -> Stage2Config:
-    """``default`` (the seed's Table 5) or ``tiny`` (small and short, for tests and the demo)."""
+# DP3's recipe (its dp3.yaml and pointnet_extractor.py): 2 observation steps, x0 prediction, the point MLP
+# 3 -> 64 -> 128 -> 256 with a 64-wide output, a 64-wide state MLP; at the default preset its U-Net's
+# (512, 1024, 2048) channels. Training steps, batch and learning rate stay the preset's, as for every row.
+DP3_RECIPE = {
+    "policy.obs_horizon": 2,
+    "policy.prediction": "sample",
+    "encoder.point_feature": 64,
+    "encoder.point_hidden": 256,
+    "encoder.state_hidden": 64,
+}
+DP3_UNET_BASE = 512
+
+
+def stage2_preset(name: str, variant: str | None = None) -> Stage2Config:
+    """``default`` (the seed's Table 5) or ``tiny`` (small and short, for tests and the demo); for ``variant``
+    ``dp3`` with DP3's own recipe (``DP3_RECIPE``) on top."""
     if name == "default":
-        return Stage2Config()
-    if name == "tiny":
-        return Stage2Config(
+        cfg = Stage2Config()
+    elif name == "tiny":
+        cfg = Stage2Config(
             policy=PolicyConfig(layers=2, heads=4, embed=64, unet_base=32),
             gate=GateConfig(warmup_steps=100, tau_steps=1000, alpha_steps=500),
             encoder=EncoderConfig(point_feature=32, point_hidden=64, state_hidden=16, latent=32),
             optim=PolicyOptimConfig(lr=1e-3, batch_size=32, epochs=100, lr_warmup_steps=20),
         )
-    raise ValueError(f"unknown preset '{name}' (default, tiny)")
+    else:
+        raise ValueError(f"unknown preset '{name}' (default, tiny)")
+    if variant == "dp3":
+        unet = {"policy.unet_base": DP3_UNET_BASE} if name == "default" else {}
+        cfg = override(cfg, {"policy.variant": "dp3", **DP3_RECIPE, **unet}, source=f"the dp3 recipe ({name} preset)")
+    return cfg
 
 
 def gate_schedule(step: int, g: GateConfig) -> tuple[float, float, bool]:
@@ -195,6 +230,11 @@ class Stage2Policy(nn.Module):
             raise PdxError(f"policy.proximity_source must be 'idm' or 'vae', got '{p.proximity_source}'")
         if p.prediction not in ("epsilon", "sample"):
             raise PdxError(f"policy.prediction must be 'epsilon' or 'sample', got '{p.prediction}'")
+        if self.variant.cloud != "point_cloud" and p.geometry_condition:
+            raise PdxError(
+                f"variant '{p.variant}' reads the scene cloud, which has no parts: "
+                "policy.geometry_condition does not apply"
+            )
         self.normalizer = normalizer
         if self.variant.pretrained:
             if stage1 is None:
@@ -203,6 +243,12 @@ class Stage2Policy(nn.Module):
             obs_dim = stage1.cfg.encoder.latent
             prox_dim = stage1.cfg.vae.latent if self.variant.proximity else 0
             self.phase = copy.deepcopy(stage1.phase).requires_grad_(cfg.gate.train_phase_head and self.variant.gate)
+        elif self.variant.cloud != "point_cloud":  # dp3: DP3's encoder of the scene cloud
+            e = cfg.encoder
+            self.stage1 = None
+            hidden = (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden)
+            self.encoder = SceneEncoder(state_dim, e.point_feature, e.state_hidden, hidden)
+            obs_dim, prox_dim = self.encoder.latent, 0
         elif self.variant.point_encoder:
             e = cfg.encoder
             self.stage1 = None
@@ -288,7 +334,8 @@ class Stage2Policy(nn.Module):
     # ------------------------------------------------------------------ observation side
 
     def encode(self, cloud: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """z^obs of raw clouds (..., N, 3) and states (..., S): frozen stage-1 encoder, or the policy's own."""
+        """z^obs of raw clouds (..., N, 3) (the variant's ``cloud``: the interaction cloud, or the scene cloud) and
+        states (..., S): frozen stage-1 encoder, or the policy's own."""
         lead = cloud.shape[:-2]
         c, s = cloud.reshape(-1, *cloud.shape[-2:]), state.reshape(-1, state.shape[-1])
         if self.stage1 is not None:
@@ -296,7 +343,8 @@ class Stage2Policy(nn.Module):
         elif not self.variant.point_encoder:
             z = c.new_zeros(len(c), 0)
         else:
-            z = self.encoder(self.normalizer.normalize("point_cloud", c), self.normalizer.normalize("state", s))
+            cloud = self.normalizer.normalize(self.variant.cloud, c)
+            z = self.encoder(cloud, self.normalizer.normalize("state", s))
         return z.view(*lead, -1)
 
     def observation_geometry(self, cloud: torch.Tensor) -> torch.Tensor | None:

@@ -23,6 +23,7 @@ import torch
 from pipelines.artifacts import (
     DATASET,
     POLICY,
+    SCENE_CLOUD,
     STAGE1_MODEL,
     Artifact,
     ArtifactWriter,
@@ -31,9 +32,9 @@ from pipelines.artifacts import (
     plan_output,
     replace_atomic,
 )
-from pipelines.errors import PdxError
+from pipelines.errors import PdxError, input_error
 from pipelines.learning.config import flatten
-from pipelines.learning.data import FrameStore, split_episodes, split_frames
+from pipelines.learning.data import KEYS, FrameStore, split_episodes, split_frames
 from pipelines.learning.ema import EMA
 from pipelines.learning.latents import frame_latents, rollout_proximity
 from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_stage1, load_weights
@@ -64,7 +65,8 @@ from pipelines.learning.training import (
 class PolicyWindows(torch.utils.data.Dataset):
     """Windows of T frames of one split, T_o - 1 frames padded before an episode and T_a - 1 after
     (diffusion_policy's convention). Items: ``frames`` (T,) global frame indices and ``action`` (T, A);
-    with ``clouds`` also ``point_cloud`` (T_o, N, 3) and ``state`` (T_o, S) of the observation frames."""
+    with ``cloud`` (a dataset array: ``point_cloud`` or ``scene_cloud``) also that cloud (T_o, N, 3) and
+    ``state`` (T_o, S) of the observation frames."""
 
     def __init__(
         self,
@@ -73,7 +75,7 @@ class PolicyWindows(torch.utils.data.Dataset):
         horizon: int,
         obs_horizon: int,
         action_horizon: int,
-        clouds: bool,
+        cloud: str | None,
         fraction: float = 1.0,
         seed: int = 0,
     ) -> None:
@@ -88,8 +90,9 @@ class PolicyWindows(torch.utils.data.Dataset):
             art.array("meta/episode_ends")[...], horizon, obs_horizon - 1, action_horizon - 1, episodes
         )
         self.actions = np.asarray(art.array("data/action")[...], dtype=np.float32)  # (T, A): small
-        self.obs_horizon = obs_horizon
-        self.store = FrameStore(art) if clouds else None
+        self.obs_horizon, self.cloud = obs_horizon, cloud
+        keys = KEYS if cloud == "point_cloud" else (cloud, "state", "action", "valid")
+        self.store = FrameStore(art, keys=keys) if cloud is not None else None
         self.artifact = art
 
     def __len__(self) -> int:
@@ -100,7 +103,7 @@ class PolicyWindows(torch.utils.data.Dataset):
         item = {"frames": torch.from_numpy(frames), "action": torch.from_numpy(self.actions[frames])}
         if self.store is not None:
             f = self.store.frames(frames[: self.obs_horizon])
-            item["point_cloud"] = torch.from_numpy(f["point_cloud"].astype(np.float32))
+            item[self.cloud] = torch.from_numpy(f[self.cloud].astype(np.float32))
             item["state"] = torch.from_numpy(f["state"].astype(np.float32))
         return item
 
@@ -112,7 +115,7 @@ def window_conditions(
     raw cloud geometry (B, T_o, G) (None unless ``policy.geometry_condition``) of a batch of windows."""
     obs = batch["frames"][:, : policy.cfg.policy.obs_horizon]
     if latents is None:
-        cloud = batch["point_cloud"]
+        cloud = batch[policy.variant.cloud]
         return policy.encode(cloud, batch["state"]), None, batch["state"], policy.observation_geometry(cloud)
     source = "z_idm" if policy.cfg.policy.proximity_source == "idm" else "z_prox"
     z_prox = latents[source][obs] if policy.variant.proximity else None
@@ -178,22 +181,30 @@ def train_stage2(
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     p = cfg.policy
+    if f"data/{var.cloud}" == SCENE_CLOUD and SCENE_CLOUD not in art.root:
+        raise input_error(
+            art.path,
+            f"variant '{p.variant}' reads the scene cloud ({SCENE_CLOUD}), which this dataset lacks: record its "
+            "episodes with pdx sim record --scene-cloud",
+        )
+    cloud = var.cloud if not var.pretrained else None
     train = PolicyWindows(
         art,
         "train",
         p.horizon,
         p.obs_horizon,
         p.action_horizon,
-        not var.pretrained,
+        cloud,
         cfg.optim.episode_fraction,
         cfg.optim.seed,
     )
-    val = PolicyWindows(art, "val", p.horizon, p.obs_horizon, p.action_horizon, not var.pretrained)
+    val = PolicyWindows(art, "val", p.horizon, p.obs_horizon, p.action_horizon, cloud)
     torch.manual_seed(cfg.optim.seed)
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
     store = train.store or FrameStore(art)
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
-    normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=point_part)
+    geometry_part = point_part if var.cloud == "point_cloud" else None  # a scene cloud has no parts
+    normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=geometry_part)
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
     # after the seed: building the stage-1 modules draws from torch's generator before the policy's own init
     stage1 = load_stage1(stage1_path, str(device)) if s1_art is not None else None

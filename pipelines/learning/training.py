@@ -141,19 +141,22 @@ def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str,
 STATE_MIN_HALF_RANGE = 0.05  # rad or m: the state normaliser's smallest half-range (docs/training.md)
 
 
+CLOUD_MODES = {"point_cloud": "gaussian", "scene_cloud": "limits"}  # how each cloud array is normalised
+
+
 def fit_dataset_normalizer(
     store: FrameStore, frames: np.ndarray, chunk: int = 256, point_part: torch.Tensor | None = None
 ) -> Normalizer:
-    """Point clouds: gaussian per coordinate over all points; state and action: limits -> [-1, 1] (the
+    """Point clouds: the interaction cloud gaussian per coordinate over all points, a scene cloud (when the
+    store reads one) limits -> [-1, 1] per coordinate (DP3's); state and action: limits -> [-1, 1] (the
     state's half-ranges at least ``STATE_MIN_HALF_RANGE``);
     with ``point_part`` also the cloud geometry (stage1.cloud_geometry): gaussian per feature.
     ``frames``: boolean mask (T,) of the frames to fit on (the valid training frames)."""
     index = np.flatnonzero(frames)
-    stats = {
-        "point_cloud": StreamingStats(3),
-        "state": StreamingStats(store.arrays["state"].shape[1]),
-        "action": StreamingStats(store.arrays["action"].shape[1]),
-    }
+    clouds = {k: mode for k, mode in CLOUD_MODES.items() if k in store.arrays}
+    stats = {k: StreamingStats(3) for k in clouds}
+    stats["state"] = StreamingStats(store.arrays["state"].shape[1])
+    stats["action"] = StreamingStats(store.arrays["action"].shape[1])
     if point_part is not None:
         stats["geometry"] = StreamingStats(geometry_dim(point_part))
     for s in range(0, len(index), chunk):
@@ -163,7 +166,8 @@ def fit_dataset_normalizer(
         for key, st in stats.items():
             st.update(f[key])
     norm = Normalizer()
-    norm.fit("point_cloud", stats["point_cloud"], "gaussian")
+    for key, mode in clouds.items():
+        norm.fit(key, stats[key], mode)
     norm.fit("state", stats["state"], "limits", min_half=STATE_MIN_HALF_RANGE)
     norm.fit("action", stats["action"], "limits")
     if point_part is not None:

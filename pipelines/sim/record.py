@@ -23,12 +23,13 @@ from typing import Any
 
 import numpy as np
 
-from pipelines.artifacts import EPISODES, ArtifactWriter, file_input, plan_output
+from pipelines.artifacts import EPISODES, SCENE_CLOUD, ArtifactWriter, file_input, plan_output
 from pipelines.errors import PdxError
 from pipelines.ingest.step import Episode, generated_episode, split_flags, write_episodes
 from pipelines.sim.experts import EXPERTS
 from pipelines.sim.export import SAMPLE_ROOT, export_assets
 from pipelines.sim.robot import SimRobot
+from pipelines.sim.scene_camera import SceneCamera, scene_setup
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
 from pipelines.sim.tracker import TRACKER_STREAM, TrackerModel, synchronised_poses
 from pipelines.step_params import OUTPUT, param, recipe_params
@@ -59,6 +60,11 @@ class RecordRequest:
         1,
         help="Expert episodes run at once, each in a process of its own (the recording is the same).",
         recipe=False,
+    )
+    scene_cloud: bool = param(
+        False,
+        help="Also record each frame's scene cloud from the task's depth camera (the dp3 variant's observation; "
+        "docs/sim.md).",
     )
     tracker: TrackerModel = param(
         default_factory=TrackerModel, help="How the object poses are measured (docs/sim.md).", key=""
@@ -97,6 +103,7 @@ class RecordRequest:
             **recipe_params(self),
             "mujoco": mujoco.__version__,
             **({"noise": self.noise, "noise_correlation": NOISE_CORRELATION} if self.noise else {}),
+            **({"scene_camera": scene_setup(task_spec(self.task)).to_json()} if self.scene_cloud else {}),
             "gymnasium_robotics": gymnasium_robotics.__version__,
         }
 
@@ -109,6 +116,7 @@ class Rollout:
     action: np.ndarray  # (T, A)
     object_pose: np.ndarray  # (T, O, 4, 4)
     achieved: np.ndarray  # (T,) bool, goal achieved after that step
+    scene_cloud: np.ndarray | None = None  # (T, points, 3) float32 the depth camera's, when recorded
 
     def success(self, rule: str, spec: TaskSpec) -> bool:
         """``steps``: goal achieved on more than ``spec.success_steps`` steps (mj_envs / VRL3);
@@ -118,15 +126,20 @@ class Rollout:
         return bool(self.achieved[-1]) if rule == "end" else int(self.achieved.sum()) > spec.success_steps
 
 
-def expert_rollout(robot: SimRobot, expert: Any, seed: int, noise: float = 0.0) -> Rollout:
+def expert_rollout(
+    robot: SimRobot, expert: Any, seed: int, noise: float = 0.0, camera: SceneCamera | None = None
+) -> Rollout:
     """Run the expert for one full episode from ``reset(seed)``; with ``noise`` the executed arm targets
-    are perturbed (AR(1) Gaussian, seeded by ``seed``) and the recorded action is the expert's."""
+    are perturbed (AR(1) Gaussian, seeded by ``seed``) and the recorded action is the expert's; with ``camera``
+    each frame's scene cloud is kept (seen when the joints are read)."""
     obs = robot.reset(seed)
     expert.reset(robot)
     rng = np.random.default_rng(seed)
     drift = np.zeros(len(robot.perturbed))
-    q, a, poses, ok = [], [], [], []
+    q, a, poses, ok, scene = [], [], [], [], []
     for _ in range(robot.spec.episode_steps):
+        if camera is not None:
+            scene.append(camera.cloud())
         target = expert.act(robot)
         q.append(obs.joint_pos)
         poses.append(obs.object_pose)
@@ -140,18 +153,20 @@ def expert_rollout(robot: SimRobot, expert: Any, seed: int, noise: float = 0.0) 
             executed[robot.perturbed] += drift
         ok.append(robot.step(executed))
         obs = robot.observe()
-    return Rollout(np.array(q), np.array(a), np.array(poses), np.array(ok))
+    clouds = np.stack(scene) if camera is not None else None
+    return Rollout(np.array(q), np.array(a), np.array(poses), np.array(ok), clouds)
 
 
-_worker_sims: dict[str, tuple[SimRobot, Any]] = {}  # in a worker process: its robot and expert per task
+_worker_sims: dict[tuple[str, bool], tuple[SimRobot, Any, SceneCamera | None]] = {}  # a worker's, per task
 
 
-def _worker_rollout(task: str, seed: int, noise: float, progress: Progress) -> Rollout:
-    """One expert episode in a ``--workers`` process; its robot and expert are made once per process."""
-    if task not in _worker_sims:
-        _worker_sims[task] = (SimRobot(task_spec(task)), EXPERTS[task]())
-    robot, expert = _worker_sims[task]
-    return expert_rollout(robot, expert, seed, noise)
+def _worker_rollout(task: str, seed: int, noise: float, scene: bool, progress: Progress) -> Rollout:
+    """One expert episode in a ``--workers`` process; its robot, expert (and camera) are made once per process."""
+    if (task, scene) not in _worker_sims:
+        robot = SimRobot(task_spec(task))
+        _worker_sims[task, scene] = (robot, EXPERTS[task](), robot.scene_camera() if scene else None)
+    robot, expert, camera = _worker_sims[task, scene]
+    return expert_rollout(robot, expert, seed, noise, camera)
 
 
 def _rollouts(
@@ -163,12 +178,13 @@ def _rollouts(
     seed = req.seed
     if req.workers == 1:
         expert = EXPERTS[req.task]()
+        camera = robot.scene_camera() if req.scene_cloud else None
         while True:
-            yield seed, expert_rollout(robot, expert, seed, req.noise)
+            yield seed, expert_rollout(robot, expert, seed, req.noise, camera)
             seed += 1
     while True:
         seeds = range(seed, seed + max(req.workers, remaining()))
-        calls = [Call(f"seed {s}", _worker_rollout, (req.task, s, req.noise)) for s in seeds]
+        calls = [Call(f"seed {s}", _worker_rollout, (req.task, s, req.noise, req.scene_cloud)) for s in seeds]
         yield from zip(seeds, run_calls(calls, req.workers, say), strict=True)
         seed = seeds.stop
 
@@ -216,10 +232,13 @@ def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Pro
         if plan.up_to_date:
             return RecordOutcome(out, True, paths)
         kept: list[Episode] = []
+        scene: list[np.ndarray] = []  # the kept episodes' scene clouds, with --scene-cloud
         seed = req.seed
         for seed, r in _rollouts(robot, req, lambda: req.episodes - len(kept), say):
             if r.success("steps", spec):
                 kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names, req.tracker))
+                if r.scene_cloud is not None:
+                    scene.append(r.scene_cloud)
                 say(f"seed {seed}: solved ({int(r.achieved.sum())} goal steps) — {len(kept)}/{req.episodes}")
             else:
                 say(f"seed {seed}: the expert failed; not recorded")
@@ -235,6 +254,12 @@ def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Pro
         flags = split_flags([], len(kept), req.val_fraction, req.split_seed)
         with ArtifactWriter(plan) as w:
             write_episodes(w, kept, flags, list(spec.tracked), POSES_FRAME)
+            if scene:
+                clouds = np.concatenate(scene)
+                setup = scene_setup(spec).to_json()
+                w.array(
+                    SCENE_CLOUD, clouds, (min(len(clouds), 256), *clouds.shape[1:]), units="m", frame="base", **setup
+                )
             w.attrs(task=spec.name, expert_tries=tries, expert_success=len(kept) / tries, goals=list(spec.goals))
         return RecordOutcome(out, False, paths, tries, len(kept))
     finally:

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from pipelines.errors import PdxError
+from pipelines.sim.scene_camera import SceneCamera, SceneCameraSetup, scene_setup
 from pipelines.sim.servo import position_ik, servo_ctrl
 from pipelines.sim.tasks import TaskSpec, make_env, simulator
 
@@ -55,6 +56,7 @@ class SimRobot:
         self.scratch = mj.MjData(m)
         self.steps = 0
         self.seed = 0
+        self._cameras: list[SceneCamera] = []
 
     def _ids(self, kind: Any, names: tuple[str, ...], what: str) -> list[int]:
         """MuJoCo ids of named bodies or sites; a PdxError naming one the model lacks."""
@@ -85,6 +87,11 @@ class SimRobot:
     def render(self) -> np.ndarray:
         """An RGB frame (H, W, 3) uint8 of the current state (needs ``render=True``)."""
         return self.env.render()
+
+    def scene_camera(self, setup: SceneCameraSetup | None = None) -> SceneCamera:
+        """A depth camera on this simulator (``setup``, default the task's: :func:`scene_setup`), closed with it."""
+        self._cameras.append(SceneCamera(self.model, self.data, setup or scene_setup(self.spec)))
+        return self._cameras[-1]
 
     def reset(self, seed: int) -> Observation:
         """A new episode from the environment's seeded initial state distribution."""
@@ -171,4 +178,6 @@ class SimRobot:
         )
 
     def close(self) -> None:
+        for camera in self._cameras:
+            camera.close()
         self.env.close()

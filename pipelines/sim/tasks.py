@@ -29,6 +29,10 @@ class TaskSpec:
     tau_palm: float = 0.05  # phase threshold suggested for build-dataset (docs/sim.md)
     goals: tuple[str, ...] = ()  # MuJoCo sites (or bodies, see goal_kind) tracked as goal markers, after the objects
     goal_kind: str = "site"  # "site": a marker sphere of the site's radius; "body": the body's collision geoms
+    scene_camera: str = "fixed"  # the depth camera of the scene cloud (sim/scene_camera.py), 1 m from the table centre
+    # the box (base frame, m) kept of what it sees: above the table top (z = 0), the hand and wrist in, most of the
+    # forearm (which reaches in from -y) out
+    workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.5, -0.4, 0.01), (0.5, 0.5, 0.6))
 
     @property
     def tracked(self) -> tuple[str, ...]:

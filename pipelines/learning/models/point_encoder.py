@@ -1,10 +1,13 @@
-"""Observation encoder E_theta: interaction cloud + robot state -> z^obs (DP3-style point MLP).
+"""Observation encoders: E_theta (interaction cloud + robot state -> z^obs) and DP3's scene-cloud encoder.
 
-Each point's input is its xyz (normalised) and a one-hot part code — hand, or object k — built
+E_theta: each point's input is its xyz (normalised) and a one-hot part code — hand, or object k — built
 from the dataset's ``meta/point_part`` and kept as a registered buffer, so the encoder can tell
 hand from object points without relying on their positions. Per-point MLP with LayerNorm and
 ReLU (as DP3), max-pool over the points that are present (object points of an invalid frame are NaN and are
 left out of the pool), projection to the point feature, fused with a state MLP.
+
+:class:`SceneEncoder` is DP3's (its ``DP3Encoder`` with ``PointNetEncoderXYZ``): the same point MLP on xyz
+alone (a scene cloud has no parts), and a state MLP, concatenated with no fusion layer.
 """
 
 from __future__ import annotations
@@ -31,11 +34,14 @@ class PointEncoder(nn.Module):
     The first layer acts on [xyz, part code]; its part-code half is the same for every frame, so it
     is computed once per call as a per-point bias (N, hidden[0]) instead of concatenating codes."""
 
-    def __init__(self, point_part: torch.Tensor, feature: int = 128, hidden: tuple[int, ...] = (64, 128, 256)) -> None:
+    def __init__(
+        self, point_part: torch.Tensor | None, feature: int = 128, hidden: tuple[int, ...] = (64, 128, 256)
+    ) -> None:
+        """``point_part`` None: xyz alone (no part code), DP3's PointNetEncoderXYZ layer for layer."""
         super().__init__()
-        self.register_buffer("codes", part_codes(point_part))
+        self.register_buffer("codes", part_codes(point_part) if point_part is not None else torch.zeros(0, 0))
         self.xyz = nn.Linear(3, hidden[0])
-        self.code = nn.Linear(self.codes.shape[1], hidden[0], bias=False)
+        self.code = nn.Linear(self.codes.shape[1], hidden[0], bias=False) if point_part is not None else None
         self.point_mlp = nn.Sequential(
             nn.LayerNorm(hidden[0]), nn.ReLU(), *mlp(list(hidden), activation=nn.ReLU)
         )  # DP3's per-point MLP
@@ -46,7 +52,8 @@ class PointEncoder(nn.Module):
         present = torch.isfinite(cloud).all(dim=-1)  # (B, N)
         complete = bool(present.all())
         x = cloud if complete else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
-        h = self.final(self.point_mlp(self.xyz(x) + self.code(self.codes)))  # (B, N, H)
+        first = self.xyz(x) if self.code is None else self.xyz(x) + self.code(self.codes)
+        h = self.final(self.point_mlp(first))  # (B, N, H)
         if complete:
             return self.project(h.amax(dim=1))
         h = h.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
@@ -74,3 +81,19 @@ class ObservationEncoder(nn.Module):
 
     def forward(self, cloud: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
         return self.fuse(torch.cat([self.points(cloud), self.state(state)], dim=-1))
+
+
+class SceneEncoder(nn.Module):
+    """DP3's observation feature: [point feature, state feature] of a scene cloud (B, N, 3) and state (B, S),
+    both normalised; ``latent`` = ``feature + state_hidden`` (DP3: 64 + 64)."""
+
+    def __init__(
+        self, state_dim: int, feature: int = 64, state_hidden: int = 64, hidden: tuple[int, ...] = (64, 128, 256)
+    ) -> None:
+        super().__init__()
+        self.points = PointEncoder(None, feature, hidden)
+        self.state = mlp([state_dim, state_hidden, state_hidden], layer_norm=False, activation=nn.ReLU)
+        self.latent = feature + state_hidden
+
+    def forward(self, cloud: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
+        return torch.cat([self.points(cloud), self.state(state)], dim=-1)

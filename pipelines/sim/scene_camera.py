@@ -1,0 +1,139 @@
+"""A simulated depth camera's scene cloud, the observation DP3 is built for (Ze et al. 2024, Sec. 3.1).
+
+Each frame MuJoCo renders the depth image of one of the task's cameras (``SCENE_PX`` square, the camera's
+own vertical field of view); its pixels are back-projected into the simulator world (= robot base frame,
+metres), cropped to the task's workspace box (which leaves the table and the floor out) and farthest-point
+sampled to ``points``. A crop with fewer points than that repeats its points (a max-pooling encoder gives
+the same feature), and one with none is an error: the camera sees nothing of the workspace. Everything in
+view is in the cloud, the arm and hand included: DP3 does not segment the scene.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import numpy as np
+
+from pipelines.errors import PdxError
+from pipelines.geometry.camera import Intrinsics, backproject
+from pipelines.geometry.point_sampling import farthest_point_indices
+from pipelines.sim.tasks import TaskSpec, rendering_error
+
+SCENE_PX = 84  # DP3's Adroit depth renders are 84 x 84
+SCENE_POINTS = 512  # DP3's cloud size after farthest-point sampling
+MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])  # a MuJoCo camera looks along -z with y up; OpenCV: +z, y down
+
+
+@dataclass(frozen=True)
+class SceneCameraSetup:
+    """Which camera, how it samples, and the workspace box (base frame, metres) kept of what it sees."""
+
+    camera: str
+    workspace_lo: tuple[float, float, float]
+    workspace_hi: tuple[float, float, float]
+    pixels: int = SCENE_PX
+    points: int = SCENE_POINTS
+
+    def to_json(self) -> dict[str, Any]:
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> SceneCameraSetup:
+        return cls(
+            str(data["camera"]),
+            tuple(float(x) for x in data["workspace_lo"]),
+            tuple(float(x) for x in data["workspace_hi"]),
+            int(data["pixels"]),
+            int(data["points"]),
+        )
+
+
+def scene_setup(spec: TaskSpec) -> SceneCameraSetup:
+    """The task's scene camera and workspace box, at DP3's image size and point count."""
+    return SceneCameraSetup(spec.scene_camera, *spec.workspace)
+
+
+def fovy_intrinsics(fovy_deg: float, pixels: int) -> Intrinsics:
+    """Square-pixel pinhole intrinsics of a ``pixels`` x ``pixels`` render with vertical field of view ``fovy_deg``."""
+    f = pixels / 2 / math.tan(math.radians(fovy_deg) / 2)
+    c = (pixels - 1) / 2
+    return Intrinsics(f, f, c, c, pixels, pixels)
+
+
+def linear_depth(buffer: np.ndarray, near_m: float, far_m: float) -> np.ndarray:
+    """Metric depth (H, W) of an OpenGL depth buffer (H, W) in [0, 1] with clip planes ``near_m``, ``far_m``."""
+    return near_m / (1.0 - buffer.astype(np.float64) * (1.0 - near_m / far_m))
+
+
+def depth_to_world(
+    depth_m: np.ndarray, K: Intrinsics, cam_pos: np.ndarray, cam_rot: np.ndarray, far_m: float
+) -> np.ndarray:
+    """World points (N, 3) of the pixels of a depth image (H, W) nearer than ``far_m`` (the far plane: no
+    surface); ``cam_pos`` (3,) and ``cam_rot`` (3, 3) the MuJoCo camera's pose in the world."""
+    cv = backproject(depth_m, depth_m < far_m, K)
+    return cv @ (cam_rot @ MUJOCO_TO_OPENCV).T + cam_pos
+
+
+def crop_and_sample(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, count: int) -> np.ndarray | None:
+    """The ``count`` farthest-point samples (count, 3) float32 of the points inside the box [lo, hi]; None when
+    no point is inside."""
+    inside = points[((points >= lo) & (points <= hi)).all(axis=1)]
+    if not len(inside):
+        return None
+    return inside[farthest_point_indices(inside[None], count)[0]].astype(np.float32)
+
+
+class SceneCamera:
+    """Renders the scene cloud of one simulator (``model``, ``data``: MuJoCo's) through ``setup``."""
+
+    def __init__(self, model: Any, data: Any, setup: SceneCameraSetup) -> None:
+        os.environ.setdefault("MUJOCO_GL", "egl")
+        import mujoco
+        from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
+
+        self.setup, self.model, self.data = setup, model, data
+        self.camera = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, setup.camera)
+        if self.camera < 0:
+            names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
+            raise PdxError(f"scene camera '{setup.camera}': no such camera (cameras: {', '.join(names) or 'none'})")
+        try:  # gymnasium's off-screen viewer makes its own GL context (MUJOCO_GL, default egl)
+            self.viewer = OffScreenViewer(model, data, setup.pixels, setup.pixels)
+        except Exception as exc:  # the GL back-ends raise many types
+            raise rendering_error(exc) from None
+        for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
+            self.viewer.scn.flags[flag] = 0  # lighting effects do not change depth; shadows cost 10x the render
+        self.K = fovy_intrinsics(float(model.cam_fovy[self.camera]), setup.pixels)
+        extent = float(model.stat.extent)
+        self.near_m, self.far_m = extent * float(model.vis.map.znear), extent * float(model.vis.map.zfar)
+        self.lo, self.hi = np.array(setup.workspace_lo), np.array(setup.workspace_hi)
+
+    def depth(self) -> np.ndarray:
+        """This frame's depth image (H, W), metres along the optical axis (the far plane where nothing is)."""
+        self.viewer.make_context_current()
+        buffer = self.viewer.render("depth_array", camera_id=self.camera)
+        return linear_depth(buffer, self.near_m, self.far_m)
+
+    def cloud(self) -> np.ndarray:
+        """This frame's scene cloud (points, 3) float32, base frame, metres; a PdxError when the camera sees
+        nothing inside the workspace box."""
+        world = depth_to_world(
+            self.depth(),
+            self.K,
+            self.data.cam_xpos[self.camera],
+            self.data.cam_xmat[self.camera].reshape(3, 3),
+            0.99 * self.far_m,
+        )
+        out = crop_and_sample(world, self.lo, self.hi, self.setup.points)
+        if out is None:
+            s = self.setup
+            raise PdxError(
+                f"scene camera '{s.camera}' sees no point inside the workspace box {list(s.workspace_lo)} .. "
+                f"{list(s.workspace_hi)} m"
+            )
+        return out
+
+    def close(self) -> None:
+        self.viewer.free()
