@@ -105,7 +105,7 @@ def training_speed(name: str, stage1: Stage1Model, norm, point_part, S: int, A: 
     cfg.policy.variant = name
     pretrained = name != "no-pretrain"
     policy = Stage2Policy(cfg, A, norm, stage1 if pretrained else None, point_part, S)
-    data = PolicyWindows(art, "train", 16, 4, 8, not pretrained)
+    data = PolicyWindows(art, "train", 16, 4, 8, None if pretrained else "point_cloud")
     latents = (
         frame_latents(stage1, store, art.array("meta/episode_ends")[...], torch.device("cpu")) if pretrained else None
     )

@@ -7,7 +7,7 @@ Both start from the sample chain (``pdx run sample_data/pipeline.toml --out OUT/
 if needed) and use the library, not the shell. ``ablation`` trains, with the tiny presets:
 full ProxiDex, w/o Prox (``no-prox``), w/o FDM (stage 1 with ``loss.forward = 0``), w/o IDM (stage 1
 with ``loss.inverse = 0``), w/o closed-loop (the full policy evaluated with Dream off), the
-backbones (``transformer``, ``unet``) and the DP3-style ``no-pretrain`` baseline, one policy per
+backbones (``transformer``, ``unet``) and ``no-pretrain`` (no stage 1: its encoder trained end to end), one policy per
 seed, and writes ``OUT/table/table.md`` (mean ± std over seeds). ``scalability`` trains the full
 policy on 5, 10, 20, 30, 50 and 100 % of the training episodes (at least one) and plots the
 chunk action error against the episode count (``OUT/scalability.png``). Sample-data figures show

@@ -204,11 +204,15 @@ def test_transformer_denoiser_recovers_known_sequences() -> None:
 # ---------------------------------------------------------------------------- training on the sample dataset
 
 
+# the variants that read the interaction cloud; dp3 reads a simulated depth camera's (tests/test_scene_camera.py)
+CLOUD_VARIANTS = [name for name, v in VARIANTS.items() if v.cloud == "point_cloud"]
+
+
 @pytest.fixture(scope="module")
 def trained_variants(chain_stage1: Path, tmp_path_factory) -> dict[str, Path]:
     root = tmp_path_factory.mktemp("s2")
     out = {}
-    for name in VARIANTS:
+    for name in CLOUD_VARIANTS:
         path = root / f"{name}.zarr"
         stage1 = None if not VARIANTS[name].pretrained else chain_stage1 / "stage1.zarr"
         outcome = train_stage2(
@@ -219,7 +223,7 @@ def trained_variants(chain_stage1: Path, tmp_path_factory) -> dict[str, Path]:
     return out
 
 
-@pytest.mark.parametrize("name", list(VARIANTS))
+@pytest.mark.parametrize("name", CLOUD_VARIANTS)
 def test_each_variant_trains_and_loads_back_bit_identically(trained_variants, name: str) -> None:
     path = trained_variants[name]
     art = open_artifact(path)

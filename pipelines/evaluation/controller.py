@@ -129,8 +129,9 @@ class DreamController:
         return DREAM if self._dreaming[0] else NORMAL
 
     def select_action(self, observation: Mapping[str, np.ndarray]) -> np.ndarray:
-        """The action (A,) to execute now for an observation (``point_cloud`` (N, 3) m, ``state`` (S,) rad)."""
-        return self.step(observation["point_cloud"], observation["state"]).action
+        """The action (A,) to execute now for an observation (``point_cloud`` (N, 3) m, or a dp3 policy's
+        ``scene_cloud``, and ``state`` (S,) rad)."""
+        return self.step(observation[self.runner.cloud_key], observation["state"]).action
 
     def predict_action_chunk(self, history: Mapping[str, np.ndarray]) -> np.ndarray:
         """The T_a actions (T_a, A) Algorithm 1 plans after the frames of ``history`` (``point_cloud`` (T, N, 3),
@@ -140,7 +141,7 @@ class DreamController:
         self.reset()
         actions = history.get("action")
         out = None
-        for t, (cloud, state) in enumerate(zip(history["point_cloud"], history["state"], strict=True)):
+        for t, (cloud, state) in enumerate(zip(history[self.runner.cloud_key], history["state"], strict=True)):
             self._plan = []  # plan at every frame: the chunk of the last one is returned
             out = self.step(cloud, state, None if actions is None or t == 0 else actions[t - 1])
         if out is None:

@@ -31,7 +31,7 @@ from pipelines.artifacts import (
     plan_output,
 )
 from pipelines.dataset.interaction import Scene, end_effector_shift, scene_of_dataset
-from pipelines.errors import PdxError
+from pipelines.errors import PdxError, input_error
 from pipelines.evaluation.controller import DREAM, DreamController
 from pipelines.evaluation.diagnostics import (
     fdm_copy_ratio,
@@ -53,7 +53,7 @@ from pipelines.learning.data import FrameStore, split_episodes
 from pipelines.learning.latents import frame_latents
 from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_policy
 from pipelines.learning.sampler import episode_bounds
-from pipelines.learning.stage2 import Stage2Policy
+from pipelines.learning.stage2 import VARIANTS, Stage2Policy
 
 # how tau_dyn is calibrated (calibrate_tau_dyn; docs/evaluation.md): the end-effector rules need the hand model
 EE_TAU_RULES = ("ee-1cm-floor", "ee-1cm")
@@ -175,14 +175,15 @@ def evaluation_label(policy_art: Artifact, cfg: EvalConfig) -> str:
     """The row a policy belongs to in an ablation table: its variant, plus the stage-1 losses it was
     trained without (w/o FDM: ``loss.forward = 0``; w/o IDM: ``loss.inverse = 0``), + state (conditioned
     on the robot state, ``policy.state_condition``), + geometry (``policy.geometry_condition``), (x0) (the
-    denoiser predicts the clean chunk, ``policy.prediction = "sample"``) and w/o closed-loop."""
+    denoiser predicts the clean chunk, ``policy.prediction = "sample"``, but for dp3, whose recipe it is) and
+    w/o closed-loop."""
     label = str(policy_art.attrs["variant"])
     config = policy_art.attrs.get("config") or {}
     if config.get("policy.state_condition", False):
         label += " + state"
     if config.get("policy.geometry_condition", False):
         label += " + geometry"
-    if config.get("policy.prediction", "epsilon") == "sample":
+    if config.get("policy.prediction", "epsilon") == "sample" and label != "dp3":  # dp3: its own recipe's
         label += " (x0)"
     s1 = policy_art.attrs.get("stage1_config") or {}
     if s1.get("loss.forward", 1.0) == 0:
@@ -371,6 +372,13 @@ def evaluate_offline(
     (and, with ``report``, report.md and figures in that folder)."""
     say = progress or (lambda _m: None)
     pol_art = open_artifact(policy_path, POLICY)
+    name = str(pol_art.attrs.get("variant"))
+    if name in VARIANTS and VARIANTS[name].cloud != "point_cloud":
+        raise input_error(
+            pol_art.path,
+            f"variant {name} reads a depth camera's scene cloud; pdx eval replays and occludes the interaction "
+            "cloud: evaluate it in the loop (pdx eval sim)",
+        )
     art = open_artifact(dataset_path, DATASET)
     check_stage1_fits(pol_art, art, "policy")
     episodes = split_episodes(art, cfg.split)

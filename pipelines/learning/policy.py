@@ -30,8 +30,8 @@ from pipelines.learning.stage2 import Stage2Policy
 
 class Policy(Protocol):
     """A trained policy as its callers see it. Observations are mappings with ``point_cloud`` (N, 3) metres,
-    robot base frame (NaN rows: untracked object points) and ``state`` (S,) radians; a history stacks
-    them over frames (T, N, 3) / (T, S). Actions are in robot units."""
+    robot base frame (NaN rows: untracked object points; a ``dp3`` policy reads ``scene_cloud`` instead) and
+    ``state`` (S,) radians; a history stacks them over frames (T, N, 3) / (T, S). Actions are in robot units."""
 
     def reset(self) -> None: ...
 
@@ -73,7 +73,7 @@ class PolicyRunner:
         self._frames = [*self._frames, observation][-(self.obs_horizon + 1) :]
         if not self._queue:
             frames = [self._frames[0]] * (self.obs_horizon + 1 - len(self._frames)) + self._frames
-            history = {k: np.stack([np.asarray(f[k]) for f in frames]) for k in ("point_cloud", "state")}
+            history = {k: np.stack([np.asarray(f[k]) for f in frames]) for k in (self.cloud_key, "state")}
             self._queue = list(self.predict_action_chunk(history))
         return self._queue.pop(0)
 
@@ -85,16 +85,22 @@ class PolicyRunner:
     def obs_horizon(self) -> int:
         return self.policy.cfg.policy.obs_horizon
 
+    @property
+    def cloud_key(self) -> str:
+        """The observation's cloud: ``point_cloud`` (the interaction cloud), or ``scene_cloud`` (dp3: a depth
+        camera's, (N, 3) metres, base frame)."""
+        return self.policy.variant.cloud
+
     def _check(self, history: Mapping[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
-        for key in ("point_cloud", "state"):
+        for key in (self.cloud_key, "state"):
             if key not in history:
                 raise PdxError(f"observation history lacks '{key}'")
-        cloud = torch.as_tensor(np.asarray(history["point_cloud"], dtype=np.float32), device=self.device)
+        cloud = torch.as_tensor(np.asarray(history[self.cloud_key], dtype=np.float32), device=self.device)
         state = torch.as_tensor(np.asarray(history["state"], dtype=np.float32), device=self.device)
         n = self.obs_horizon
         if len(cloud) not in (n, n + 1) or len(state) != len(cloud):
             raise PdxError(
-                f"observation history must hold {n} (or {n + 1}) frames of point_cloud and state, got "
+                f"observation history must hold {n} (or {n + 1}) frames of {self.cloud_key} and state, got "
                 f"{len(cloud)} and {len(state)}"
             )
         return cloud, state

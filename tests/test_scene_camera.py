@@ -1,0 +1,298 @@
+"""The dp3 baseline: the depth camera's scene cloud (maths, recording, the loop) and DP3's architecture."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from pipelines.errors import PdxError
+from pipelines.learning.normalizer import Normalizer, StreamingStats
+from pipelines.learning.stage2 import Stage2Policy, stage2_preset
+from pipelines.sim.scene_camera import crop_and_sample, depth_to_world, fovy_intrinsics, linear_depth
+
+
+def test_a_flat_depth_image_back_projects_to_the_plane_it_shows() -> None:
+    """A camera 1 m above the floor looking straight down (MuJoCo: along its -z): every pixel at depth 1 m
+    lands on z = 0, the centre under the camera, the image's edge at tan(fovy / 2) beside it; pixels at the
+    far plane are dropped."""
+    K = fovy_intrinsics(45.0, 84)
+    depth = np.ones((84, 84))
+    depth[0, 0] = 50.0  # nothing there: the far plane
+    points = depth_to_world(depth, K, np.array([0.0, 0.0, 1.0]), np.eye(3), far_m=49.0)
+    assert len(points) == 84 * 84 - 1
+    np.testing.assert_allclose(points[:, 2], 0.0, atol=1e-12)
+    half = math.tan(math.radians(22.5)) * (83 / 2) / 42  # pixel centres reach half a pixel short of the edge
+    np.testing.assert_allclose(np.abs(points[:, :2]).max(axis=0), [half, half], rtol=1e-9)
+    # image row 0 is the top of the picture: MuJoCo's camera y points up, so row 0 lies at +y
+    top = depth_to_world(
+        np.pad(np.ones((1, 84)), ((0, 83), (0, 0)), constant_values=99.0), K, np.zeros(3), np.eye(3), 49.0
+    )
+    assert (top[:, 1] > 0).all()
+
+
+def test_linear_depth_maps_the_buffer_onto_the_clip_planes() -> None:
+    np.testing.assert_allclose(linear_depth(np.array([0.0, 1.0]), 0.01, 50.0), [0.01, 50.0])
+    mid = linear_depth(np.array([0.5]), 0.01, 50.0)[0]
+    assert 0.01 < mid < 0.03  # depth precision lies near the camera: half the buffer is within 2 cm
+
+
+def test_crop_keeps_the_box_and_repeats_a_small_crop() -> None:
+    rng = np.random.default_rng(0)
+    points = rng.uniform(-1, 1, (20000, 3))  # about 1,250 inside the box
+    lo, hi = np.array([-0.5, -0.5, 0.0]), np.array([0.5, 0.5, 0.5])
+    cloud = crop_and_sample(points, lo, hi, 512)
+    assert cloud.shape == (512, 3) and cloud.dtype == np.float32
+    assert ((cloud >= lo - 1e-6) & (cloud <= hi + 1e-6)).all()
+    assert len(np.unique(cloud, axis=0)) == 512
+    few = crop_and_sample(points[:3] * 0 + 0.1, lo, hi, 8)  # three equal points inside: repeated to 8
+    assert few.shape == (8, 3)
+    assert crop_and_sample(points, np.array([5.0, 5, 5]), np.array([6.0, 6, 6]), 512) is None
+
+
+def _dp3_policy(preset: str, state_dim: int = 30, action_dim: int = 30) -> Stage2Policy:
+    norm = Normalizer()
+    for key, width in (("scene_cloud", 3), ("state", state_dim), ("action", action_dim)):
+        stats = StreamingStats(width)
+        stats.update(np.stack([-np.ones(width), np.ones(width)]))
+        norm.fit(key, stats, "limits")
+    with torch.device("meta"):  # the default preset's U-Net holds about 250 M weights: shapes only
+        return Stage2Policy(stage2_preset(preset, "dp3"), action_dim, norm, state_dim=state_dim)
+
+
+def test_dp3_at_the_default_preset_has_dp3s_layer_sizes() -> None:
+    """DP3 as published (dp3.yaml, pointnet_extractor.py): per-point MLP 3 -> 64 -> 128 -> 256, LayerNorm and
+    ReLU after each, max-pool, linear to 64 with LayerNorm; a 64-wide state MLP; 2 observation steps; a FiLM U-Net
+    of (512, 1024, 2048) channels; x0 prediction; 10 DDIM steps; no stage 1, no proximity, no gate."""
+    policy = _dp3_policy("default")
+    p = policy.cfg.policy
+    assert (p.variant, p.obs_horizon, p.horizon, p.action_horizon) == ("dp3", 2, 16, 8)
+    assert (p.prediction, p.inference_steps, p.train_steps) == ("sample", 10, 100)
+    points = policy.encoder.points
+    linears = [m for m in [points.xyz, *points.point_mlp] if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in linears] == [(3, 64), (64, 128), (128, 256)]
+    assert points.code is None  # xyz alone
+    norms = [m.normalized_shape[0] for m in [*points.point_mlp, *points.final] if isinstance(m, torch.nn.LayerNorm)]
+    assert norms == [64, 128, 256]
+    assert sum(isinstance(m, torch.nn.ReLU) for m in [*points.point_mlp, *points.final]) == 3
+    assert [type(m) for m in points.project] == [torch.nn.Linear, torch.nn.LayerNorm]
+    assert (points.project[0].in_features, points.project[0].out_features) == (256, 64)
+    state = [m for m in policy.encoder.state if isinstance(m, torch.nn.Linear)]
+    assert [(m.in_features, m.out_features) for m in state] == [(30, 64), (64, 64)]
+    down = [blocks[0].second[0].out_channels for blocks in policy.denoiser.down]
+    assert down == [512, 1024, 2048]
+    film = policy.denoiser.down[0][0].film[1]
+    assert film.in_features == 128 + 2 * (64 + 64)  # step embedding + 2 frames of [point, state] features
+    assert policy.stage1 is None and not policy.variant.proximity and not policy.variant.gate
+
+
+def test_dp3_refuses_the_geometry_condition() -> None:
+    with pytest.raises(PdxError, match="scene cloud, which has no parts"):
+        norm = SimpleNamespace()
+        cfg = stage2_preset("tiny", "dp3")
+        cfg.policy.geometry_condition = True
+        Stage2Policy(cfg, 30, norm, state_dim=30)
+
+
+@pytest.fixture(scope="module")
+def scene_chain(tmp_path_factory) -> dict[str, Path]:
+    """Two Relocate episodes recorded with the scene cloud, their dataset and a dp3 policy trained 3 steps."""
+    pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium_robotics")
+    from typer.testing import CliRunner
+
+    from pdx_cli.main import app
+    from pipelines.dataset.build import run_build_dataset
+    from pipelines.dataset.request import BuildRequest
+    from pipelines.sim.export import SAMPLE_ROOT
+    from pipelines.sim.record import RecordRequest, run_record
+
+    out = tmp_path_factory.mktemp("scene")
+    episodes, assets = out / "relocate.zarr", out / "assets"
+    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5, scene_cloud=True), episodes, assets)
+    dataset = out / "dataset.zarr"
+    run_build_dataset(
+        BuildRequest(
+            episodes=episodes,
+            objects=(("Object", rec.assets["Object"]), ("target", rec.assets["target"])),
+            hand=rec.assets["hand"],
+            hand_root=SAMPLE_ROOT,
+            tau_palm=0.05,
+            hand_points=64,
+            object_points=32,
+            goals=("target",),
+        ),
+        dataset,
+    )
+    args = ["train", "stage2", str(dataset), "--variant", "dp3", "--preset", "tiny", "--epochs", "1"]
+    r = CliRunner().invoke(app, [*args, "--max-steps", "3", "-o", str(out / "dp3.zarr")])
+    assert r.exit_code == 0, r.output
+    return {"episodes": episodes, "dataset": dataset, "policy": out / "dp3.zarr", "out": out}
+
+
+def test_a_trained_dp3_policy_loads_back_and_plans_from_scene_clouds(scene_chain: dict[str, Path]) -> None:
+    """The artifact holds the trained weights (load_policy gives the checkpoint's EMA weights bit for bit), and the
+    runner plans T_a actions from 2 frames of ``scene_cloud`` and state; an interaction cloud alone is refused."""
+    from pipelines.artifacts import SCENE_CLOUD, open_artifact
+    from pipelines.learning.model_io import load_policy
+    from pipelines.learning.policy import PolicyRunner
+
+    path = scene_chain["policy"]
+    art = open_artifact(path)
+    assert art.attrs["variant"] == "dp3" and [i.role for i in art.meta.inputs] == ["dataset"]
+    stored = torch.load(path.parent / f"{path.name}.ckpt", weights_only=False)["ema"]["model"]
+    policy = load_policy(path)
+    for key, value in policy.state_dict().items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(value, stored[key]), key
+    data = open_artifact(scene_chain["dataset"])
+    runner = PolicyRunner(policy)
+    history = {"scene_cloud": data.read(SCENE_CLOUD, slice(0, 2)), "state": data.read("data/state", slice(0, 2))}
+    actions = runner.predict_action_chunk(history)
+    assert actions.shape == (8, data.read("data/action").shape[1]) and np.isfinite(actions).all()
+    with pytest.raises(PdxError, match="observation history lacks 'scene_cloud'"):
+        runner.predict_action_chunk(
+            {"point_cloud": data.read("data/point_cloud", slice(0, 2)), "state": history["state"]}
+        )
+
+
+def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: dict[str, Path]) -> None:
+    """The recording's scene cloud: one 512-point cloud per frame inside the task's workspace box, passed
+    through to the dataset unchanged; at the first frame the ball (radius 3.5 cm) lies on the table in view,
+    so the nearest scene points sit on its surface."""
+    from pipelines.artifacts import SCENE_CLOUD, open_artifact
+    from pipelines.sim.tasks import task_spec
+
+    episodes, dataset = open_artifact(scene_chain["episodes"]), open_artifact(scene_chain["dataset"])
+    cloud = episodes.read(SCENE_CLOUD)
+    assert cloud.shape == (episodes.read("data/joint_pos").shape[0], 512, 3)
+    lo, hi = task_spec("relocate").workspace
+    assert ((cloud >= np.array(lo) - 1e-5) & (cloud <= np.array(hi) + 1e-5)).all()
+    np.testing.assert_array_equal(dataset.read(SCENE_CLOUD), cloud)
+    assert dataset.array(SCENE_CLOUD).attrs["camera"] == "fixed"
+    ball = episodes.read("data/object_pose")[0, 0, :3, 3]
+    nearest = np.sort(np.linalg.norm(cloud[0] - ball, axis=1))[:5]
+    assert nearest[0] > 0.025 and nearest[-1] < 0.05
+
+
+def test_a_camera_that_sees_nothing_of_the_workspace_is_one_line() -> None:
+    pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium_robotics")
+    from pipelines.sim.robot import SimRobot
+    from pipelines.sim.scene_camera import SceneCameraSetup
+    from pipelines.sim.tasks import task_spec
+
+    robot = SimRobot(task_spec("relocate"))
+    try:
+        robot.reset(0)
+        camera = robot.scene_camera(SceneCameraSetup("fixed", (2.0, 2.0, 2.0), (3.0, 3.0, 3.0)))
+        with pytest.raises(PdxError, match="scene camera 'fixed' sees no point inside the workspace box"):
+            camera.cloud()
+        with pytest.raises(PdxError, match="no such camera .cameras: fixed, vil_camera"):
+            robot.scene_camera(SceneCameraSetup("top", (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)))
+    finally:
+        robot.close()
+
+
+def test_the_loop_shows_a_dp3_policy_its_scene_cloud_and_holds_it_through_an_occlusion(
+    scene_chain: dict[str, Path],
+) -> None:
+    """In the loop a scene-cloud policy gets each robot's camera cloud (not the interaction cloud); an occlusion
+    window from the contact onset holds the window's first cloud, and the camera's live cloud returns after."""
+    from pipelines.artifacts import open_artifact
+    from pipelines.dataset.interaction import scene_of_dataset
+    from pipelines.evaluation.closed_loop import Occlusion, sim_rollouts
+    from pipelines.sim.experts import EXPERTS
+    from pipelines.sim.robot import SimRobot
+    from pipelines.sim.tasks import task_spec
+    from pipelines.sim.tracker import TrackerModel
+
+    spec = task_spec("relocate")
+    robots = [SimRobot(spec)]
+    expert = EXPERTS["relocate"]()
+
+    class ExpertController:  # drives the robot as the expert would, and keeps what the loop showed it
+        seen: list[np.ndarray] = []
+
+        def reset(self, episodes: list[int]) -> None:
+            expert.reset(robots[0])
+
+        def step_batch(self, clouds: np.ndarray, states: np.ndarray) -> list[SimpleNamespace]:
+            self.seen.append(clouds[0].copy())
+            return [SimpleNamespace(action=expert.act(robots[0]), mode="normal", e_dyn=np.nan, timings={"step": 0.0})]
+
+    try:
+        cameras = [robots[0].scene_camera()]
+        ctrl = ExpertController()
+        scene = scene_of_dataset(open_artifact(scene_chain["dataset"]))
+        window = Occlusion(20)
+        (ep,) = sim_rollouts(
+            robots, scene, ctrl, [0], 0.05, TrackerModel(exact=True), np.array([True, False]), window, cameras=cameras
+        )
+    finally:
+        robots[0].close()
+    seen = np.stack(ctrl.seen)
+    assert seen.shape == (spec.episode_steps, 512, 3) and ep.onset is not None
+    t = ep.onset
+    for k in range(t, t + 20):
+        np.testing.assert_array_equal(seen[k], seen[t])
+    assert not np.array_equal(seen[t + 20], seen[t]) and not np.array_equal(seen[t - 1], seen[t])
+
+
+def test_dp3_bad_inputs_are_one_line(cli, scene_chain: dict[str, Path], tmp_path: Path) -> None:
+    """dp3 on a dataset without a scene cloud, and a dp3 policy evaluated with such a dataset: one line each."""
+    pytest.importorskip("mujoco")
+    from pipelines.dataset.build import run_build_dataset
+    from pipelines.dataset.request import BuildRequest
+    from pipelines.sim.export import SAMPLE_ROOT
+    from pipelines.sim.record import RecordRequest, run_record
+
+    episodes, assets = tmp_path / "plain.zarr", tmp_path / "assets"
+    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5), episodes, assets)
+    plain = tmp_path / "plain-dataset.zarr"
+    run_build_dataset(
+        BuildRequest(
+            episodes=episodes,
+            objects=(("Object", rec.assets["Object"]), ("target", rec.assets["target"])),
+            hand=rec.assets["hand"],
+            hand_root=SAMPLE_ROOT,
+            tau_palm=0.05,
+            hand_points=64,
+            object_points=32,
+            goals=("target",),
+        ),
+        plain,
+    )
+    out = tmp_path / "dp3.zarr"
+    r = cli("train", "stage2", str(plain), "--variant", "dp3", "--preset", "tiny", "--max-steps", "1", "-o", str(out))
+    assert r.exit_code == 2 and not out.exists()
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert (
+        str(plain) in r.stderr
+        and "reads the scene cloud (data/scene_cloud)" in r.stderr
+        and "--scene-cloud" in r.stderr
+    )
+    ev = tmp_path / "ev.zarr"
+    r = cli(
+        "eval",
+        "sim",
+        str(scene_chain["policy"]),
+        "--task",
+        "relocate",
+        "--episodes",
+        "1",
+        "--dataset",
+        str(plain),
+        "-o",
+        str(ev),
+    )
+    assert r.exit_code == 2 and not ev.exists()
+    assert len(r.stderr.strip().splitlines()) == 1
+    assert str(plain) in r.stderr and "reads a scene cloud, but this dataset has none" in r.stderr
+    r = cli("eval", "offline", str(scene_chain["policy"]), str(scene_chain["dataset"]), "-o", str(ev))
+    assert r.exit_code == 2 and not ev.exists()
+    assert len(r.stderr.strip().splitlines()) == 1 and "evaluate it in the loop (pdx eval sim)" in r.stderr
