@@ -67,6 +67,33 @@ def write_view_files(
     return paths
 
 
+def record_relocate(out: Path, hand_points: int, object_points: int, scene_cloud: bool = False) -> dict[str, Path]:
+    """Two recorded Relocate expert episodes (one validation) and their dataset in ``out``: paths of the episodes,
+    the dataset and the exported assets (needs the simulator: call it after ``pytest.importorskip("mujoco")``)."""
+    from pipelines.dataset.build import run_build_dataset
+    from pipelines.dataset.request import BuildRequest
+    from pipelines.sim.export import SAMPLE_ROOT
+    from pipelines.sim.record import RecordRequest, run_record
+
+    episodes, assets = out / "relocate.zarr", out / "assets"
+    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5, scene_cloud=scene_cloud), episodes, assets)
+    dataset = out / "dataset.zarr"
+    run_build_dataset(
+        BuildRequest(
+            episodes=episodes,
+            objects=(("Object", rec.assets["Object"]), ("target", rec.assets["target"])),
+            hand=rec.assets["hand"],
+            hand_root=SAMPLE_ROOT,
+            tau_palm=0.05,
+            hand_points=hand_points,
+            object_points=object_points,
+            goals=("target",),
+        ),
+        dataset,
+    )
+    return {"episodes": episodes, "dataset": dataset, **rec.assets}
+
+
 def calibrate_args(p: dict[str, Path], out: Path, *extra: str) -> list[str]:
     return [
         "calibrate",

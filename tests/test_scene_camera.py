@@ -9,6 +9,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from conftest import record_relocate
 
 from pipelines.errors import PdxError
 from pipelines.learning.normalizer import Normalizer, StreamingStats
@@ -106,32 +107,14 @@ def scene_chain(tmp_path_factory) -> dict[str, Path]:
     from typer.testing import CliRunner
 
     from pdx_cli.main import app
-    from pipelines.dataset.build import run_build_dataset
-    from pipelines.dataset.request import BuildRequest
-    from pipelines.sim.export import SAMPLE_ROOT
-    from pipelines.sim.record import RecordRequest, run_record
 
     out = tmp_path_factory.mktemp("scene")
-    episodes, assets = out / "relocate.zarr", out / "assets"
-    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5, scene_cloud=True), episodes, assets)
-    dataset = out / "dataset.zarr"
-    run_build_dataset(
-        BuildRequest(
-            episodes=episodes,
-            objects=(("Object", rec.assets["Object"]), ("target", rec.assets["target"])),
-            hand=rec.assets["hand"],
-            hand_root=SAMPLE_ROOT,
-            tau_palm=0.05,
-            hand_points=64,
-            object_points=32,
-            goals=("target",),
-        ),
-        dataset,
-    )
+    chain = record_relocate(out, hand_points=64, object_points=32, scene_cloud=True)
+    dataset = chain["dataset"]
     args = ["train", "stage2", str(dataset), "--variant", "dp3", "--preset", "tiny", "--epochs", "1"]
     r = CliRunner().invoke(app, [*args, "--max-steps", "3", "-o", str(out / "dp3.zarr")])
     assert r.exit_code == 0, r.output
-    return {"episodes": episodes, "dataset": dataset, "policy": out / "dp3.zarr", "out": out}
+    return {**chain, "policy": out / "dp3.zarr", "out": out}
 
 
 def test_a_trained_dp3_policy_loads_back_and_plans_from_scene_clouds(scene_chain: dict[str, Path]) -> None:
@@ -246,27 +229,7 @@ def test_the_loop_shows_a_dp3_policy_its_scene_cloud_and_holds_it_through_an_occ
 def test_dp3_bad_inputs_are_one_line(cli, scene_chain: dict[str, Path], tmp_path: Path) -> None:
     """dp3 on a dataset without a scene cloud, and a dp3 policy evaluated with such a dataset: one line each."""
     pytest.importorskip("mujoco")
-    from pipelines.dataset.build import run_build_dataset
-    from pipelines.dataset.request import BuildRequest
-    from pipelines.sim.export import SAMPLE_ROOT
-    from pipelines.sim.record import RecordRequest, run_record
-
-    episodes, assets = tmp_path / "plain.zarr", tmp_path / "assets"
-    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5), episodes, assets)
-    plain = tmp_path / "plain-dataset.zarr"
-    run_build_dataset(
-        BuildRequest(
-            episodes=episodes,
-            objects=(("Object", rec.assets["Object"]), ("target", rec.assets["target"])),
-            hand=rec.assets["hand"],
-            hand_root=SAMPLE_ROOT,
-            tau_palm=0.05,
-            hand_points=64,
-            object_points=32,
-            goals=("target",),
-        ),
-        plain,
-    )
+    plain = record_relocate(tmp_path, hand_points=64, object_points=32)["dataset"]
     out = tmp_path / "dp3.zarr"
     r = cli("train", "stage2", str(plain), "--variant", "dp3", "--preset", "tiny", "--max-steps", "1", "-o", str(out))
     assert r.exit_code == 2 and not out.exists()

@@ -14,6 +14,7 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from conftest import record_relocate
 from fuzz import PER_READER, inspectors, rerun_viz, run_cases
 from typer.testing import CliRunner
 
@@ -22,14 +23,11 @@ pytest.importorskip("gymnasium_robotics")
 
 from pdx_cli.main import app  # noqa: E402
 from pipelines.artifacts import SIM_EVALUATION, open_artifact  # noqa: E402
-from pipelines.dataset.build import run_build_dataset  # noqa: E402
 from pipelines.dataset.interaction import compute_frames  # noqa: E402
-from pipelines.dataset.request import BuildRequest  # noqa: E402
 from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
 from pipelines.ingest.step import load_episodes  # noqa: E402
 from pipelines.sim.experts import EXPERTS, DoorExpert, HammerExpert  # noqa: E402
-from pipelines.sim.export import SAMPLE_ROOT  # noqa: E402
 from pipelines.sim.record import RecordRequest, expert_rollout, run_record  # noqa: E402
 from pipelines.sim.robot import SimRobot  # noqa: E402
 from pipelines.sim.servo import servo_ctrl  # noqa: E402
@@ -42,22 +40,8 @@ REPO = Path(__file__).resolve().parent.parent
 def sim_chain(tmp_path_factory) -> dict[str, Path]:
     """Two recorded Relocate episodes, their dataset and a briefly trained tiny policy."""
     out = tmp_path_factory.mktemp("sim")
-    episodes, assets = out / "relocate.zarr", out / "assets"
-    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5), episodes, assets)
-    dataset = out / "dataset.zarr"
-    run_build_dataset(
-        BuildRequest(
-            episodes=episodes,
-            objects=(("Object", rec.assets["Object"]), ("target", rec.assets["target"])),
-            hand=rec.assets["hand"],
-            hand_root=SAMPLE_ROOT,
-            tau_palm=0.05,
-            hand_points=128,
-            object_points=64,
-            goals=("target",),
-        ),
-        dataset,
-    )
+    chain = record_relocate(out, hand_points=128, object_points=64)
+    dataset = chain["dataset"]
     runner = CliRunner()
     for args in (
         [
@@ -91,7 +75,7 @@ def sim_chain(tmp_path_factory) -> dict[str, Path]:
     ):
         r = runner.invoke(app, args)
         assert r.exit_code == 0, r.output
-    return {"episodes": episodes, "dataset": dataset, "policy": out / "policy.zarr", "out": out, **rec.assets}
+    return {**chain, "policy": out / "policy.zarr", "out": out}
 
 
 def test_servo_ctrl_inverts_the_actuator_law() -> None:
