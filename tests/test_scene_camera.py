@@ -146,7 +146,7 @@ def test_a_trained_dp3_policy_loads_back_and_plans_from_scene_clouds(scene_chain
 def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: dict[str, Path]) -> None:
     """The recording's scene cloud: one 512-point cloud per frame inside the task's workspace box, passed
     through to the dataset unchanged; at the first frame the ball (radius 3.5 cm) lies on the table in view,
-    so the nearest scene points sit on its surface."""
+    so the nearest scene points sit on its surface, and the goal sphere is in the cloud."""
     from pipelines.artifacts import SCENE_CLOUD, open_artifact
     from pipelines.sim.tasks import task_spec
 
@@ -160,6 +160,13 @@ def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: 
     ball = episodes.read("data/object_pose")[0, 0, :3, 3]
     nearest = np.sort(np.linalg.norm(cloud[0] - ball, axis=1))[:5]
     assert nearest[0] > 0.025 and nearest[-1] < 0.05
+    # the goal: the target site (a 7 cm sphere, translucent in the scene) is drawn opaque for the depth camera
+    assert dataset.array(SCENE_CLOUD).attrs["opaque_sites"] == ["target"]
+    starts = np.r_[0, episodes.read("meta/episode_ends")[:-1]]
+    for s in starts:
+        target = episodes.read("data/object_pose")[s, 1, :3, 3]
+        on_sphere = np.abs(np.linalg.norm(cloud[s] - target, axis=1) - 0.07) < 0.01
+        assert on_sphere.sum() >= 20, s
 
 
 def test_a_camera_that_sees_nothing_of_the_workspace_is_one_line() -> None:

@@ -36,6 +36,7 @@ class SceneCameraSetup:
     workspace_hi: tuple[float, float, float]
     pixels: int = SCENE_PX
     points: int = SCENE_POINTS
+    opaque_sites: tuple[str, ...] = ()  # goal marker sites drawn opaque for the depth render (translucent: unseen)
 
     def to_json(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -48,12 +49,16 @@ class SceneCameraSetup:
             tuple(float(x) for x in data["workspace_hi"]),
             int(data["pixels"]),
             int(data["points"]),
+            tuple(str(x) for x in data.get("opaque_sites", ())),
         )
 
 
 def scene_setup(spec: TaskSpec) -> SceneCameraSetup:
-    """The task's scene camera and workspace box, at DP3's image size and point count."""
-    return SceneCameraSetup(spec.scene_camera, *spec.workspace)
+    """The task's scene camera and workspace box, at DP3's image size and point count; its goal marker sites
+    (Relocate's target: a translucent sphere the depth render would not draw) are drawn opaque, so the cloud
+    shows the goal as the interaction cloud's goal points do."""
+    sites = spec.goals if spec.goal_kind == "site" else ()
+    return SceneCameraSetup(spec.scene_camera, *spec.workspace, opaque_sites=sites)
 
 
 def fovy_intrinsics(fovy_deg: float, pixels: int) -> Intrinsics:
@@ -103,6 +108,9 @@ class SceneCamera:
             self.viewer = OffScreenViewer(model, data, setup.pixels, setup.pixels)
         except Exception as exc:  # the GL back-ends raise many types
             raise rendering_error(exc) from None
+        self.sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name) for name in setup.opaque_sites]
+        if min(self.sites, default=0) < 0:
+            raise PdxError(f"scene camera: no site '{setup.opaque_sites[self.sites.index(-1)]}' to draw opaque")
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
             self.viewer.scn.flags[flag] = 0  # lighting effects do not change depth; shadows cost 10x the render
         self.K = fovy_intrinsics(float(model.cam_fovy[self.camera]), setup.pixels)
@@ -113,7 +121,12 @@ class SceneCamera:
     def depth(self) -> np.ndarray:
         """This frame's depth image (H, W), metres along the optical axis (the far plane where nothing is)."""
         self.viewer.make_context_current()
-        buffer = self.viewer.render("depth_array", camera_id=self.camera)
+        alpha = self.model.site_rgba[self.sites, 3].copy()
+        self.model.site_rgba[self.sites, 3] = 1.0  # for this render only: the RGB frames keep the translucent marker
+        try:
+            buffer = self.viewer.render("depth_array", camera_id=self.camera)
+        finally:
+            self.model.site_rgba[self.sites, 3] = alpha
         return linear_depth(buffer, self.near_m, self.far_m)
 
     def cloud(self) -> np.ndarray:
