@@ -382,7 +382,7 @@ def evaluate_sim(
         _check_robot(pol_art, dataset, robots[0])
         policy = load_policy(policy_path)
         cameras = None
-        if policy.variant.cloud != "point_cloud":  # dp3: the scene cloud of the camera its dataset was recorded with
+        if policy.variant.reads_scene_cloud:  # dp3: the scene cloud of the camera its dataset was recorded with
             setup = scene_camera_of(dataset, pol_art)
             cameras = [robot.scene_camera(setup) for robot in robots]
         if cfg.denoise_steps is not None or cfg.denoise_spacing != "leading":

@@ -373,7 +373,7 @@ def evaluate_offline(
     say = progress or (lambda _m: None)
     pol_art = open_artifact(policy_path, POLICY)
     name = str(pol_art.attrs.get("variant"))
-    if name in VARIANTS and VARIANTS[name].cloud != "point_cloud":
+    if name in VARIANTS and VARIANTS[name].reads_scene_cloud:
         raise input_error(
             pol_art.path,
             f"variant {name} reads a depth camera's scene cloud; pdx eval replays and occludes the interaction "

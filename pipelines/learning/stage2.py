@@ -47,6 +47,12 @@ class Variant:
     point_encoder: bool = True  # False: no latent at all, the robot state and the cloud geometry only
     cloud: str = "point_cloud"  # the dataset array the encoder reads: the interaction cloud, or SCENE_CLOUD's
 
+    @property
+    def reads_scene_cloud(self) -> bool:
+        """Whether the encoder reads a depth camera's scene cloud (no parts, no tracked poses) instead of the
+        interaction cloud."""
+        return self.cloud != "point_cloud"
+
 
 VARIANTS: dict[str, Variant] = {
     "proxidex": Variant(
@@ -230,7 +236,7 @@ class Stage2Policy(nn.Module):
             raise PdxError(f"policy.proximity_source must be 'idm' or 'vae', got '{p.proximity_source}'")
         if p.prediction not in ("epsilon", "sample"):
             raise PdxError(f"policy.prediction must be 'epsilon' or 'sample', got '{p.prediction}'")
-        if self.variant.cloud != "point_cloud" and p.geometry_condition:
+        if self.variant.reads_scene_cloud and p.geometry_condition:
             raise PdxError(
                 f"variant '{p.variant}' reads the scene cloud, which has no parts: "
                 "policy.geometry_condition does not apply"
@@ -243,7 +249,7 @@ class Stage2Policy(nn.Module):
             obs_dim = stage1.cfg.encoder.latent
             prox_dim = stage1.cfg.vae.latent if self.variant.proximity else 0
             self.phase = copy.deepcopy(stage1.phase).requires_grad_(cfg.gate.train_phase_head and self.variant.gate)
-        elif self.variant.cloud != "point_cloud":  # dp3: DP3's encoder of the scene cloud
+        elif self.variant.reads_scene_cloud:  # dp3: DP3's encoder of the scene cloud
             e = cfg.encoder
             self.stage1 = None
             hidden = (e.point_hidden // 4, e.point_hidden // 2, e.point_hidden)

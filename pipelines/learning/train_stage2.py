@@ -181,7 +181,7 @@ def train_stage2(
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     p = cfg.policy
-    if f"data/{var.cloud}" == SCENE_CLOUD and SCENE_CLOUD not in art.root:
+    if var.reads_scene_cloud and f"data/{var.cloud}" not in art.root:
         raise input_error(
             art.path,
             f"variant '{p.variant}' reads the scene cloud ({SCENE_CLOUD}), which this dataset lacks: record its "
@@ -203,7 +203,7 @@ def train_stage2(
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
     store = train.store or FrameStore(art)
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
-    geometry_part = point_part if var.cloud == "point_cloud" else None  # a scene cloud has no parts
+    geometry_part = None if var.reads_scene_cloud else point_part  # a scene cloud has no parts
     normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=geometry_part)
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
     # after the seed: building the stage-1 modules draws from torch's generator before the policy's own init
