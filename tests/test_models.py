@@ -43,6 +43,21 @@ def test_encoder_shapes_and_masked_pool() -> None:
     assert "points.codes" in enc.state_dict()
 
 
+def test_point_pool_equals_relu_on_every_point_then_max() -> None:
+    """The encoder pools before its last ReLU; value and gradient equal DP3's order (ReLU per point, then max)."""
+    torch.manual_seed(1)
+    enc = ObservationEncoder(PART, state_dim=5, feature=16, state_hidden=8, latent=12, hidden=(8, 16)).points
+    cloud = torch.randn(3, 7, 3, requires_grad=True)
+    cloud_ref = cloud.detach().clone().requires_grad_(True)
+    pts = enc.final(enc.point_mlp(enc.xyz(cloud_ref) + enc.code(enc.codes)))
+    reference = enc.project(torch.relu(pts).amax(dim=1))
+    out = enc(cloud)
+    assert torch.allclose(out, reference, atol=1e-6)
+    out.square().sum().backward()
+    reference.square().sum().backward()
+    assert torch.allclose(cloud.grad, cloud_ref.grad, atol=1e-5)
+
+
 def test_vae_loss_analytic() -> None:
     target = torch.tensor([[1.0, 0.0]])
     recon = torch.tensor([[0.0, 0.0]])

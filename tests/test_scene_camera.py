@@ -79,7 +79,7 @@ def test_dp3_at_the_default_preset_has_dp3s_layer_sizes() -> None:
     assert points.code is None  # xyz alone
     norms = [m.normalized_shape[0] for m in [*points.point_mlp, *points.final] if isinstance(m, torch.nn.LayerNorm)]
     assert norms == [64, 128, 256]
-    assert sum(isinstance(m, torch.nn.ReLU) for m in [*points.point_mlp, *points.final]) == 3
+    assert sum(isinstance(m, torch.nn.ReLU) for m in points.point_mlp) == 2  # the third acts after the pool
     assert [type(m) for m in points.project] == [torch.nn.Linear, torch.nn.LayerNorm]
     assert (points.project[0].in_features, points.project[0].out_features) == (256, 64)
     state = [m for m in policy.encoder.state if isinstance(m, torch.nn.Linear)]

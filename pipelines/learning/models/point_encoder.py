@@ -45,7 +45,7 @@ class PointEncoder(nn.Module):
         self.point_mlp = nn.Sequential(
             nn.LayerNorm(hidden[0]), nn.ReLU(), *mlp(list(hidden), activation=nn.ReLU)
         )  # DP3's per-point MLP
-        self.final = nn.Sequential(nn.LayerNorm(hidden[-1]), nn.ReLU())
+        self.final = nn.Sequential(nn.LayerNorm(hidden[-1]))  # its ReLU acts after the pool (see forward)
         self.project = nn.Sequential(nn.Linear(hidden[-1], feature), nn.LayerNorm(feature))
 
     def forward(self, cloud: torch.Tensor) -> torch.Tensor:
@@ -54,11 +54,13 @@ class PointEncoder(nn.Module):
         x = cloud if complete else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
         first = self.xyz(x) if self.code is None else self.xyz(x) + self.code(self.codes)
         h = self.final(self.point_mlp(first))  # (B, N, H)
+        # max over points of ReLU(h) is ReLU of the max (ReLU is monotone): the ReLU runs on (B, H), not on
+        # (B, N, H); and max's backward scatters to one index per channel, where amax's compares every point
         if complete:
-            return self.project(h.amax(dim=1))
-        h = h.masked_fill(~present[..., None], float("-inf")).amax(dim=1)
+            return self.project(torch.relu(h.max(dim=1).values))
+        h = h.masked_fill(~present[..., None], float("-inf")).max(dim=1).values
         h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))  # a frame with no point at all
-        return self.project(h)
+        return self.project(torch.relu(h))
 
 
 class ObservationEncoder(nn.Module):
