@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -184,6 +185,43 @@ def test_a_camera_that_sees_nothing_of_the_workspace_is_one_line() -> None:
             camera.cloud()
         with pytest.raises(PdxError, match="no such camera .cameras: fixed, vil_camera"):
             robot.scene_camera(SceneCameraSetup("top", (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)))
+    finally:
+        robot.close()
+
+
+def _points_on_capsule(points: np.ndarray, data, model, geom: int) -> int:
+    """How many ``points`` lie on the capsule ``geom`` (within 5 mm of its radius, off its end caps)."""
+    local = (points - data.geom_xpos[geom]) @ data.geom_xmat[geom].reshape(3, 3)
+    radius, half = model.geom_size[geom][:2]
+    on = (np.abs(local[:, 2]) < 0.8 * half) & (np.linalg.norm(local[:, :2], axis=1) < radius + 0.005)
+    return int(on.sum())
+
+
+def test_pens_translucent_pen_and_target_are_drawn_opaque_for_the_depth_render_only() -> None:
+    """Pen's pen (alpha 0.6) and target pen (0.3): opaque for the depth camera, a solid object shows three
+    times the points on its shaft; the model's colours are left as they were."""
+    mujoco = pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium_robotics")
+    from pipelines.sim.robot import SimRobot
+    from pipelines.sim.scene_camera import scene_setup
+    from pipelines.sim.tasks import task_spec
+
+    robot = SimRobot(task_spec("pen"))
+    try:
+        robot.reset(0)
+        model, data = robot.model, robot.data
+        shafts = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in ("pen", "target")]
+        before = model.geom_rgba[shafts, 3].copy()
+        setup = scene_setup(robot.spec)
+        assert setup.opaque_bodies == ("Object", "target")
+        seen = [_points_on_capsule(robot.scene_camera(setup).cloud(), data, model, g) for g in shafts]
+        unseen = [_points_on_capsule(robot.scene_camera(replace(setup, opaque_bodies=())).cloud(), data, model, g)
+                  for g in shafts]
+        assert np.allclose(model.geom_rgba[shafts, 3], before)
+        assert seen[0] >= 40 and seen[1] >= 30, seen
+        assert seen[0] > 2 * unseen[0] and seen[1] > unseen[1], (seen, unseen)
+        with pytest.raises(PdxError, match="no body 'ghost' to draw opaque"):
+            robot.scene_camera(replace(setup, opaque_bodies=("ghost",)))
     finally:
         robot.close()
 

@@ -37,6 +37,7 @@ class SceneCameraSetup:
     pixels: int = SCENE_PX
     points: int = SCENE_POINTS
     opaque_sites: tuple[str, ...] = ()  # goal marker sites drawn opaque for the depth render (translucent: unseen)
+    opaque_bodies: tuple[str, ...] = ()  # bodies whose translucent geoms are drawn opaque for the depth render
 
     def to_json(self) -> dict[str, Any]:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
@@ -50,15 +51,18 @@ class SceneCameraSetup:
             int(data["pixels"]),
             int(data["points"]),
             tuple(str(x) for x in data.get("opaque_sites", ())),
+            tuple(str(x) for x in data.get("opaque_bodies", ())),
         )
 
 
 def scene_setup(spec: TaskSpec) -> SceneCameraSetup:
-    """The task's scene camera and workspace box, at DP3's image size and point count; its goal marker sites
-    (Relocate's target: a translucent sphere the depth render would not draw) are drawn opaque, so the cloud
-    shows the goal as the interaction cloud's goal points do."""
+    """The task's scene camera and workspace box, at DP3's image size and point count. Its goal marker sites
+    (Relocate's target: a translucent sphere the depth render would not draw) and the translucent geoms of
+    its objects and goal bodies (Pen's pen at alpha 0.6, its target pen at 0.3) are drawn opaque, so the
+    cloud shows them as a depth camera sees a solid object and the interaction cloud shows the goal."""
     sites = spec.goals if spec.goal_kind == "site" else ()
-    return SceneCameraSetup(spec.scene_camera, *spec.workspace, opaque_sites=sites)
+    bodies = spec.objects + (spec.goals if spec.goal_kind == "body" else ())
+    return SceneCameraSetup(spec.scene_camera, *spec.workspace, opaque_sites=sites, opaque_bodies=bodies)
 
 
 def fovy_intrinsics(fovy_deg: float, pixels: int) -> Intrinsics:
@@ -111,6 +115,11 @@ class SceneCamera:
         self.sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name) for name in setup.opaque_sites]
         if min(self.sites, default=0) < 0:
             raise PdxError(f"scene camera: no site '{setup.opaque_sites[self.sites.index(-1)]}' to draw opaque")
+        bodies = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name) for name in setup.opaque_bodies]
+        if min(bodies, default=0) < 0:
+            raise PdxError(f"scene camera: no body '{setup.opaque_bodies[bodies.index(-1)]}' to draw opaque")
+        alpha = model.geom_rgba[:, 3]  # alpha 0 marks a hidden collision geom: it stays hidden
+        self.geoms = np.flatnonzero(np.isin(model.geom_bodyid, bodies) & (alpha > 0) & (alpha < 1))
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
             self.viewer.scn.flags[flag] = 0  # lighting effects do not change depth; shadows cost 10x the render
         self.K = fovy_intrinsics(float(model.cam_fovy[self.camera]), setup.pixels)
@@ -121,12 +130,13 @@ class SceneCamera:
     def depth(self) -> np.ndarray:
         """This frame's depth image (H, W), metres along the optical axis (the far plane where nothing is)."""
         self.viewer.make_context_current()
-        alpha = self.model.site_rgba[self.sites, 3].copy()
-        self.model.site_rgba[self.sites, 3] = 1.0  # for this render only: the RGB frames keep the translucent marker
+        m = self.model
+        site_alpha, geom_alpha = m.site_rgba[self.sites, 3].copy(), m.geom_rgba[self.geoms, 3].copy()
+        m.site_rgba[self.sites, 3] = m.geom_rgba[self.geoms, 3] = 1.0  # this render only: RGB frames stay as they were
         try:
             buffer = self.viewer.render("depth_array", camera_id=self.camera)
         finally:
-            self.model.site_rgba[self.sites, 3] = alpha
+            m.site_rgba[self.sites, 3], m.geom_rgba[self.geoms, 3] = site_alpha, geom_alpha
         return linear_depth(buffer, self.near_m, self.far_m)
 
     def cloud(self) -> np.ndarray:
