@@ -215,8 +215,10 @@ def test_pens_translucent_pen_and_target_are_drawn_opaque_for_the_depth_render_o
         setup = scene_setup(robot.spec)
         assert setup.opaque_bodies == ("Object", "target")
         seen = [_points_on_capsule(robot.scene_camera(setup).cloud(), data, model, g) for g in shafts]
-        unseen = [_points_on_capsule(robot.scene_camera(replace(setup, opaque_bodies=())).cloud(), data, model, g)
-                  for g in shafts]
+        unseen = [
+            _points_on_capsule(robot.scene_camera(replace(setup, opaque_bodies=())).cloud(), data, model, g)
+            for g in shafts
+        ]
         assert np.allclose(model.geom_rgba[shafts, 3], before)
         assert seen[0] >= 40 and seen[1] >= 30, seen
         assert seen[0] > 2 * unseen[0] and seen[1] > unseen[1], (seen, unseen)
