@@ -1,4 +1,4 @@
-"""The ``pdx`` entry point: checks the GL back-end, then imports the command it is given and runs it."""
+"""The ``pdx`` entry point: tunes the allocator, checks the GL back-end, then imports the command it is given and runs it."""
 
 import sys
 
@@ -6,7 +6,10 @@ import sys
 def main() -> None:
     """Run the pdx command line. A broken MuJoCo GL back-end (MUJOCO_GL) is one line and exit 2, checked
     before the commands are imported, since importing MuJoCo starts it."""
+    from pipelines.allocator import keep_freed_memory
     from pipelines.sim.tasks import gl_backend_problem
+
+    keep_freed_memory()  # training and evaluation steps reuse warm pages (pipelines/allocator.py)
 
     problem = gl_backend_problem()
     if problem is not None:

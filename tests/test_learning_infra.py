@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -79,3 +81,36 @@ def test_fit_normalizer_streams_over_selected_frames() -> None:
     norm = fit_normalizer({"x": data}, {"x": "limits"}, frames, chunk_frames=3)
     np.testing.assert_allclose(norm.x_offset.numpy(), [9.0, 10.0])
     np.testing.assert_allclose(norm.x_scale.numpy(), [7.0, 7.0])
+
+
+_KEPT = """
+import sys
+import torch
+from pipelines.allocator import keep_freed_memory
+took = keep_freed_memory() if sys.argv[1] == "keep" else None
+def resident_mb():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+x = torch.ones(32 << 20)  # 128 MB of float32
+held = resident_mb()
+del x
+print(took, held - resident_mb())
+"""
+
+
+def test_keep_freed_memory_keeps_a_freed_block_for_the_next_step() -> None:
+    """glibc's default hands a freed 128 MB block back to the kernel (the next one faults its pages in
+    anew); kept, the process holds on to it."""
+    import platform
+    import subprocess
+    import sys
+
+    if platform.libc_ver()[0] != "glibc" or not Path("/proc/self/statm").exists():
+        pytest.skip("the allocator setting is glibc's")
+    released = {}
+    for mode in ("default", "keep"):
+        out = subprocess.run([sys.executable, "-c", _KEPT, mode], capture_output=True, text=True, check=True)
+        took, mb = out.stdout.split()
+        released[mode] = (took, float(mb))
+    assert released["keep"][0] == "True"
+    assert released["default"][1] > 100, released  # given back when freed
+    assert released["keep"][1] < 10, released  # kept

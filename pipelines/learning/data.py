@@ -55,6 +55,11 @@ class FrameStore:
         return {k: v.reshape(*idx.shape, *v.shape[1:]) for k, v in out.items()}
 
 
+def as_float32(a: np.ndarray) -> torch.Tensor:
+    """A float32 tensor sharing ``a``'s memory where ``a`` is float32 already."""
+    return torch.from_numpy(a.astype(np.float32, copy=False))
+
+
 SPLITS = {"train": 0, "val": 1}
 
 
@@ -95,17 +100,23 @@ class WindowDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.windows)
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        f = self.store.frames(self.windows.frames[i])
-        valid = f["valid"].astype(bool) & ~self.windows.padded[i]
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        """Windows ``indices`` as one batch (B, horizon, ...): one read of the frame store for all of them
+        (the loader hands whole batches here; a window at a time cost a quarter of a stage-1 step)."""
+        idx = np.asarray(indices, dtype=np.int64)
+        f = self.store.frames(self.windows.frames[idx])
+        valid = f["valid"].astype(bool) & ~self.windows.padded[idx]
         return {
-            "point_cloud": torch.from_numpy(f["point_cloud"].astype(np.float32)),
-            "state": torch.from_numpy(f["state"].astype(np.float32)),
-            "action": torch.from_numpy(f["action"].astype(np.float32)),
-            "prox": torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32))),
-            "traj": torch.from_numpy(f["traj"].astype(np.float32)),
+            "point_cloud": as_float32(f["point_cloud"]),
+            "state": as_float32(f["state"]),
+            "action": as_float32(f["action"]),
+            "prox": torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32, copy=False))),
+            "traj": as_float32(f["traj"]),
             "valid": torch.from_numpy(valid),
         }
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.__getitems__([i]).items()}
 
     def train_frames(self) -> np.ndarray:
         """Boolean mask (T,) of the valid frames of this split's episodes (for fitting normalisers)."""

@@ -34,7 +34,7 @@ from pipelines.artifacts import (
 )
 from pipelines.errors import PdxError, input_error
 from pipelines.learning.config import flatten
-from pipelines.learning.data import KEYS, FrameStore, split_episodes, split_frames
+from pipelines.learning.data import KEYS, FrameStore, as_float32, split_episodes, split_frames
 from pipelines.learning.ema import EMA
 from pipelines.learning.latents import frame_latents, rollout_proximity
 from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_stage1, load_weights
@@ -98,14 +98,18 @@ class PolicyWindows(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.windows)
 
-    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
-        frames = self.windows.frames[i]
-        item = {"frames": torch.from_numpy(frames), "action": torch.from_numpy(self.actions[frames])}
+    def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
+        """Windows ``indices`` as one batch (B, T, ...): one read of the frame store for all of them."""
+        frames = self.windows.frames[np.asarray(indices, dtype=np.int64)]
+        batch = {"frames": torch.from_numpy(frames), "action": torch.from_numpy(self.actions[frames])}
         if self.store is not None:
-            f = self.store.frames(frames[: self.obs_horizon])
-            item[self.cloud] = torch.from_numpy(f[self.cloud].astype(np.float32))
-            item["state"] = torch.from_numpy(f["state"].astype(np.float32))
-        return item
+            f = self.store.frames(frames[:, : self.obs_horizon])
+            batch[self.cloud] = as_float32(f[self.cloud])
+            batch["state"] = as_float32(f["state"])
+        return batch
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        return {k: v[0] for k, v in self.__getitems__([i]).items()}
 
 
 def window_conditions(

@@ -116,6 +116,10 @@ def wrap_distributed(
     return DistributedDataParallel(model, find_unused_parameters=True), sampler
 
 
+def _whole_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    return batch
+
+
 def loader(
     data: torch.utils.data.Dataset,
     batch: int,
@@ -123,6 +127,8 @@ def loader(
     generator: torch.Generator,
     sampler: torch.utils.data.Sampler | None = None,
 ) -> torch.utils.data.DataLoader:
+    """Batches of ``data`` in the sampler's order; a dataset with ``__getitems__`` builds each batch itself
+    (one read for the batch, nothing to collate)."""
     return torch.utils.data.DataLoader(
         data,
         batch_size=batch,
@@ -131,6 +137,7 @@ def loader(
         sampler=sampler,
         drop_last=False,
         num_workers=0,
+        collate_fn=_whole_batch if hasattr(data, "__getitems__") else None,
     )
 
 
