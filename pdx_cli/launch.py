@@ -1,4 +1,5 @@
-"""The ``pdx`` entry point: tunes the allocator, checks the GL back-end, then imports the command it is given and runs it."""
+"""The ``pdx`` entry point: tunes the allocator, checks the GL back-end, then imports the command it is given
+and runs it."""
 
 import sys
 
