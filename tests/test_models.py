@@ -53,6 +53,8 @@ def test_point_pool_equals_relu_on_every_point_then_max() -> None:
     reference = enc.project(torch.relu(pts).amax(dim=1))
     out = enc(cloud)
     assert torch.allclose(out, reference, atol=1e-6)
+    with torch.no_grad():  # without a gradient to carry the pool takes another kernel: the same value
+        assert torch.allclose(enc(cloud), reference, atol=1e-6)
     out.square().sum().backward()
     reference.square().sum().backward()
     assert torch.allclose(cloud.grad, cloud_ref.grad, atol=1e-5)

@@ -32,11 +32,16 @@ class EMA:
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
+        """One averaging step over the parameters that train (a frozen one, such as a policy's stage 1, equals
+        its copy already: averaging it changes nothing), buffers copied; one fused call per group."""
         d = ema_decay(self.step, self.power, max_decay=self.max_decay)
-        for avg, p in zip(self.model.parameters(), model.parameters(), strict=True):
-            avg.mul_(d).add_(p.detach(), alpha=1 - d)
-        for avg, b in zip(self.model.buffers(), model.buffers(), strict=True):
-            avg.copy_(b)
+        pairs = [(a, p) for a, p in zip(self.model.parameters(), model.parameters(), strict=True) if p.requires_grad]
+        if pairs:
+            averaged, current = zip(*pairs, strict=True)
+            torch._foreach_lerp_(list(averaged), list(current), 1 - d)  # avg <- d avg + (1 - d) p
+        buffers = list(zip(self.model.buffers(), model.buffers(), strict=True))
+        if buffers:
+            torch._foreach_copy_([a for a, _ in buffers], [b for _, b in buffers])
         self.step += 1
 
     def state_dict(self) -> dict:

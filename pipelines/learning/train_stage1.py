@@ -37,6 +37,7 @@ from pipelines.learning.training import (
     Progress,
     StepProgress,
     TrainOutcome,
+    adamw,
     check_finite,
     epoch_line,
     finish_run,
@@ -89,9 +90,9 @@ def train_stage1(
     regions = art.array("data/prox").shape[1]
     model = Stage1Model(cfg, point_part, state_dim, action_dim, regions, normalizer).to(device)
     step_model, sampler = wrap_distributed(model, train, dist_info, cfg.optim.seed)
-    vae_opt = torch.optim.AdamW(model.vae.parameters(), lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    vae_opt = adamw(model.vae.parameters(), cfg.optim.lr, cfg.optim.weight_decay)
     joint_params = [p for n, p in model.named_parameters() if not n.startswith(("vae.", "target_encoder."))]
-    joint_opt = torch.optim.AdamW(joint_params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+    joint_opt = adamw(joint_params, cfg.optim.lr, cfg.optim.weight_decay)
     steps_per_epoch = math.ceil(len(train) / cfg.optim.batch_size)
     vae_epochs = min(cfg.vae.epochs, cfg.optim.epochs)
     joint_epochs = max(1, cfg.optim.epochs - vae_epochs)

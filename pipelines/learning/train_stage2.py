@@ -47,6 +47,7 @@ from pipelines.learning.training import (
     StepProgress,
     TopK,
     TrainOutcome,
+    adamw,
     check_finite,
     epoch_line,
     finish_run,
@@ -223,7 +224,7 @@ def train_stage2(
     step_model, sampler = wrap_distributed(_Step(policy), train, dist_info, cfg.optim.seed)
     ema = EMA(policy, cfg.optim.ema_power)
     params = [q for q in policy.parameters() if q.requires_grad]
-    opt = torch.optim.AdamW(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, betas=(0.95, 0.999))
+    opt = adamw(params, cfg.optim.lr, cfg.optim.weight_decay, betas=(0.95, 0.999))
     steps_per_epoch = math.ceil(len(sampler if sampler is not None else train) / cfg.optim.batch_size)
     total = cfg.optim.epochs * steps_per_epoch
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, cfg.optim.lr_warmup_steps, total))

@@ -120,6 +120,12 @@ def _whole_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return batch
 
 
+def adamw(params, lr: float, weight_decay: float, betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.AdamW:
+    """AdamW with its fused kernel (CPU and CUDA): one pass over all parameters a step, where the default
+    loops over them one by one (a tiny stage-2 step: 58-63 -> 41-46 ms on one CPU thread; docs/training.md)."""
+    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, betas=betas, fused=True)
+
+
 def loader(
     data: torch.utils.data.Dataset,
     batch: int,
