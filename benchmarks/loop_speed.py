@@ -2,20 +2,21 @@
 
     python benchmarks/loop_speed.py [--baseline DIR] [--repeat 3] [--episodes 20] [--steps 200] [--batch 10]
 
-Set-up (once, with this tree): 10 Relocate expert demonstrations, their dataset (the parameters of
-``benchmarks/sim/relocate.toml``), a tiny stage-1 model and a ProxiDex policy (state and geometry
-conditions, as the benchmark's row) trained briefly. Then, each ``--repeat`` times and alternating with the
-``--baseline`` tree (a checkout of older code, e.g. ``git worktree add /tmp/base COMMIT``) when given, three
-commands in child processes, start-up included:
+Set-up (once, with this tree): 10 Relocate expert demonstrations and their dataset (the parameters of
+``benchmarks/sim/relocate.toml``). Then, each ``--repeat`` times and alternating with the ``--baseline``
+tree (a checkout of older code, e.g. ``git worktree add /tmp/base COMMIT``) when given, three commands in
+child processes, start-up included, each tree on its own artifacts (one tree's models need not load in
+the other's code):
 
-- ``pdx train stage1`` at the tiny preset for ``--steps`` optimiser steps: steps/s;
-- ``pdx train stage2`` (ProxiDex, tiny, the benchmark's conditions) for ``--steps`` steps: steps/s;
-- ``pdx eval sim`` of the policy on ``--episodes`` Relocate episodes (one seed, no occlusion rows, no
+- ``pdx train stage1`` at the tiny preset for ``--steps`` optimiser steps of the joint stage (no VAE
+  pre-training: ``vae.epochs = 0``, so every timed step runs the encoder, FDM and IDM): steps/s;
+- ``pdx train stage2`` (ProxiDex, tiny, the benchmark's conditions) on that stage-1 model for ``--steps``
+  steps: steps/s;
+- ``pdx eval sim`` of that policy on ``--episodes`` Relocate episodes (one seed, no occlusion rows, no
   kept frames): episodes/s; this tree with ``--batch`` (a baseline without the option steps one episode at
-  a time).
+  a time). A policy this short-trained rarely succeeds; the figure is the loop's speed.
 
-It prints the CPU model, each run's seconds, the medians and the ratios (this tree / baseline) and, for
-the evaluation, both trees' success rate (the same episodes: it should agree).
+It prints the CPU model, each run's seconds, the medians and the ratios (this tree / baseline).
 """
 
 from __future__ import annotations
@@ -56,7 +57,7 @@ def _knows(tree: Path, command: list[str], option: str, cwd: Path) -> bool:
 
 
 def set_up(d: Path, tree: Path) -> None:
-    """Demonstrations, dataset, stage-1 model and policy for the timed commands."""
+    """Demonstrations and dataset for the timed commands."""
     _pdx(
         tree,
         ["sim", "record", "relocate", "-n", "10", "--val-fraction", "0.2", "--assets", "assets", "-o", "rel.zarr"],
@@ -84,19 +85,18 @@ def set_up(d: Path, tree: Path) -> None:
         ],
         d,
     )
-    _pdx(tree, _stage1("s1.zarr", 100), d)
-    _pdx(tree, _stage2("policy.zarr", 200), d)
 
 
 def _stage1(out: str, steps: int) -> list[str]:
-    """``pdx train stage1`` at the tiny preset for ``steps`` optimiser steps."""
-    return ["train", "stage1", "ds.zarr", "--preset", "tiny", "--epochs", "1000", "--max-steps", str(steps), "-o", out]
+    """``pdx train stage1`` at the tiny preset for ``steps`` optimiser steps of the joint stage."""
+    train = ["train", "stage1", "ds.zarr", "--preset", "tiny", "--set", "vae.epochs=0", "--epochs", "1000"]
+    return [*train, "--max-steps", str(steps), "-o", out]
 
 
-def _stage2(out: str, steps: int) -> list[str]:
+def _stage2(stage1: str, out: str, steps: int) -> list[str]:
     """``pdx train stage2`` of the benchmark's ProxiDex row (tiny, state and geometry conditions)."""
     conditions = ["--set", "policy.state_condition=true", "--set", "policy.geometry_condition=true"]
-    train = ["train", "stage2", "ds.zarr", "--stage1", "s1.zarr", "--preset", "tiny", *conditions, "--epochs", "1000"]
+    train = ["train", "stage2", "ds.zarr", "--stage1", stage1, "--preset", "tiny", *conditions, "--epochs", "1000"]
     return [*train, "--max-steps", str(steps), "-o", out]
 
 
@@ -105,9 +105,9 @@ def timed(d: Path, tree: Path, steps: int, episodes: int, batch: int | None, tag
     for each run: no stage-1 training finds a VAE pre-training of another run's to share)."""
     (d / tag).mkdir()
     s1 = _pdx(tree, _stage1(f"{tag}/t1.zarr", steps), d)
-    s2 = _pdx(tree, _stage2(f"{tag}/t2.zarr", steps), d)
+    s2 = _pdx(tree, _stage2(f"{tag}/t1.zarr", f"{tag}/t2.zarr", steps), d)
     extra = ["--batch", str(batch)] if batch is not None else []
-    evaluation = ["eval", "sim", "policy.zarr", "--task", "relocate", "--episodes", str(episodes), "--seeds", "0"]
+    evaluation = ["eval", "sim", f"{tag}/t2.zarr", "--task", "relocate", "--episodes", str(episodes), "--seeds", "0"]
     ev = _pdx(tree, [*evaluation, "--occlusion-episodes", "0", "--frames", "0", *extra, "-o", f"{tag}/e.zarr"], d)
     attrs = json.loads((d / tag / "e.zarr" / "zarr.json").read_text())["attributes"]
     return {
@@ -131,7 +131,7 @@ def main() -> None:
     d = args.work or Path(tempfile.mkdtemp(prefix="pdx-loop-"))
     d.mkdir(parents=True, exist_ok=True)
     print(f"CPU: {cpu_model()}, {os.cpu_count()} cores; data in {d}")
-    if not (d / "policy.zarr").exists():
+    if not (d / "ds.zarr").exists():
         set_up(d, HERE)
     trees = {"this": HERE} | ({"baseline": args.baseline.resolve()} if args.baseline else {})
     batch = {name: args.batch if _knows(t, ["eval", "sim"], "--batch", d) else None for name, t in trees.items()}
