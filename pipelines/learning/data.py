@@ -102,7 +102,7 @@ class WindowDataset(torch.utils.data.Dataset):
 
     def __getitems__(self, indices: list[int]) -> dict[str, torch.Tensor]:
         """Windows ``indices`` as one batch (B, horizon, ...): one read of the frame store for all of them
-        (the loader hands whole batches here; a window at a time cost a quarter of a stage-1 step)."""
+        (the loader hands whole batches here; 3x faster than a window at a time)."""
         idx = np.asarray(indices, dtype=np.int64)
         f = self.store.frames(self.windows.frames[idx])
         valid = f["valid"].astype(bool) & ~self.windows.padded[idx]
