@@ -66,10 +66,12 @@ BATCH = typer.Option(
     help="Sim: episodes stepped in lockstep, one batched policy call per frame (the results of --batch 1).",
 )
 DENOISE_STEPS = typer.Option(
-    None, help="Sim: DDIM steps per planned action chunk (default: the policy's own, 10; see docs/sim.md)."
+    None, help="Sim: DDIM steps per planned action chunk (default: the policy's own, policy.inference_steps; docs/sim.md)."
 )
 DENOISE_SPACING = typer.Option(
-    "leading", help="Sim: noise levels the DDIM steps visit: leading (from 100/N - 1 steps below the top) or trailing."
+    None,
+    help="Sim: noise levels the DDIM steps visit: leading (from 100/N - 1 steps below the top) or trailing "
+    "(default: the policy's own, policy.inference_spacing).",
 )
 FORCE = typer.Option(False, "--force", help="Replace existing outputs.")
 
@@ -194,7 +196,7 @@ def sim(
     threads: int = THREADS,
     batch: int = BATCH,
     denoise_steps: int | None = DENOISE_STEPS,
-    denoise_spacing: str = DENOISE_SPACING,
+    denoise_spacing: str | None = DENOISE_SPACING,
     report: Path | None = REPORT,
     force: bool = FORCE,
     tracker: TrackerModel = TrackerModel(),
@@ -253,7 +255,7 @@ def compare_command(
     threads: int = THREADS,
     batch: int = BATCH,
     denoise_steps: int | None = DENOISE_STEPS,
-    denoise_spacing: str = DENOISE_SPACING,
+    denoise_spacing: str | None = DENOISE_SPACING,
     workers: int = typer.Option(
         1, help="Sim: policies evaluated at once, one process each (--threads torch threads each); same table."
     ),

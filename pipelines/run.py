@@ -265,7 +265,7 @@ def _compare_sim(
         threads=int(table.get("threads", d.threads)),
         batch=int(table.get("batch", d.batch)),
         denoise_steps=int(table["denoise_steps"]) if "denoise_steps" in table else None,
-        denoise_spacing=str(table.get("denoise_spacing", d.denoise_spacing)),
+        denoise_spacing=str(table["denoise_spacing"]) if "denoise_spacing" in table else None,
     )
     folder = out_dir / table["output"]
     _, files = compare_sim(

@@ -81,8 +81,8 @@ class SimEvalConfig:
     frames: int = 2  # rollouts kept frame by frame (rollouts/*, for pdx viz --rerun) and drawn as strips; 0: none
     threads: int = 1  # torch threads during the rollouts (see docs/sim.md)
     batch: int = 10  # episodes stepped in lockstep, one batched policy call per frame (the same results)
-    denoise_steps: int | None = None  # DDIM steps per planned chunk; None: the policy's own (10)
-    denoise_spacing: str = "leading"  # which noise levels those steps visit (learning/diffusion.py)
+    denoise_steps: int | None = None  # DDIM steps per planned chunk; None: the policy's own (policy.inference_steps)
+    denoise_spacing: str | None = None  # which noise levels they visit (learning/diffusion.py); None: the policy's
 
     def check(self) -> TaskSpec:
         spec = task_spec(self.task)
@@ -385,9 +385,11 @@ def evaluate_sim(
         if policy.variant.reads_scene_cloud:  # dp3: the scene cloud of the camera its dataset was recorded with
             setup = scene_camera_of(dataset, pol_art)
             cameras = [robot.scene_camera(setup) for robot in robots]
-        if cfg.denoise_steps is not None or cfg.denoise_spacing != "leading":
-            steps = cfg.denoise_steps if cfg.denoise_steps is not None else policy.noise.inference_steps
-            policy.set_denoise_steps(steps, cfg.denoise_spacing)
+        if cfg.denoise_steps is not None or cfg.denoise_spacing is not None:
+            policy.set_denoise_steps(
+                cfg.denoise_steps if cfg.denoise_steps is not None else policy.noise.inference_steps,
+                cfg.denoise_spacing if cfg.denoise_spacing is not None else policy.noise.spacing,
+            )
         cal = _tau(policy, dataset, scene, cfg, say)
         tau = cal.tau
         tau_palm = float(dataset.meta.params["tau_palm"])

@@ -42,7 +42,7 @@ class NoiseSchedule(nn.Module):
             raise ValueError(f"inference steps must lie in 1..{train_steps}, got {inference_steps}")
         if spacing not in SPACINGS:
             raise ValueError(f"spacing must be one of {', '.join(SPACINGS)}, got '{spacing}'")
-        self.train_steps, self.inference_steps = train_steps, inference_steps
+        self.train_steps, self.inference_steps, self.spacing = train_steps, inference_steps, spacing
         alpha_bar = torch.cumprod(1 - cosine_betas(train_steps), dim=0)
         self.register_buffer("alpha_bar", alpha_bar.float())
         if spacing == "leading":

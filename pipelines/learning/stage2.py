@@ -105,7 +105,8 @@ class PolicyConfig:
     obs_horizon: int = 4  # T_o
     action_horizon: int = 8  # T_a
     train_steps: int = 100  # K
-    inference_steps: int = 10
+    inference_steps: int = 10  # DDIM steps a planned chunk takes (the seed's 10)
+    inference_spacing: str = "leading"  # the noise levels they visit (learning/diffusion.py); "trailing" for few steps
     layers: int = 8
     heads: int = 8
     embed: int = 256
@@ -282,7 +283,11 @@ class Stage2Policy(nn.Module):
             layout = (stage1.point_part if stage1 is not None else point_part).clone()
             obs_dim += geometry_dim(layout)
         self.register_buffer("geometry_part", layout, persistent=False)
-        self.noise = NoiseSchedule(p.train_steps, p.inference_steps)
+        if p.inference_spacing not in SPACINGS:
+            raise PdxError(f"policy.inference_spacing must be one of {', '.join(SPACINGS)}, got '{p.inference_spacing}'")
+        if not 1 <= p.inference_steps <= p.train_steps:
+            raise PdxError(f"policy.inference_steps must lie in 1..{p.train_steps}, got {p.inference_steps}")
+        self.noise = NoiseSchedule(p.train_steps, p.inference_steps, p.inference_spacing)
         self.future_steps = p.horizon - p.obs_horizon if p.future_proximity and self.variant.proximity else 0
         prox_tokens = p.obs_horizon + self.future_steps
         if self.variant.backbone == "transformer":
