@@ -66,7 +66,8 @@ BATCH = typer.Option(
     help="Sim: episodes stepped in lockstep, one batched policy call per frame (the results of --batch 1).",
 )
 DENOISE_STEPS = typer.Option(
-    None, help="Sim: DDIM steps per planned action chunk (default: the policy's own, policy.inference_steps; docs/sim.md)."
+    None,
+    help="Sim: DDIM steps per planned action chunk (default: the policy's own, policy.inference_steps; docs/sim.md).",
 )
 DENOISE_SPACING = typer.Option(
     None,

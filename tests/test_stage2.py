@@ -351,6 +351,17 @@ def test_fewer_denoising_steps(chain_outputs: Path) -> None:
     assert two.policy.noise.timesteps.tolist() == [99, 49]
 
 
+def test_the_planning_recipe_is_saved_with_the_policy(chain_stage1: Path, tmp_path: Path) -> None:
+    cfg = _tiny(epochs=1, max_steps=2)
+    p = dataclasses.replace(cfg.policy, prediction="sample", inference_steps=2, inference_spacing="trailing")
+    path = tmp_path / "fast.zarr"
+    train_stage2(chain_stage1 / "dataset.zarr", path, dataclasses.replace(cfg, policy=p), chain_stage1 / "stage1.zarr")
+    policy = PolicyRunner.load(path).policy
+    assert policy.noise.timesteps.tolist() == [99, 49] and policy.noise.spacing == "trailing"
+    policy.set_denoise_steps(4, policy.noise.spacing)  # what `pdx eval sim --denoise-steps 4` does
+    assert policy.noise.timesteps.tolist() == [99, 74, 49, 24]
+
+
 def test_runner_and_controller_offer_one_policy_interface(chain_outputs: Path) -> None:
     art = open_artifact(chain_outputs / "dataset.zarr")
     runner = PolicyRunner.load(chain_outputs / "policy.zarr", seed=2)
@@ -486,6 +497,13 @@ def test_stage2_cli_and_bad_inputs(cli, chain_stage1: Path, tmp_path: Path) -> N
     _one_line_error(cli(*base, "--set", "optim.sample_every=0", "-o", bad), "optim.sample_every must be 1 or more")
     _one_line_error(
         cli(*base, "--set", "policy.prediction=x0", "-o", bad), "policy.prediction must be 'epsilon' or 'sample'"
+    )
+    _one_line_error(
+        cli(*base, "--set", "policy.inference_spacing=middle", "-o", bad),
+        "policy.inference_spacing must be one of leading, trailing, got 'middle'",
+    )
+    _one_line_error(
+        cli(*base, "--set", "policy.inference_steps=0", "-o", bad), "policy.inference_steps must lie in 1..100, got 0"
     )
     _one_line_error(
         cli(*base, "--set", "optim.lr=1e30", "--epochs", "3", "-o", str(tmp_path / "n.zarr")), "loss is", "at step"

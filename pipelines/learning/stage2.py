@@ -284,7 +284,9 @@ class Stage2Policy(nn.Module):
             obs_dim += geometry_dim(layout)
         self.register_buffer("geometry_part", layout, persistent=False)
         if p.inference_spacing not in SPACINGS:
-            raise PdxError(f"policy.inference_spacing must be one of {', '.join(SPACINGS)}, got '{p.inference_spacing}'")
+            raise PdxError(
+                f"policy.inference_spacing must be one of {', '.join(SPACINGS)}, got '{p.inference_spacing}'"
+            )
         if not 1 <= p.inference_steps <= p.train_steps:
             raise PdxError(f"policy.inference_steps must lie in 1..{p.train_steps}, got {p.inference_steps}")
         self.noise = NoiseSchedule(p.train_steps, p.inference_steps, p.inference_spacing)
