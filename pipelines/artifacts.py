@@ -7,6 +7,7 @@ where kinds, their schema versions and their required arrays are defined.
 
 from __future__ import annotations
 
+import asyncio
 import datetime as dt
 import functools
 import hashlib
@@ -17,7 +18,7 @@ import re
 import shutil
 import uuid
 import warnings
-from collections.abc import Callable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence, Set
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -174,19 +175,21 @@ def _content_digest(
     meta: Mapping[str, Any],
     known: Mapping[str, bytes] | None = None,
     read: Callable[[str], Any] | None = None,
+    members: Sequence[tuple[str, Any]] | None = None,
 ) -> str:
     """Digest of an artifact's content: arrays, attributes, and the stable part of its metadata.
 
     ``created`` and ``digest`` are left out, so the same inputs and parameters give the same digest.
     ``known`` holds array digests (``array_sha256``) computed while the arrays were written; the others
-    are read back, through ``read(name)`` when given (an artifact's checked arrays)."""
+    are read back, through ``read(name)`` when given (an artifact's checked arrays). ``members``: the
+    root's ``members(max_depth=None)`` when the caller has listed them already."""
     h = hashlib.sha256()
     stable = {k: v for k, v in meta.items() if k not in ("created", "digest")}
     h.update(_canonical_json(stable))
     root_attrs = {k: v for k, v in root.attrs.asdict().items() if k != META_KEY}
     h.update(_canonical_json(root_attrs))
     scheme = int(meta.get("digest_scheme", 1))
-    for name, member in sorted(root.members(max_depth=None), key=lambda m: m[0]):
+    for name, member in sorted(members if members is not None else root.members(max_depth=None), key=lambda m: m[0]):
         h.update(name.encode() + b"\0")
         h.update(_canonical_json(member.attrs.asdict()))
         if isinstance(member, zarr.Array):
@@ -345,20 +348,23 @@ class ArtifactMeta:
             raise input_error(path, f"damaged pdx artifact metadata ({exc})") from None
 
 
-def written_layout(root: zarr.Group) -> dict[str, Any]:
+def written_layout(
+    root: zarr.Group, whole: Set[str] = frozenset(), members: Sequence[tuple[str, Any]] | None = None
+) -> dict[str, Any]:
     """What a writer leaves in an artifact, recorded in its metadata as ``layout``: every group, every array
     with its dtype, shape and chunks, and whether every chunk of the array was written (then a chunk missing
     from the store is damage, not an all-fill chunk left out; an array created and never filled, such as the
     DP3 export's all-zero image array, has none). A reader compares the Zarr metadata it finds with this before
-    it reads a value (:func:`open_artifact`)."""
+    it reads a value (:func:`open_artifact`). Arrays named in ``whole`` were written whole (every chunk,
+    without listing the store); ``members`` as for :func:`_content_digest`."""
     groups, arrays = [], {}
-    for name, member in sorted(root.members(max_depth=None), key=lambda m: m[0]):
+    for name, member in sorted(members if members is not None else root.members(max_depth=None), key=lambda m: m[0]):
         if isinstance(member, zarr.Array):
             arrays[name] = {
                 "dtype": member.dtype.str,
                 "shape": list(member.shape),
                 "chunks": list(member.chunks),
-                "every_chunk": _missing_chunks(member) == 0,
+                "every_chunk": name in whole or _missing_chunks(member) == 0,
             }
         else:
             groups.append(name)
@@ -833,6 +839,45 @@ class ArtifactWriter:
         h = hashlib.sha256(_le_bytes(data, arr.dtype))
         self._known[name] = h.digest()
 
+    def arrays(self, group: str, arrays: Mapping[str, np.ndarray]) -> None:
+        """Write many small arrays (a model's tensors, per-epoch metrics) under the new group ``group``, as
+        :meth:`array` would one by one, in one pass: Zarr builds them in memory and each object it stores is
+        then written as one file, the layout Zarr's local store reads (a tenth of the time of 400 separate
+        array writes, each of which waits on Zarr's I/O thread: docs/training.md)."""
+        assert self.root is not None, "use ArtifactWriter as a context manager"
+        if group in self.root:
+            raise ValueError(f"group '{group}' exists already")
+        for name, data in arrays.items():
+            if np.asarray(data).dtype.kind not in "biuf":
+                raise TypeError(f"artifact arrays hold numbers; '{group}/{name}' has dtype {np.asarray(data).dtype}")
+        objects: dict[str, Any] = {}
+        codecs = self._codecs(zarr.codecs.ZstdCodec(), numcodecs.Zstd())
+
+        async def build() -> None:  # one event loop for all arrays: no hand-over to Zarr's I/O thread per array
+            root = await zarr.api.asynchronous.open_group(
+                store=zarr.storage.MemoryStore(objects), mode="w-", zarr_format=self._zarr_format
+            )
+            groups = {"": root}
+            for name, data in arrays.items():
+                parent, _, leaf = name.rpartition("/")
+                if parent not in groups:
+                    groups[parent] = await root.require_group(parent)
+                await groups[parent].create_array(
+                    leaf, data=np.asarray(data), chunks="auto", config={"write_empty_chunks": True}, **codecs
+                )
+
+        asyncio.run(build())
+        for name, data in arrays.items():
+            data = np.asarray(data)
+            self._known[f"{group}/{name}"] = hashlib.sha256(_le_bytes(data, data.dtype)).digest()
+        head, _, _ = group.rpartition("/")
+        if head:
+            self.root.require_group(head)
+        for key, value in objects.items():
+            path = self._tmp / group / key
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(value.to_bytes())
+
     def create(
         self, name: str, shape: tuple[int, ...], dtype: Any, chunks: tuple[int, ...], fill_value: Any = 0, **attrs: Any
     ) -> SlabArray:
@@ -898,6 +943,7 @@ class ArtifactWriter:
     def _finish(self) -> None:
         assert self.root is not None
         plan = self.plan
+        members = list(self.root.members(max_depth=None))
         meta = {
             "kind": plan.kind.name,
             "schema_version": plan.kind.schema_version,
@@ -908,11 +954,11 @@ class ArtifactWriter:
             "inputs": [i.to_json() for i in plan.inputs],
             "recipe": plan.recipe,
             "digest_scheme": DIGEST_SCHEME,
-            "layout": written_layout(self.root),
+            "layout": written_layout(self.root, whole=self._known.keys(), members=members),
         }
         known = dict(self._known)
         known.update({n: d for n, a in self._slabs.items() if (d := a.sha256()) is not None})
-        meta["digest"] = _content_digest(self.root, meta, known)
+        meta["digest"] = _content_digest(self.root, meta, known, members=members)
         self.root.attrs[META_KEY] = meta
         # an existing artifact is only replaced with --force on a checked pdx artifact (plan_output)
         move_into_place(self._tmp, self.plan.path)

@@ -81,6 +81,34 @@ def test_digest_taken_while_writing_equals_the_read_back_one(tmp_path: Path) -> 
     assert not open_artifact(tmp_path / "in_order.zarr").verify()
 
 
+@pytest.mark.parametrize("zarr_format", [3, 2])
+def test_arrays_written_in_one_pass_equal_arrays_written_one_by_one(tmp_path: Path, zarr_format: int) -> None:
+    rng = np.random.default_rng(0)
+    tensors = {"w": rng.normal(size=(64, 33)).astype(np.float32), "net/b": np.arange(7), "net/deep/m": np.ones(3, bool)}
+    for way in ("one_by_one", "one_pass"):
+        with ArtifactWriter(plan_output(tmp_path / f"{way}.zarr", TOY, {"n": 1}, []), zarr_format=zarr_format) as w:
+            w.array("values", np.zeros(1))
+            if way == "one_pass":
+                w.arrays("model/weights", tensors)
+            else:
+                for name, t in tensors.items():
+                    w.array(f"model/weights/{name}", t)
+            w.group_attrs("model", note="kept")
+    a, b = (open_artifact(tmp_path / f"{way}.zarr") for way in ("one_by_one", "one_pass"))
+    assert a.meta.digest == b.meta.digest and b.verify()
+    for name, t in tensors.items():
+        got = b.array(f"model/weights/{name}")[...]
+        assert got.dtype == t.dtype and np.array_equal(got, t)
+    assert b.root["model"].attrs["note"] == "kept"
+    with (
+        pytest.raises(ValueError, match="group 'g' exists already"),
+        ArtifactWriter(plan_output(tmp_path / "twice.zarr", TOY, {"n": 1}, [])) as w,
+    ):
+        w.arrays("g", {"x": np.zeros(2)})
+        w.arrays("g", {"y": np.zeros(2)})
+    assert not (tmp_path / "twice.zarr").exists()
+
+
 def _canonical(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 

@@ -143,6 +143,10 @@ def test_ema_decay_follows_diffusion_policy_schedule() -> None:
         net.weight.add_(1.0)
     ema.update(net)
     assert torch.allclose(ema.model.weight, net.weight - ema_decay(1))
+    other = torch.nn.Linear(2, 2)  # another model: its own tensors are averaged, not the first one's
+    ema.load_state_dict({"model": other.state_dict(), "step": 0})
+    ema.update(other)
+    assert torch.equal(ema.model.weight, other.weight) and not torch.equal(ema.model.weight, net.weight)
 
 
 @pytest.mark.parametrize(

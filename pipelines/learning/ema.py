@@ -23,25 +23,43 @@ def ema_decay(
 
 
 class EMA:
-    """Holds the averaged copy; ``update(model)`` after every optimiser step."""
+    """Holds the averaged copy; ``update(model)`` after every optimiser step. The pairs of tensors to average
+    and copy are listed at the first update of a model (walking the module tree every step costs about a
+    millisecond): its parameters and buffers must stay the same tensors from one update to the next, as the
+    optimiser's and ``copy_``'s in-place updates keep them."""
 
     def __init__(self, model: nn.Module, power: float = 0.75, max_decay: float = 0.9999) -> None:
         self.model = copy.deepcopy(model).requires_grad_(False).eval()
         self.power, self.max_decay = power, max_decay
         self.step = 0
+        self._pairs: tuple[nn.Module, list, list, list, list] | None = None
+
+    def _tensor_pairs(self, model: nn.Module) -> tuple[list, list, list, list]:
+        """(averaged, current) parameters that train, (copy, source) buffers: listed once per model."""
+        if self._pairs is None or self._pairs[0] is not model:
+            pairs = [
+                (a, p) for a, p in zip(self.model.parameters(), model.parameters(), strict=True) if p.requires_grad
+            ]
+            buffers = list(zip(self.model.buffers(), model.buffers(), strict=True))
+            self._pairs = (
+                model,
+                [a for a, _ in pairs],
+                [p for _, p in pairs],
+                [a for a, _ in buffers],
+                [b for _, b in buffers],
+            )
+        return self._pairs[1:]
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> None:
         """One averaging step over the parameters that train (a frozen one, such as a policy's stage 1, equals
         its copy already: averaging it changes nothing), buffers copied; one fused call per group."""
         d = ema_decay(self.step, self.power, max_decay=self.max_decay)
-        pairs = [(a, p) for a, p in zip(self.model.parameters(), model.parameters(), strict=True) if p.requires_grad]
-        if pairs:
-            averaged, current = zip(*pairs, strict=True)
-            torch._foreach_lerp_(list(averaged), list(current), 1 - d)  # avg <- d avg + (1 - d) p
-        buffers = list(zip(self.model.buffers(), model.buffers(), strict=True))
-        if buffers:
-            torch._foreach_copy_([a for a, _ in buffers], [b for _, b in buffers])
+        averaged, current, copies, sources = self._tensor_pairs(model)
+        if averaged:
+            torch._foreach_lerp_(averaged, current, 1 - d)  # avg <- d avg + (1 - d) p
+        if copies:
+            torch._foreach_copy_(copies, sources)
         self.step += 1
 
     def state_dict(self) -> dict:
@@ -49,4 +67,5 @@ class EMA:
 
     def load_state_dict(self, state: dict) -> None:
         self.model.load_state_dict(state["model"])
+        self._pairs = None  # loading may register new buffer tensors
         self.step = int(state["step"])

@@ -59,6 +59,7 @@ from pipelines.learning.training import (
     to_device,
     warmup_cosine,
     wrap_distributed,
+    write_tensors,
     write_weights_and_metrics,
 )
 
@@ -376,9 +377,7 @@ def write_policy(
     var = policy.variant
     with ArtifactWriter(plan) as w:
         write_weights_and_metrics(w, policy.state_dict(), metrics)
-        for name, tensor in ema.model.state_dict().items():
-            if isinstance(tensor, torch.Tensor):
-                w.array(f"ema/{name}", tensor.detach().cpu().numpy())
+        write_tensors(w, "ema", ema.model.state_dict())
         w.array("meta/point_part", dataset.array("meta/point_part")[...].astype(np.int32))
         s1_modes = policy.stage1.normalizer.modes if policy.stage1 is not None else {}
         w.group_attrs(

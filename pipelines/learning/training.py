@@ -243,11 +243,15 @@ def write_weights_and_metrics(
     w, state_dict: dict[str, Any], metrics: list[dict[str, float]], group: str = "weights"
 ) -> None:
     """One Zarr array per state-dict tensor (under ``group``) and one per metric (``metrics/KEY``, per epoch)."""
-    for name, tensor in state_dict.items():
-        if isinstance(tensor, torch.Tensor):
-            w.array(f"{group}/{name}", tensor.detach().cpu().numpy())
-    for k in sorted({k for row in metrics for k in row}):
-        w.array(f"metrics/{k}", np.array([row.get(k, np.nan) for row in metrics], dtype=np.float64))
+    write_tensors(w, group, state_dict)
+    keys = sorted({k for row in metrics for k in row})
+    if keys:
+        w.arrays("metrics", {k: np.array([row.get(k, np.nan) for row in metrics], dtype=np.float64) for k in keys})
+
+
+def write_tensors(w, group: str, state_dict: dict[str, Any]) -> None:
+    """One Zarr array per tensor of a state dict, under ``group`` (entries that are not tensors skipped)."""
+    w.arrays(group, {n: t.detach().cpu().numpy() for n, t in state_dict.items() if isinstance(t, torch.Tensor)})
 
 
 def warmup_cosine(step: int, warmup: int, total: int) -> float:
