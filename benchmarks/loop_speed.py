@@ -10,11 +10,12 @@ the other's code):
 
 - ``pdx train stage1`` at the tiny preset for ``--steps`` optimiser steps of the joint stage (no VAE
   pre-training: ``vae.epochs = 0``, so every timed step runs the encoder, FDM and IDM): steps/s;
-- ``pdx train stage2`` (ProxiDex, tiny, the benchmark's conditions) on that stage-1 model for ``--steps``
-  steps: steps/s;
+- ``pdx train stage2`` (ProxiDex, tiny, the ``policy.*`` settings of each tree's own Relocate benchmark row:
+  conditions and planning recipe) on that stage-1 model for ``--steps`` steps: steps/s;
 - ``pdx eval sim`` of that policy on ``--episodes`` Relocate episodes (one seed, no occlusion rows, no
-  kept frames): episodes/s; this tree with ``--batch`` (a baseline without the option steps one episode at
-  a time). A policy this short-trained rarely succeeds; the figure is the loop's speed.
+  kept frames), planning as the tree's benchmark plans: episodes/s; this tree with ``--batch`` (a baseline
+  without the option steps one episode at a time). A policy this short-trained rarely succeeds; the
+  figure is the loop's speed.
 
 It prints the CPU model, each run's seconds, the medians and the ratios (this tree / baseline).
 """
@@ -29,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import tomllib
 from pathlib import Path
 
 from machine import cpu_model
@@ -93,11 +95,25 @@ def _stage1(out: str, steps: int) -> list[str]:
     return [*train, "--max-steps", str(steps), "-o", out]
 
 
-def _stage2(stage1: str, out: str, steps: int) -> list[str]:
-    """``pdx train stage2`` of the benchmark's ProxiDex row (tiny, state and geometry conditions)."""
-    conditions = ["--set", "policy.state_condition=true", "--set", "policy.geometry_condition=true"]
-    train = ["train", "stage2", "ds.zarr", "--stage1", stage1, "--preset", "tiny", *conditions, "--epochs", "1000"]
-    return [*train, "--max-steps", str(steps), "-o", out]
+def benchmark_policy(tree: Path) -> list[str]:
+    """The ``policy.*`` settings of the ProxiDex row of ``tree``'s own ``benchmarks/sim/relocate.toml`` (its
+    conditions and planning recipe), as ``--set`` options: each tree trains and plans as its benchmark does."""
+    with open(tree / "benchmarks" / "sim" / "relocate.toml", "rb") as f:
+        rows = tomllib.load(f)["train-stage2"]
+    row = next(r for r in rows if r["output"] == "relocate-proxidex.zarr")
+    text = {True: "true", False: "false"}
+    return [
+        opt
+        for k, v in row.get("set", {}).items()
+        if k.startswith("policy.")
+        for opt in ("--set", f"{k}={text.get(v, v) if isinstance(v, bool) else v}")
+    ]
+
+
+def _stage2(tree: Path, stage1: str, out: str, steps: int) -> list[str]:
+    """``pdx train stage2`` of the benchmark's ProxiDex row (tiny, the row's policy settings)."""
+    train = ["train", "stage2", "ds.zarr", "--stage1", stage1, "--preset", "tiny", *benchmark_policy(tree)]
+    return [*train, "--epochs", "1000", "--max-steps", str(steps), "-o", out]
 
 
 def timed(d: Path, tree: Path, steps: int, episodes: int, batch: int | None, tag: str) -> dict[str, float]:
@@ -105,7 +121,7 @@ def timed(d: Path, tree: Path, steps: int, episodes: int, batch: int | None, tag
     for each run: no stage-1 training finds a VAE pre-training of another run's to share)."""
     (d / tag).mkdir()
     s1 = _pdx(tree, _stage1(f"{tag}/t1.zarr", steps), d)
-    s2 = _pdx(tree, _stage2(f"{tag}/t1.zarr", f"{tag}/t2.zarr", steps), d)
+    s2 = _pdx(tree, _stage2(tree, f"{tag}/t1.zarr", f"{tag}/t2.zarr", steps), d)
     extra = ["--batch", str(batch)] if batch is not None else []
     evaluation = ["eval", "sim", f"{tag}/t2.zarr", "--task", "relocate", "--episodes", str(episodes), "--seeds", "0"]
     ev = _pdx(tree, [*evaluation, "--occlusion-episodes", "0", "--frames", "0", *extra, "-o", f"{tag}/e.zarr"], d)
