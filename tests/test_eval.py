@@ -153,22 +153,25 @@ def test_dream_mode_holds_the_geometry_of_the_last_trusted_frame(policy, frames,
     ctrl = DreamController(policy, float("inf"))
     off = DreamController(policy, float("inf"), dream=False)
     clouds[3:6, part.numpy() < 0] = np.nan  # the tracker lost the objects: Dream mode whatever e_dyn says
+    clouds[8:10, part.numpy() < 0] = np.nan  # and again, after two trusted frames
     seen = []
-    for t in range(8):
+    for t in range(11):
         ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
         off.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
         seen.append((ctrl.mode, ctrl._geometry[-1][0].clone(), off._geometry[-1][0].clone()))
-    assert [m for m, _, _ in seen] == [NORMAL] * 3 + [DREAM] * 3 + [NORMAL] * 2
+    assert [m for m, _, _ in seen] == [NORMAL] * 3 + [DREAM] * 3 + [NORMAL] * 2 + [DREAM] * 2 + [NORMAL]
     c = torch.as_tensor(clouds)
-    trusted = policy.observation_geometry(c[2])
-    parts = trusted[3:].reshape(-1, 3)
-    touching = part_touches_hand(c[2], part, 0.02)
-    for t in (3, 4, 5):
-        hand_now = policy.observation_geometry(torch.nan_to_num(c[t]))[:3]
-        expected = held_geometry(hand_now, parts + trusted[:3], parts, touching)
-        torch.testing.assert_close(seen[t][1], expected)
-        assert torch.isfinite(seen[t][1]).all() and torch.isnan(seen[t][2][3:]).all()  # w/o Dream: the NaN observation
-    for t in (0, 1, 2, 6, 7):  # trusted frames: the observation itself
+    for last, dreamt in ((2, (3, 4, 5)), (7, (8, 9))):  # each Dream period holds its own last trusted frame
+        trusted = policy.observation_geometry(c[last])
+        parts = trusted[3:].reshape(-1, 3)
+        touching = part_touches_hand(c[last], part, 0.02)
+        for t in dreamt:
+            hand_now = policy.observation_geometry(torch.nan_to_num(c[t]))[:3]
+            expected = held_geometry(hand_now, parts + trusted[:3], parts, touching)
+            torch.testing.assert_close(seen[t][1], expected)
+            assert torch.isfinite(seen[t][1]).all() and torch.isnan(seen[t][2][3:]).all()  # w/o Dream: NaN observation
+    assert not torch.allclose(policy.observation_geometry(c[2]), policy.observation_geometry(c[7]))
+    for t in (0, 1, 2, 6, 7, 10):  # trusted frames: the observation itself
         torch.testing.assert_close(seen[t][1], policy.observation_geometry(c[t]))
 
 

@@ -122,6 +122,10 @@ class DreamController:
         self._att: list[tuple[float | None, float | None]] = [(None, None)] * self.batch
         self._trusted_cloud: torch.Tensor | None = None  # (B, N, 3) each episode's last trusted cloud
         self._has_held = torch.zeros(self.batch, dtype=torch.bool, device=self.device)
+        # what Dream mode holds, from the last trusted cloud: its geometry (B, G) and which parts touched the
+        # hand (B, O); computed when an episode enters Dream mode, stale once a newer cloud is trusted
+        self._held: tuple[torch.Tensor, torch.Tensor] | None = None
+        self._held_stale = torch.zeros(self.batch, dtype=torch.bool, device=self.device)
 
     @property
     def mode(self) -> str:
@@ -174,14 +178,23 @@ class DreamController:
             self._trusted_cloud = torch.full_like(cloud, float("nan"))
         self._trusted_cloud[trusted] = cloud[trusted]
         self._has_held |= trusted
+        self._held_stale |= trusted
         hold = dreaming & self._has_held
         if not hold.any():
             return geometry
-        part = self.policy.geometry_part
-        last = self._trusted_cloud[hold]
-        then = self.policy.observation_geometry(last)
-        parts = then[:, 3:].reshape(len(last), -1, 3)  # relative to the hand's centroid then
-        touching = part_touches_hand(last, part, CONTACT_RADIUS_M)
+        new = hold & self._held_stale
+        if new.any():  # the cloud-wide work once a Dream period, not every dreaming frame
+            last = self._trusted_cloud[new]
+            if self._held is None:
+                self._held = (
+                    torch.full_like(geometry, float("nan")),
+                    torch.zeros(len(geometry), (geometry.shape[-1] - 3) // 3, dtype=torch.bool, device=self.device),
+                )
+            self._held[0][new] = self.policy.observation_geometry(last)
+            self._held[1][new] = part_touches_hand(last, self.policy.geometry_part, CONTACT_RADIUS_M)
+            self._held_stale &= ~new
+        then, touching = self._held[0][hold], self._held[1][hold]
+        parts = then[:, 3:].reshape(len(then), -1, 3)  # relative to the hand's centroid then
         out = geometry.clone()
         hand = geometry[hold, :3]
         out[hold] = held_geometry(hand, parts + then[:, None, :3], parts, touching)
