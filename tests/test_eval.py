@@ -20,7 +20,7 @@ from pipelines.artifacts import open_artifact
 from pipelines.dataset.build import relabel
 from pipelines.dataset.interaction import end_effector_shift, hand_points_base, scene_of_dataset
 from pipelines.evaluation.compare import compare, row_values
-from pipelines.evaluation.controller import DREAM, NORMAL, DreamController
+from pipelines.evaluation.controller import DREAM, NORMAL, DreamController, clean_e_dyn
 from pipelines.evaluation.diagnostics import fdm_copy_ratio, ridge_probe_rms, successor_pairs
 from pipelines.evaluation.metrics import arm_joint_count, binary_scores, first_exceed, onset, split_mse
 from pipelines.evaluation.offline import EvalConfig, calibrate_tau_dyn, evaluate_offline, evaluation_label, occlude
@@ -141,6 +141,17 @@ def test_an_unseen_object_is_dream_mode_whatever_e_dyn_says(policy, frames, chai
     assert modes == [NORMAL, NORMAL, DREAM, DREAM, NORMAL, NORMAL]
     off = DreamController(policy, float("inf"), dream=False)  # w/o closed-loop: never dreams
     assert {off.step(clouds[t], states[t]).mode for t in range(6)} == {NORMAL}
+
+
+def test_clean_e_dyn_in_one_batch_is_the_controllers_check(policy, frames) -> None:
+    """tau_dyn's clean e^dyn, computed for all frames at once, is what a Dream-off controller measures frame
+    by frame (the executed actions fed back)."""
+    clouds, states, actions = frames["point_cloud"][:12], frames["state"][:12], frames["action"][:12]
+    probe = DreamController(policy, float("inf"), dream=False)
+    stepped = [probe.step(clouds[t], states[t], executed=actions[t - 1] if t else None).e_dyn for t in range(12)]
+    batched = clean_e_dyn(policy, clouds, states, actions)
+    assert np.isnan(batched[0]) and np.isnan(stepped[0]) and np.all(batched[1:] > 0)
+    np.testing.assert_allclose(batched[1:], stepped[1:], rtol=1e-4, atol=1e-6)
 
 
 def test_dream_mode_holds_the_geometry_of_the_last_trusted_frame(policy, frames, chain_outputs: Path) -> None:

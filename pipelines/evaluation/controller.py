@@ -45,6 +45,7 @@ import torch
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import held_geometry, part_touches_hand
 from pipelines.learning.policy import PolicyRunner
+from pipelines.learning.stage1 import Stage1Model
 from pipelines.learning.stage2 import Stage2Policy
 
 NORMAL, DREAM = "normal", "dream"
@@ -64,6 +65,35 @@ class ControllerStep:
     attention_obs: float | None = None
     attention_prox: float | None = None
     timings: dict[str, float] = field(default_factory=dict)
+
+
+@torch.inference_mode()
+def one_step_prediction(stage1: Stage1Model, z: torch.Tensor, action: np.ndarray) -> torch.Tensor:
+    """The FDM's one-step predictions (B, D) of the next latents from latents ``z`` (B, D) under the executed
+    actions (B, A) (raw units): the check of Algorithm 1 and Dream mode's roll-out."""
+    fdm = stage1.fdm
+    a = stage1.normalizer.normalize("action", torch.as_tensor(action, dtype=torch.float32, device=z.device))
+    actions = torch.zeros(len(z), fdm.horizon, a.shape[-1], device=z.device)
+    actions[:, 0] = a
+    return fdm.predict(z, actions, torch.ones(len(z), dtype=torch.long, device=z.device))
+
+
+@torch.inference_mode()
+def clean_e_dyn(policy: Stage2Policy, clouds: np.ndarray, states: np.ndarray, executed: np.ndarray) -> np.ndarray:
+    """e^dyn (L,) of an episode's frames as the controller's check computes it, all frames in one batch:
+    ||E(P_t, q_t) - FDM(E(P_{t-1}, q_{t-1}), a_{t-1})||, NaN at frame 0. ``clouds`` (L, N, 3) metres in the
+    base frame, ``states`` (L, S) radians, ``executed`` (L, A) the actions executed after each frame."""
+    out = np.full(len(clouds), np.nan)
+    if len(clouds) < 2:
+        return out
+    device = policy.gate_state.device
+    z = policy.encode(
+        torch.as_tensor(clouds, dtype=torch.float32, device=device),
+        torch.as_tensor(states, dtype=torch.float32, device=device),
+    )
+    check = one_step_prediction(policy.stage1, z[:-1], np.asarray(executed[:-1]))
+    out[1:] = torch.linalg.vector_norm(z[1:] - check, dim=-1).cpu().numpy()
+    return out
 
 
 class DreamController:
@@ -158,14 +188,8 @@ class DreamController:
         padded = [items[0]] * (n - len(items)) + items[-n:]
         return torch.stack(padded, dim=1)
 
-    @torch.inference_mode()
     def _fdm(self, z: torch.Tensor, action: np.ndarray) -> torch.Tensor:
-        """One-step FDM predictions (B, D) from latents (B, D) under executed actions (B, A)."""
-        fdm = self.stage1.fdm
-        a = self.stage1.normalizer.normalize("action", torch.as_tensor(action, dtype=torch.float32, device=self.device))
-        actions = torch.zeros(len(z), fdm.horizon, a.shape[-1], device=self.device)
-        actions[:, 0] = a
-        return fdm.predict(z, actions, torch.ones(len(z), dtype=torch.long, device=self.device))
+        return one_step_prediction(self.stage1, z, action)
 
     def _trusted_geometry(self, cloud: torch.Tensor, geometry: torch.Tensor) -> torch.Tensor:
         """This frame's geometry condition (B, G): the observed one (``geometry``, from ``cloud`` (B, N, 3)) in a

@@ -32,7 +32,7 @@ from pipelines.artifacts import (
 )
 from pipelines.dataset.interaction import Scene, end_effector_shift, scene_of_dataset
 from pipelines.errors import PdxError, input_error
-from pipelines.evaluation.controller import DREAM, DreamController
+from pipelines.evaluation.controller import DREAM, DreamController, clean_e_dyn
 from pipelines.evaluation.diagnostics import (
     fdm_copy_ratio,
     idm_dream_latents,
@@ -290,12 +290,11 @@ def calibrate_tau_dyn(
     if not policy.has_fdm:
         return TauCalibration(float("inf"), "none", float("nan"), float("nan"), float("nan"))
     rng = np.random.default_rng(cfg.seed)
-    probe = DreamController(policy, float("inf"), dream=False, seed=cfg.seed)
     clean_e, shift_e, ee_e = [], [], []
     for e, f in data.items():
         say(f"calibrating tau_dyn on episode {e}")
         ok = f["valid"].astype(bool)
-        clean_e.append(_run(probe, f["point_cloud"], f["state"], f["action"]).e_dyn)
+        clean_e.append(clean_e_dyn(policy, f["point_cloud"], f["state"], f["action"]))
         shift_e.append(_tau_from_shift(policy, f["point_cloud"], f["state"], ok, point_part, cfg.tau_shift_m, rng))
         if scene is not None:
             ee_e.append(_tau_from_ee_shift(policy, scene, f["point_cloud"], f["state"], ok, cfg.tau_shift_m, rng))
