@@ -422,6 +422,11 @@ def decode_error(path: Path, name: str, exc: BaseException) -> PdxError:
     return input_error(path, f"array '{name}' does not decode ({type(exc).__name__}: {exc}); the artifact is damaged")
 
 
+def missing_chunks_error(path: Path, name: str, missing: int, total: int) -> PdxError:
+    """The one line for an array of the artifact at ``path`` that lacks chunks its writer wrote."""
+    return input_error(path, f"array '{name}' lacks {missing} of its {total} chunks; the artifact is damaged")
+
+
 class CheckedArray:
     """An artifact's Zarr array whose reads turn any failure to decode a chunk (whatever the codec: zstd,
     Blosc, raw bytes) into one line naming the artifact and the array. Everything else (``shape``,
@@ -490,15 +495,43 @@ class Artifact:
         if spec.get("every_chunk"):
             missing = _missing_chunks(member)
             if missing:
-                raise input_error(
-                    self.path, f"array '{name}' lacks {missing} of its {member.nchunks} chunks; the artifact is damaged"
-                )
+                raise missing_chunks_error(self.path, name, missing, member.nchunks)
         self._opened[name] = CheckedArray(member, self.path, name)
         return self._opened[name]
 
     def read(self, name: str, selection: Any = slice(None)) -> np.ndarray:
         """The values of ``array(name)[selection]``, as a numpy array."""
         return np.asarray(self.array(name)[selection])
+
+    def read_group(self, group: str) -> dict[str, np.ndarray]:
+        """The values of every array below ``group`` (a model's tensors), by path relative to it, read in one
+        pass of Zarr's event loop instead of one hand-over each (the counterpart of
+        :meth:`ArtifactWriter.arrays`). Checked as :meth:`array` checks: a missing chunk or a chunk that
+        does not decode is one line naming the array (the first by path)."""
+        prefix = f"{group}/"
+        members = self.members or dict(self.root.members(max_depth=None))
+        names = sorted(n for n, m in members.items() if isinstance(m, zarr.Array) and n.startswith(prefix))
+        layout = self.meta.layout["arrays"] if self.meta.layout is not None else {}
+
+        async def one(name: str) -> Any:
+            arr = members[name].async_array
+            if layout.get(name, {}).get("every_chunk"):
+                missing = arr.nchunks - await arr.nchunks_initialized()
+                if missing:
+                    return missing_chunks_error(self.path, name, missing, arr.nchunks)
+            try:
+                return np.asarray(await arr.getitem(slice(None) if arr.ndim else ()))
+            except Exception as exc:  # the codecs raise many types on damaged chunks
+                return decode_error(self.path, name, exc)
+
+        async def read_all() -> list[Any]:
+            return await asyncio.gather(*(one(n) for n in names))
+
+        values = zarr.core.sync.sync(read_all())
+        for value in values:
+            if isinstance(value, PdxError):
+                raise value
+        return {n[len(prefix) :]: v for n, v in zip(names, values, strict=True)}
 
     def arrays(self) -> list[tuple[str, CheckedArray]]:
         """Every array with its path, sorted by path."""

@@ -109,6 +109,29 @@ def test_arrays_written_in_one_pass_equal_arrays_written_one_by_one(tmp_path: Pa
     assert not (tmp_path / "twice.zarr").exists()
 
 
+def test_a_group_read_in_one_pass_names_a_damaged_array(tmp_path: Path) -> None:
+    tensors = {"a": np.arange(6.0).reshape(2, 3), "net/b": np.arange(4), "net/s": np.array(2.5)}
+    for way in ("fine", "undecodable", "missing"):
+        path = tmp_path / f"{way}.zarr"
+        with ArtifactWriter(plan_output(path, TOY, {"n": 1}, [])) as w:
+            w.array("values", np.zeros(1))
+            w.arrays("model", tensors)
+        chunk = next(f for f in (path / "model" / "net" / "b").rglob("*") if f.is_file() and f.name != "zarr.json")
+        if way == "undecodable":
+            chunk.write_bytes(b"\x00" * 5)
+        elif way == "missing":
+            chunk.unlink()
+        art = open_artifact(path)
+        if way == "fine":
+            got = art.read_group("model")
+            assert got.keys() == tensors.keys()
+            assert all(np.array_equal(got[k], v) and got[k].dtype == v.dtype for k, v in tensors.items())
+            continue
+        message = "does not decode" if way == "undecodable" else "lacks 1 of its 1 chunks"
+        with pytest.raises(PdxError, match=f"{way}.zarr: array 'model/net/b' {message}"):
+            art.read_group("model")
+
+
 def _canonical(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()
 

@@ -35,8 +35,7 @@ def load_weights(model: torch.nn.Module, weights: dict[str, Any], source: Path |
 
 def read_weights(art, group: str = "weights") -> dict[str, torch.Tensor]:
     """The tensors stored by :func:`write_weights_and_metrics` under ``group``."""
-    prefix = f"{group}/"
-    return {n[len(prefix) :]: torch.as_tensor(np.asarray(a[...])) for n, a in art.arrays() if n.startswith(prefix)}
+    return {n: torch.as_tensor(v) for n, v in art.read_group(group).items()}
 
 
 def check_stage1_fits(stage1: Artifact, dataset: Artifact, what: str = "stage-1 model") -> None:
