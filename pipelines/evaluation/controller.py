@@ -44,6 +44,7 @@ import torch
 
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import held_geometry, part_touches_hand
+from pipelines.learning.latents import ENCODE_CHUNK
 from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage1 import Stage1Model
 from pipelines.learning.stage2 import Stage2Policy
@@ -87,9 +88,14 @@ def clean_e_dyn(policy: Stage2Policy, clouds: np.ndarray, states: np.ndarray, ex
     if len(clouds) < 2:
         return out
     device = policy.gate_state.device
-    z = policy.encode(
-        torch.as_tensor(clouds, dtype=torch.float32, device=device),
-        torch.as_tensor(states, dtype=torch.float32, device=device),
+    z = torch.cat(
+        [
+            policy.encode(
+                torch.as_tensor(clouds[s : s + ENCODE_CHUNK], dtype=torch.float32, device=device),
+                torch.as_tensor(states[s : s + ENCODE_CHUNK], dtype=torch.float32, device=device),
+            )
+            for s in range(0, len(clouds), ENCODE_CHUNK)
+        ]
     )
     check = one_step_prediction(policy.stage1, z[:-1], np.asarray(executed[:-1]))
     out[1:] = torch.linalg.vector_norm(z[1:] - check, dim=-1).cpu().numpy()

@@ -25,6 +25,10 @@ from pipelines.learning.data import FrameStore
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage1 import Stage1Model
 
+# Frames encoded at once: 2,000 frames of 1,536 points, tiny encoder, one CPU thread: 32 a chunk 1.8-2.1 s,
+# 256 a chunk 4.9-5.5 s (the per-point activations of 256 frames, 100 MB each, stream through memory).
+ENCODE_CHUNK = 32
+
 
 @torch.no_grad()
 def rollout_proximity(stage1: Stage1Model, z: torch.Tensor, steps: int) -> torch.Tensor:
@@ -48,9 +52,9 @@ def rollout_proximity(stage1: Stage1Model, z: torch.Tensor, steps: int) -> torch
 
 @torch.no_grad()
 def frame_latents(
-    stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarray, device: torch.device, chunk: int = 256
+    stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarray, device: torch.device, chunk: int = ENCODE_CHUNK
 ) -> dict[str, torch.Tensor]:
-    """The latent table of every frame (tensors on ``device``)."""
+    """The latent table of every frame (tensors on ``device``), encoded ``chunk`` frames at a time."""
     total = int(episode_ends[-1]) if len(episode_ends) else 0
     z_obs, z_vae, valid, states, geometry = [], [], [], [], []
     stage1 = stage1.eval()
