@@ -875,7 +875,7 @@ class ArtifactWriter:
     def arrays(self, group: str, arrays: Mapping[str, np.ndarray]) -> None:
         """Write many small arrays (a model's tensors, per-epoch metrics) under the new group ``group``, as
         :meth:`array` would one by one, in one pass: Zarr builds them in memory and each object it stores is
-        then written as one file, the layout Zarr's local store reads (a tenth of the time of 400 separate
+        then written as one file, the layout Zarr's local store reads (a third of the time of 422 separate
         array writes, each of which waits on Zarr's I/O thread: docs/training.md)."""
         assert self.root is not None, "use ArtifactWriter as a context manager"
         if group in self.root:
