@@ -19,8 +19,8 @@ import time
 
 import numpy as np
 
-from pipelines.calibration import CalibrationConfig, calibrate
 from pipelines.calibration.inputs import View
+from pipelines.calibration.method import CalibrationConfig, calibrate
 from pipelines.geometry.mesh import Mesh
 from pipelines.synthetic.shapes import SHAPES, shape_mesh
 from pipelines.synthetic.views import SensorModel, default_intrinsics, random_object_pose, render_view

@@ -15,7 +15,6 @@ from pdx_cli.common import guarded, say
 from pdx_cli.options import with_group
 from pipelines.errors import PdxError
 from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim
-from pipelines.evaluation.compare import compare, compare_sim
 from pipelines.evaluation.offline import DEFAULT_TAU_RULE, EvalConfig, evaluate_offline
 from pipelines.sim.tasks import TASKS
 from pipelines.sim.tracker import TrackerModel
@@ -271,6 +270,8 @@ def compare_command(
 
       pdx eval compare runs/sim/relocate-*.zarr --task relocate --workers 2 -o runs/sim/table
     """
+    from pipelines.evaluation.compare import compare, compare_sim  # matplotlib: only the tables draw
+
     if task is not None:
         cfg = sim_config(task, locals())
         rows, files = compare_sim(list(policies), output, cfg, force=force, progress=say, workers=workers)

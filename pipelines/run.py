@@ -16,7 +16,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from pipelines.calibration import Progress
+from pipelines.calibration.method import Progress
 from pipelines.dataset.build import run_build_dataset
 from pipelines.dataset.request import BuildRequest
 from pipelines.errors import PdxError, StaleArtifact, input_error

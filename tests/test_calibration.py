@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from pipelines.calibration import CalibrationConfig, calibrate
-from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig, clean_view
+from pipelines.calibration.calibrated_object import REMOVAL_REASONS
+from pipelines.calibration.cleaning import CleaningConfig, clean_view
 from pipelines.calibration.inputs import View, load_depth
+from pipelines.calibration.method import CalibrationConfig, calibrate
 from pipelines.geometry.mesh import Mesh
 from pipelines.synthetic.shapes import shape_mesh
 from pipelines.synthetic.views import SensorModel, default_intrinsics, random_object_pose, render_view

@@ -13,7 +13,7 @@ import zarr
 from conftest import REPO, SAMPLE, calibrate_args
 
 from pipelines.artifacts import open_artifact
-from pipelines.calibration.step import load_calibrated_object
+from pipelines.calibration.calibrated_object import load_calibrated_object
 
 
 def _one_line_error(result, *fragments: str) -> None:

@@ -8,12 +8,10 @@ import cv2
 import numpy as np
 import open3d as o3d
 
+from pipelines.calibration.calibrated_object import REMOVAL_REASONS
 from pipelines.calibration.inputs import View
 from pipelines.geometry.camera import backproject
 from pipelines.step_params import param
-
-# Why a pixel was dropped; stored with the removed points in the artifact.
-REMOVAL_REASONS = ("mask-erosion", "neighbourhood-median", "statistical-outlier", "minor-cluster")
 
 
 @dataclass(frozen=True)

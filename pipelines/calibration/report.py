@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 
 from pipelines.artifacts import replace_atomic
-from pipelines.calibration import Calibration
 from pipelines.calibration.inputs import View
+from pipelines.calibration.method import Calibration
 from pipelines.errors import input_error
 from pipelines.geometry.camera import project
 from pipelines.geometry.raycast import render_depth

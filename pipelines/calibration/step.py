@@ -11,17 +11,16 @@ import trimesh
 
 from pipelines.artifacts import (
     CALIBRATED_OBJECT,
-    Artifact,
     ArtifactWriter,
     file_input,
-    open_artifact,
     plan_output,
     replace_atomic,
 )
-from pipelines.calibration import METHODS, Calibration, CalibrationConfig, Progress, calibrate
-from pipelines.calibration.cleaning import REMOVAL_REASONS, CleaningConfig
+from pipelines.calibration.calibrated_object import REMOVAL_REASONS, load_calibrated_object
+from pipelines.calibration.cleaning import CleaningConfig
 from pipelines.calibration.fit import FitConfig
 from pipelines.calibration.inputs import MESH_SUFFIXES, load_intrinsics, load_mesh, load_view
+from pipelines.calibration.method import METHODS, Calibration, CalibrationConfig, Progress, calibrate
 from pipelines.calibration.report import check_report_folder, write_calibration_report
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.mesh import Mesh
@@ -214,43 +213,3 @@ def write_calibration(w: ArtifactWriter, calib: Calibration, view_names: list[st
         attrs["fit_render_score_m"] = calib.fit.render_scores
         attrs["fit_hypotheses"] = calib.fit.hypotheses
     w.attrs(**attrs)
-
-
-KNOWN_GEOMETRY = "known-geometry"
-
-
-def write_known_geometry(w: ArtifactWriter, vertices: np.ndarray, faces: np.ndarray) -> None:
-    """Fill a ``calibrated-object`` artifact from a mesh already in metres (a simulator's own geometry):
-    κ = 1, method ``known-geometry``, no views."""
-    extents = np.sort(vertices.max(axis=0) - vertices.min(axis=0))
-    w.array("vertices", vertices.astype(np.float64), units="m", frame="object")
-    w.array("faces", faces.astype(np.int32))
-    w.array("ratios", np.ones(3))
-    w.array("extents_rgbd", extents, units="m")
-    w.array("extents_mesh", extents, units="mesh")
-    w.array("views/kappa", np.zeros(0))
-    w.array("views/points_kept", np.zeros((0, 3), np.float32), units="m", frame="camera")
-    w.array("views/points_kept_view", np.zeros(0, np.uint16))
-    w.array("views/points_removed", np.zeros((0, 3), np.float32), units="m", frame="camera")
-    w.array("views/points_removed_view", np.zeros(0, np.uint16))
-    w.array("views/points_removed_reason", np.zeros(0, np.uint8))
-    w.group_attrs("views", names=[], removal_reasons=list(REMOVAL_REASONS), masked_pixels=[])
-    w.attrs(kappa=1.0, method=KNOWN_GEOMETRY)
-
-
-@dataclass(frozen=True)
-class CalibratedObject:
-    """A metric object mesh read from a ``calibrated-object`` artifact."""
-
-    mesh_m: Mesh
-    kappa: float
-    artifact: Artifact
-
-
-def load_calibrated_object(path: Path | str) -> CalibratedObject:
-    """Open a ``calibrated-object`` artifact (kind and version checked) and read its mesh."""
-    art = open_artifact(path, CALIBRATED_OBJECT)
-    mesh = Mesh(
-        vertices=np.asarray(art.array("vertices")[...], np.float64), faces=np.asarray(art.array("faces")[...], np.int64)
-    )
-    return CalibratedObject(mesh_m=mesh, kappa=float(art.attrs["kappa"]), artifact=art)

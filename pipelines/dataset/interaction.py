@@ -19,7 +19,7 @@ from pipelines.artifacts import (
     Artifact,
     open_artifact,
 )
-from pipelines.calibration.step import load_calibrated_object
+from pipelines.calibration.calibrated_object import load_calibrated_object
 from pipelines.dataset.request import BuildRequest, SceneOptions
 from pipelines.errors import PdxError, input_error
 from pipelines.geometry.hand_model import Hand, LinkSamples, load_hand, sample_links

@@ -18,7 +18,7 @@ import numpy as np
 import trimesh
 
 from pipelines.artifacts import CALIBRATED_OBJECT, ArtifactWriter, file_input, plan_output
-from pipelines.calibration.step import write_known_geometry
+from pipelines.calibration.calibrated_object import write_known_geometry
 from pipelines.errors import PdxError
 from pipelines.geometry.hand_model import geom_mesh
 from pipelines.sim.robot import SimRobot

@@ -19,7 +19,7 @@ import numpy as np
 import trimesh
 
 from pipelines.artifacts import CALIBRATED_OBJECT, EPISODES, ArtifactWriter, plan_output
-from pipelines.calibration.step import write_known_geometry
+from pipelines.calibration.calibrated_object import write_known_geometry
 from pipelines.ingest.step import Episode, generated_episode, split_flags, write_episodes
 from pipelines.synthetic.hands import urdf_joint, urdf_link
 

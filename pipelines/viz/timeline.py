@@ -28,7 +28,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pipelines.artifacts import DATASET, EVALUATION, SIM_EVALUATION, Artifact, open_artifact, replace_atomic
-from pipelines.calibration.step import load_calibrated_object
+from pipelines.calibration.calibrated_object import load_calibrated_object
 from pipelines.errors import PdxError, input_error
 from pipelines.viz.pictures import C_OBJECT, proximity_colours
 
