@@ -632,6 +632,21 @@ def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies
     build = spec["build-dataset"]
     assert sorted(build["objects"]) == sorted(task.tracked) and build.get("goals", []) == list(task.goals)
     assert build["episodes"] == spec["sim-record"]["output"]
+    # every compared policy is a row's output, on a stage 1 of the file; the scene-cloud rows (dp3, w/o Int. PC)
+    # have a recording with the scene cloud and no geometry condition
+    stage1 = {r["output"]: r.get("set", {}) for r in spec["train-stage1"]}
+    stage2 = {r["output"]: r for r in spec["train-stage2"]}
+    assert set(spec["compare-sim"]["policies"]) == set(stage2)
+    for row in stage2.values():
+        s1 = stage1[row["stage1"]] if "stage1" in row else None
+        scene = row.get("variant") == "dp3" or (s1 or {}).get("cloud") == "scene_cloud"
+        assert not scene or (
+            spec["sim-record"]["scene_cloud"] and not row.get("set", {}).get("policy.geometry_condition")
+        )
+    assert (
+        f"{name}-no-int-pc.zarr" in stage2
+        and stage1[stage2[f"{name}-no-int-pc.zarr"]["stage1"]]["cloud"] == "scene_cloud"
+    )
 
 
 def test_sampling_planner_drives_a_slider_to_its_target_and_replans_on_schedule() -> None:

@@ -50,7 +50,7 @@ from pipelines.evaluation.offline import (
     calibrate_tau_dyn,
     evaluation_label,
 )
-from pipelines.learning.data import FrameStore, split_episodes
+from pipelines.learning.data import KEYS, FrameStore, split_episodes
 from pipelines.learning.model_io import check_stage1_fits, load_policy
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
@@ -340,7 +340,7 @@ class SimEvalOutcome:
 
 def _tau(policy: Stage2Policy, dataset: Artifact, scene: Scene, cfg: SimEvalConfig, say: Progress) -> TauCalibration:
     """tau_dyn calibrated on the dataset's validation episodes, as ``pdx eval`` does offline."""
-    store = FrameStore(dataset)
+    store = FrameStore(dataset, keys=KEYS if not policy.reads_scene_cloud else (*KEYS, policy.cloud))
     bounds = episode_bounds(dataset.array("meta/episode_ends")[...])
     data = {int(e): store.frames(np.arange(*bounds[int(e)])) for e in split_episodes(dataset, "val")}
     ecfg = EvalConfig(tau_dyn=cfg.tau_dyn, tau_rule=cfg.tau_rule, dream=cfg.dream)
@@ -382,7 +382,7 @@ def evaluate_sim(
         _check_robot(pol_art, dataset, robots[0])
         policy = load_policy(policy_path)
         cameras = None
-        if policy.variant.reads_scene_cloud:  # dp3: the scene cloud of the camera its dataset was recorded with
+        if policy.reads_scene_cloud:  # dp3, w/o Int. PC: the scene cloud of the camera its dataset was recorded with
             setup = scene_camera_of(dataset, pol_art)
             cameras = [robot.scene_camera(setup) for robot in robots]
         if cfg.denoise_steps is not None or cfg.denoise_spacing is not None:

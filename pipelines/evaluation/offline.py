@@ -175,8 +175,8 @@ def evaluation_label(policy_art: Artifact, cfg: EvalConfig) -> str:
     """The row a policy belongs to in an ablation table: its variant, plus the stage-1 losses it was
     trained without (w/o FDM: ``loss.forward = 0``; w/o IDM: ``loss.inverse = 0``), + state (conditioned
     on the robot state, ``policy.state_condition``), + geometry (``policy.geometry_condition``), (x0) (the
-    denoiser predicts the clean chunk, ``policy.prediction = "sample"``, but for dp3, whose recipe it is) and
-    w/o closed-loop."""
+    denoiser predicts the clean chunk, ``policy.prediction = "sample"``, but for dp3, whose recipe it is),
+    w/o Int. PC (a stage 1 of the depth camera's scene cloud) and w/o closed-loop."""
     label = str(policy_art.attrs["variant"])
     config = policy_art.attrs.get("config") or {}
     if config.get("policy.state_condition", False):
@@ -186,6 +186,8 @@ def evaluation_label(policy_art: Artifact, cfg: EvalConfig) -> str:
     if config.get("policy.prediction", "epsilon") == "sample" and label != "dp3":  # dp3: its own recipe's
         label += " (x0)"
     s1 = policy_art.attrs.get("stage1_config") or {}
+    if s1.get("cloud", "point_cloud") != "point_cloud":
+        label += " w/o Int. PC"
     if s1.get("loss.forward", 1.0) == 0:
         label += " w/o FDM"
     if s1.get("loss.inverse", 1.0) == 0:
@@ -284,6 +286,8 @@ def calibrate_tau_dyn(
     - ``percentile-object``: max of the ``cfg.tau_percentile`` percentile of clean e^dyn (Dream off) and
       the median latent change of a ``cfg.tau_shift_m`` object shift.
 
+    A policy that observes the scene cloud (``policy.cloud``, frames keyed so) has no object or hand points
+    to move: whatever the rule, its tau is the clean e^dyn percentile alone (rule ``percentile``).
     ``cfg.tau_dyn`` when set; infinite for a policy without a trained FDM (Normal mode only; ``has_fdm``)."""
     if cfg.tau_rule not in TAU_RULES:
         raise PdxError(f"tau rule must be one of {', '.join(TAU_RULES)}, got '{cfg.tau_rule}'")
@@ -294,19 +298,23 @@ def calibrate_tau_dyn(
     for e, f in data.items():
         say(f"calibrating tau_dyn on episode {e}")
         ok = f["valid"].astype(bool)
-        clean_e.append(clean_e_dyn(policy, f["point_cloud"], f["state"], f["action"]))
+        clean_e.append(clean_e_dyn(policy, f[policy.cloud], f["state"], f["action"]))
+        if policy.reads_scene_cloud:
+            continue
         shift_e.append(_tau_from_shift(policy, f["point_cloud"], f["state"], ok, point_part, cfg.tau_shift_m, rng))
         if scene is not None:
             ee_e.append(_tau_from_ee_shift(policy, scene, f["point_cloud"], f["state"], ok, cfg.tau_shift_m, rng))
     e_clean = np.concatenate(clean_e)
     finite = e_clean[np.isfinite(e_clean)]
     pct = float(np.percentile(finite, cfg.tau_percentile)) if len(finite) else float("inf")
-    shifts = np.concatenate(shift_e)
+    shifts = np.concatenate(shift_e) if shift_e else np.zeros(0)
     obj = float(np.median(shifts)) if len(shifts) else float("nan")
     ee_all = np.concatenate(ee_e) if ee_e else np.zeros(0)
     ee = float(np.median(ee_all)) if len(ee_all) else float("nan")
     if cfg.tau_dyn is not None:
         return TauCalibration(float(cfg.tau_dyn), "fixed", pct, obj, ee)
+    if policy.reads_scene_cloud:
+        return TauCalibration(pct, "percentile", pct, obj, ee)
     if cfg.tau_rule in EE_TAU_RULES:
         if scene is None:
             raise PdxError(
@@ -372,10 +380,12 @@ def evaluate_offline(
     say = progress or (lambda _m: None)
     pol_art = open_artifact(policy_path, POLICY)
     name = str(pol_art.attrs.get("variant"))
-    if name in VARIANTS and VARIANTS[name].reads_scene_cloud:
+    s1_cloud = (pol_art.attrs.get("stage1_config") or {}).get("cloud", "point_cloud")
+    if (name in VARIANTS and VARIANTS[name].reads_scene_cloud) or s1_cloud != "point_cloud":
+        who = f"variant {name}" if s1_cloud == "point_cloud" else f"this {name} policy (its stage 1's encoder)"
         raise input_error(
             pol_art.path,
-            f"variant {name} reads a depth camera's scene cloud; pdx eval replays and occludes the interaction "
+            f"{who} reads a depth camera's scene cloud; pdx eval replays and occludes the interaction "
             "cloud: evaluate it in the loop (pdx eval sim)",
         )
     art = open_artifact(dataset_path, DATASET)

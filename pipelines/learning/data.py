@@ -13,10 +13,26 @@ import numpy as np
 import torch
 
 from pipelines.artifacts import DATASET, Artifact, open_artifact
-from pipelines.errors import PdxError
+from pipelines.errors import PdxError, input_error
 from pipelines.learning.sampler import Windows, make_windows
 
 KEYS = ("point_cloud", "state", "action", "prox", "traj", "valid")
+# the cloud arrays an encoder can read, and how each is normalised: the interaction cloud (gaussian per
+# coordinate), a depth camera's scene cloud (limits -> [-1, 1] per coordinate, DP3's)
+CLOUD_MODES = {"point_cloud": "gaussian", "scene_cloud": "limits"}
+
+
+def check_cloud(art: Artifact, cloud: str, reader: str) -> None:
+    """A model (``reader``, e.g. "variant 'dp3'") reads the cloud array ``cloud``: a known one, present in the
+    dataset; else one line naming the dataset."""
+    if cloud not in CLOUD_MODES:
+        raise PdxError(f"{reader}: cloud must be one of {', '.join(CLOUD_MODES)}, got '{cloud}'")
+    if f"data/{cloud}" not in art.root:
+        raise input_error(
+            art.path,
+            f"{reader} reads the scene cloud (data/{cloud}), which this dataset lacks: record its episodes "
+            "with pdx sim record --scene-cloud",
+        )
 
 
 class FrameStore:
@@ -87,14 +103,23 @@ def split_frames(art: Artifact, windows: Windows) -> np.ndarray:
 
 class WindowDataset(torch.utils.data.Dataset):
     """Windows (``horizon`` frames from t) of one split; items are dicts of tensors plus masks:
-    ``valid`` (frame valid and not padding) per window frame."""
+    ``valid`` (frame valid and not padding) per window frame. With ``cloud`` another cloud array than the
+    interaction cloud (``scene_cloud``), read beside it (the interaction cloud stays a training label)."""
 
-    def __init__(self, path: Path | str, split: str, horizon: int, pad_after: int, cache_bytes: int = 1 << 30) -> None:
+    def __init__(
+        self,
+        path: Path | str,
+        split: str,
+        horizon: int,
+        pad_after: int,
+        cache_bytes: int = 1 << 30,
+        cloud: str = "point_cloud",
+    ) -> None:
         art = open_artifact(path, DATASET)
         episodes = split_episodes(art, split)
-        self.path, self.split = Path(path), split
+        self.path, self.split, self.cloud = Path(path), split, cloud
         self.windows: Windows = make_windows(art.array("meta/episode_ends")[...], horizon, 0, pad_after, episodes)
-        self.store = FrameStore(art, cache_bytes)
+        self.store = FrameStore(art, cache_bytes, KEYS if cloud == "point_cloud" else (*KEYS, cloud))
         self.artifact = art
 
     def __len__(self) -> int:
@@ -107,6 +132,7 @@ class WindowDataset(torch.utils.data.Dataset):
         f = self.store.frames(self.windows.frames[idx])
         valid = f["valid"].astype(bool) & ~self.windows.padded[idx]
         return {
+            **({self.cloud: as_float32(f[self.cloud])} if self.cloud != "point_cloud" else {}),
             "point_cloud": as_float32(f["point_cloud"]),
             "state": as_float32(f["state"]),
             "action": as_float32(f["action"]),

@@ -54,16 +54,18 @@ def rollout_proximity(stage1: Stage1Model, z: torch.Tensor, steps: int) -> torch
 def frame_latents(
     stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarray, device: torch.device, chunk: int = ENCODE_CHUNK
 ) -> dict[str, torch.Tensor]:
-    """The latent table of every frame (tensors on ``device``), encoded ``chunk`` frames at a time."""
+    """The latent table of every frame (tensors on ``device``), encoded ``chunk`` frames at a time; ``store``
+    reads the stage-1 encoder's cloud (``stage1.cfg.cloud``) besides the interaction cloud."""
     total = int(episode_ends[-1]) if len(episode_ends) else 0
     z_obs, z_vae, valid, states, geometry = [], [], [], [], []
     stage1 = stage1.eval()
     for s in range(0, total, chunk):
         f = store.frames(np.arange(s, min(total, s + chunk)))
         cloud = torch.from_numpy(f["point_cloud"].astype(np.float32)).to(device)
+        observed = cloud if stage1.cfg.cloud == "point_cloud" else torch.from_numpy(f[stage1.cfg.cloud]).to(device)
         state = torch.from_numpy(f["state"].astype(np.float32)).to(device)
         prox = torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32))).to(device)
-        z_obs.append(stage1.encode(cloud, state))
+        z_obs.append(stage1.encode(observed.float(), state))
         states.append(state)
         geometry.append(cloud_geometry(cloud, stage1.point_part))
         z_vae.append(stage1.vae.posterior(prox)[0])

@@ -87,9 +87,9 @@ class PolicyRunner:
 
     @property
     def cloud_key(self) -> str:
-        """The observation's cloud: ``point_cloud`` (the interaction cloud), or ``scene_cloud`` (dp3: a depth
-        camera's, (N, 3) metres, base frame)."""
-        return self.policy.variant.cloud
+        """The observation's cloud: ``point_cloud`` (the interaction cloud), or ``scene_cloud`` (dp3, or a policy
+        on a stage 1 of the scene cloud: a depth camera's, (N, 3) metres, base frame)."""
+        return self.policy.cloud
 
     def _check(self, history: Mapping[str, np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
         for key in (self.cloud_key, "state"):

@@ -41,7 +41,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import part_centroids
+from pipelines.learning.data import CLOUD_MODES
 from pipelines.learning.models.fdm import ForwardDynamicsModel
 from pipelines.learning.models.heads import GeometryHead, InverseDifferentialModule, PhaseHead
 from pipelines.learning.models.point_encoder import ObservationEncoder
@@ -108,6 +110,9 @@ class Stage1Config:
     negative_margin: float = 0.01  # fixed margin (mean squared error per latent dim), used when the next is 0
     negative_margin_steps: float = 1.0  # margin in the batch's median one-step latent change (docs/training.md)
     target_ema: float = 0.99
+    # the dataset array the encoder reads: the interaction cloud, or a depth camera's ``scene_cloud`` (no
+    # parts, no tracked poses: the seed's w/o Int. PC row); the interaction cloud stays the geometry head's label
+    cloud: str = "point_cloud"
 
 
 def stage1_preset(name: str) -> Stage1Config:
@@ -139,12 +144,14 @@ class Stage1Model(nn.Module):
         normalizer: Normalizer,
     ) -> None:
         super().__init__()
+        if cfg.cloud not in CLOUD_MODES:
+            raise PdxError(f"cloud must be one of {', '.join(CLOUD_MODES)}, got '{cfg.cloud}'")
         e = cfg.encoder
         self.cfg = cfg
         self.normalizer = normalizer
         self.vae = ProximityVAE(regions, cfg.vae.latent, cfg.vae.hidden)
         self.encoder = ObservationEncoder(
-            point_part,
+            point_part if cfg.cloud == "point_cloud" else None,  # a scene cloud's points have no part code
             state_dim,
             e.point_feature,
             e.state_hidden,
@@ -168,9 +175,9 @@ class Stage1Model(nn.Module):
         return vae_step_loss(self, batch) if vae_phase else joint_step_loss(self, batch, generator)
 
     def encode(self, cloud: torch.Tensor, state: torch.Tensor, target: bool = False) -> torch.Tensor:
-        """z^obs of raw (unnormalised) clouds (B, N, 3) and states (B, S)."""
+        """z^obs of raw (unnormalised) clouds (B, N, 3) of the ``cfg.cloud`` array and states (B, S)."""
         enc = self.target_encoder if target else self.encoder
-        return enc(self.normalizer.normalize("point_cloud", cloud), self.normalizer.normalize("state", state))
+        return enc(self.normalizer.normalize(self.cfg.cloud, cloud), self.normalizer.normalize("state", state))
 
     @torch.no_grad()
     def update_target(self) -> None:
@@ -212,7 +219,7 @@ def joint_step_loss(
     """L_for + L_inv + L_traj (+ negative term) with the VAE frozen; windows hold frames t..t+H."""
     cfg = model.cfg
     H = cfg.fdm.horizon
-    cloud, state, action = batch["point_cloud"], batch["state"], batch["action"]
+    cloud, state, action = batch[cfg.cloud], batch["state"], batch["action"]
     valid = batch["valid"]  # (B, 1 + H)
     B = cloud.shape[0]
     device = cloud.device
@@ -247,7 +254,7 @@ def joint_step_loss(
     loss_real = _masked_mean(((z_real - mu_prox[:, 0]) ** 2).sum(-1), valid[:, 0] & valid[:, 1])
     loss_inv = (loss_real + loss_dream) / 2
 
-    geo_target = part_centroids(cloud[:, 0], model.point_part) / GEOMETRY_UNIT_M
+    geo_target = part_centroids(batch["point_cloud"][:, 0], model.point_part) / GEOMETRY_UNIT_M  # a label
     geo_err = ((model.geometry(z_t) - torch.nan_to_num(geo_target)) ** 2).sum((-1, -2))
     loss_geo = _masked_mean(geo_err, valid[:, 0] & torch.isfinite(geo_target).all(-1).all(-1))
 

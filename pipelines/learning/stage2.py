@@ -237,10 +237,12 @@ class Stage2Policy(nn.Module):
             raise PdxError(f"policy.proximity_source must be 'idm' or 'vae', got '{p.proximity_source}'")
         if p.prediction not in ("epsilon", "sample"):
             raise PdxError(f"policy.prediction must be 'epsilon' or 'sample', got '{p.prediction}'")
-        if self.variant.reads_scene_cloud and p.geometry_condition:
+        # the cloud array the policy observes: its stage 1's (interaction or scene cloud), else its variant's
+        self.cloud = stage1.cfg.cloud if self.variant.pretrained and stage1 is not None else self.variant.cloud
+        if self.reads_scene_cloud and p.geometry_condition:
+            reader = f"variant '{p.variant}'" if not self.variant.pretrained else "a stage 1 of the scene cloud"
             raise PdxError(
-                f"variant '{p.variant}' reads the scene cloud, which has no parts: "
-                "policy.geometry_condition does not apply"
+                f"{reader} reads the scene cloud, which has no parts: policy.geometry_condition does not apply"
             )
         self.normalizer = normalizer
         if self.variant.pretrained:
@@ -339,6 +341,12 @@ class Stage2Policy(nn.Module):
         device = self.noise.alpha_bar.device
         self.noise = NoiseSchedule(self.noise.train_steps, steps, spacing).to(device)
 
+    @property
+    def reads_scene_cloud(self) -> bool:
+        """Whether the policy observes a depth camera's scene cloud (no parts, no tracked poses): the dp3
+        variant, or a policy on a stage 1 of the scene cloud (the seed's w/o Int. PC row)."""
+        return self.cloud != "point_cloud"
+
     def set_schedule(self, step: int) -> tuple[float, float, bool]:
         alpha, tau, warm = gate_schedule(step, self.cfg.gate)
         self.gate_state.copy_(torch.tensor([alpha, tau, float(warm)]))
@@ -347,7 +355,7 @@ class Stage2Policy(nn.Module):
     # ------------------------------------------------------------------ observation side
 
     def encode(self, cloud: torch.Tensor, state: torch.Tensor) -> torch.Tensor:
-        """z^obs of raw clouds (..., N, 3) (the variant's ``cloud``: the interaction cloud, or the scene cloud) and
+        """z^obs of raw clouds (..., N, 3) (the policy's ``cloud``: the interaction cloud, or the scene cloud) and
         states (..., S): frozen stage-1 encoder, or the policy's own."""
         lead = cloud.shape[:-2]
         c, s = cloud.reshape(-1, *cloud.shape[-2:]), state.reshape(-1, state.shape[-1])
@@ -356,7 +364,7 @@ class Stage2Policy(nn.Module):
         elif not self.variant.point_encoder:
             z = c.new_zeros(len(c), 0)
         else:
-            cloud = self.normalizer.normalize(self.variant.cloud, c)
+            cloud = self.normalizer.normalize(self.cloud, c)
             z = self.encoder(cloud, self.normalizer.normalize("state", s))
         return z.view(*lead, -1)
 

@@ -28,7 +28,7 @@ from pipelines.artifacts import (
 )
 from pipelines.errors import PdxError
 from pipelines.learning.config import flatten
-from pipelines.learning.data import WindowDataset
+from pipelines.learning.data import WindowDataset, check_cloud
 from pipelines.learning.model_io import dataset_names, load_weights
 from pipelines.learning.shared_pretraining import SharedVaePhase, vae_phase_key
 from pipelines.learning.stage1 import Stage1Config, Stage1Model, joint_step_loss, vae_step_loss
@@ -73,6 +73,7 @@ def train_stage1(
     art = open_artifact(dataset, None)
     if art.meta.kind != "dataset":
         raise PdxError(f"{dataset}: expected a 'dataset' artifact, found '{art.meta.kind}'")
+    check_cloud(art, cfg.cloud, f"stage 1 (cloud '{cfg.cloud}')")
     params = {"config": flatten(cfg)}
     plan = plan_output(out, STAGE1_MODEL, params, [artifact_input("dataset", art)], force)
     if plan.up_to_date:
@@ -80,8 +81,8 @@ def train_stage1(
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     H = cfg.fdm.horizon
-    train = WindowDataset(dataset, "train", 1 + H, H)
-    val = WindowDataset(dataset, "val", 1 + H, H)
+    train = WindowDataset(dataset, "train", 1 + H, H, cloud=cfg.cloud)
+    val = WindowDataset(dataset, "val", 1 + H, H, cloud=cfg.cloud)
     torch.manual_seed(cfg.optim.seed)
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
     normalizer = fit_dataset_normalizer(train.store, train.train_frames())

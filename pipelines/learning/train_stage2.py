@@ -23,7 +23,6 @@ import torch
 from pipelines.artifacts import (
     DATASET,
     POLICY,
-    SCENE_CLOUD,
     STAGE1_MODEL,
     Artifact,
     ArtifactWriter,
@@ -32,9 +31,9 @@ from pipelines.artifacts import (
     plan_output,
     replace_atomic,
 )
-from pipelines.errors import PdxError, input_error
+from pipelines.errors import PdxError
 from pipelines.learning.config import flatten
-from pipelines.learning.data import KEYS, FrameStore, as_float32, split_episodes, split_frames
+from pipelines.learning.data import KEYS, FrameStore, as_float32, check_cloud, split_episodes, split_frames
 from pipelines.learning.ema import EMA
 from pipelines.learning.latents import frame_latents, rollout_proximity
 from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_stage1, load_weights
@@ -121,7 +120,7 @@ def window_conditions(
     raw cloud geometry (B, T_o, G) (None unless ``policy.geometry_condition``) of a batch of windows."""
     obs = batch["frames"][:, : policy.cfg.policy.obs_horizon]
     if latents is None:
-        cloud = batch[policy.variant.cloud]
+        cloud = batch[policy.cloud]
         return policy.encode(cloud, batch["state"]), None, batch["state"], policy.observation_geometry(cloud)
     source = "z_idm" if policy.cfg.policy.proximity_source == "idm" else "z_prox"
     z_prox = latents[source][obs] if policy.variant.proximity else None
@@ -187,12 +186,9 @@ def train_stage2(
     device = pick_device(device_name)
     dist_info, device = init_distributed(device)
     p = cfg.policy
-    if var.reads_scene_cloud and f"data/{var.cloud}" not in art.root:
-        raise input_error(
-            art.path,
-            f"variant '{p.variant}' reads the scene cloud ({SCENE_CLOUD}), which this dataset lacks: record its "
-            "episodes with pdx sim record --scene-cloud",
-        )
+    # the cloud the policy observes: its stage 1's encoder's, else its variant's own encoder's
+    observed = str(dict(s1_art.attrs["config"]).get("cloud", "point_cloud")) if s1_art is not None else var.cloud
+    check_cloud(art, observed, f"variant '{p.variant}'" if s1_art is None else f"stage 1 {s1_art.path}")
     cloud = var.cloud if not var.pretrained else None
     train = PolicyWindows(
         art,
@@ -207,9 +203,9 @@ def train_stage2(
     val = PolicyWindows(art, "val", p.horizon, p.obs_horizon, p.action_horizon, cloud)
     torch.manual_seed(cfg.optim.seed)
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
-    store = train.store or FrameStore(art)
+    store = train.store or FrameStore(art, keys=KEYS if observed == "point_cloud" else (*KEYS, observed))
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
-    geometry_part = None if var.reads_scene_cloud else point_part  # a scene cloud has no parts
+    geometry_part = None if observed != "point_cloud" else point_part  # a scene cloud has no parts
     normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=geometry_part)
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
     # after the seed: building the stage-1 modules draws from torch's generator before the policy's own init

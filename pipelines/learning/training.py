@@ -21,7 +21,7 @@ import torch
 from pipelines.artifacts import recover_leftovers, replace_atomic
 from pipelines.errors import PdxError
 from pipelines.learning.cloud_features import cloud_geometry, geometry_dim
-from pipelines.learning.data import FrameStore
+from pipelines.learning.data import CLOUD_MODES, FrameStore
 from pipelines.learning.normalizer import Normalizer, StreamingStats
 from pipelines.learning.tracking import Tracker
 
@@ -152,9 +152,6 @@ def to_device(batch: dict[str, torch.Tensor], device: torch.device) -> dict[str,
 
 
 STATE_MIN_HALF_RANGE = 0.05  # rad or m: the state normaliser's smallest half-range (docs/training.md)
-
-
-CLOUD_MODES = {"point_cloud": "gaussian", "scene_cloud": "limits"}  # how each cloud array is normalised
 
 
 def fit_dataset_normalizer(

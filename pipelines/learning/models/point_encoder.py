@@ -70,11 +70,12 @@ class PointEncoder(nn.Module):
 
 
 class ObservationEncoder(nn.Module):
-    """z^obs = fuse(point feature, state MLP); ``latent`` = output size."""
+    """z^obs = fuse(point feature, state MLP); ``latent`` = output size; ``point_part`` None: a cloud without
+    parts (a scene cloud), xyz alone."""
 
     def __init__(
         self,
-        point_part: torch.Tensor,
+        point_part: torch.Tensor | None,
         state_dim: int,
         feature: int = 128,
         state_hidden: int = 64,
