@@ -55,7 +55,11 @@ REPORT = typer.Option(None, help="Report folder (default: OUTPUT without .zarr +
 EPISODES = typer.Option(20, help="Sim: rollouts per seed.")
 SEEDS = typer.Option([0, 1, 2], "--seeds", help="Sim: evaluation seeds (repeatable).")
 SUCCESS = typer.Option("steps", help="Sim: steps (goal held > 25 steps, mj_envs) or end (goal at the last step, DP3).")
-OCCLUSION_EPISODES = typer.Option(None, help="Sim: rollouts per occlusion setting (default: --episodes).")
+OCCLUSION_EPISODES = typer.Option(
+    None,
+    help="Sim: rollouts per occlusion setting, the first seed's environments (default: --episodes; more go on "
+    "to its next environments).",
+)
 FRAMES = typer.Option(
     2, help="Sim: rollouts kept frame by frame (for pdx viz --rerun) and drawn as strips in the report (0: none)."
 )

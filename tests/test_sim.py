@@ -240,11 +240,12 @@ def test_batched_closed_loop_gives_each_episode_its_sequential_result(
 
 
 def test_closed_loop_evaluation_artifact(sim_chain: dict[str, Path]) -> None:
-    cfg = SimEvalConfig(task="relocate", episodes=2, seeds=[0, 1], occlusion_s=[0.25], occlusion_episodes=1, frames=0)
+    # more occlusion episodes than --episodes: the first seed's next environments
+    cfg = SimEvalConfig(task="relocate", episodes=2, seeds=[0, 1], occlusion_s=[0.25], occlusion_episodes=3, frames=0)
     out = sim_chain["out"] / "eval.zarr"
     outcome = evaluate_sim(sim_chain["policy"], out, cfg)
     art = open_artifact(out, SIM_EVALUATION)
-    assert art.array("episodes/success").shape == (2, 2) and art.array("occlusion/success").shape == (1, 2, 1)
+    assert art.array("episodes/success").shape == (2, 2) and art.array("occlusion/success").shape == (1, 2, 3)
     seeds = art.array("episodes/env_seed")[...]
     assert len(np.unique(seeds)) == 4 and seeds.min() >= 100_000  # never a recorded seed
     h = outcome.headline
@@ -418,6 +419,8 @@ def test_bad_inputs(cli, sim_chain: dict[str, Path], tmp_path: Path, monkeypatch
         (("--tracker-dropout", "1"), "--tracker-dropout must be in [0, 1)"),
         (("--occlusion-mode", "blink"), "--occlusion-mode must be one of freeze, remove, drift"),
         (("--drift-speed", "-1"), "--drift-speed must be in [0, 1] m/s"),
+        (("--occlusion-episodes", "1001"), "--occlusion-episodes must be in 0..1000"),
+        (("--episodes", "0"), "--episodes must be in 1..1000"),
     ):
         r = cli("eval", "sim", str(sim_chain["policy"]), "--task", "relocate", *bad, "-o", str(tmp_path / "e.zarr"))
         assert r.exit_code == 2 and says in r.stderr and r.stderr.count("\n") == 1, (bad, r.stderr)

@@ -90,10 +90,10 @@ class SimEvalConfig:
             raise PdxError(f"--threads must be 1 or more, got {self.threads}")
         if self.batch < 1:
             raise PdxError(f"--batch must be 1 or more, got {self.batch}")
-        if self.occlusion_episodes is not None and self.occlusion_episodes < 0:
-            raise PdxError(f"--occlusion-episodes must be 0 or more, got {self.occlusion_episodes}")
-        if self.episodes < 1 or not self.seeds:
-            raise PdxError("--episodes must be 1 or more and --seeds must name at least one seed")
+        if self.occlusion_episodes is not None and not 0 <= self.occlusion_episodes <= SEED_BLOCK:
+            raise PdxError(f"--occlusion-episodes must be in 0..{SEED_BLOCK}, got {self.occlusion_episodes}")
+        if not 1 <= self.episodes <= SEED_BLOCK or not self.seeds:
+            raise PdxError(f"--episodes must be in 1..{SEED_BLOCK} and --seeds must name at least one seed")
         if self.occlusion_mode not in OCCLUSION_MODES:
             raise PdxError(f"--occlusion-mode must be one of {', '.join(OCCLUSION_MODES)}, got '{self.occlusion_mode}'")
         if not 0 <= self.drift_m_s <= 1:
@@ -114,9 +114,12 @@ def _finite(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
+SEED_BLOCK = 1000  # episodes of one evaluation seed: its environment seeds never meet the next seed's
+
+
 def env_seed(seed: int, k: int) -> int:
-    """Environment seed of evaluation episode ``k`` of seed block ``seed``."""
-    return EVAL_SEED_BASE + 1000 * seed + k
+    """Environment seed of evaluation episode ``k`` (< ``SEED_BLOCK``) of seed block ``seed``."""
+    return EVAL_SEED_BASE + SEED_BLOCK * seed + k
 
 
 def dataset_path_of(policy_art: Artifact) -> Path:
@@ -440,8 +443,8 @@ def evaluate_sim(
                     strips_imgs.append((int(seeds[si, k]), bool(success[si, k]), ep.images))
             say(f"seed {s}: {success[si].mean():.0%} success over {E} episodes")
         wall = time.perf_counter() - start
-        # --- occlusion in the loop, first seed's episodes
-        n_occ = E if cfg.occlusion_episodes is None else min(E, cfg.occlusion_episodes)
+        # --- occlusion in the loop: the first seed's episodes (past --episodes, more of its environments)
+        n_occ = E if cfg.occlusion_episodes is None else cfg.occlusion_episodes
         windows = cfg.occlusion_s if n_occ else []  # --occlusion-episodes 0: no occlusion rows
         occ = np.zeros((len(windows), 2, n_occ), bool)
         occ_rows = []
