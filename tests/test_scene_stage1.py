@@ -41,7 +41,7 @@ def test_a_scene_cloud_stage1_encodes_the_scene_cloud_without_part_codes(scene_s
     table is that encoder over the dataset's scene clouds, while the geometry stays the interaction cloud's."""
     from pipelines.artifacts import SCENE_CLOUD, open_artifact
     from pipelines.learning.cloud_features import cloud_geometry
-    from pipelines.learning.data import KEYS, FrameStore
+    from pipelines.learning.data import FrameStore, frame_keys
     from pipelines.learning.latents import frame_latents
     from pipelines.learning.model_io import load_policy, load_stage1
 
@@ -51,7 +51,7 @@ def test_a_scene_cloud_stage1_encodes_the_scene_cloud_without_part_codes(scene_s
     data = open_artifact(scene_stage1["dataset"])
     scene, state = data.read(SCENE_CLOUD), data.read("data/state")
     ends = data.read("meta/episode_ends")
-    lat = frame_latents(stage1, FrameStore(data, keys=(*KEYS, "scene_cloud")), ends, torch.device("cpu"))
+    lat = frame_latents(stage1, FrameStore(data, keys=frame_keys("scene_cloud")), ends, torch.device("cpu"))
     with torch.no_grad():
         want = stage1.encode(torch.as_tensor(scene[:5], dtype=torch.float32), torch.as_tensor(state[:5]).float())
     torch.testing.assert_close(lat["z_obs"][:5], want, atol=1e-5, rtol=1e-5)

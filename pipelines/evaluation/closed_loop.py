@@ -50,7 +50,7 @@ from pipelines.evaluation.offline import (
     calibrate_tau_dyn,
     evaluation_label,
 )
-from pipelines.learning.data import KEYS, FrameStore, split_episodes
+from pipelines.learning.data import FrameStore, frame_keys, split_episodes
 from pipelines.learning.model_io import check_stage1_fits, load_policy
 from pipelines.learning.sampler import episode_bounds
 from pipelines.learning.stage2 import Stage2Policy
@@ -343,7 +343,7 @@ class SimEvalOutcome:
 
 def _tau(policy: Stage2Policy, dataset: Artifact, scene: Scene, cfg: SimEvalConfig, say: Progress) -> TauCalibration:
     """tau_dyn calibrated on the dataset's validation episodes, as ``pdx eval`` does offline."""
-    store = FrameStore(dataset, keys=KEYS if not policy.reads_scene_cloud else (*KEYS, policy.cloud))
+    store = FrameStore(dataset, keys=frame_keys(policy.cloud))
     bounds = episode_bounds(dataset.array("meta/episode_ends")[...])
     data = {int(e): store.frames(np.arange(*bounds[int(e)])) for e in split_episodes(dataset, "val")}
     ecfg = EvalConfig(tau_dyn=cfg.tau_dyn, tau_rule=cfg.tau_rule, dream=cfg.dream)

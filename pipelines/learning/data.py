@@ -22,6 +22,12 @@ KEYS = ("point_cloud", "state", "action", "prox", "traj", "valid")
 CLOUD_MODES = {"point_cloud": "gaussian", "scene_cloud": "limits"}
 
 
+def frame_keys(cloud: str) -> tuple[str, ...]:
+    """The per-frame arrays a stage-1 model of the ``cloud`` array trains and encodes on: ``KEYS`` (the
+    interaction cloud among them, a label where the encoder reads another) and that cloud."""
+    return KEYS if cloud == "point_cloud" else (*KEYS, cloud)
+
+
 def check_cloud(art: Artifact, cloud: str, reader: str) -> None:
     """A model (``reader``, e.g. "variant 'dp3'") reads the cloud array ``cloud``: a known one, present in the
     dataset; else one line naming the dataset."""
@@ -119,7 +125,7 @@ class WindowDataset(torch.utils.data.Dataset):
         episodes = split_episodes(art, split)
         self.path, self.split, self.cloud = Path(path), split, cloud
         self.windows: Windows = make_windows(art.array("meta/episode_ends")[...], horizon, 0, pad_after, episodes)
-        self.store = FrameStore(art, cache_bytes, KEYS if cloud == "point_cloud" else (*KEYS, cloud))
+        self.store = FrameStore(art, cache_bytes, frame_keys(cloud))
         self.artifact = art
 
     def __len__(self) -> int:

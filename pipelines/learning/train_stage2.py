@@ -33,7 +33,15 @@ from pipelines.artifacts import (
 )
 from pipelines.errors import PdxError
 from pipelines.learning.config import flatten
-from pipelines.learning.data import KEYS, FrameStore, as_float32, check_cloud, split_episodes, split_frames
+from pipelines.learning.data import (
+    KEYS,
+    FrameStore,
+    as_float32,
+    check_cloud,
+    frame_keys,
+    split_episodes,
+    split_frames,
+)
 from pipelines.learning.ema import EMA
 from pipelines.learning.latents import frame_latents, rollout_proximity
 from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_stage1, load_weights
@@ -203,7 +211,7 @@ def train_stage2(
     val = PolicyWindows(art, "val", p.horizon, p.obs_horizon, p.action_horizon, cloud)
     torch.manual_seed(cfg.optim.seed)
     generator = torch.Generator().manual_seed(cfg.optim.seed + dist_info.rank)
-    store = train.store or FrameStore(art, keys=KEYS if observed == "point_cloud" else (*KEYS, observed))
+    store = train.store or FrameStore(art, keys=frame_keys(observed))
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
     geometry_part = None if observed != "point_cloud" else point_part  # a scene cloud has no parts
     normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=geometry_part)
