@@ -154,22 +154,36 @@ def test_recording_is_what_ingest_would_write(sim_chain: dict[str, Path]) -> Non
 
 
 def test_a_recording_holds_the_tracked_poses_and_exact_ones_on_request(tmp_path: Path) -> None:
-    """The default recording's object poses are the tracker model's (millimetres off the truth, 10 Hz samples
-    interpolated by ingest's synchronisation); ``--exact-poses`` records the simulator's; goals are exact in both."""
-    from pipelines.sim.tracker import TrackerModel
+    """The default recording's object poses are what the loop's tracker reports at each frame; ``interpolate``
+    holds the tracker's 10 Hz samples interpolated by ingest's synchronisation (millimetres off the truth);
+    ``--exact-poses`` records the simulator's; goals are exact in all three."""
+    import dataclasses
+
+    from pipelines.sim.tracker import TRACKER_STREAM, LoopTracker, TrackerModel
 
     exact = run_record(
         RecordRequest("relocate", episodes=1, val_fraction=0.0, tracker=TrackerModel(exact=True)),
         tmp_path / "exact.zarr",
         tmp_path / "assets",
     )
-    run_record(RecordRequest("relocate", episodes=1, val_fraction=0.0), tmp_path / "tracked.zarr", exact.assets)
-    a, b = load_episodes(tmp_path / "exact.zarr"), load_episodes(tmp_path / "tracked.zarr")
+    smooth = TrackerModel(recording="interpolate")
+    run_record(
+        RecordRequest("relocate", episodes=1, val_fraction=0.0, tracker=smooth), tmp_path / "tracked.zarr", exact.assets
+    )
+    run_record(RecordRequest("relocate", episodes=1, val_fraction=0.0), tmp_path / "causal.zarr", exact.assets)
+    a, b, c = (load_episodes(tmp_path / f"{name}.zarr") for name in ("exact", "tracked", "causal"))
     np.testing.assert_array_equal(a.joint_pos, b.joint_pos)  # the same episode
     np.testing.assert_array_equal(a.object_pose[:, 1], b.object_pose[:, 1])  # the goal: known, not tracked
     err = (b.object_pose[:, 0, :3, 3] - a.object_pose[:, 0, :3, 3])[b.pose_valid[:, 0]]
     assert b.pose_valid[:, 0].mean() > 0.95 and 0.001 < err.std() < 0.004 and np.abs(err).max() < 0.03
     assert open_artifact(tmp_path / "tracked.zarr").meta.params["tracker"]["rate_hz"] == 10.0
+    # the default: frame by frame what the loop's tracker of that seed reports for the true poses
+    default = dataclasses.replace(smooth, recording="causal")
+    assert open_artifact(tmp_path / "causal.zarr").meta.params["tracker"] == dataclasses.asdict(default)
+    seed, T, dt = int(a.episodes[0]["seed"]), len(a.joint_pos), float(np.diff(a.timestamp[:2])[0])
+    loop = LoopTracker(default, np.array([True, False]), dt, T, np.random.default_rng([seed, TRACKER_STREAM]))
+    seen = np.stack([loop.observe(t, a.object_pose[t])[0] for t in range(T)])
+    np.testing.assert_allclose(c.object_pose, seen, atol=1e-9)
 
 
 def test_goal_points_enter_the_cloud_not_the_proximity(sim_chain: dict[str, Path]) -> None:

@@ -1,5 +1,6 @@
 """The tracker model of simulated object poses (pipelines/sim/tracker.py): rate, error, dropouts, latency,
-ingest's synchronisation for recordings, the causal hold and the occlusion windows in the loop."""
+ingest's synchronisation or the loop's causal stream for recordings, the causal hold or extrapolation and the
+occlusion windows in the loop."""
 
 from __future__ import annotations
 
@@ -9,7 +10,8 @@ import numpy as np
 import pytest
 
 from pipelines.errors import PdxError
-from pipelines.geometry.transforms import rotation_angle
+from pipelines.geometry.transforms import rotation_angle, rotvec_to_matrix
+from pipelines.ingest.sync import pose_between
 from pipelines.sim.tracker import LoopTracker, TrackerModel, captures, synchronised_poses
 
 DT = 0.01
@@ -36,18 +38,18 @@ def test_capture_times_run_at_the_rate_and_start_before_the_episode() -> None:
     assert frames[-1] == 199 and t[-2] < 1.99  # one sample after the last frame
 
 
-def test_a_recording_holds_the_tracked_poses_synchronised_as_ingest_does() -> None:
+def test_an_interpolated_recording_holds_the_tracked_poses_synchronised_as_ingest_does() -> None:
     T = 400
     true = _moving(T)
     exact, valid = synchronised_poses(TrackerModel(exact=True), true, TRACKED, DT, np.random.default_rng(0))
     assert valid.all() and np.array_equal(exact, true)
-    quiet = TrackerModel(position_error_m=0, rotation_error_rad=0, dropout=0)
+    quiet = TrackerModel(position_error_m=0, rotation_error_rad=0, dropout=0, recording="interpolate")
     poses, valid = synchronised_poses(quiet, true, TRACKED, DT, np.random.default_rng(1))
     # linear motion sampled at 10 Hz and interpolated linearly: exact from the first sample in the episode to
     # the last frame (before it, a sample of the object at rest before the episode; this one moves at frame 0)
     assert valid.all()
     np.testing.assert_allclose(poses[10:], true[10:], atol=1e-9)
-    model = TrackerModel(position_error_m=0.003, rotation_error_rad=0.035, dropout=0)
+    model = TrackerModel(position_error_m=0.003, rotation_error_rad=0.035, dropout=0, recording="interpolate")
     poses, valid = synchronised_poses(model, true, TRACKED, DT, np.random.default_rng(2))
     err = poses[:, 0, :3, 3] - true[:, 0, :3, 3]
     # the error is piecewise linear between samples: it bends at the captures only, about 10 per second
@@ -68,7 +70,7 @@ def test_a_recording_holds_the_tracked_poses_synchronised_as_ingest_does() -> No
 def test_the_loop_tracker_holds_the_newest_usable_sample() -> None:
     T = 300
     true = _moving(T)
-    model = TrackerModel(position_error_m=0, rotation_error_rad=0, dropout=0, latency_s=0.05)
+    model = TrackerModel(position_error_m=0, rotation_error_rad=0, dropout=0, latency_s=0.05, extrapolate=False)
     tracker = LoopTracker(model, TRACKED, DT, T, np.random.default_rng(0))
     seen = np.array([tracker.observe(t, true[t])[0][0, 0, 3] for t in range(T)])
     # a new pose every 0.1 s; it is the object's position 0.05-0.15 s ago (latency plus the hold)
@@ -78,13 +80,61 @@ def test_the_loop_tracker_holds_the_newest_usable_sample() -> None:
     assert np.all(lag[20:] >= 0.05 - 1e-6) and np.all(lag[20:] <= 0.15 + 1e-6)
     assert np.isfinite(seen).all()  # the samples before the episode cover its first frames
     # errors: the reported positions differ from the truth at capture by the configured 3 mm per axis
-    noisy = TrackerModel(position_error_m=0.003, rotation_error_rad=0.0, dropout=0)
+    noisy = TrackerModel(position_error_m=0.003, rotation_error_rad=0.0, dropout=0, extrapolate=False)
     still = np.tile(np.eye(4), (T, 2, 1, 1))
     errors = []
     for seed in range(20):
         tracker = LoopTracker(noisy, TRACKED, DT, T, np.random.default_rng(seed))
         errors += [tracker.observe(t, still[t])[0][0, :3, 3] for t in range(0, T, 10)]
     assert np.std(errors) == pytest.approx(0.003, rel=0.15)
+
+
+def _turning(T: int, speed: float = 0.1, spin: float = 1.0) -> np.ndarray:
+    """``_moving``'s first object also turning about z at ``spin`` rad/s."""
+    poses = _moving(T, speed)
+    poses[:, 0, :3, :3] = rotvec_to_matrix(np.outer(spin * DT * np.arange(T), [0.0, 0.0, 1.0]))
+    return poses
+
+
+def test_pose_between_interpolates_and_extrapolates_at_constant_velocity() -> None:
+    true = _turning(31)
+    t = DT * np.arange(31)
+    at = np.array([5, 15, 30])  # between the samples of frames 0 and 10, and 0.05 / 0.2 s past the second
+    got = pose_between(t[[0, 0, 0]], true[[0, 0, 0], 0], t[[10, 10, 10]], true[[10, 10, 10], 0], t[at])
+    np.testing.assert_allclose(got, true[at, 0], atol=1e-12)
+    same = pose_between(t[[3]], true[[3], 0], t[[3]], true[[3], 0], t[[9]])
+    np.testing.assert_allclose(same[0], true[3, 0], atol=1e-12)  # one sample: held
+
+
+def test_the_loop_tracker_extrapolates_its_newest_samples_to_the_present() -> None:
+    T = 300
+    true = _turning(T)
+    model = TrackerModel(position_error_m=0, rotation_error_rad=0, dropout=0, latency_s=0.05)
+    assert model.extrapolate  # the default
+    tracker = LoopTracker(model, TRACKED, DT, T, np.random.default_rng(0))
+    seen = np.stack([tracker.observe(t, true[t])[0][0] for t in range(T)])
+    # constant velocity from the second sample in the episode on (about 0.3 s): the present pose, though the
+    # newest sample is 0.05-0.15 s old
+    np.testing.assert_allclose(seen[30:], true[30:, 0], atol=1e-9)
+    held = LoopTracker(dataclasses.replace(model, extrapolate=False), TRACKED, DT, T, np.random.default_rng(0))
+    lagging = np.stack([held.observe(t, true[t])[0][0] for t in range(T)])
+    assert np.all(true[30:, 0, 0, 3] - lagging[30:, 0, 3] > 0.1 * 0.05 - 1e-9)
+
+
+def test_a_causal_recording_holds_what_the_loop_tracker_reports() -> None:
+    T = 200
+    true = _moving(T)
+    model = TrackerModel(latency_s=0.05, dropout=0.1)
+    assert model.recording == "causal"  # the default
+    poses, valid = synchronised_poses(model, true, TRACKED, DT, np.random.default_rng(5))
+    tracker = LoopTracker(model, TRACKED, DT, T, np.random.default_rng(5))
+    loop = [tracker.observe(t, true[t]) for t in range(T)]
+    np.testing.assert_array_equal(poses, np.stack([p for p, _ in loop]))
+    np.testing.assert_array_equal(valid, np.stack([v for _, v in loop]))
+    interpolated, _ = synchronised_poses(
+        dataclasses.replace(model, recording="interpolate"), true, TRACKED, DT, np.random.default_rng(5)
+    )
+    assert not np.allclose(poses[valid], interpolated[valid], equal_nan=True)
 
 
 def test_the_loop_tracker_loses_an_object_after_a_long_dropout() -> None:
@@ -128,8 +178,9 @@ def test_occlusion_windows_act_on_what_the_tracker_reports(mode: str) -> None:
         ("rotation_error_rad", 1.0, "--tracker-rotation-error"),
         ("dropout", 1.0, "--tracker-dropout"),
         ("latency_s", -1.0, "--tracker-latency"),
+        ("recording", "offline", "--tracker-recording"),
     ],
 )
-def test_tracker_options_out_of_range_name_the_option(field: str, value: float, flag: str) -> None:
+def test_tracker_options_out_of_range_name_the_option(field: str, value: object, flag: str) -> None:
     with pytest.raises(PdxError, match=flag):
         dataclasses.replace(TrackerModel(), **{field: value}).check(DT)

@@ -175,12 +175,19 @@ def resample_poses(
     if not valid.any():
         return out, valid
     a, b, g = lo_c[valid], hi_c[valid], grid[valid]
-    span = t[b] - t[a]
-    u = np.where(span > 0, (g - t[a]) / np.where(span > 0, span, 1.0), 0.0)
-    q = slerp(matrix_to_quat(poses[a, :3, :3]), matrix_to_quat(poses[b, :3, :3]), u)
-    T = np.zeros((len(g), 4, 4))
-    T[:, :3, :3] = quat_to_matrix(q)
-    T[:, :3, 3] = (1 - u)[:, None] * poses[a, :3, 3] + u[:, None] * poses[b, :3, 3]
-    T[:, 3, 3] = 1.0
-    out[valid] = T
+    out[valid] = pose_between(t[a], poses[a], t[b], poses[b], g)
     return out, valid
+
+
+def pose_between(t_a: np.ndarray, T_a: np.ndarray, t_b: np.ndarray, T_b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Poses (N, 4, 4) at times ``t`` (N,) s on the constant-velocity path through ``T_a`` at ``t_a`` and ``T_b`` at
+    ``t_b`` (N, 4, 4): translation linear, rotation along the shortest arc (SLERP). Between the two samples it
+    interpolates, after ``t_b`` it extrapolates; equal sample times give ``T_a``."""
+    span = t_b - t_a
+    u = np.where(span > 0, (t - t_a) / np.where(span > 0, span, 1.0), 0.0)
+    q = slerp(matrix_to_quat(T_a[:, :3, :3]), matrix_to_quat(T_b[:, :3, :3]), u)
+    T = np.zeros((len(t), 4, 4))
+    T[:, :3, :3] = quat_to_matrix(q)
+    T[:, :3, 3] = (1 - u)[:, None] * T_a[:, :3, 3] + u[:, None] * T_b[:, :3, 3]
+    T[:, 3, 3] = 1.0
+    return T

@@ -6,14 +6,17 @@ random phase. Each sample carries a Gaussian position error (``position_error_m`
 (a rotation vector with ``rotation_error_rad`` per axis), and is lost with probability ``dropout``. The tracker
 was running before the episode began, so samples of the resting object exist before frame 0.
 
-- **Recordings** (:func:`synchronised_poses`): the samples go through ``pdx ingest``'s synchronisation
-  (:mod:`pipelines.ingest.sync`: the outlier check, linear/SLERP interpolation onto the control clock, frames in
-  a gap longer than ``max_pose_gap_s`` invalid) — what a dataset built from a real recording holds. Samples
-  are stamped with their capture time, so latency does not enter.
 - **The loop** (:class:`LoopTracker`): causal. A sample can be used ``latency_s`` after its capture. The newest
-  usable sample is held until the next one arrives (no interpolation towards the future). An object whose newest
-  usable sample was captured more than ``latency_s + max_pose_gap_s`` ago is lost (NaN pose). Occlusion windows
-  (``freeze``, ``remove``, ``drift``) act on what it reports.
+  two usable samples are extrapolated at constant velocity to the present (``extrapolate``; off: the newest is
+  held until the next one arrives). An object whose newest usable sample was captured more than ``latency_s +
+  max_pose_gap_s`` ago is lost (NaN pose). Occlusion windows (``freeze``, ``remove``, ``drift``) act on what it
+  reports.
+- **Recordings** (:func:`synchronised_poses`): ``recording = "causal"`` (the default) stores what the loop's
+  tracker would have reported at each frame, so training sees the observations the loop gives.
+  ``"interpolate"``: the samples go through ``pdx ingest``'s synchronisation (:mod:`pipelines.ingest.sync`: the
+  outlier check, linear/SLERP interpolation onto the control clock, frames in a gap longer than
+  ``max_pose_gap_s`` invalid), stamped at capture, so latency does not enter — what a real recording processed
+  offline holds, and 0.05-0.15 s fresher than anything the loop can see (docs/sim.md).
 
 ``exact`` is the privileged setting: the true pose at every control step, no tracker. The defaults are argued in
 docs/sim.md.
@@ -27,10 +30,11 @@ import numpy as np
 
 from pipelines.errors import PdxError
 from pipelines.geometry.transforms import rotvec_to_matrix
-from pipelines.ingest.sync import SyncConfig, check_poses, resample_poses
+from pipelines.ingest.sync import SyncConfig, check_poses, pose_between, resample_poses
 from pipelines.step_params import param
 
 OCCLUSION_MODES = ("freeze", "remove", "drift")
+TRACKER_RECORDINGS = ("interpolate", "causal")
 TRACKER_STREAM = 7  # the tracker's random stream of an episode: default_rng([episode seed, TRACKER_STREAM])
 
 
@@ -54,6 +58,19 @@ class TrackerModel:
     latency_s: float = param(
         0.05, help="In the loop: seconds from a sample's capture until the policy can use it.", flag="--tracker-latency"
     )
+    recording: str = param(
+        "causal",
+        help="How a recording's poses reach the control clock: causal (what the loop's tracker reports at each "
+        "frame: the training data see the loop's latency) or interpolate (ingest's synchronisation of the samples "
+        "stamped at capture, as a real recording's offline processing).",
+        flag="--tracker-recording",
+    )
+    extrapolate: bool = param(
+        True,
+        help="In the loop: the newest two samples extrapolated at constant velocity to the present (latency "
+        "compensation) instead of the newest held.",
+        flag="--tracker-extrapolate",
+    )
 
     def check(self, dt: float) -> None:
         """A PdxError naming the option that is out of range (``dt``: the control period, s)."""
@@ -67,6 +84,10 @@ class TrackerModel:
             raise PdxError(f"--tracker-dropout must be in [0, 1), got {self.dropout:g}")
         if not 0 <= self.latency_s <= 1:
             raise PdxError(f"--tracker-latency must be in [0, 1] s, got {self.latency_s:g}")
+        if self.recording not in TRACKER_RECORDINGS:
+            raise PdxError(
+                f"--tracker-recording must be one of {', '.join(TRACKER_RECORDINGS)}, got '{self.recording}'"
+            )
 
 
 def captures(model: TrackerModel, steps: int, dt: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -124,6 +145,10 @@ def synchronised_poses(
     if model.exact:
         return true.copy(), np.ones(true.shape[:2], bool)
     sync = sync or SyncConfig()
+    if model.recording == "causal":
+        loop = LoopTracker(model, tracked, dt, T, rng, sync.max_pose_gap_s)
+        observed = [loop.observe(t, true[t]) for t in range(T)]
+        return np.stack([o[0] for o in observed]), np.stack([o[1] for o in observed])
     times, frames = captures(model, T, dt, rng)
     objects = np.flatnonzero(tracked)
     errors = sample_errors(model, len(times), len(objects), rng)
@@ -188,6 +213,11 @@ class LoopTracker:
             k = np.flatnonzero(usable & self.errors.kept[:, j])
             if len(k) and now - self.times[k[-1]] <= self.model.latency_s + self.max_gap_s + 1e-9:
                 out[j] = self.captured[k[-1], j]
+                if self.model.extrapolate and len(k) > 1 and self.times[k[-1]] - self.times[k[-2]] <= self.max_gap_s:
+                    a, b = k[-2:]
+                    out[j] = pose_between(
+                        self.times[[a]], self.captured[[a], j], self.times[[b]], self.captured[[b], j], np.array([now])
+                    )[0]
         return out
 
     def observe(self, t: int, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
