@@ -56,7 +56,9 @@ class TrackerModel:
     )
     dropout: float = param(0.02, help="Chance that a tracker sample is lost.", flag="--tracker-dropout")
     latency_s: float = param(
-        0.05, help="In the loop: seconds from a sample's capture until the policy can use it.", flag="--tracker-latency"
+        0.05,
+        help="Seconds from a sample's capture until the policy can use it (the loop, and causal recordings).",
+        flag="--tracker-latency",
     )
     recording: str = param(
         "causal",
@@ -139,8 +141,9 @@ def synchronised_poses(
     sync: SyncConfig | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """What a recording's episode holds for the true poses ``true`` (T, O, 4, 4) on its control clock (step
-    ``dt`` s): the tracker's samples of the objects ``tracked`` (O,) bool, synchronised as ``pdx ingest`` does.
-    Returns poses (T, O, 4, 4) (NaN where invalid; the untracked ones exact) and validity (T, O)."""
+    ``dt`` s): of the objects ``tracked`` (O,) bool, what the loop's tracker reports at each frame (``causal``) or
+    the tracker's samples synchronised as ``pdx ingest`` does (``interpolate``). Returns poses (T, O, 4, 4) (NaN
+    where invalid; the untracked ones exact) and validity (T, O)."""
     T = len(true)
     if model.exact:
         return true.copy(), np.ones(true.shape[:2], bool)
