@@ -67,16 +67,22 @@ def write_view_files(
     return paths
 
 
-def record_relocate(out: Path, hand_points: int, object_points: int, scene_cloud: bool = False) -> dict[str, Path]:
+def record_relocate(
+    out: Path, hand_points: int, object_points: int, scene_cloud: bool = False, exact_poses: bool = False
+) -> dict[str, Path]:
     """Two recorded Relocate expert episodes (one validation) and their dataset in ``out``: paths of the episodes,
     the dataset and the exported assets (needs the simulator: call it after ``pytest.importorskip("mujoco")``)."""
     from pipelines.dataset.build import run_build_dataset
     from pipelines.dataset.request import BuildRequest
     from pipelines.sim.export import SAMPLE_ROOT
     from pipelines.sim.record import RecordRequest, run_record
+    from pipelines.sim.tracker import TrackerModel
 
     episodes, assets = out / "relocate.zarr", out / "assets"
-    rec = run_record(RecordRequest("relocate", episodes=2, val_fraction=0.5, scene_cloud=scene_cloud), episodes, assets)
+    req = RecordRequest(
+        "relocate", episodes=2, val_fraction=0.5, scene_cloud=scene_cloud, tracker=TrackerModel(exact=exact_poses)
+    )
+    rec = run_record(req, episodes, assets)
     dataset = out / "dataset.zarr"
     run_build_dataset(
         BuildRequest(

@@ -102,7 +102,8 @@ def test_dp3_refuses_the_geometry_condition() -> None:
 
 @pytest.fixture(scope="module")
 def scene_chain(tmp_path_factory) -> dict[str, Path]:
-    """Two Relocate episodes recorded with the scene cloud, their dataset and a dp3 policy trained 3 steps."""
+    """Two Relocate episodes recorded with the scene cloud (exact object poses, to check the camera against), their
+    dataset and a dp3 policy trained 3 steps."""
     pytest.importorskip("mujoco")
     pytest.importorskip("gymnasium_robotics")
     from typer.testing import CliRunner
@@ -110,7 +111,7 @@ def scene_chain(tmp_path_factory) -> dict[str, Path]:
     from pdx_cli.main import app
 
     out = tmp_path_factory.mktemp("scene")
-    chain = record_relocate(out, hand_points=64, object_points=32, scene_cloud=True)
+    chain = record_relocate(out, hand_points=64, object_points=32, scene_cloud=True, exact_poses=True)
     dataset = chain["dataset"]
     args = ["train", "stage2", str(dataset), "--variant", "dp3", "--preset", "tiny", "--epochs", "1"]
     r = CliRunner().invoke(app, [*args, "--max-steps", "3", "-o", str(out / "dp3.zarr")])
