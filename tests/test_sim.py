@@ -633,14 +633,15 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     assert r.exit_code == 2 and "needs one of 'hand'" in r.stderr
 
 
-@pytest.mark.parametrize("name", ["relocate", "door", "hammer", "pen"])
-def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies(name: str, tmp_path: Path) -> None:
+@pytest.mark.parametrize("stem", ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread"])
+def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies(stem: str, tmp_path: Path) -> None:
     """A benchmark file's recording is a valid request for its task, its dataset names every tracked body
     and goal marker of that task (and its goal markers as goals), and it compares in the same task."""
     from pipelines.parsing import parse_toml
     from pipelines.step_params import request_from_table
 
-    file = Path(__file__).resolve().parent.parent / "benchmarks" / "sim" / f"{name}.toml"
+    file = Path(__file__).resolve().parent.parent / "benchmarks" / "sim" / f"{stem}.toml"
+    name = stem.split("_")[0]
     spec = parse_toml(file)
     rec = {k: v for k, v in spec["sim-record"].items() if k != "output"}
     req = request_from_table(RecordRequest, rec, file.parent, tmp_path, file, "sim-record")

@@ -147,9 +147,9 @@ def test_published_proximity_equals_build_dataset(aligned: dict[str, Path], kind
     assert f.header["regions"] == list(open_artifact(aligned["dataset"], DATASET).root["meta"].attrs["region_names"])
 
 
-def _featuriser(chain_data: Path) -> LiveFeaturiser:
+def _featuriser(chain_data: Path, extrapolate: bool = True) -> LiveFeaturiser:
     scene = scene_of_dataset(open_artifact(chain_data / "dataset.zarr", DATASET))
-    return LiveFeaturiser(scene, 0.1, max_pose_age_s=0.35, gap_s=0.1)
+    return LiveFeaturiser(scene, 0.1, max_pose_age_s=0.35, gap_s=0.1, extrapolate=extrapolate)
 
 
 def _pose(stamp: float, T: np.ndarray, tracked: bool = True) -> ObjectPose:
@@ -180,6 +180,40 @@ def test_live_faults_are_counted_and_stale_poses_not_used(chain_data: Path) -> N
     assert feat.counters.rejected_poses == 1 and feat.counters.unknown_objects == 1
     assert feat.joint_state(JointState(t1 + 0.6, names[:-1], q2[:-1]), 0.0, 0.0) is None
     assert feat.counters.malformed == 1 and feat.counters.frames == 4
+
+
+def _moving(t: float) -> np.ndarray:
+    """An object moving at constant velocity: 0.2 m/s along x, turning at 0.5 rad/s about z (base frame)."""
+    c, s = np.cos(0.5 * t), np.sin(0.5 * t)
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
+    T[:3, 3] = [0.3 + 0.2 * t, 0.0, 0.1]
+    return T
+
+
+def test_live_poses_are_extrapolated_to_the_frame_stamp_and_held_without_two_samples(chain_data: Path) -> None:
+    """A 10 Hz tracker on a steadily moving object: each frame's pose is the object's true pose at the frame's
+    stamp (extrapolated from the two latest samples); with one sample, across a gap longer than ingest's
+    max pose gap, after a lost message and with --no-extrapolate the latest sample is held."""
+    names = tuple(SAMPLE_JOINT_NAMES)
+    q = _aligned_messages(1)[0][1]
+    live, held = _featuriser(chain_data), _featuriser(chain_data, extrapolate=False)
+    live.pose(_pose(0.0, _moving(0.0)))
+    one = live.joint_state(JointState(0.05, names, q), 0.0, 0.0)
+    np.testing.assert_allclose(one.poses[0], _moving(0.0), atol=1e-9)  # one sample: held
+    for k, stamp in enumerate(np.arange(0.1, 0.5, 0.1)):
+        for f in (live, held):
+            f.pose(_pose(stamp, _moving(stamp)))
+        for dt in (0.0, 0.03, 0.07):  # frames between this capture and the next
+            frame = live.joint_state(JointState(stamp + dt + 1e-3 * k, names, q), 0.0, 0.0)
+            np.testing.assert_allclose(frame.poses[0], _moving(stamp + dt + 1e-3 * k), atol=1e-6)
+            lag = held.joint_state(JointState(stamp + dt + 1e-3 * k, names, q), 0.0, 0.0)
+            np.testing.assert_allclose(lag.poses[0], _moving(stamp), atol=1e-9)
+    live.pose(_pose(0.45, _moving(0.45), tracked=False))  # lost: a new run starts
+    live.pose(_pose(0.5, _moving(0.5)))
+    np.testing.assert_allclose(live.joint_state(JointState(0.55, names, q), 0.0, 0.0).poses[0], _moving(0.5), atol=1e-9)
+    live.pose(_pose(0.9, _moving(0.9)))  # 0.4 s after the last sample: too far apart to extrapolate from
+    np.testing.assert_allclose(live.joint_state(JointState(0.95, names, q), 0.0, 0.0).poses[0], _moving(0.9), atol=1e-9)
 
 
 def test_input_messages_round_trip_and_malformed_ones_are_named() -> None:

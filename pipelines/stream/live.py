@@ -1,12 +1,18 @@
 """Live featurising: incoming joint states and object poses -> one interaction frame per joint state, through
 the same per-frame featuriser as ``pdx build-dataset`` (:func:`pipelines.dataset.interaction.compute_frames`).
 
-A frame is made for each joint state, at its stamp, with each object's latest accepted pose (held, not
-interpolated: a live stream cannot look ahead). An object is tracked while its latest pose message is
-accepted and at most ``max_pose_age_s`` older than the frame; otherwise its pose is unknown and the
-proximity is NaN, never invented from a stale pose. Poses are checked as ``pdx ingest`` checks them
-(quaternion norm and rigidity within ``rigid_tol``, repaired by re-orthonormalising), mapped to the robot
-base frame by ``T_base_cam`` when given. What cannot be used is counted, never fatal.
+A frame is made for each joint state, at its stamp, with each object's pose at that stamp as the stream
+knows it then (a live stream cannot look ahead): with ``extrapolate`` (the default), the constant-velocity
+path through the object's two latest accepted poses, when they are at most ``max_gap_s`` apart
+(:func:`pipelines.ingest.sync.pose_between`, which ``pdx ingest`` interpolates with and the closed loop's
+tracker extrapolates with), else the latest accepted pose held. A dataset's poses are interpolated between
+captures around each frame, so a held pose is older than any pose its policy was trained on by up to a
+capture interval plus the tracker's latency; extrapolating removes that lag for an object moving steadily,
+at the price of noisier poses (the difference of two noisy samples; docs/stream.md). An object is tracked
+while its latest pose message is accepted and at most ``max_pose_age_s`` older than the frame; otherwise its
+pose is unknown and the proximity is NaN, never invented from a stale pose. Poses are checked as ``pdx ingest``
+checks them (quaternion norm and rigidity within ``rigid_tol``, repaired by re-orthonormalising), mapped to the
+robot base frame by ``T_base_cam`` when given. What cannot be used is counted, never fatal.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import numpy as np
 from pipelines.dataset.interaction import Scene, compute_frames, phase_label
 from pipelines.geometry.transforms import orthonormalise, rigidity_error
 from pipelines.ingest.step import poses_from_values
+from pipelines.ingest.sync import SyncConfig, pose_between
 from pipelines.stream.messages import JointState, Malformed, ObjectPose
 
 
@@ -59,6 +66,15 @@ class _Track:
     stamp: float = -np.inf  # of the latest pose message
     pose: np.ndarray = field(default_factory=lambda: np.full((4, 4), np.nan))
     ok: bool = False  # the latest pose message was accepted and says tracked
+    before: tuple[float, np.ndarray] | None = None  # the accepted pose before it in the same tracked run
+
+    def at(self, stamp: float, max_gap_s: float | None) -> np.ndarray:
+        """The pose (4, 4) at ``stamp``: extrapolated (or interpolated) through the two latest accepted poses
+        when they are at most ``max_gap_s`` apart (None: never), else the latest held."""
+        if max_gap_s is None or self.before is None or self.stamp - self.before[0] > max_gap_s:
+            return self.pose
+        t_a, T_a = self.before
+        return pose_between(np.array([t_a]), T_a[None], np.array([self.stamp]), self.pose[None], np.array([stamp]))[0]
 
 
 class LiveFeaturiser:
@@ -72,8 +88,11 @@ class LiveFeaturiser:
         gap_s: float,
         T_base_cam: np.ndarray | None = None,
         rigid_tol: float = 0.01,
+        extrapolate: bool = True,
+        max_extrapolation_gap_s: float = SyncConfig().max_pose_gap_s,
     ) -> None:
         self.scene, self.tau_palm = scene, tau_palm
+        self.max_gap_s = max_extrapolation_gap_s if extrapolate else None
         self.max_pose_age_s, self.gap_s, self.rigid_tol = max_pose_age_s, gap_s, rigid_tol
         self.T_base_cam = T_base_cam
         self.counters = Counters()
@@ -95,18 +114,17 @@ class LiveFeaturiser:
         if msg.stamp < track.stamp:
             self.counters.out_of_order += 1
             return
-        track.stamp = msg.stamp
+        previous = (track.stamp, track.pose) if track.ok and msg.stamp > track.stamp else None
+        track.stamp, track.ok, track.before = msg.stamp, False, None
         if not msg.tracked:
-            track.ok = False
             return
         T, norms = poses_from_values(np.concatenate([msg.position, msg.quat_xyzw])[None])
         if self.T_base_cam is not None:
             T = self.T_base_cam @ T
         if abs(norms[0] - 1.0) > self.rigid_tol or rigidity_error(T)[0] > self.rigid_tol:
             self.counters.rejected_poses += 1
-            track.ok = False
             return
-        track.pose, track.ok = orthonormalise(T)[0], True
+        track.pose, track.ok, track.before = orthonormalise(T)[0], True, previous
 
     def _joint_order(self, names: tuple[str, ...]) -> np.ndarray:
         order = self._order.get(names)
@@ -135,7 +153,9 @@ class LiveFeaturiser:
         tracks = list(self._tracks.values())
         age = np.array([msg.stamp - t.stamp for t in tracks])
         tracked = np.array([t.ok for t in tracks]) & (age <= self.max_pose_age_s)
-        poses = np.stack([t.pose if ok else np.full((4, 4), np.nan) for t, ok in zip(tracks, tracked, strict=True)])
+        poses = np.full((len(tracks), 4, 4), np.nan)
+        for o in np.flatnonzero(tracked):
+            poses[o] = tracks[o].at(msg.stamp, self.max_gap_s)
         block = compute_frames(self.scene, q[None], poses[None], tracked[None])
         known = bool(tracked[self.contact].all())
         prox = block.prox[0] if known else None

@@ -43,6 +43,11 @@ class StreamRequest:
         help="A pose older than this (s, stream time) is stale: the object shows as not tracked.",
         flag="--max-pose-age",
     )
+    extrapolate: bool = param(
+        True,
+        help="Give each frame the object's pose at the frame's stamp, extrapolated from its two latest poses at "
+        "constant velocity (--no-extrapolate: the latest pose, held; docs/stream.md).",
+    )
     gap_s: float = param(0.1, help="A joint-state interval longer than this (s) is counted as a gap.", flag="--gap")
     port: int = param(8080, help="The viewer's HTTP port.")
     host: str = param("0.0.0.0", help="The viewer's address to listen on (127.0.0.1: this machine only).")

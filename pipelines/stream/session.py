@@ -150,7 +150,7 @@ def run_stream(
     ss = stream_scene(req, options)
     scene = ss.scene
     source = open_source(req.source, ss.state_topic, ss.object_topics, req.speed, req.loop)
-    feat = LiveFeaturiser(scene, ss.tau_palm, req.max_pose_age_s, req.gap_s, ss.T_base_cam)
+    feat = LiveFeaturiser(scene, ss.tau_palm, req.max_pose_age_s, req.gap_s, ss.T_base_cam, extrapolate=req.extrapolate)
     publisher = viewer = None
     try:
         if req.publish is not None:
