@@ -183,11 +183,19 @@ def pose_between(t_a: np.ndarray, T_a: np.ndarray, t_b: np.ndarray, T_b: np.ndar
     """Poses (N, 4, 4) at times ``t`` (N,) s on the constant-velocity path through ``T_a`` at ``t_a`` and ``T_b`` at
     ``t_b`` (N, 4, 4): translation linear, rotation along the shortest arc (SLERP). Between the two samples it
     interpolates, after ``t_b`` it extrapolates; equal sample times give ``T_a``."""
+    a = (matrix_to_quat(T_a[:, :3, :3]), T_a[:, :3, 3])
+    return pose_between_quat(t_a, *a, t_b, matrix_to_quat(T_b[:, :3, :3]), T_b[:, :3, 3], t)
+
+
+def pose_between_quat(
+    t_a: np.ndarray, q_a: np.ndarray, p_a: np.ndarray, t_b: np.ndarray, q_b: np.ndarray, p_b: np.ndarray, t: np.ndarray
+) -> np.ndarray:
+    """:func:`pose_between` of poses given as unit quaternions (N, 4) (x, y, z, w) and positions (N, 3) m, for a
+    caller that keeps its samples' quaternions (the closed loop's tracker converts each capture once)."""
     span = t_b - t_a
     u = np.where(span > 0, (t - t_a) / np.where(span > 0, span, 1.0), 0.0)
-    q = slerp(matrix_to_quat(T_a[:, :3, :3]), matrix_to_quat(T_b[:, :3, :3]), u)
     T = np.zeros((len(t), 4, 4))
-    T[:, :3, :3] = quat_to_matrix(q)
-    T[:, :3, 3] = (1 - u)[:, None] * T_a[:, :3, 3] + u[:, None] * T_b[:, :3, 3]
+    T[:, :3, :3] = quat_to_matrix(slerp(q_a, q_b, u))
+    T[:, :3, 3] = (1 - u)[:, None] * p_a + u[:, None] * p_b
     T[:, 3, 3] = 1.0
     return T

@@ -29,8 +29,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipelines.errors import PdxError
-from pipelines.geometry.transforms import rotvec_to_matrix
-from pipelines.ingest.sync import SyncConfig, check_poses, pose_between, resample_poses
+from pipelines.geometry.transforms import matrix_to_quat, rotvec_to_matrix
+from pipelines.ingest.sync import SyncConfig, check_poses, pose_between_quat, resample_poses
 from pipelines.step_params import param
 
 OCCLUSION_MODES = ("freeze", "remove", "drift")
@@ -185,6 +185,7 @@ class LoopTracker:
         direction = rng.normal(size=(len(self.objects), 3))
         self.drift_direction = direction / np.linalg.norm(direction, axis=1, keepdims=True)
         self.captured = np.full((len(self.times), len(self.objects), 4, 4), np.nan)
+        self.captured_q = np.full((len(self.times), len(self.objects), 4), np.nan)  # their rotations' quaternions
         self.window: tuple[int, int, str, float] | None = None
         self.held: np.ndarray | None = None
         self.last: np.ndarray | None = None
@@ -209,18 +210,30 @@ class LoopTracker:
             at_capture = np.broadcast_to(true[self.objects], (int(new.sum()), *true[self.objects].shape))
             errors = SampleErrors(self.errors.position[new], self.errors.rotation[new], self.errors.kept[new])
             self.captured[new] = errors.apply(np.array(at_capture))
+            self.captured_q[new] = matrix_to_quat(self.captured[new][..., :3, :3])
         now = t * self.dt
         usable = (self.times + self.model.latency_s <= now + 1e-9) & (self.frames <= t)
         out = np.full((len(self.objects), 4, 4), np.nan)
-        for j in range(len(self.objects)):
-            k = np.flatnonzero(usable & self.errors.kept[:, j])
-            if len(k) and now - self.times[k[-1]] <= self.model.latency_s + self.max_gap_s + 1e-9:
-                out[j] = self.captured[k[-1], j]
-                if self.model.extrapolate and len(k) > 1 and self.times[k[-1]] - self.times[k[-2]] <= self.max_gap_s:
-                    a, b = k[-2:]
-                    out[j] = pose_between(
-                        self.times[[a]], self.captured[[a], j], self.times[[b]], self.captured[[b], j], np.array([now])
-                    )[0]
+        # per object, the newest usable kept sample and the one before it (-1: none)
+        avail = usable[:, None] & self.errors.kept
+        index = np.arange(len(self.times))[:, None]
+        last = np.where(avail, index, -1).max(axis=0)
+        before = np.where(avail & (index < last), index, -1).max(axis=0)
+        j = np.flatnonzero((last >= 0) & (now - self.times[last] <= self.model.latency_s + self.max_gap_s + 1e-9))
+        out[j] = self.captured[last[j], j]
+        if self.model.extrapolate:
+            j = j[(before[j] >= 0) & (self.times[last[j]] - self.times[before[j]] <= self.max_gap_s)]
+            a, b = before[j], last[j]
+            if len(j):
+                out[j] = pose_between_quat(
+                    self.times[a],
+                    self.captured_q[a, j],
+                    self.captured[a, j, :3, 3],
+                    self.times[b],
+                    self.captured_q[b, j],
+                    self.captured[b, j, :3, 3],
+                    np.full(len(j), now),
+                )
         return out
 
     def observe(self, t: int, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
