@@ -15,7 +15,15 @@ from conftest import record_relocate
 from pipelines.errors import PdxError
 from pipelines.learning.normalizer import Normalizer, StreamingStats
 from pipelines.learning.stage2 import Stage2Policy, stage2_preset
-from pipelines.sim.scene_camera import crop_and_sample, depth_to_world, fovy_intrinsics, linear_depth
+from pipelines.sim.scene_camera import (
+    SceneCameraSetup,
+    crop_and_sample,
+    depth_to_world,
+    fovy_intrinsics,
+    free_camera_rotation,
+    linear_depth,
+    placement_angles,
+)
 
 
 def test_a_flat_depth_image_back_projects_to_the_plane_it_shows() -> None:
@@ -54,6 +62,64 @@ def test_crop_keeps_the_box_and_repeats_a_small_crop() -> None:
     few = crop_and_sample(points[:3] * 0 + 0.1, lo, hi, 8)  # three equal points inside: repeated to 8
     assert few.shape == (8, 3)
     assert crop_and_sample(points, np.array([5.0, 5, 5]), np.array([6.0, 6, 6]), 512) is None
+
+
+def test_a_placement_gives_the_free_cameras_angles_and_an_upright_rotation() -> None:
+    """A camera 1 m out on +x looking back at the origin: azimuth 180 degrees, level; one above it looking down:
+    elevation -90. Its rotation looks along its -z at the target with y up, and is a rotation."""
+    np.testing.assert_allclose(placement_angles((1.0, 0.0, 0.0), (0.0, 0.0, 0.0)), (180.0, 0.0, 1.0), atol=1e-12)
+    az, el, dist = placement_angles((0.6, -0.5, 0.6), (0.0, 0.0, 0.1))
+    R = free_camera_rotation(az, el)
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(-R[:, 2] * dist, np.subtract((0.0, 0.0, 0.1), (0.6, -0.5, 0.6)), atol=1e-12)
+    assert R[2, 1] > 0 and abs(R[2, 0]) < 1e-12  # up has a +z part, right stays horizontal
+    assert placement_angles((0.0, 0.0, 1.0), (0.0, 0.0, 0.0))[1] == pytest.approx(-90.0)
+
+
+def test_a_setup_round_trips_and_a_model_cameras_reads_as_before_placement() -> None:
+    placed = SceneCameraSetup(
+        "front-right", (-0.5, -0.4, 0.01), (0.5, 0.5, 0.6), position=(0.6, -0.5, 0.6), look_at=(0.0, 0.0, 0.1)
+    )
+    assert SceneCameraSetup.from_json(placed.to_json()) == placed
+    named = SceneCameraSetup("fixed", (-0.5, -0.4, 0.01), (0.5, 0.5, 0.6))
+    assert "position" not in named.to_json() and SceneCameraSetup.from_json(named.to_json()) == named
+
+
+def test_a_placed_camera_sees_what_a_model_camera_at_its_pose_sees() -> None:
+    """The relocate scene's spare camera moved to a placement renders the same cloud as the placed (free)
+    camera: the free camera's view and the back-projection agree, in three poses; a placement without its
+    look-at point is one line."""
+    mujoco = pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium_robotics")
+    from pipelines.sim.robot import SimRobot
+    from pipelines.sim.scene_camera import scene_setup
+    from pipelines.sim.tasks import task_spec
+
+    robot = SimRobot(task_spec("relocate"))
+    try:
+        robot.reset(3)
+        model, data = robot.model, robot.data
+        spare = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "vil_camera")
+        setup = replace(scene_setup(robot.spec), camera="vil_camera", position=None, look_at=None)
+        for pos, at in (
+            ((0.6, -0.5, 0.6), (0.0, 0.0, 0.1)),
+            ((0.5, 0.6, 0.5), (0.05, -0.1, 0.1)),
+            ((0.1, -0.2, 1.2), (0.0, 0.0, 0.1)),
+        ):
+            quat = np.zeros(4)
+            mujoco.mju_mat2Quat(quat, free_camera_rotation(*placement_angles(pos, at)[:2]).ravel())
+            model.cam_pos[spare], model.cam_quat[spare] = pos, quat
+            mujoco.mj_kinematics(model, data)
+            mujoco.mj_camlight(model, data)
+            fixed = robot.scene_camera(setup).cloud()
+            placed = robot.scene_camera(replace(setup, camera="placed", position=pos, look_at=at)).cloud()
+            gap = np.linalg.norm(fixed[:, None] - placed[None], axis=2).min(axis=1)
+            assert gap.max() < 1e-4, (pos, gap.max())
+        with pytest.raises(PdxError, match="scene camera 'half': a placed camera needs both a position and a look-at"):
+            robot.scene_camera(replace(setup, camera="half", position=(0.6, -0.5, 0.6)))
+    finally:
+        robot.close()
 
 
 def _dp3_policy(preset: str, state_dim: int = 30, action_dim: int = 30) -> Stage2Policy:
@@ -148,7 +214,9 @@ def test_a_trained_dp3_policy_loads_back_and_plans_from_scene_clouds(scene_chain
 def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: dict[str, Path]) -> None:
     """The recording's scene cloud: one 512-point cloud per frame inside the task's workspace box, passed
     through to the dataset unchanged; at the first frame the ball (radius 3.5 cm) lies on the table in view,
-    so the nearest scene points sit on its surface, and the goal sphere is in the cloud."""
+    so the nearest scene points sit on its surface, and the goal sphere is in the cloud. The camera placed
+    at the front right keeps the ball in view while the hand reaches for it (the model's cameras saw it on
+    about a quarter of those frames)."""
     from pipelines.artifacts import SCENE_CLOUD, open_artifact
     from pipelines.sim.tasks import task_spec
 
@@ -158,10 +226,14 @@ def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: 
     lo, hi = task_spec("relocate").workspace
     assert ((cloud >= np.array(lo) - 1e-5) & (cloud <= np.array(hi) + 1e-5)).all()
     np.testing.assert_array_equal(dataset.read(SCENE_CLOUD), cloud)
-    assert dataset.array(SCENE_CLOUD).attrs["camera"] == "fixed"
-    ball = episodes.read("data/object_pose")[0, 0, :3, 3]
-    nearest = np.sort(np.linalg.norm(cloud[0] - ball, axis=1))[:5]
+    attrs = dataset.array(SCENE_CLOUD).attrs
+    assert (attrs["camera"], attrs["position"], attrs["look_at"]) == ("front-right", [0.6, -0.5, 0.6], [0, 0, 0.1])
+    poses = episodes.read("data/object_pose")
+    nearest = np.sort(np.linalg.norm(cloud[0] - poses[0, 0, :3, 3], axis=1))[:5]
     assert nearest[0] > 0.025 and nearest[-1] < 0.05
+    reaching = np.flatnonzero(poses[:, 0, 2, 3] < 0.04)  # the ball still on the table (its centre 3.5 cm up)
+    on_ball = (np.linalg.norm(cloud[reaching] - poses[reaching, None, 0, :3, 3], axis=2) < 0.05).sum(axis=1)
+    assert len(reaching) > 50 and (on_ball >= 3).mean() > 0.9, (on_ball >= 3).mean()
     # the goal: the target site (a 7 cm sphere, translucent in the scene) is drawn opaque for the depth camera
     assert dataset.array(SCENE_CLOUD).attrs["opaque_sites"] == ["target"]
     starts = np.r_[0, episodes.read("meta/episode_ends")[:-1]]

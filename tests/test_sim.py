@@ -633,7 +633,9 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     assert r.exit_code == 2 and "needs one of 'hand'" in r.stderr
 
 
-@pytest.mark.parametrize("stem", ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread"])
+@pytest.mark.parametrize(
+    "stem", ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread", "relocate_dp3"]
+)
 def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies(stem: str, tmp_path: Path) -> None:
     """A benchmark file's recording is a valid request for its task, its dataset names every tracked body
     and goal marker of that task (and its goal markers as goals), and it compares in the same task."""

@@ -29,7 +29,10 @@ MUJOCO_TO_OPENCV = np.diag([1.0, -1.0, -1.0])  # a MuJoCo camera looks along -z 
 
 @dataclass(frozen=True)
 class SceneCameraSetup:
-    """Which camera, how it samples, and the workspace box (base frame, metres) kept of what it sees."""
+    """Which camera, how it samples, and the workspace box (base frame, metres) kept of what it sees. The camera
+    is one of the model's (``camera`` its name), or, with ``position`` and ``look_at`` (base frame, metres), a
+    camera placed there for the scene cloud (MuJoCo's free camera: upright, the model's free-camera field of
+    view; ``camera`` then names the placement)."""
 
     camera: str
     workspace_lo: tuple[float, float, float]
@@ -38,9 +41,12 @@ class SceneCameraSetup:
     points: int = SCENE_POINTS
     opaque_sites: tuple[str, ...] = ()  # goal marker sites drawn opaque for the depth render (translucent: unseen)
     opaque_bodies: tuple[str, ...] = ()  # bodies whose translucent geoms are drawn opaque for the depth render
+    position: tuple[float, float, float] | None = None  # a placed camera's optical centre
+    look_at: tuple[float, float, float] | None = None  # the point on its optical axis it looks at
 
     def to_json(self) -> dict[str, Any]:
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        out = {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(self).items()}
+        return {k: v for k, v in out.items() if v is not None}  # a model camera's setup reads as before placement
 
     @classmethod
     def from_json(cls, data: dict[str, Any]) -> SceneCameraSetup:
@@ -52,7 +58,13 @@ class SceneCameraSetup:
             int(data["points"]),
             tuple(str(x) for x in data.get("opaque_sites", ())),
             tuple(str(x) for x in data.get("opaque_bodies", ())),
+            _point(data.get("position")),
+            _point(data.get("look_at")),
         )
+
+
+def _point(value: Any) -> tuple[float, float, float] | None:
+    return None if value is None else (float(value[0]), float(value[1]), float(value[2]))
 
 
 def scene_setup(spec: TaskSpec) -> SceneCameraSetup:
@@ -62,7 +74,34 @@ def scene_setup(spec: TaskSpec) -> SceneCameraSetup:
     cloud shows them as a depth camera sees a solid object and the interaction cloud shows the goal."""
     sites = spec.goals if spec.goal_kind == "site" else ()
     bodies = spec.objects + (spec.goals if spec.goal_kind == "body" else ())
-    return SceneCameraSetup(spec.scene_camera, *spec.workspace, opaque_sites=sites, opaque_bodies=bodies)
+    view = spec.scene_view
+    return SceneCameraSetup(
+        spec.scene_camera,
+        *spec.workspace,
+        opaque_sites=sites,
+        opaque_bodies=bodies,
+        position=view[0] if view else None,
+        look_at=view[1] if view else None,
+    )
+
+
+def placement_angles(position: np.ndarray, look_at: np.ndarray) -> tuple[float, float, float]:
+    """(azimuth, elevation, distance) of a camera at ``position`` looking at ``look_at`` (base frame, metres):
+    degrees of its viewing direction about and above the horizontal, as MuJoCo's free camera takes them; metres."""
+    forward = np.asarray(look_at, float) - np.asarray(position, float)
+    distance = float(np.linalg.norm(forward))
+    forward /= distance
+    azimuth = math.degrees(math.atan2(forward[1], forward[0]))
+    return azimuth, math.degrees(math.asin(float(np.clip(forward[2], -1.0, 1.0)))), distance
+
+
+def free_camera_rotation(azimuth_deg: float, elevation_deg: float) -> np.ndarray:
+    """The rotation (3, 3), columns the camera's axes in the world, of MuJoCo's free camera at these angles: it
+    looks along its -z (the viewing direction), its y is up (the world's vertical tilted with it), x to the right."""
+    a, e = math.radians(azimuth_deg), math.radians(elevation_deg)
+    forward = np.array([math.cos(e) * math.cos(a), math.cos(e) * math.sin(a), math.sin(e)])
+    up = np.array([-math.sin(e) * math.cos(a), -math.sin(e) * math.sin(a), math.cos(e)])
+    return np.stack([np.cross(forward, up), up, -forward], axis=1)
 
 
 def fovy_intrinsics(fovy_deg: float, pixels: int) -> Intrinsics:
@@ -104,8 +143,11 @@ class SceneCamera:
         from gymnasium.envs.mujoco.mujoco_rendering import OffScreenViewer
 
         self.setup, self.model, self.data = setup, model, data
-        self.camera = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, setup.camera)
-        if self.camera < 0:
+        placed = setup.position is not None
+        if placed != (setup.look_at is not None):
+            raise PdxError(f"scene camera '{setup.camera}': a placed camera needs both a position and a look-at point")
+        self.camera = -1 if placed else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, setup.camera)
+        if self.camera < 0 and not placed:
             names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
             raise PdxError(f"scene camera '{setup.camera}': no such camera (cameras: {', '.join(names) or 'none'})")
         try:  # gymnasium's off-screen viewer makes its own GL context (MUJOCO_GL, default egl)
@@ -122,7 +164,15 @@ class SceneCamera:
         self.geoms = np.flatnonzero(np.isin(model.geom_bodyid, bodies) & (alpha > 0) & (alpha < 1))
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION):
             self.viewer.scn.flags[flag] = 0  # lighting effects do not change depth; shadows cost 10x the render
-        self.K = fovy_intrinsics(float(model.cam_fovy[self.camera]), setup.pixels)
+        if placed:  # MuJoCo's free camera, set to the placement; its view is read back for the back-projection
+            cam = self.viewer.cam
+            cam.azimuth, cam.elevation, cam.distance = placement_angles(setup.position, setup.look_at)
+            cam.lookat[:] = setup.look_at
+            self.pos, self.rot = np.array(setup.position, float), free_camera_rotation(cam.azimuth, cam.elevation)
+            fovy = float(model.vis.global_.fovy)
+        else:
+            fovy = float(model.cam_fovy[self.camera])
+        self.K = fovy_intrinsics(fovy, setup.pixels)
         extent = float(model.stat.extent)
         self.near_m, self.far_m = extent * float(model.vis.map.znear), extent * float(model.vis.map.zfar)
         self.lo, self.hi = np.array(setup.workspace_lo), np.array(setup.workspace_hi)
@@ -142,13 +192,11 @@ class SceneCamera:
     def cloud(self) -> np.ndarray:
         """This frame's scene cloud (points, 3) float32, base frame, metres; a PdxError when the camera sees
         nothing inside the workspace box."""
-        world = depth_to_world(
-            self.depth(),
-            self.K,
-            self.data.cam_xpos[self.camera],
-            self.data.cam_xmat[self.camera].reshape(3, 3),
-            0.99 * self.far_m,
-        )
+        if self.camera < 0:
+            pos, rot = self.pos, self.rot
+        else:
+            pos, rot = self.data.cam_xpos[self.camera], self.data.cam_xmat[self.camera].reshape(3, 3)
+        world = depth_to_world(self.depth(), self.K, pos, rot, 0.99 * self.far_m)
         out = crop_and_sample(world, self.lo, self.hi, self.setup.points)
         if out is None:
             s = self.setup

@@ -30,6 +30,8 @@ class TaskSpec:
     goals: tuple[str, ...] = ()  # MuJoCo sites (or bodies, see goal_kind) tracked as goal markers, after the objects
     goal_kind: str = "site"  # "site": a marker sphere of the site's radius; "body": the body's collision geoms
     scene_camera: str = "fixed"  # the depth camera of the scene cloud (sim/scene_camera.py), 1 m from the table centre
+    # or a camera placed for it: (position, look-at point), base frame, metres; scene_camera then names it
+    scene_view: tuple[tuple[float, float, float], tuple[float, float, float]] | None = None
     # the box (base frame, m) kept of what it sees: above the table top (z = 0), the hand and wrist in, most of the
     # forearm (which reaches in from -y) out
     workspace: tuple[tuple[float, float, float], tuple[float, float, float]] = ((-0.5, -0.4, 0.01), (0.5, 0.5, 0.6))
@@ -56,6 +58,11 @@ TASKS: dict[str, TaskSpec] = {
         ("Object",),
         {"ARTx": _SLIDE, "ARTy": _SLIDE, "ARTz": _SLIDE, "ARRx": _HINGE, "ARRy": _HINGE, "ARRz": _ROLL},
         goals=("target",),
+        # the model's cameras look over the forearm, and the hand hides the ball from them as it reaches for it
+        # (fewer than 3 of 512 points on it on 76-100 % of the frames before the grasp); from the front right
+        # the ball stays in view (docs/sim.md, "Scene cloud")
+        scene_camera="front-right",
+        scene_view=((0.6, -0.5, 0.6), (0.0, 0.0, 0.1)),
     ),
     "door": TaskSpec(
         "door",
