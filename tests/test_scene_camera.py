@@ -118,6 +118,8 @@ def test_a_placed_camera_sees_what_a_model_camera_at_its_pose_sees() -> None:
             assert gap.max() < 1e-4, (pos, gap.max())
         with pytest.raises(PdxError, match="scene camera 'half': a placed camera needs both a position and a look-at"):
             robot.scene_camera(replace(setup, camera="half", position=(0.6, -0.5, 0.6)))
+        with pytest.raises(PdxError, match="scene camera 'blind': its position is its look-at point"):
+            robot.scene_camera(replace(setup, camera="blind", position=(0.1, 0.1, 0.1), look_at=(0.1, 0.1, 0.1)))
     finally:
         robot.close()
 

@@ -146,6 +146,8 @@ class SceneCamera:
         placed = setup.position is not None
         if placed != (setup.look_at is not None):
             raise PdxError(f"scene camera '{setup.camera}': a placed camera needs both a position and a look-at point")
+        if placed and np.allclose(setup.position, setup.look_at):
+            raise PdxError(f"scene camera '{setup.camera}': its position is its look-at point, it looks nowhere")
         self.camera = -1 if placed else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, setup.camera)
         if self.camera < 0 and not placed:
             names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
