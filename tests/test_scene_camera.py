@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -24,6 +26,22 @@ from pipelines.sim.scene_camera import (
     linear_depth,
     placement_angles,
 )
+
+
+@contextmanager
+def _reset_robot(task: str, seed: int) -> Iterator:
+    """A simulated robot of ``task`` reset to ``seed`` (the test skips without the simulator), closed after."""
+    pytest.importorskip("mujoco")
+    pytest.importorskip("gymnasium_robotics")
+    from pipelines.sim.robot import SimRobot
+    from pipelines.sim.tasks import task_spec
+
+    robot = SimRobot(task_spec(task))
+    try:
+        robot.reset(seed)
+        yield robot
+    finally:
+        robot.close()
 
 
 def test_a_flat_depth_image_back_projects_to_the_plane_it_shows() -> None:
@@ -91,14 +109,9 @@ def test_a_placed_camera_sees_what_a_model_camera_at_its_pose_sees() -> None:
     camera: the free camera's view and the back-projection agree, in three poses; a placement without its
     look-at point is one line."""
     mujoco = pytest.importorskip("mujoco")
-    pytest.importorskip("gymnasium_robotics")
-    from pipelines.sim.robot import SimRobot
     from pipelines.sim.scene_camera import scene_setup
-    from pipelines.sim.tasks import task_spec
 
-    robot = SimRobot(task_spec("relocate"))
-    try:
-        robot.reset(3)
+    with _reset_robot("relocate", 3) as robot:
         model, data = robot.model, robot.data
         spare = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "vil_camera")
         setup = replace(scene_setup(robot.spec), camera="vil_camera", position=None, look_at=None)
@@ -120,8 +133,6 @@ def test_a_placed_camera_sees_what_a_model_camera_at_its_pose_sees() -> None:
             robot.scene_camera(replace(setup, camera="half", position=(0.6, -0.5, 0.6)))
         with pytest.raises(PdxError, match="scene camera 'blind': its position is its look-at point"):
             robot.scene_camera(replace(setup, camera="blind", position=(0.1, 0.1, 0.1), look_at=(0.1, 0.1, 0.1)))
-    finally:
-        robot.close()
 
 
 def _dp3_policy(preset: str, state_dim: int = 30, action_dim: int = 30) -> Stage2Policy:
@@ -246,22 +257,12 @@ def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: 
 
 
 def test_a_camera_that_sees_nothing_of_the_workspace_is_one_line() -> None:
-    pytest.importorskip("mujoco")
-    pytest.importorskip("gymnasium_robotics")
-    from pipelines.sim.robot import SimRobot
-    from pipelines.sim.scene_camera import SceneCameraSetup
-    from pipelines.sim.tasks import task_spec
-
-    robot = SimRobot(task_spec("relocate"))
-    try:
-        robot.reset(0)
+    with _reset_robot("relocate", 0) as robot:
         camera = robot.scene_camera(SceneCameraSetup("fixed", (2.0, 2.0, 2.0), (3.0, 3.0, 3.0)))
         with pytest.raises(PdxError, match="scene camera 'fixed' sees no point inside the workspace box"):
             camera.cloud()
         with pytest.raises(PdxError, match="no such camera .cameras: fixed, vil_camera"):
             robot.scene_camera(SceneCameraSetup("top", (0.0, 0.0, 0.0), (1.0, 1.0, 1.0)))
-    finally:
-        robot.close()
 
 
 def _points_on_capsule(points: np.ndarray, data, model, geom: int) -> int:
@@ -276,14 +277,9 @@ def test_pens_translucent_pen_and_target_are_drawn_opaque_for_the_depth_render_o
     """Pen's pen (alpha 0.6) and target pen (0.3): opaque for the depth camera, a solid object shows three
     times the points on its shaft; the model's colours are left as they were."""
     mujoco = pytest.importorskip("mujoco")
-    pytest.importorskip("gymnasium_robotics")
-    from pipelines.sim.robot import SimRobot
     from pipelines.sim.scene_camera import scene_setup
-    from pipelines.sim.tasks import task_spec
 
-    robot = SimRobot(task_spec("pen"))
-    try:
-        robot.reset(0)
+    with _reset_robot("pen", 0) as robot:
         model, data = robot.model, robot.data
         shafts = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, name) for name in ("pen", "target")]
         before = model.geom_rgba[shafts, 3].copy()
@@ -299,8 +295,6 @@ def test_pens_translucent_pen_and_target_are_drawn_opaque_for_the_depth_render_o
         assert seen[0] > 2 * unseen[0] and seen[1] > unseen[1], (seen, unseen)
         with pytest.raises(PdxError, match="no body 'ghost' to draw opaque"):
             robot.scene_camera(replace(setup, opaque_bodies=("ghost",)))
-    finally:
-        robot.close()
 
 
 def test_the_loop_shows_a_dp3_policy_its_scene_cloud_and_holds_it_through_an_occlusion(
