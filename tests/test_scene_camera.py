@@ -256,6 +256,34 @@ def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: 
         assert on_sphere.sum() >= 20, s
 
 
+def test_hammers_placed_camera_keeps_the_hammer_in_view_while_the_hand_grips_it() -> None:
+    """Over the expert's grip and lift (every 4th of frames 40-120 of seed 0) the front-left camera shows at
+    least 3 points within 5 cm of the hammer's centre on over 90 % of the frames; the model's `fixed` camera,
+    whose view the closing hand blocks, on under half of them."""
+    mujoco = pytest.importorskip("mujoco")
+    from pipelines.sim.experts import EXPERTS
+    from pipelines.sim.scene_camera import scene_setup
+
+    with _reset_robot("hammer", 0) as robot:
+        setup = scene_setup(robot.spec)
+        assert setup.camera == "front-left" and setup.position is not None
+        cameras = [
+            robot.scene_camera(setup),
+            robot.scene_camera(replace(setup, camera="fixed", position=None, look_at=None)),
+        ]
+        hammer = mujoco.mj_name2id(robot.model, mujoco.mjtObj.mjOBJ_BODY, "Object")
+        expert = EXPERTS["hammer"]()
+        expert.reset(robot)
+        seen = []
+        for t in range(120):
+            if t >= 40 and t % 4 == 0:
+                centre = robot.data.xpos[hammer]
+                seen.append([(np.linalg.norm(c.cloud() - centre, axis=1) < 0.05).sum() >= 3 for c in cameras])
+            robot.step(expert.act(robot))
+        placed, fixed = np.mean(seen, axis=0)
+        assert placed > 0.9 and fixed < 0.5, (placed, fixed)
+
+
 def test_a_camera_that_sees_nothing_of_the_workspace_is_one_line() -> None:
     with _reset_robot("relocate", 0) as robot:
         camera = robot.scene_camera(SceneCameraSetup("fixed", (2.0, 2.0, 2.0), (3.0, 3.0, 3.0)))

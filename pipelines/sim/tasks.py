@@ -76,6 +76,11 @@ TASKS: dict[str, TaskSpec] = {
         "AdroitHandHammer-v1",
         ("Object", "nail_board", "nail"),
         {"ARRx": _HINGE, "ARRy": _HINGE},
+        # the model's camera loses the hammer under the closing hand (fewer than 3 points within 5 cm of its
+        # centre on 70-78 % of the frames of the grasp); from the front left it keeps 13-31 points on it and
+        # 65-78 on the nail board (docs/sim.md, "Scene cloud")
+        scene_camera="front-left",
+        scene_view=((-0.6, -0.5, 0.6), (0.0, 0.0, 0.15)),
     ),
     "pen": TaskSpec(
         "pen",
