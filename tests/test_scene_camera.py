@@ -147,11 +147,12 @@ def _dp3_policy(preset: str, state_dim: int = 30, action_dim: int = 30) -> Stage
 
 def test_dp3_at_the_default_preset_has_dp3s_layer_sizes() -> None:
     """DP3 as published (dp3.yaml, pointnet_extractor.py): per-point MLP 3 -> 64 -> 128 -> 256, LayerNorm and
-    ReLU after each, max-pool, linear to 64 with LayerNorm; a 64-wide state MLP; 2 observation steps; a FiLM U-Net
-    of (512, 1024, 2048) channels; x0 prediction; 10 DDIM steps; no stage 1, no proximity, no gate."""
+    ReLU after each, max-pool, linear to 64 with LayerNorm; a 64-wide state MLP; 2 observation steps, a horizon of
+    4 of which 3 actions run; a FiLM U-Net of (512, 1024, 2048) channels; x0 prediction; 10 DDIM steps; no stage
+    1, no proximity, no gate."""
     policy = _dp3_policy("default")
     p = policy.cfg.policy
-    assert (p.variant, p.obs_horizon, p.horizon, p.action_horizon) == ("dp3", 2, 16, 8)
+    assert (p.variant, p.obs_horizon, p.horizon, p.action_horizon) == ("dp3", 2, 4, 3)
     assert (p.prediction, p.inference_steps, p.train_steps) == ("sample", 10, 100)
     points = policy.encoder.points
     linears = [m for m in [points.xyz, *points.point_mlp] if isinstance(m, torch.nn.Linear)]
@@ -217,7 +218,7 @@ def test_a_trained_dp3_policy_loads_back_and_plans_from_scene_clouds(scene_chain
     runner = PolicyRunner(policy)
     history = {"scene_cloud": data.read(SCENE_CLOUD, slice(0, 2)), "state": data.read("data/state", slice(0, 2))}
     actions = runner.predict_action_chunk(history)
-    assert actions.shape == (8, data.read("data/action").shape[1]) and np.isfinite(actions).all()
+    assert actions.shape == (3, data.read("data/action").shape[1]) and np.isfinite(actions).all()  # DP3 runs 3
     with pytest.raises(PdxError, match="observation history lacks 'scene_cloud'"):
         runner.predict_action_chunk(
             {"point_cloud": data.read("data/point_cloud", slice(0, 2)), "state": history["state"]}

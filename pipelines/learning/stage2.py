@@ -154,11 +154,14 @@ class Stage2Config:
     optim: PolicyOptimConfig = field(default_factory=PolicyOptimConfig)
 
 
-# DP3's recipe (its dp3.yaml and pointnet_extractor.py): 2 observation steps, x0 prediction, the point MLP
-# 3 -> 64 -> 128 -> 256 with a 64-wide output, a 64-wide state MLP; at the default preset its U-Net's
-# (512, 1024, 2048) channels. Training steps, batch and learning rate stay the preset's, as for every row.
+# DP3's recipe (its dp3.yaml and pointnet_extractor.py): 2 observation steps, a 4-step horizon of which 3
+# actions are executed before it plans again, x0 prediction, the point MLP 3 -> 64 -> 128 -> 256 with a
+# 64-wide output, a 64-wide state MLP; at the default preset its U-Net's (512, 1024, 2048) channels.
+# Training steps, batch and learning rate stay the preset's, as for every row.
 DP3_RECIPE = {
     "policy.obs_horizon": 2,
+    "policy.horizon": 4,
+    "policy.action_horizon": 3,
     "policy.prediction": "sample",
     "encoder.point_feature": 64,
     "encoder.point_hidden": 256,
