@@ -28,7 +28,7 @@ from pipelines.errors import PdxError  # noqa: E402
 from pipelines.evaluation.closed_loop import SimEvalConfig, _check_robot, evaluate_sim, scene_from_dataset  # noqa: E402
 from pipelines.ingest.step import load_episodes  # noqa: E402
 from pipelines.sim.experts import EXPERTS, DoorExpert, HammerExpert  # noqa: E402
-from pipelines.sim.record import RecordRequest, expert_rollout, run_record  # noqa: E402
+from pipelines.sim.record import RecordRequest, expert_rollout, run_record, solves_under_half  # noqa: E402
 from pipelines.sim.robot import SimRobot  # noqa: E402
 from pipelines.sim.servo import servo_ctrl  # noqa: E402
 from pipelines.sim.tasks import task_spec  # noqa: E402
@@ -76,6 +76,28 @@ def sim_chain(tmp_path_factory) -> dict[str, Path]:
         r = runner.invoke(app, args)
         assert r.exit_code == 0, r.output
     return {**chain, "policy": out / "policy.zarr", "out": out}
+
+
+def test_an_expert_is_refused_once_its_tries_show_it_solves_under_half() -> None:
+    """The one-sided binomial test at 5 %: an expert that solved half would solve 0 of 5 with probability 1/32."""
+    assert not solves_under_half(0, 4) and solves_under_half(0, 5)  # 1/16, then 1/32
+    assert not solves_under_half(2, 5)  # 1/2: an expert at 55 % does this four times in ten
+    assert not solves_under_half(15, 40) and solves_under_half(14, 40)  # 0.077 against 0.040
+    assert not solves_under_half(25, 50)
+
+
+def test_a_recording_whose_expert_keeps_failing_is_refused_and_writes_nothing(monkeypatch, tmp_path: Path) -> None:
+    import pipelines.sim.record as record
+
+    def failing(robot, req, remaining, say):
+        for seed in range(req.seed, req.seed + 100):
+            yield seed, SimpleNamespace(success=lambda rule, spec: False)
+
+    monkeypatch.setattr(record, "_rollouts", failing)
+    out = tmp_path / "rel.zarr"
+    with pytest.raises(PdxError, match="the expert solved only 0 of 5 episodes, under half of its tries"):
+        run_record(RecordRequest(task="relocate", episodes=3), out)
+    assert not out.exists()
 
 
 def test_servo_ctrl_inverts_the_actuator_law() -> None:

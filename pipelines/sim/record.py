@@ -6,7 +6,7 @@ records, per control step (100 Hz), the joint positions before the step, the joi
 as a tracker measures them, synchronised as ingest does (``sim.tracker``; ``--exact-poses``: the true ones). Only
 episodes the expert solves are kept (a failed demonstration is not a demonstration); seeds are
 tried in order from ``seed`` until ``episodes`` succeed, and a task whose expert succeeds on fewer
-than half of its tries is refused.
+than half of its tries is refused as soon as its tries show it (:func:`solves_under_half`).
 
 ``noise`` > 0 records DART-style recoveries: the arm joint targets (Pen, which has no arm: every target)
 that are *executed* carry smooth Gaussian noise (standard deviation ``noise`` rad or m, correlation
@@ -16,6 +16,7 @@ it saw, so the data show how the expert brings a perturbed arm back (docs/sim.md
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,6 +39,16 @@ from pipelines.workers import Call, run_calls
 Progress = Callable[[str], None]
 POSES_FRAME = "base (simulator world)"
 NOISE_CORRELATION = 0.9  # AR(1) coefficient of the executed-action noise per control step (~0.1 s)
+
+
+REFUSAL_LEVEL = 0.05  # the one-sided binomial test's level at which an expert is taken to solve under half
+
+
+def solves_under_half(solved: int, tries: int, level: float = REFUSAL_LEVEL) -> bool:
+    """Whether ``solved`` of ``tries`` show that the expert solves under half of its tries: an expert that
+    solved half would solve this few or fewer with probability under ``level`` (one-sided binomial test). 0 of
+    5 is refused, 2 of 5 is not (an expert at 55 % solves 2 or fewer of 5 four times in ten), 14 of 40 is."""
+    return sum(math.comb(tries, k) for k in range(solved + 1)) / 2**tries < level
 
 
 @dataclass(frozen=True)
@@ -243,10 +254,10 @@ def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Pro
             else:
                 say(f"seed {seed}: the expert failed; not recorded")
             tries = seed + 1 - req.seed
-            if tries >= 4 and len(kept) < tries / 2:
+            if solves_under_half(len(kept), tries):
                 raise PdxError(
-                    f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes; "
-                    "not recording (see docs/sim.md)"
+                    f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes, under half of its "
+                    "tries; not recording (see docs/sim.md)"
                 )
             if len(kept) == req.episodes:
                 break
