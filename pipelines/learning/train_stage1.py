@@ -30,6 +30,7 @@ from pipelines.errors import PdxError
 from pipelines.learning.config import flatten
 from pipelines.learning.data import WindowDataset, check_cloud
 from pipelines.learning.model_io import dataset_names, load_weights
+from pipelines.learning.optim import AdamW, cosine
 from pipelines.learning.shared_pretraining import SharedVaePhase, vae_phase_key
 from pipelines.learning.stage1 import Stage1Config, Stage1Model, joint_step_loss, vae_step_loss
 from pipelines.learning.tracking import Tracker, Tracking
@@ -37,7 +38,6 @@ from pipelines.learning.training import (
     Progress,
     StepProgress,
     TrainOutcome,
-    adamw,
     check_finite,
     epoch_line,
     finish_run,
@@ -91,14 +91,13 @@ def train_stage1(
     regions = art.array("data/prox").shape[1]
     model = Stage1Model(cfg, point_part, state_dim, action_dim, regions, normalizer).to(device)
     step_model, sampler = wrap_distributed(model, train, dist_info, cfg.optim.seed)
-    vae_opt = adamw(model.vae.parameters(), cfg.optim.lr, cfg.optim.weight_decay)
-    joint_params = [p for n, p in model.named_parameters() if not n.startswith(("vae.", "target_encoder."))]
-    joint_opt = adamw(joint_params, cfg.optim.lr, cfg.optim.weight_decay)
     steps_per_epoch = math.ceil(len(train) / cfg.optim.batch_size)
     vae_epochs = min(cfg.vae.epochs, cfg.optim.epochs)
     joint_epochs = max(1, cfg.optim.epochs - vae_epochs)
-    vae_sched = torch.optim.lr_scheduler.CosineAnnealingLR(vae_opt, max(1, vae_epochs * steps_per_epoch))
-    joint_sched = torch.optim.lr_scheduler.CosineAnnealingLR(joint_opt, max(1, joint_epochs * steps_per_epoch))
+    lr, wd = cfg.optim.lr, cfg.optim.weight_decay
+    vae_opt = AdamW(model.vae.parameters(), lr, wd, schedule=cosine(vae_epochs * steps_per_epoch))
+    joint_params = [p for n, p in model.named_parameters() if not n.startswith(("vae.", "target_encoder."))]
+    joint_opt = AdamW(joint_params, lr, wd, schedule=cosine(joint_epochs * steps_per_epoch))
     ckpt = out.parent / f"{out.name}.ckpt"
     epoch, step, metrics = 0, 0, []
     if resume:
@@ -106,8 +105,6 @@ def train_stage1(
         load_weights(model, state["model"], f"--resume: {ckpt}")
         vae_opt.load_state_dict(state["vae_opt"])
         joint_opt.load_state_dict(state["joint_opt"])
-        vae_sched.load_state_dict(state["vae_sched"])
-        joint_sched.load_state_dict(state["joint_sched"])
         generator.set_state(state["generator"])
         epoch, step, metrics = state["epoch"], state["step"], state["metrics"]
         say(f"resumed from {ckpt} at epoch {epoch}")
@@ -118,8 +115,6 @@ def train_stage1(
                 "model": model.state_dict(),
                 "vae_opt": vae_opt.state_dict(),
                 "joint_opt": joint_opt.state_dict(),
-                "vae_sched": vae_sched.state_dict(),
-                "joint_sched": joint_sched.state_dict(),
                 "generator": generator.get_state(),
                 "epoch": epoch,
                 "step": step,
@@ -142,7 +137,6 @@ def train_stage1(
             if kept is not None:
                 model.load_state_dict(kept["model"])
                 vae_opt.load_state_dict(kept["vae_opt"])
-                vae_sched.load_state_dict(kept["vae_sched"])
                 generator.set_state(kept["generator"])
                 torch.set_rng_state(kept["torch_rng"])
                 epoch, step, metrics = kept["epoch"], kept["step"], list(kept["metrics"])
@@ -160,12 +154,11 @@ def train_stage1(
             for batch in loader(train, cfg.optim.batch_size, True, generator, sampler):
                 batch = to_device(batch, device)
                 loss, parts = step_model(batch, in_vae, generator)
-                opt, sched = (vae_opt, vae_sched) if in_vae else (joint_opt, joint_sched)
+                opt = vae_opt if in_vae else joint_opt
                 check_finite(loss, step, epoch, ckpt)
-                opt.zero_grad(set_to_none=True)
+                opt.zero_grad()
                 loss.backward()
                 opt.step()
-                sched.step()
                 if not in_vae:
                     model.update_target()
                 step += 1
@@ -191,7 +184,6 @@ def train_stage1(
                     {
                         "model": model.state_dict(),
                         "vae_opt": vae_opt.state_dict(),
-                        "vae_sched": vae_sched.state_dict(),
                         "generator": generator.get_state(),
                         "torch_rng": torch.get_rng_state(),
                         "epoch": epoch,

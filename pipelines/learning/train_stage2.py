@@ -45,6 +45,7 @@ from pipelines.learning.data import (
 from pipelines.learning.ema import EMA
 from pipelines.learning.latents import frame_latents, rollout_proximity
 from pipelines.learning.model_io import check_stage1_fits, dataset_names, load_stage1, load_weights
+from pipelines.learning.optim import AdamW, warmup_cosine
 from pipelines.learning.sampler import make_windows
 from pipelines.learning.stage2 import Stage2Config, Stage2Policy, variant
 from pipelines.learning.tracking import Tracker, Tracking
@@ -54,7 +55,6 @@ from pipelines.learning.training import (
     StepProgress,
     TopK,
     TrainOutcome,
-    adamw,
     check_finite,
     epoch_line,
     finish_run,
@@ -64,7 +64,6 @@ from pipelines.learning.training import (
     loader,
     pick_device,
     to_device,
-    warmup_cosine,
     wrap_distributed,
     write_tensors,
     write_weights_and_metrics,
@@ -229,17 +228,16 @@ def train_stage2(
     step_model, sampler = wrap_distributed(_Step(policy), train, dist_info, cfg.optim.seed)
     ema = EMA(policy, cfg.optim.ema_power)
     params = [q for q in policy.parameters() if q.requires_grad]
-    opt = adamw(params, cfg.optim.lr, cfg.optim.weight_decay, betas=(0.95, 0.999))
     steps_per_epoch = math.ceil(len(sampler if sampler is not None else train) / cfg.optim.batch_size)
     total = cfg.optim.epochs * steps_per_epoch
-    sched = torch.optim.lr_scheduler.LambdaLR(opt, lambda s: warmup_cosine(s, cfg.optim.lr_warmup_steps, total))
+    schedule = warmup_cosine(cfg.optim.lr_warmup_steps, total)
+    opt = AdamW(params, cfg.optim.lr, cfg.optim.weight_decay, betas=(0.95, 0.999), schedule=schedule)
     top = TopK(out.parent / f"{out.name}.topk", cfg.optim.top_k)
     epoch, step, metrics = 0, 0, []
     if state is not None:
         load_weights(policy, state["model"], f"--resume: {ckpt}")
         ema.load_state_dict(state["ema"])
         opt.load_state_dict(state["opt"])
-        sched.load_state_dict(state["sched"])
         generator.set_state(state["generator"])
         torch.set_rng_state(state["torch_rng"])  # attention dropout draws from the global generator
         epoch, step, metrics = state["epoch"], state["step"], state["metrics"]
@@ -251,7 +249,6 @@ def train_stage2(
             "model": policy.state_dict(),
             "ema": ema.state_dict(),
             "opt": opt.state_dict(),
-            "sched": sched.state_dict(),
             "generator": generator.get_state(),
             "torch_rng": torch.get_rng_state(),
             "epoch": epoch,
@@ -281,10 +278,9 @@ def train_stage2(
                 policy.set_schedule(step)
                 loss, parts = step_model(batch, latents, generator)
                 check_finite(loss, step, epoch, ckpt)
-                opt.zero_grad(set_to_none=True)
+                opt.zero_grad()
                 loss.backward()
                 opt.step()
-                sched.step()
                 ema.update(policy)
                 step += 1
                 seen += len(batch["action"])
@@ -303,7 +299,7 @@ def train_stage2(
                 "sched_alpha": alpha,
                 "sched_tau": tau,
                 "sched_warmup": float(warm),
-                "sched_lr": sched.get_last_lr()[0],
+                "sched_lr": opt.lr,
             }
             row.update({f"train_{k}": v for k, v in means.means().items()})
             if dist_info.main:

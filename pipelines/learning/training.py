@@ -120,12 +120,6 @@ def _whole_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return batch
 
 
-def adamw(params, lr: float, weight_decay: float, betas: tuple[float, float] = (0.9, 0.999)) -> torch.optim.AdamW:
-    """AdamW with its fused kernel (CPU and CUDA): one pass over all parameters a step, where the default
-    loops over them one by one (a tiny stage-2 step: 58-63 -> 41-46 ms on one CPU thread; docs/training.md)."""
-    return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay, betas=betas, fused=True)
-
-
 def loader(
     data: torch.utils.data.Dataset,
     batch: int,
@@ -249,14 +243,6 @@ def write_weights_and_metrics(
 def write_tensors(w, group: str, state_dict: dict[str, Any]) -> None:
     """One Zarr array per tensor of a state dict, under ``group`` (entries that are not tensors skipped)."""
     w.arrays(group, {n: t.detach().cpu().numpy() for n, t in state_dict.items() if isinstance(t, torch.Tensor)})
-
-
-def warmup_cosine(step: int, warmup: int, total: int) -> float:
-    """Learning-rate factor: linear 0 -> 1 over ``warmup`` steps, then cosine 1 -> 0 at ``total``."""
-    if step < warmup:
-        return (step + 1) / max(1, warmup)
-    span = max(1, total - warmup)
-    return 0.5 * (1 + math.cos(math.pi * min(1.0, (step - warmup) / span)))
 
 
 class RunningMeans:
