@@ -1,8 +1,9 @@
 """Calls run at once in spawned worker processes, each once the calls it reads have ended, their progress
 lines relayed to the caller.
 
-Used by ``pdx run`` (``jobs``: the trainings at once, a stage-2 one after its stage 1) and by ``pdx eval
-compare --workers`` (the policies' closed-loop evaluations at once). Each call is the same as in the calling
+Used by ``pdx run`` (``jobs``: the trainings at once, a stage-2 one after its stage 1), by ``pdx eval
+compare --workers`` (the policies' closed-loop evaluations at once) and by ``pdx sim record --workers`` (expert
+episodes streamed in seed order, :func:`stream_calls`). Each call is the same as in the calling
 process: it takes a ``progress`` keyword, whose lines come back through a queue prefixed by the call's name,
 and returns a picklable result; a call's :class:`~pipelines.errors.PdxError` reaches the caller as itself.
 """
@@ -14,9 +15,11 @@ import os
 import signal
 import sys
 import threading
-from collections.abc import Callable
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from collections import deque
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -72,6 +75,35 @@ def _run(call: Call) -> Any:
         release_all()
 
 
+@contextmanager
+def _pool(workers: int, say: Progress, threads: int | None) -> Iterator[ProcessPoolExecutor]:
+    """A pool of ``workers`` spawned processes whose progress lines reach ``say``; shut down on leaving (the
+    calls not started are cancelled, the running ones waited for)."""
+    # spawn, not fork: torch and MuJoCo hold thread pools and GL state that a forked child would inherit
+    ctx = multiprocessing.get_context("spawn")
+    messages = ctx.Queue()
+
+    def relay() -> None:
+        while (line := messages.get()) is not None:
+            say(line)
+
+    relay_thread = threading.Thread(target=relay, name="worker-progress", daemon=True)
+    relay_thread.start()
+    try:
+        pool = ProcessPoolExecutor(workers, mp_context=ctx, initializer=_init, initargs=(messages, threads))
+        try:
+            yield pool
+        finally:
+            pool.shutdown(cancel_futures=True)
+    finally:
+        messages.put(None)
+        relay_thread.join()
+
+
+def _died(names: list[str]) -> PdxError:
+    return PdxError(f"a worker process died (killed, or out of memory?) while these ran: {', '.join(names)}")
+
+
 def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | None = None) -> list[Any]:
     """The results of ``calls`` in their order, ``workers`` at once, each call once those it comes ``after``
     have ended (in this process, in order, when there is one worker or one call: the order must then put a
@@ -85,48 +117,57 @@ def run_calls(calls: list[Call], workers: int, say: Progress, threads: int | Non
         raise ValueError(f"calls need distinct names and known dependencies: {names}")
     if workers == 1 or len(calls) <= 1:
         return [c.fn(*c.args, progress=say, **c.kwargs) for c in calls]
-    # spawn, not fork: torch and MuJoCo hold thread pools and GL state that a forked child would inherit
-    ctx = multiprocessing.get_context("spawn")
-    messages = ctx.Queue()
-
-    def relay() -> None:
-        while (line := messages.get()) is not None:
-            say(line)
-
-    relay_thread = threading.Thread(target=relay, name="worker-progress", daemon=True)
-    relay_thread.start()
     results: dict[str, Any] = {}
-    try:
-        pool = ProcessPoolExecutor(
-            min(workers, len(calls)), mp_context=ctx, initializer=_init, initargs=(messages, threads)
-        )
-        try:
-            waiting, running, errors, broken = list(calls), {}, {}, []
-            while (waiting and not (errors or broken)) or running:
-                ready = [] if errors or broken else [c for c in waiting if all(d in results for d in c.after)]
-                for call in ready:
-                    running[pool.submit(_run, call)] = call.name
-                    waiting.remove(call)
-                if not running:
-                    raise ValueError(f"calls wait for each other: {[c.name for c in waiting]}")
-                ended, _ = wait(running, return_when=FIRST_COMPLETED)
-                for future in ended:
-                    name = running.pop(future)
-                    try:
-                        results[name] = future.result()
-                    except BrokenProcessPool:
-                        broken.append(name)
-                    except Exception as exc:  # raised once the running calls end, the first in call order
-                        errors[name] = exc
-            if broken:
-                died = ", ".join(n for n in names if n in broken)
-                raise PdxError(f"a worker process died (killed, or out of memory?) while these ran: {died}")
-            for name in names:
-                if name in errors:
-                    raise errors[name]
-            return [results[name] for name in names]
-        finally:
-            pool.shutdown(cancel_futures=True)
-    finally:
-        messages.put(None)
-        relay_thread.join()
+    with _pool(min(workers, len(calls)), say, threads) as pool:
+        waiting, running, errors, broken = list(calls), {}, {}, []
+        while (waiting and not (errors or broken)) or running:
+            ready = [] if errors or broken else [c for c in waiting if all(d in results for d in c.after)]
+            for call in ready:
+                running[pool.submit(_run, call)] = call.name
+                waiting.remove(call)
+            if not running:
+                raise ValueError(f"calls wait for each other: {[c.name for c in waiting]}")
+            ended, _ = wait(running, return_when=FIRST_COMPLETED)
+            for future in ended:
+                name = running.pop(future)
+                try:
+                    results[name] = future.result()
+                except BrokenProcessPool:
+                    broken.append(name)
+                except Exception as exc:  # raised once the running calls end, the first in call order
+                    errors[name] = exc
+        if broken:
+            raise _died([n for n in names if n in broken])
+        for name in names:
+            if name in errors:
+                raise errors[name]
+        return [results[name] for name in names]
+
+
+def stream_calls(calls: Iterable[Call], workers: int, say: Progress, threads: int | None = None) -> Iterator[Any]:
+    """The results of ``calls`` (independent of each other; possibly endless) one by one in their order, with
+    ``workers`` computing at once: at most ``workers`` calls are in flight, so a caller that stops reading
+    (closes the generator) has had at most ``workers - 1`` results computed that it did not take. A failed
+    call raises its error when its result is due; a worker that dies is a :class:`PdxError` naming the calls
+    that were in flight. One worker: the calls run in this process, one as each result is asked for."""
+    if workers < 1:
+        raise ValueError(f"workers must be 1 or more, got {workers}")
+    pending = iter(calls)
+    if workers == 1:
+        for c in pending:
+            yield c.fn(*c.args, progress=say, **c.kwargs)
+        return
+    with _pool(workers, say, threads) as pool:
+        flight: deque[tuple[str, Future]] = deque()
+        while True:
+            while len(flight) < workers and (call := next(pending, None)) is not None:
+                flight.append((call.name, pool.submit(_run, call)))
+            if not flight:
+                return
+            name, future = flight[0]
+            try:
+                result = future.result()
+            except BrokenProcessPool:
+                raise _died([n for n, _ in flight]) from None
+            flight.popleft()
+            yield result

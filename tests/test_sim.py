@@ -89,7 +89,7 @@ def test_an_expert_is_refused_once_its_tries_show_it_solves_under_half() -> None
 def test_a_recording_whose_expert_keeps_failing_is_refused_and_writes_nothing(monkeypatch, tmp_path: Path) -> None:
     import pipelines.sim.record as record
 
-    def failing(robot, req, remaining, say):
+    def failing(robot, req, say):
         for seed in range(req.seed, req.seed + 100):
             yield seed, SimpleNamespace(success=lambda rule, spec: False)
 

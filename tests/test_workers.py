@@ -2,17 +2,19 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import signal
 import subprocess
 import sys
 import time
+from contextlib import closing
 from pathlib import Path
 
 import pytest
 
 from pipelines.errors import PdxError
-from pipelines.workers import Call, run_calls
+from pipelines.workers import Call, run_calls, stream_calls
 
 
 def _write_after(folder: Path, name: str, needs: str | None, progress) -> str:
@@ -68,10 +70,57 @@ def test_errors_reach_the_caller(tmp_path: Path) -> None:
         run_calls([Call("p", _fail, ("-",), after=("q",)), Call("q", _fail, ("-",), after=("p",))], 2, print)
 
 
+def _mark(folder: Path, name: str, progress) -> str:
+    (folder / name).write_text(str(os.getpid()))
+    time.sleep(0.3)
+    return name
+
+
+def _first(calls, workers: int, n: int) -> list[str]:
+    """The first ``n`` results of ``stream_calls``, the stream then closed."""
+    taken: list[str] = []
+    with closing(stream_calls(calls, workers, print)) as results:
+        for r in results:
+            taken.append(r)
+            if len(taken) == n:
+                break
+    return taken
+
+
+def test_streamed_calls_come_in_order_and_stop_soon_after_the_reader(tmp_path: Path) -> None:
+    endless = (Call(f"c{k}", _mark, (tmp_path, f"c{k}")) for k in itertools.count())
+    assert _first(endless, 2, 3) == ["c0", "c1", "c2"]
+    ran = sorted(p.name for p in tmp_path.iterdir())
+    assert ran[:3] == ["c0", "c1", "c2"] and len(ran) <= 4  # at most workers - 1 past what was read
+    assert {(tmp_path / n).read_text() for n in ran} - {str(os.getpid())}  # in the workers
+    serial = tmp_path / "serial"
+    serial.mkdir()
+    one = (Call(f"s{k}", _mark, (serial, f"s{k}")) for k in itertools.count())
+    assert _first(one, 1, 2) == ["s0", "s1"]  # one worker: here, one call per result read
+    assert sorted(p.name for p in serial.iterdir()) == ["s0", "s1"]
+    assert (serial / "s0").read_text() == str(os.getpid())
+
+
+def test_a_streamed_call_that_fails_or_loses_its_worker_is_raised_when_due(tmp_path: Path) -> None:
+    calls = [
+        Call("a", _mark, (tmp_path, "a")),
+        Call("b", _fail_late, ("bad input",)),
+        Call("c", _mark, (tmp_path, "c")),
+    ]
+    results = stream_calls(calls, 2, print)
+    assert next(results) == "a"
+    with pytest.raises(PdxError, match="bad input"):
+        next(results)
+    with pytest.raises(PdxError, match="worker process died .* while these ran: z, w"):
+        _first([Call("z", _die), Call("w", _mark, (tmp_path, "w"))], 2, 2)
+    with pytest.raises(ValueError, match="1 or more"):
+        next(stream_calls([], 0, print))
+
+
 PARENT = """
 import os, sys, time
 from pathlib import Path
-from pipelines.workers import Call, run_calls
+from pipelines.workers import Call, run_calls, stream_calls
 
 def nap(folder, name, progress):
     (Path(folder) / f"{name}.pid").write_text(str(os.getpid()))

@@ -16,8 +16,10 @@ it saw, so the data show how the expert brings a perturbed arm back (docs/sim.md
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Iterator
+from contextlib import closing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,7 +36,7 @@ from pipelines.sim.scene_camera import SceneCamera, scene_setup
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
 from pipelines.sim.tracker import TRACKER_STREAM, TrackerModel, synchronised_poses
 from pipelines.step_params import OUTPUT, param, recipe_params
-from pipelines.workers import Call, run_calls
+from pipelines.workers import Call, stream_calls
 
 Progress = Callable[[str], None]
 POSES_FRAME = "base (simulator world)"
@@ -180,24 +182,18 @@ def _worker_rollout(task: str, seed: int, noise: float, scene: bool, progress: P
     return expert_rollout(robot, expert, seed, noise, camera)
 
 
-def _rollouts(
-    robot: SimRobot, req: RecordRequest, remaining: Callable[[], int], say: Progress
-) -> Iterator[tuple[int, Rollout]]:
+def _rollouts(robot: SimRobot, req: RecordRequest, say: Progress) -> Iterator[tuple[int, Rollout]]:
     """(seed, expert episode) for the seeds from ``req.seed`` on, in order, for as long as it is asked; with
-    ``req.workers`` > 1 run in rounds of at least ``remaining()`` seeds, ``req.workers`` at once (each
-    episode depends only on its seed, so the rounds give what one process would)."""
-    seed = req.seed
+    ``req.workers`` > 1 that many episodes are computed at once, at most that many ahead of the reader (each
+    episode depends only on its seed, so the results are what one process would give)."""
+    seeds = itertools.count(req.seed)
     if req.workers == 1:
         expert = EXPERTS[req.task]()
         camera = robot.scene_camera() if req.scene_cloud else None
-        while True:
+        for seed in seeds:
             yield seed, expert_rollout(robot, expert, seed, req.noise, camera)
-            seed += 1
-    while True:
-        seeds = range(seed, seed + max(req.workers, remaining()))
-        calls = [Call(f"seed {s}", _worker_rollout, (req.task, s, req.noise, req.scene_cloud)) for s in seeds]
-        yield from zip(seeds, run_calls(calls, req.workers, say), strict=True)
-        seed = seeds.stop
+    calls = (Call(f"seed {s}", _worker_rollout, (req.task, s, req.noise, req.scene_cloud)) for s in seeds)
+    yield from zip(itertools.count(req.seed), stream_calls(calls, req.workers, say))
 
 
 def _episode(
@@ -245,22 +241,23 @@ def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Pro
         kept: list[Episode] = []
         scene: list[np.ndarray] = []  # the kept episodes' scene clouds, with --scene-cloud
         seed = req.seed
-        for seed, r in _rollouts(robot, req, lambda: req.episodes - len(kept), say):
-            if r.success("steps", spec):
-                kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names, req.tracker))
-                if r.scene_cloud is not None:
-                    scene.append(r.scene_cloud)
-                say(f"seed {seed}: solved ({int(r.achieved.sum())} goal steps) — {len(kept)}/{req.episodes}")
-            else:
-                say(f"seed {seed}: the expert failed; not recorded")
-            tries = seed + 1 - req.seed
-            if solves_under_half(len(kept), tries):
-                raise PdxError(
-                    f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes, under half of its "
-                    "tries; not recording (see docs/sim.md)"
-                )
-            if len(kept) == req.episodes:
-                break
+        with closing(_rollouts(robot, req, say)) as episodes:  # a --workers pool ends before the write
+            for seed, r in episodes:
+                if r.success("steps", spec):
+                    kept.append(_episode(spec, r, seed, robot.dt, robot.joint_names, req.tracker))
+                    if r.scene_cloud is not None:
+                        scene.append(r.scene_cloud)
+                    say(f"seed {seed}: solved ({int(r.achieved.sum())} goal steps) — {len(kept)}/{req.episodes}")
+                else:
+                    say(f"seed {seed}: the expert failed; not recorded")
+                tries = seed + 1 - req.seed
+                if solves_under_half(len(kept), tries):
+                    raise PdxError(
+                        f"task {spec.name}: the expert solved only {len(kept)} of {tries} episodes, under half of its "
+                        "tries; not recording (see docs/sim.md)"
+                    )
+                if len(kept) == req.episodes:
+                    break
         tries = seed + 1 - req.seed
         flags = split_flags([], len(kept), req.val_fraction, req.split_seed)
         with ArtifactWriter(plan) as w:
