@@ -63,6 +63,27 @@ def test_limits_and_gaussian_normalisers() -> None:
         norm.fit("c", s, "minmax")
 
 
+@settings(deadline=None, max_examples=40)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 4), st.floats(0.0, 0.5))
+def test_streaming_stats_equal_the_nan_aware_statistics_of_all_chunks(seed: int, chunks: int, missing: float) -> None:
+    """Chunks with and without NaN/inf (the masked and the unmasked path): count, mean, std, extremes of the
+    finite values of all of them, feature by feature."""
+    rng = np.random.default_rng(seed)
+    parts = [rng.normal(3.0, 2.0, size=(int(rng.integers(1, 50)), 3)).astype(np.float32) for _ in range(chunks)]
+    for p in parts[1:]:
+        p[rng.random(p.shape) < missing] = rng.choice([np.nan, np.inf, -np.inf])
+    s = StreamingStats(3)
+    for p in parts:
+        s.update(p)
+    x = np.concatenate(parts).astype(np.float64)
+    x[~np.isfinite(x)] = np.nan
+    np.testing.assert_array_equal(s.count, np.isfinite(x).sum(axis=0))
+    np.testing.assert_allclose(s.mean, np.nanmean(x, axis=0), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(s.std, np.nanstd(x, axis=0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(s.lo, np.nanmin(x, axis=0))
+    np.testing.assert_array_equal(s.hi, np.nanmax(x, axis=0))
+
+
 def test_normaliser_travels_in_the_state_dict() -> None:
     s = StreamingStats(2)
     s.update(np.array([[0.0, 1.0], [4.0, 3.0]]))
