@@ -56,7 +56,9 @@ def test_a_build_aimed_at_a_training_in_progress_refuses_at_once(chain_data: Pat
     """A training holds its output from before its first step until its artifact is written: a build aimed at
     the same path while it trains refuses within its start-up, and the training ends with its artifact whole."""
     out = tmp_path / "model.zarr"
-    train = [PDX, "train", "stage1", str(chain_data / "dataset.zarr"), "--preset", "tiny", "--epochs", "4"]
+    # 20 epochs (about 10 s after the lock is taken): several times a build's start-up, so the build meets the
+    # training still running however fast the training starts (4 epochs stopped sufficing once start-up sped up)
+    train = [PDX, "train", "stage1", str(chain_data / "dataset.zarr"), "--preset", "tiny", "--epochs", "20"]
     first = subprocess.Popen([*train, "-o", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     start = time.monotonic()
     while not lock_path(out).exists():
