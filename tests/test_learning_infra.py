@@ -75,6 +75,7 @@ def test_streaming_stats_equal_the_nan_aware_statistics_of_all_chunks(seed: int,
     s = StreamingStats(3)
     for p in parts:
         s.update(p)
+    s.update(np.zeros((0, 3), np.float32))  # an empty chunk adds nothing
     x = np.concatenate(parts).astype(np.float64)
     x[~np.isfinite(x)] = np.nan
     np.testing.assert_array_equal(s.count, np.isfinite(x).sum(axis=0))

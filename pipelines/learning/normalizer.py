@@ -33,6 +33,8 @@ class StreamingStats:
         (rows, 3) array is 3 values wide (a cloud chunk's extremes and sums 4-6x faster); a chunk with a
         NaN or inf masks them out."""
         z = np.ascontiguousarray(np.asarray(x).reshape(-1, len(self.count)).T, dtype=np.float64)
+        if not z.shape[1]:  # no rows: nothing to add
+            return
         if np.isfinite(z.sum()):  # no NaN or inf anywhere (their sum would be one)
             self.count += z.shape[1]
             self.total += z.sum(axis=1)
