@@ -24,7 +24,7 @@ app = typer.Typer(
     no_args_is_help=True,
 )
 
-SUBCOMMANDS = ("offline", "sim", "compare")
+SUBCOMMANDS = ("offline", "sim", "compare", "table")
 
 # options shared by the subcommands, declared once
 OUTPUT = typer.Option(..., "-o", "--output", help="Evaluation artifact (.zarr); with compare: the table folder.")
@@ -283,6 +283,29 @@ def compare_command(
         cfg_offline = offline_config(split, occlusion, occlusion_mode, tau_dyn, tau_rule, arm_joints, seed, dream)
         rows, files = compare(list(policies), dataset, output, cfg_offline, force=force, progress=say)
     say(f"compared {sum(r['artifacts'] for r in rows)} policies in {len(rows)} variants -> {files[0]}")
+
+
+@app.command("table", no_args_is_help=True)
+@guarded
+def table_command(
+    evaluations: list[Path] = typer.Argument(
+        ..., help="Evaluation artifacts of one kind made with the same settings (one row per label)."
+    ),
+    output: Path = typer.Option(..., "-o", "--output", help="The table folder (table.md, .csv, .png)."),
+) -> None:
+    """The table of 'pdx eval compare' from evaluations already made: add a training evaluated later to a
+    comparison's rows without evaluating the others again.
+
+    Examples:
+
+      pdx eval table runs/sim/table/relocate-*.zarr runs/sim/eval-proxidex-s2.zarr -o runs/sim/table3
+
+      pdx eval table runs/a/eval.zarr runs/b/eval.zarr -o runs/offline-table
+    """
+    from pipelines.evaluation.compare import table_of_evaluations  # matplotlib: only the tables draw
+
+    rows, files = table_of_evaluations(list(evaluations), output)
+    say(f"tabled {sum(r['artifacts'] for r in rows)} evaluations in {len(rows)} variants -> {files[0]}")
 
 
 def legacy_argv(args: list[str]) -> tuple[list[str], str | None]:

@@ -95,6 +95,11 @@ def inspectors() -> list[Reader]:
     ]
 
 
+def eval_table() -> list[Reader]:
+    """``pdx eval table``, which reads evaluations of both kinds (their metadata and headline figures)."""
+    return [Reader("eval-table", lambda a, o: ["eval", "table", str(a), "-o", str(o)])]
+
+
 def rerun_viz() -> list[Reader]:
     """``pdx viz --rerun`` (datasets, evaluations, sim-evaluations), where the viz extra is installed."""
     if importlib.util.find_spec("rerun") is None:

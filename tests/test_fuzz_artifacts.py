@@ -8,7 +8,7 @@ import shutil
 from pathlib import Path
 
 import pytest
-from fuzz import PER_READER, Reader, inspectors, rerun_viz, run_cases
+from fuzz import PER_READER, Reader, eval_table, inspectors, rerun_viz, run_cases
 
 REPO = Path(__file__).resolve().parent.parent
 SAMPLE = REPO / "sample_data"
@@ -69,7 +69,7 @@ def readers(kind: str, chain: Path) -> list[Reader]:
                 slow=True,
             ),
         ],
-        "evaluation": rerun_viz(),
+        "evaluation": [*eval_table(), *rerun_viz()],
         "dp3-export": [],
         "dataset-shard": [  # shard 0 of a two-shard build, merged with shard 1
             Reader("merge", lambda a, o: ["merge", str(a), str(chain / "shard1.zarr"), "-o", str(o)]),

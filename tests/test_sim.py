@@ -15,7 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from conftest import record_relocate
-from fuzz import PER_READER, inspectors, rerun_viz, run_cases
+from fuzz import PER_READER, eval_table, inspectors, rerun_viz, run_cases
 from typer.testing import CliRunner
 
 pytest.importorskip("mujoco")
@@ -253,7 +253,7 @@ def test_damaged_sim_evaluations_are_one_line_for_every_reader(sim_chain: dict[s
     cfg = SimEvalConfig(task="relocate", episodes=1, seeds=[0], occlusion_s=[0.25], occlusion_episodes=1, frames=1)
     art = tmp_path / "sim_eval.zarr"
     evaluate_sim(sim_chain["policy"], art, cfg)
-    failures = run_cases(art, [*inspectors(), *rerun_viz()], tmp_path / "scratch", PER_READER)
+    failures = run_cases(art, [*inspectors(), *eval_table(), *rerun_viz()], tmp_path / "scratch", PER_READER)
     assert not failures, "\n".join(failures)
 
 
@@ -598,6 +598,51 @@ occlusion_episodes = 1
 frames = 0
 output = "table"
 """
+
+
+def test_a_table_of_evaluations_made_earlier_is_the_comparison_of_them(
+    cli, sim_chain: dict[str, Path], tmp_path: Path
+) -> None:
+    from pipelines.evaluation.compare import compare_sim
+
+    retrained = tmp_path / "policy-s1.zarr"  # a second training (another seed): a row of two
+    r = cli(
+        "train",
+        "stage2",
+        str(sim_chain["dataset"]),
+        "--stage1",
+        str(sim_chain["out"] / "stage1.zarr"),
+        "--preset",
+        "tiny",
+        "--epochs",
+        "1",
+        "--max-steps",
+        "3",
+        "--set",
+        "optim.seed=1",
+        "-o",
+        str(retrained),
+    )
+    assert r.exit_code == 0, r.output
+    cfg = SimEvalConfig(task="relocate", episodes=1, seeds=[0, 1], occlusion_s=[0.25], frames=0)
+    rows, _ = compare_sim([sim_chain["policy"], retrained], tmp_path / "compared", cfg)
+    assert rows[0]["artifacts"] == 2
+    evals = [tmp_path / "compared" / f"{p.name}" for p in (sim_chain["policy"], retrained)]
+    r = cli("eval", "table", *map(str, evals), "-o", str(tmp_path / "table"))
+    assert r.exit_code == 0, r.output
+    assert "tabled 2 evaluations in 1 variants" in r.stderr
+    assert (tmp_path / "table" / "table.md").read_text() == (tmp_path / "compared" / "table.md").read_text()
+
+    evaluate_sim(sim_chain["policy"], tmp_path / "other.zarr", dataclasses.replace(cfg, occlusion_s=[0.5]))
+    for args, message in (
+        ([evals[0], evals[0]], f"{evals[0]}: is named twice: one training would count as two"),
+        ([evals[1], tmp_path / "other.zarr"], "other.zarr: evaluated with occlusion_s = [0.5], "),
+        ([evals[0], sim_chain["policy"]], "a 'policy' artifact, not an evaluation"),
+        ([], "Missing argument"),
+    ):
+        r = cli("eval", "table", *map(str, args), "-o", str(tmp_path / "bad"))
+        assert r.exit_code == 2 and message in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and not (tmp_path / "bad").exists()
 
 
 def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> None:

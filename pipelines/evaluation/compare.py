@@ -13,6 +13,7 @@ every row's gap to the first row is marked when it is smaller than the spread of
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 from pathlib import Path
 from typing import Any
@@ -23,8 +24,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from pipelines.artifacts import POLICY, open_artifact, replace_atomic  # noqa: E402
-from pipelines.errors import PdxError  # noqa: E402
+from pipelines.artifacts import EVALUATION, POLICY, SIM_EVALUATION, Artifact, open_artifact, replace_atomic  # noqa: E402
+from pipelines.errors import PdxError, input_error  # noqa: E402
 from pipelines.evaluation.closed_loop import SimEvalConfig, evaluate_sim  # noqa: E402
 from pipelines.evaluation.metrics import finite_mean  # noqa: E402
 from pipelines.evaluation.offline import EvalConfig, Progress, evaluate_offline  # noqa: E402
@@ -85,7 +86,7 @@ def compare(
         raise PdxError("--compare: name at least one policy artifact")
     dataset = dataset or dataset_of(policies)
     out_dir.mkdir(parents=True, exist_ok=True)
-    per_variant: dict[str, list[dict[str, float]]] = {}
+    values, labels = [], []
     names = [p.name.removesuffix(".zarr") for p in policies]
     if len(set(names)) != len(names):
         raise PdxError("--compare: two policy artifacts share a name; their evaluations would overwrite each other")
@@ -93,8 +94,16 @@ def compare(
         if progress:
             progress(f"evaluating {policy}")
         outcome = evaluate_offline(policy, dataset, out_dir / f"{name}.zarr", cfg, force=force, progress=progress)
-        per_variant.setdefault(str(outcome.headline["label"]), []).append(row_values(outcome.headline))
-    rows = _rows(per_variant, COLUMNS)
+        values.append(row_values(outcome.headline))
+        labels.append(str(outcome.headline["label"]))
+    return _offline_table(values, labels, out_dir)
+
+
+def _offline_table(
+    values: list[dict[str, float]], labels: list[str], out_dir: Path
+) -> tuple[list[dict[str, Any]], list[Path]]:
+    """The offline table of evaluations (``row_values`` and label of each, in row order)."""
+    rows = _rows(_by_label(values, labels), COLUMNS)
     files = [
         _write_tables(rows, out_dir, COLUMNS),
         _bar_chart(
@@ -106,6 +115,14 @@ def compare(
         ),
     ]
     return rows, files
+
+
+def _by_label(values: list[dict[str, float]], labels: list[str]) -> dict[str, list[dict[str, float]]]:
+    """The evaluations' figures grouped by label, labels in order of first appearance."""
+    out: dict[str, list[dict[str, float]]] = {}
+    for label, v in zip(labels, values, strict=True):
+        out.setdefault(label, []).append(v)
+    return out
 
 
 def _rows(per_variant: dict[str, list[dict[str, float]]], columns: tuple[str, ...]) -> list[dict[str, Any]]:
@@ -193,13 +210,18 @@ def compare_sim(
         for name, (policy, out, strips) in zip(names, jobs, strict=True)
     ]
     headlines = run_calls(calls, workers, say)
-    per_variant: dict[str, list[dict[str, float]]] = {}
-    for headline in headlines:
-        per_variant.setdefault(str(headline["label"]), []).append(sim_row_values(headline))
+    return _sim_table([sim_row_values(h) for h in headlines], [str(h["label"]) for h in headlines], out_dir, cfg)
+
+
+def _sim_table(
+    values: list[dict[str, float]], labels: list[str], out_dir: Path, cfg: SimEvalConfig
+) -> tuple[list[dict[str, Any]], list[Path]]:
+    """The closed-loop table of evaluations (``sim_row_values`` and label of each, in row order) made with ``cfg``."""
+    per_variant = _by_label(values, labels)
     rows = _rows(per_variant, SIM_COLUMNS)
-    for r, values in zip(rows, per_variant.values(), strict=True):
+    for r, vs in zip(rows, per_variant.values(), strict=True):
         # the spread over evaluation seeds, within a training (the mean over the trainings of a label)
-        r["success_seed_std"] = float(np.mean([v["success_seed_std"] for v in values]))
+        r["success_seed_std"] = float(np.mean([v["success_seed_std"] for v in vs]))
         if r["artifacts"] == 1:  # one training: the only spread there is is over its evaluation seeds
             r["success_std"] = r["success_seed_std"]
     mark_gaps(rows, "success")
@@ -214,6 +236,78 @@ def compare_sim(
         ),
     ]
     return rows, files
+
+
+# The settings that change an evaluation's figures, which evaluations tabled together must share. Left out:
+# Dream mode (evaluated without it, a row is labelled "w/o closed-loop"), and in the loop the batch, threads
+# and kept frames (the same results whatever they are). Offline evaluations must also share their dataset.
+OFFLINE_SHARED = tuple(f.name for f in dataclasses.fields(EvalConfig) if f.name != "dream")
+SIM_SHARED = tuple(
+    f.name for f in dataclasses.fields(SimEvalConfig) if f.name not in ("dream", "batch", "threads", "frames")
+)
+
+
+def table_of_evaluations(evaluations: list[Path], out_dir: Path) -> tuple[list[dict[str, Any]], list[Path]]:
+    """``pdx eval table``: the table of ``pdx eval compare`` from evaluation artifacts already written (by ``pdx
+    eval sim``, ``pdx eval offline`` or a comparison's folder), e.g. with a training evaluated later; rows
+    grouped by label in the order the artifacts are named. They must be of one kind, made with the same
+    settings (``SIM_SHARED``, ``OFFLINE_SHARED``), and evaluate different policies (one training counted twice
+    would shrink the spread): else one line naming the artifact. Nothing is written before they are checked."""
+    if not evaluations:
+        raise PdxError("pdx eval table: name at least one evaluation artifact")
+    arts = [open_artifact(p) for p in evaluations]
+    first = arts[0]
+    for a in arts:
+        if a.meta.kind not in (EVALUATION.name, SIM_EVALUATION.name):
+            raise input_error(a.path, f"a '{a.meta.kind}' artifact, not an evaluation ('pdx eval sim' or 'offline')")
+        if a.meta.kind != first.meta.kind:
+            raise input_error(
+                a.path, f"a '{a.meta.kind}' artifact, {first.path} a '{first.meta.kind}': a table holds one kind"
+            )
+    sim = first.meta.kind == SIM_EVALUATION.name
+    shared = SIM_SHARED if sim else OFFLINE_SHARED
+    ref, policies = _evaluation_settings(first, shared, sim), {}
+    for a in arts:
+        settings = _evaluation_settings(a, shared, sim)
+        differ = next((k for k in ref if settings.get(k) != ref[k]), None)
+        if differ is not None:
+            raise input_error(
+                a.path,
+                f"evaluated with {differ} = {settings.get(differ)!r}, {first.path} with {ref[differ]!r}; "
+                "a table compares evaluations made alike",
+            )
+        policy = next(i for i in a.meta.inputs if i.role == "policy")
+        twin = policies.get(policy.digest)
+        if twin is not None:
+            again = "is named twice" if twin.resolve() == a.path.resolve() else f"evaluates the same policy as {twin}"
+            raise input_error(a.path, f"{again}: one training would count as two")
+        policies[policy.digest] = a.path
+    try:
+        values = [(sim_row_values if sim else row_values)(dict(a.attrs)) for a in arts]
+        labels = [str(a.attrs["label"]) for a in arts]
+    except (KeyError, StopIteration) as exc:
+        bad = next(a for a in arts if not _has_headline(dict(a.attrs), sim))
+        raise input_error(bad.path, f"its headline figures are incomplete ({exc}); evaluate again") from None
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if sim:
+        return _sim_table(values, labels, out_dir, SimEvalConfig(**{k: ref[k] for k in ("task", "episodes", "seeds")}))
+    return _offline_table(values, labels, out_dir)
+
+
+def _evaluation_settings(art: Artifact, shared: tuple[str, ...], sim: bool) -> dict[str, Any]:
+    config = art.meta.params.get("config", {})
+    settings = {k: config.get(k) for k in shared}
+    if not sim:
+        settings["dataset"] = next((i.digest for i in art.meta.inputs if i.role == "dataset"), None)
+    return settings
+
+
+def _has_headline(attrs: dict[str, Any], sim: bool) -> bool:
+    try:
+        (sim_row_values if sim else row_values)(attrs)
+        return "label" in attrs
+    except (KeyError, StopIteration):
+        return False
 
 
 def mark_gaps(rows: list[dict[str, Any]], key: str) -> None:
