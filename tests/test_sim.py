@@ -36,6 +36,12 @@ from pipelines.sim.tasks import task_spec  # noqa: E402
 REPO = Path(__file__).resolve().parent.parent
 
 
+def _tiny_stage2(dataset: Path, stage1: Path, out: Path, *options: str) -> list[str]:
+    """``pdx train stage2`` of the tiny preset for 3 steps."""
+    tiny = ["--preset", "tiny", "--epochs", "1", "--max-steps", "3"]
+    return ["train", "stage2", str(dataset), "--stage1", str(stage1), *tiny, *options, "-o", str(out)]
+
+
 @pytest.fixture(scope="session")
 def sim_chain(tmp_path_factory) -> dict[str, Path]:
     """Two recorded Relocate episodes, their dataset and a briefly trained tiny policy."""
@@ -57,21 +63,7 @@ def sim_chain(tmp_path_factory) -> dict[str, Path]:
             "-o",
             str(out / "stage1.zarr"),
         ],
-        [
-            "train",
-            "stage2",
-            str(dataset),
-            "--stage1",
-            str(out / "stage1.zarr"),
-            "--preset",
-            "tiny",
-            "--epochs",
-            "1",
-            "--max-steps",
-            "3",
-            "-o",
-            str(out / "policy.zarr"),
-        ],
+        _tiny_stage2(dataset, out / "stage1.zarr", out / "policy.zarr"),
     ):
         r = runner.invoke(app, args)
         assert r.exit_code == 0, r.output
@@ -606,23 +598,7 @@ def test_a_table_of_evaluations_made_earlier_is_the_comparison_of_them(
     from pipelines.evaluation.compare import compare_sim
 
     retrained = tmp_path / "policy-s1.zarr"  # a second training (another seed): a row of two
-    r = cli(
-        "train",
-        "stage2",
-        str(sim_chain["dataset"]),
-        "--stage1",
-        str(sim_chain["out"] / "stage1.zarr"),
-        "--preset",
-        "tiny",
-        "--epochs",
-        "1",
-        "--max-steps",
-        "3",
-        "--set",
-        "optim.seed=1",
-        "-o",
-        str(retrained),
-    )
+    r = cli(*_tiny_stage2(sim_chain["dataset"], sim_chain["out"] / "stage1.zarr", retrained, "--set", "optim.seed=1"))
     assert r.exit_code == 0, r.output
     cfg = SimEvalConfig(task="relocate", episodes=1, seeds=[0, 1], occlusion_s=[0.25], frames=0)
     rows, _ = compare_sim([sim_chain["policy"], retrained], tmp_path / "compared", cfg)
