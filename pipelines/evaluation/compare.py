@@ -270,6 +270,12 @@ def table_of_evaluations(evaluations: list[Path], out_dir: Path) -> tuple[list[d
     for a in arts:
         settings = _evaluation_settings(a, shared, sim)
         differ = next((k for k in ref if settings.get(k) != ref[k]), None)
+        if differ == "dataset":
+            theirs, ours = (_dataset_input(x).path for x in (a, first))
+            raise input_error(
+                a.path,
+                f"evaluated on the dataset {theirs}, {first.path} on {ours}: a table holds one dataset's evaluations",
+            )
         if differ is not None:
             raise input_error(
                 a.path,
@@ -298,8 +304,13 @@ def _evaluation_settings(art: Artifact, shared: tuple[str, ...], sim: bool) -> d
     config = art.meta.params.get("config", {})
     settings = {k: config.get(k) for k in shared}
     if not sim:
-        settings["dataset"] = next((i.digest for i in art.meta.inputs if i.role == "dataset"), None)
+        settings["dataset"] = _dataset_input(art).digest
     return settings
+
+
+def _dataset_input(art: Artifact) -> Any:
+    """The evaluation's dataset input (its path and digest)."""
+    return next(i for i in art.meta.inputs if i.role == "dataset")
 
 
 def _has_headline(attrs: dict[str, Any], sim: bool) -> bool:
