@@ -282,18 +282,22 @@ def table_of_evaluations(evaluations: list[Path], out_dir: Path) -> tuple[list[d
                 f"evaluated with {differ} = {settings.get(differ)!r}, {first.path} with {ref[differ]!r}; "
                 "a table compares evaluations made alike",
             )
-        policy = next(i for i in a.meta.inputs if i.role == "policy")
+        policy = next((i for i in a.meta.inputs if i.role == "policy"), None)
+        if policy is None:
+            raise input_error(a.path, "its metadata names no policy input; the evaluation artifact is damaged")
         twin = policies.get(policy.digest)
         if twin is not None:
             again = "is named twice" if twin.resolve() == a.path.resolve() else f"evaluates the same policy as {twin}"
             raise input_error(a.path, f"{again}: one training would count as two")
         policies[policy.digest] = a.path
-    try:
-        values = [(sim_row_values if sim else row_values)(dict(a.attrs)) for a in arts]
-        labels = [str(a.attrs["label"]) for a in arts]
-    except (KeyError, StopIteration) as exc:
-        bad = next(a for a in arts if not _has_headline(dict(a.attrs), sim))
-        raise input_error(bad.path, f"its headline figures are incomplete ({exc}); evaluate again") from None
+    values, labels = [], []
+    for a in arts:
+        attrs = dict(a.attrs)
+        try:
+            values.append((sim_row_values if sim else row_values)(attrs))
+            labels.append(str(attrs["label"]))
+        except (KeyError, StopIteration) as exc:
+            raise input_error(a.path, f"its headline figures are incomplete ({exc}); evaluate again") from None
     out_dir.mkdir(parents=True, exist_ok=True)
     if sim:
         return _sim_table(values, labels, out_dir, SimEvalConfig(**{k: ref[k] for k in ("task", "episodes", "seeds")}))
@@ -311,14 +315,6 @@ def _evaluation_settings(art: Artifact, shared: tuple[str, ...], sim: bool) -> d
 def _dataset_input(art: Artifact) -> Any:
     """The evaluation's dataset input (its path and digest)."""
     return next(i for i in art.meta.inputs if i.role == "dataset")
-
-
-def _has_headline(attrs: dict[str, Any], sim: bool) -> bool:
-    try:
-        (sim_row_values if sim else row_values)(attrs)
-        return "label" in attrs
-    except (KeyError, StopIteration):
-        return False
 
 
 def mark_gaps(rows: list[dict[str, Any]], key: str) -> None:
