@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import shutil
 import subprocess
@@ -318,6 +319,24 @@ def test_compare_table_equals_single_evaluations(evaluated, chain_outputs: Path,
     assert "± " in (tmp_path / "table" / "table.md").read_text()
     assert (tmp_path / "table" / "table.csv").read_text().startswith("variant,artifacts,")
     assert (tmp_path / "table" / "table.png").stat().st_size > 5_000
+
+
+def test_a_table_of_offline_evaluations_holds_one_dataset(evaluated, cli, tmp_path: Path) -> None:
+    out, _ = evaluated
+    r = cli("eval", "table", str(out), "-o", str(tmp_path / "table"))
+    assert r.exit_code == 0, r.output
+    single = row_values(dict(open_artifact(out).attrs))
+    row = next(csv.DictReader((tmp_path / "table" / "table.csv").open()))
+    assert float(row["action_mse"]) == pytest.approx(single["action_mse"], rel=1e-6)
+    elsewhere = tmp_path / "elsewhere.zarr"  # the same evaluation, as if of another dataset
+    shutil.copytree(out, elsewhere)
+    meta = json.loads((elsewhere / "zarr.json").read_text())
+    data = next(i for i in meta["attributes"]["pdx"]["inputs"] if i["role"] == "dataset")
+    data["path"], data["digest"] = "other-dataset.zarr", "sha256:" + "0" * 64
+    (elsewhere / "zarr.json").write_text(json.dumps(meta))
+    r = cli("eval", "table", str(out), str(elsewhere), "-o", str(tmp_path / "bad"))
+    assert r.exit_code == 2 and "elsewhere.zarr: evaluated on the dataset other-dataset.zarr" in r.stderr, r.stderr
+    assert not (tmp_path / "bad").exists()
 
 
 def test_eval_cli_and_bad_inputs(cli, chain_outputs: Path, tmp_path: Path) -> None:

@@ -603,7 +603,7 @@ def test_a_table_of_evaluations_made_earlier_is_the_comparison_of_them(
     cfg = SimEvalConfig(task="relocate", episodes=1, seeds=[0, 1], occlusion_s=[0.25], frames=0)
     rows, _ = compare_sim([sim_chain["policy"], retrained], tmp_path / "compared", cfg)
     assert rows[0]["artifacts"] == 2
-    evals = [tmp_path / "compared" / f"{p.name}" for p in (sim_chain["policy"], retrained)]
+    evals = [tmp_path / "compared" / p.name for p in (sim_chain["policy"], retrained)]
     r = cli("eval", "table", *map(str, evals), "-o", str(tmp_path / "table"))
     assert r.exit_code == 0, r.output
     assert "tabled 2 evaluations in 1 variants" in r.stderr
