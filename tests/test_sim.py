@@ -740,3 +740,86 @@ def test_sampling_planner_drives_a_slider_to_its_target_and_replans_on_schedule(
         mujoco.mj_step(model, data, 5)
     assert abs(data.qpos[0] - 0.3) < 0.02
     assert len(plans) == 50 and set(plans) == {16}
+
+
+def test_episode_search_backtracks_past_an_overshoot_and_its_controls_replay_the_episode() -> None:
+    """The slider under a coarse planner (σ = half its range) overshoots 0.3 m past 0.33 m when planned closed
+    loop; the search, told that past 0.33 m the episode is lost, returns to checkpoints until it finds
+    controls that never pass it and hold the target, and those controls replay its states from the start."""
+    import mujoco
+
+    from pipelines.sim.sampling_mpc import SamplingConfig, SamplingPlanner, SearchConfig, search_episode
+
+    model = mujoco.MjModel.from_xml_string(
+        """<mujoco><option timestep="0.002"/><worldbody><body><joint name="x" type="slide" axis="1 0 0"
+        damping="1"/><geom type="sphere" size="0.02" mass="0.1"/></body></worldbody><actuator>
+        <position joint="x" kp="50" ctrlrange="-0.5 0.5"/></actuator></mujoco>"""
+    )
+
+    def step(d: object, u: np.ndarray) -> None:
+        d.ctrl[:] = u
+        mujoco.mj_step(model, d, 5)
+
+    def cost(qpos: np.ndarray) -> np.ndarray:
+        return np.abs(qpos[..., 0] - 0.3).sum(axis=1)
+
+    def check(d: object) -> tuple[bool, bool]:
+        return bool(abs(d.qpos[0] - 0.3) < 0.02), bool(d.qpos[0] > 0.33)
+
+    def accept(achieved: np.ndarray) -> bool:
+        return bool(achieved[-1] and achieved.sum() > 20)
+
+    planner = SamplingPlanner(
+        mujoco, model, 5, SamplingConfig(samples=8, horizon=6, knots=2, sigma=0.5, replan_every=3)
+    )
+    planner.reset(np.zeros(1))
+    data, rng, closed_loop = mujoco.MjData(model), np.random.default_rng([0, 0]), []
+    for _ in range(80):
+        step(data, planner.plan(data, cost, rng))
+        closed_loop.append(data.qpos[0])
+    assert max(closed_loop) > 0.35  # what the search has to avoid
+
+    start = mujoco.MjData(model)
+    runs = []
+    for _ in range(2):
+        planner.reset(np.zeros(1))
+        config = SearchConfig(segment=10, back=1, retries=2, budget=20)
+        runs.append(
+            search_episode(
+                planner, start, 80, step, cost, check, accept, lambda k: np.random.default_rng([0, k]), config
+            )
+        )
+    plan = runs[0]
+    assert plan.kept and plan.returns > 0 and plan.simulated > 80
+    assert plan.qpos[:, 0].max() <= 0.33 and abs(plan.qpos[-1, 0] - 0.3) < 0.02
+    assert start.time == 0.0 and start.qpos[0] == 0.0  # the start state is left alone
+    np.testing.assert_array_equal(runs[1].controls, plan.controls)  # reproducible from its seeds
+    replay = mujoco.MjData(model)
+    for t, u in enumerate(plan.controls):
+        step(replay, u)
+        np.testing.assert_allclose(replay.qpos, plan.qpos[t], rtol=0, atol=1e-12)
+
+
+def test_pen_expert_replays_its_planned_episode_and_plans_closed_loop_once_perturbed() -> None:
+    """The Pen expert plans its episode at reset (a small planner here, one episode's budget, for speed); the
+    environment stepped with its controls reaches the planned states at every step, so it replays to the end;
+    with noise on what is executed the states differ from the first step and it plans closed loop."""
+    from pipelines.sim.experts import PenExpert
+    from pipelines.sim.sampling_mpc import SamplingConfig, SearchConfig
+
+    class SmallPen(PenExpert):
+        CONFIG = SamplingConfig(samples=4, horizon=4, knots=2, sigma=0.3, replan_every=2)
+        SEARCH = SearchConfig(budget=1.0)
+
+    spec = task_spec("pen")
+    robot, expert = SimRobot(spec), SmallPen()
+    try:
+        r = expert_rollout(robot, expert, 3)
+        assert expert.replaying and expert.plan.simulated >= spec.episode_steps
+        np.testing.assert_array_equal(r.action, expert.plan.controls)
+        np.testing.assert_array_equal(r.achieved, expert.plan.achieved)
+        noisy = expert_rollout(robot, expert, 3, noise=0.02)
+        assert not expert.replaying
+        assert not np.allclose(noisy.action[1:], expert.plan.controls[1:])
+    finally:
+        robot.close()

@@ -1,5 +1,6 @@
 """Privileged-state experts: they read simulator state and return joint targets for ``SimRobot.step``
-(Relocate, Door, Hammer: scripted phases; Pen: sampling MPC on copies of the simulator state).
+(Relocate, Door, Hammer: scripted phases; Pen: sampling MPC on copies of the simulator state, the episode
+planned ahead with backtracking).
 
 An expert is stateful per episode: ``reset(robot)`` after the robot's reset, then ``act(robot)``
 once per control step. Phases are timed in control steps (100 Hz). Measured success rates:
@@ -12,7 +13,7 @@ import numpy as np
 
 from pipelines.geometry.rotations import axis_rotations, rotvec_to_matrix
 from pipelines.sim.robot import SimRobot
-from pipelines.sim.sampling_mpc import SamplingConfig, SamplingPlanner
+from pipelines.sim.sampling_mpc import SamplingConfig, SamplingPlanner, SearchConfig, search_episode
 
 FINGERS = ("FF", "MF", "RF", "LF")
 
@@ -260,10 +261,20 @@ class PenExpert:
     privileged: it plans on copies of the full simulator state. The cost of a rollout, summed over its
     control steps: ``10 · |pen − goal ball centre| − ORIENTATION_WEIGHT · (pen axis · target axis) +
     5 · [pen below 7.5 cm]`` (the environment's success is the pen within 7.5 cm of that centre and the
-    axes' dot product above 0.95; below 7.5 cm the pen has fallen)."""
+    axes' dot product above 0.95; below 7.5 cm the pen has fallen).
+
+    At ``reset`` the whole episode is planned ahead on a scratch copy with backtracking (``search_episode``):
+    the pen more than ``LOST_M`` from the goal centre, or an episode that ends without the goal held on
+    more than the task's success steps and at its last step, sends the planner back to an earlier
+    checkpoint. ``act`` replays the found controls while the robot's state is the planned one; once it
+    differs (``pdx sim record --noise`` perturbs what is executed) the MPC plans closed loop from there,
+    the rest of the plan as its nominal."""
 
     CONFIG = SamplingConfig(samples=24, horizon=24, knots=4, sigma=0.3, replan_every=2)
+    SEARCH = SearchConfig(segment=10, back=2, retries=3, budget=8.0)
     DISTANCE_WEIGHT, ORIENTATION_WEIGHT, DROP_COST, DROP_Z_M = 10.0, 1.0, 5.0, 0.075
+    GOAL_M, GOAL_DOT = 0.075, 0.95  # the environment's success: pen within 7.5 cm, axes' dot product above
+    LOST_M = 0.05  # pen this far from the goal centre: the search returns to a checkpoint
     THREADS = 1  # rollout threads; recordings run several experts at once (``pdx sim record --workers``)
 
     def reset(self, robot: SimRobot) -> None:
@@ -274,7 +285,31 @@ class PenExpert:
         self.goal = d.site_xpos[sim.eps_ball_site_id].copy()
         axis = d.site_xpos[sim.tar_t_site_id] - d.site_xpos[sim.tar_b_site_id]
         self.target_axis = axis / np.linalg.norm(axis)
-        self.rng = np.random.default_rng(robot.seed)  # the episode's seed: a recording is reproducible
+        seed, steps = robot.seed, robot.spec.episode_steps
+
+        def check(data: object) -> tuple[bool, bool]:
+            distance = np.linalg.norm(data.xpos[sim.obj_body_id] - self.goal)
+            pen = data.site_xpos[sim.obj_t_site_id] - data.site_xpos[sim.obj_b_site_id]
+            aligned = pen @ self.target_axis / np.linalg.norm(pen) > self.GOAL_DOT
+            return bool(distance < self.GOAL_M and aligned), bool(distance > self.LOST_M)
+
+        def accept(achieved: np.ndarray) -> bool:
+            return bool(achieved[-1] and achieved.sum() > robot.spec.success_steps)
+
+        # the planner's noise is seeded by the episode's seed (and the return count): a recording is reproducible
+        self.plan = search_episode(
+            self.planner,
+            d,
+            steps,
+            robot.simulate,
+            self.cost,
+            check,
+            accept,
+            lambda k: np.random.default_rng([seed, k]),
+            self.SEARCH,
+        )
+        self.t, self.replaying = 0, True
+        self.rng = np.random.default_rng([seed, self.plan.returns + 1])
 
     def cost(self, qpos: np.ndarray) -> np.ndarray:
         """Cost (S,) of S rollouts from their qpos (S, H, nq) after each control step."""
@@ -285,6 +320,12 @@ class PenExpert:
         return cost.sum(axis=1)
 
     def act(self, robot: SimRobot) -> np.ndarray:
+        t, self.t = self.t, self.t + 1
+        if self.replaying and t > 0 and not np.allclose(robot.data.qpos, self.plan.qpos[t - 1], rtol=0, atol=1e-9):
+            self.replaying = False
+            self.planner.reset(self.plan.controls[t:] if t < len(self.plan.controls) else robot.data.ctrl.copy())
+        if self.replaying and t < len(self.plan.controls):
+            return self.plan.controls[t].copy()
         return self.planner.plan(robot.data, self.cost, self.rng)
 
 

@@ -114,13 +114,27 @@ class SimRobot:
 
     def step(self, targets: np.ndarray) -> bool:
         """Drive towards joint ``targets`` (J,) for one control period; True when the task's goal is achieved."""
+        _, _, _, _, info = self.env.step(self._action(targets, self.data))
+        self.steps += 1
+        return bool(info["success"])
+
+    def simulate(self, data: Any, targets: np.ndarray) -> None:
+        """One control period towards ``targets`` on another MjData of this model (a planner's scratch copy),
+        the physics of ``step`` exactly: the environment's actuator scaling, then its simulator steps."""
+        a = self._action(targets, data)
+        data.ctrl[:] = self.sim.act_mean + a * self.sim.act_rng
+        self.mujoco.mj_step(self.model, data, nstep=int(self.sim.frame_skip))
+
+    def _action(self, targets: np.ndarray, d: Any) -> np.ndarray:
+        """The environment's action in [-1, 1] (nu,) for joint ``targets`` from state ``d``: the arm joints
+        through the servo, the hand's position servos directly."""
         targets = np.asarray(targets, dtype=np.float64)
         if targets.shape != (len(self.joint_names),) or not np.all(np.isfinite(targets)):
             raise PdxError(
                 f"task {self.spec.name}: action must be {len(self.joint_names)} finite joint targets, "
                 f"got shape {targets.shape}"
             )
-        m, d = self.model, self.data
+        m = self.model
         ctrl = targets.copy()
         arm_act = self.arm
         ctrl[arm_act] = servo_ctrl(
@@ -134,10 +148,7 @@ class SimRobot:
             self.kd,
         )
         lo, hi = m.actuator_ctrlrange.T
-        action = np.clip((ctrl - (lo + hi) / 2) / ((hi - lo) / 2), -1.0, 1.0)
-        _, _, _, _, info = self.env.step(action)
-        self.steps += 1
-        return bool(info["success"])
+        return np.clip((ctrl - (lo + hi) / 2) / ((hi - lo) / 2), -1.0, 1.0)
 
     def site_id(self, site: str) -> int:
         return int(self.mujoco.mj_name2id(self.model, self.mujoco.mjtObj.mjOBJ_SITE, site))

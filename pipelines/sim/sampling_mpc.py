@@ -7,6 +7,12 @@ full physics state with MuJoCo's native ``rollout`` (C, no Python per simulator 
 task cost over the states they reach. The best sequence's first ``replan_every`` controls are executed
 and the rest, its last control held to fill the horizon, becomes the next nominal. Controls are in
 actuator units (the Adroit hand's position servos: joint targets, rad).
+
+``search_episode`` plans a whole episode ahead on a scratch copy of the simulator and backtracks: the
+planner runs closed loop on the copy, a checkpoint (simulator and planner state) is kept every ``segment``
+control steps, and when the task says the episode is lost, the search returns to an earlier checkpoint
+and plans again from there with fresh noise. The controls it returns replay the found episode exactly
+on a simulator in the start state (MuJoCo is deterministic on one thread).
 """
 
 from __future__ import annotations
@@ -18,6 +24,9 @@ from typing import Any
 import numpy as np
 
 Cost = Callable[[np.ndarray], np.ndarray]  # qpos (S, H, nq) after each control step -> cost (S,)
+Step = Callable[[Any, np.ndarray], None]  # advance an MjData by one control period of controls (nu,)
+Check = Callable[[Any], tuple[bool, bool]]  # MjData after a control step -> (goal achieved, episode lost)
+Accept = Callable[[np.ndarray], bool]  # goal achieved (T,) per step of a finished episode -> the episode is kept
 
 
 @dataclass(frozen=True)
@@ -49,9 +58,20 @@ class SamplingPlanner:
         self.queue: list[np.ndarray] = []  # the current plan's controls still to execute
 
     def reset(self, ctrl: np.ndarray) -> None:
-        """Start from holding ``ctrl`` (nu,) for the whole horizon."""
-        self.nominal[:] = ctrl
+        """Start from ``ctrl``: one control (nu,) held for the whole horizon, or a sequence (k, nu) whose
+        last control is held past its end."""
+        ctrl = np.atleast_2d(ctrl)[: self.config.horizon]
+        self.nominal[: len(ctrl)] = ctrl
+        self.nominal[len(ctrl) :] = ctrl[-1]
         self.queue = []
+
+    def snapshot(self) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The planner's state between steps (the nominal and the controls still queued), for ``restore``."""
+        return self.nominal.copy(), [u.copy() for u in self.queue]
+
+    def restore(self, state: tuple[np.ndarray, list[np.ndarray]]) -> None:
+        nominal, queue = state
+        self.nominal, self.queue = nominal.copy(), [u.copy() for u in queue]
 
     def plan(self, data: Any, cost: Cost, rng: np.random.Generator) -> np.ndarray:
         """The control (nu,) to execute now from ``data``'s state: the current plan's next one, or the first of
@@ -71,3 +91,74 @@ class SamplingPlanner:
         k = min(c.replan_every, c.horizon)
         self.queue = [u.copy() for u in best[:k]]
         self.nominal = np.concatenate([best[k:], np.repeat(best[-1:], k, axis=0)], 0)
+
+
+@dataclass(frozen=True)
+class SearchConfig:
+    segment: int = 10  # control steps between checkpoints
+    back: int = 2  # segments a lost episode returns by
+    retries: int = 3  # returns to one checkpoint before the search goes back a segment further
+    budget: float = 8.0  # control steps simulated, in episodes, before the search stops (the last attempt is kept)
+
+
+@dataclass
+class EpisodePlan:
+    controls: np.ndarray  # (T, nu) in actuator units
+    qpos: np.ndarray  # (T, nq) after each control step, as the replay reaches them
+    achieved: np.ndarray  # (T,) bool, the goal achieved after each step
+    kept: bool  # never lost and taken by ``accept`` (False: the budget ran out first)
+    returns: int  # returns to a checkpoint
+    simulated: int  # control steps simulated in all
+
+
+def search_episode(
+    planner: SamplingPlanner,
+    data: Any,
+    steps: int,
+    step: Step,
+    cost: Cost,
+    check: Check,
+    accept: Accept,
+    rng_for: Callable[[int], np.random.Generator],
+    config: SearchConfig,
+) -> EpisodePlan:
+    """Plan an episode of ``steps`` control steps from ``data``'s state (left untouched) by MPC on a copy,
+    with backtracking (module docstring). ``rng_for(k)``: the planner's noise after the k-th return
+    (k = 0 at the start), so the search is reproducible."""
+    mj, model = planner.mujoco, planner.model
+    sim = mj.MjData(model)
+    mj.mj_copyData(sim, model, data)
+    controls, qpos = np.zeros((steps, model.nu)), np.zeros((steps, model.nq))
+    achieved, lost_at = np.zeros(steps, bool), np.zeros(steps, bool)
+    checkpoints: dict[int, tuple[Any, tuple[np.ndarray, list[np.ndarray]]]] = {}
+    returned: dict[int, int] = {}
+    t, simulated, returns, rng = 0, 0, 0, rng_for(0)
+    while t < steps:
+        if t % config.segment == 0 and t not in checkpoints:
+            saved = mj.MjData(model)
+            mj.mj_copyData(saved, model, sim)
+            checkpoints[t] = (saved, planner.snapshot())
+        controls[t] = planner.plan(sim, cost, rng)
+        step(sim, controls[t])
+        qpos[t] = sim.qpos
+        achieved[t], lost_at[t] = check(sim)
+        lost = lost_at[t]
+        t, simulated = t + 1, simulated + 1
+        if t == steps and not lost:
+            lost = not accept(achieved)
+        if not lost or simulated >= config.budget * steps:
+            continue
+        t = max(0, (t // config.segment - config.back) * config.segment)
+        returned[t] = returned.get(t, 0) + 1
+        while returned[t] > config.retries and t > 0:
+            t -= config.segment
+            returned[t] = returned.get(t, 0) + 1
+        for later in [k for k in checkpoints if k > t]:
+            del checkpoints[later]
+        saved, planner_state = checkpoints[t]
+        mj.mj_copyData(sim, model, saved)
+        planner.restore(planner_state)
+        returns += 1
+        rng = rng_for(returns)
+    kept = bool(accept(achieved)) and not lost_at.any()
+    return EpisodePlan(controls, qpos, achieved, kept, returns, simulated)
