@@ -9,6 +9,8 @@ once per control step. Phases are timed in control steps (100 Hz). Measured succ
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from pipelines.geometry.rotations import axis_rotations, rotvec_to_matrix
@@ -287,7 +289,7 @@ class PenExpert:
         self.target_axis = axis / np.linalg.norm(axis)
         seed, steps = robot.seed, robot.spec.episode_steps
 
-        def check(data: object) -> tuple[bool, bool]:
+        def check(data: Any) -> tuple[bool, bool]:
             distance = np.linalg.norm(data.xpos[sim.obj_body_id] - self.goal)
             pen = data.site_xpos[sim.obj_t_site_id] - data.site_xpos[sim.obj_b_site_id]
             aligned = pen @ self.target_axis / np.linalg.norm(pen) > self.GOAL_DOT
@@ -320,11 +322,11 @@ class PenExpert:
         return cost.sum(axis=1)
 
     def act(self, robot: SimRobot) -> np.ndarray:
-        t, self.t = self.t, self.t + 1
+        t, self.t = self.t, self.t + 1  # the episode's control step; the plan covers all of them
         if self.replaying and t > 0 and not np.allclose(robot.data.qpos, self.plan.qpos[t - 1], rtol=0, atol=1e-9):
             self.replaying = False
-            self.planner.reset(self.plan.controls[t:] if t < len(self.plan.controls) else robot.data.ctrl.copy())
-        if self.replaying and t < len(self.plan.controls):
+            self.planner.reset(self.plan.controls[t:])
+        if self.replaying:
             return self.plan.controls[t].copy()
         return self.planner.plan(robot.data, self.cost, self.rng)
 
