@@ -12,7 +12,7 @@ import pytest
 from pipelines.errors import PdxError
 from pipelines.geometry.transforms import rotation_angle, rotvec_to_matrix
 from pipelines.ingest.sync import pose_between
-from pipelines.sim.tracker import LoopTracker, TrackerModel, captures, synchronised_poses
+from pipelines.sim.tracker import LoopTracker, TrackerModel, captures, observe_all, synchronised_poses
 
 DT = 0.01
 
@@ -167,6 +167,28 @@ def test_occlusion_windows_act_on_what_the_tracker_reports(mode: str) -> None:
         np.testing.assert_allclose(moved, 0.2 * DT * (inside - 10))
     with pytest.raises(PdxError, match="occlusion-mode"):
         tracker.occlude(50, 5, "blink")
+
+
+def test_trackers_in_lockstep_report_what_each_reports_alone() -> None:
+    T, seeds = 150, [3, 4, 5, 6]
+    model = TrackerModel(dropout=0.3)  # noisy, lossy, extrapolating: some frames extrapolate, some hold or lose
+    true = np.stack([_turning(T, speed=0.05 * (k + 1), spin=0.5 * k) for k in range(len(seeds))], axis=1)
+    alone = [LoopTracker(model, TRACKED, DT, T, np.random.default_rng(s)) for s in seeds]
+    together = [LoopTracker(model, TRACKED, DT, T, np.random.default_rng(s)) for s in seeds]
+    seen = []
+    for t in range(T):
+        if t == 40:  # occlusion windows of different kinds and lengths, some episodes none
+            for trackers in (alone, together):
+                trackers[0].occlude(t, 30, "drift", drift_m_s=0.1)
+                trackers[2].occlude(t, 10, "remove")
+        one = [tr.observe(t, true[t, b]) for b, tr in enumerate(alone)]
+        seen.append(observe_all(together, t, true[t]))
+        for (p, v), (q, w) in zip(one, seen[-1], strict=True):
+            np.testing.assert_allclose(q, p, rtol=0, atol=1e-12)
+            np.testing.assert_array_equal(w, v)
+    assert not seen[45][2][1][0] and seen[60][2][1][0]  # episode 2's object lost inside its window only
+    drifted = np.linalg.norm(seen[69][0][0][0, :3, 3] - seen[39][0][0][0, :3, 3])
+    assert drifted == pytest.approx(0.1 * 29 * DT)  # episode 0: the last report before its window, drifting
 
 
 @pytest.mark.parametrize(

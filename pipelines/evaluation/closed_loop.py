@@ -58,7 +58,7 @@ from pipelines.sim.record import Rollout
 from pipelines.sim.robot import Observation, SimRobot
 from pipelines.sim.scene_camera import SceneCamera, SceneCameraSetup
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, task_spec
-from pipelines.sim.tracker import OCCLUSION_MODES, TRACKER_STREAM, LoopTracker, TrackerModel
+from pipelines.sim.tracker import OCCLUSION_MODES, TRACKER_STREAM, LoopTracker, TrackerModel, observe_all
 
 Progress = Callable[[str], None]
 EVAL_SEED_BASE = 100_000
@@ -232,7 +232,7 @@ def sim_rollouts(
     images: list[list[np.ndarray]] = [[] for _ in range(B)]
     for t in range(T):
         states, at = np.stack([o.joint_pos for o in obs]), np.stack([o.object_pose for o in obs])
-        seen = [tr.observe(t, pose) for tr, pose in zip(trackers, at, strict=True)]
+        seen = observe_all(trackers, t, at)
         # the B environments' frames in one featuriser call: the same values as one call each (its per-frame
         # results do not depend on the other frames of a block; measured equal), 3-4x faster at B = 10
         block = compute_frames(scene, states, np.stack([p for p, _ in seen]), np.stack([v for _, v in seen]))

@@ -30,8 +30,9 @@ def part_touches_hand(cloud: torch.Tensor, point_part: torch.Tensor, radius: flo
     hand = cloud[..., point_part >= 0, :]
     near = []
     for o in range(-int(point_part.min())):
-        d = torch.cdist(cloud[..., point_part == -1 - o, :], hand)  # (..., N_o, N_h)
-        near.append((torch.nan_to_num(d, nan=float("inf")) <= radius).flatten(-2).any(dim=-1))
+        # each part point's nearest hand point (..., N_o); NaN for a NaN point, which compares False
+        nearest = torch.cdist(cloud[..., point_part == -1 - o, :], hand).amin(dim=-1)
+        near.append((nearest <= radius).any(dim=-1))
     return torch.stack(near, dim=-1)
 
 

@@ -201,10 +201,15 @@ class LoopTracker:
             raise PdxError("occlude: no frame observed yet")
         self.window, self.held = (start, frames, mode, drift_m_s), self.last.copy()
 
-    def _reported(self, t: int, true: np.ndarray) -> np.ndarray:
-        """The tracked objects' poses (O_t, 4, 4) the tracker gives at frame t, NaN where lost."""
+    def _select(self, t: int, true: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Frame t's reports before extrapolation: the tracked objects' newest usable samples (O_t, 4, 4), NaN
+        where lost, and the objects ``j`` to extrapolate from their samples ``a`` to ``b`` (indices) to now."""
+        if t <= self.t:
+            raise PdxError(f"LoopTracker.observe: frame {t} after frame {self.t}")
+        self.t = t
+        none = np.zeros(0, np.int64)
         if self.model.exact:
-            return true[self.objects].copy()
+            return true[self.objects].copy(), none, none, none
         new = (self.frames <= t) & np.isnan(self.captured[:, 0, 0, 0])
         if new.any():
             at_capture = np.broadcast_to(true[self.objects], (int(new.sum()), *true[self.objects].shape))
@@ -221,28 +226,13 @@ class LoopTracker:
         before = np.where(avail & (index < last), index, -1).max(axis=0)
         j = np.flatnonzero((last >= 0) & (now - self.times[last] <= self.model.latency_s + self.max_gap_s + 1e-9))
         out[j] = self.captured[last[j], j]
-        if self.model.extrapolate:
-            j = j[(before[j] >= 0) & (self.times[last[j]] - self.times[before[j]] <= self.max_gap_s)]
-            a, b = before[j], last[j]
-            if len(j):
-                out[j] = pose_between_quat(
-                    self.times[a],
-                    self.captured_q[a, j],
-                    self.captured[a, j, :3, 3],
-                    self.times[b],
-                    self.captured_q[b, j],
-                    self.captured[b, j, :3, 3],
-                    np.full(len(j), now),
-                )
-        return out
+        if not self.model.extrapolate:
+            return out, none, none, none
+        j = j[(before[j] >= 0) & (self.times[last[j]] - self.times[before[j]] <= self.max_gap_s)]
+        return out, j, before[j], last[j]
 
-    def observe(self, t: int, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The poses (O, 4, 4) and validity (O,) at frame ``t`` of the true poses ``true`` (O, 4, 4): the tracked
-        objects as the tracker reports them (occlusion windows applied), the others exact."""
-        if t <= self.t:
-            raise PdxError(f"LoopTracker.observe: frame {t} after frame {self.t}")
-        self.t = t
-        reported = self._reported(t, true)
+    def _report(self, t: int, true: np.ndarray, reported: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`observe`'s result from the tracked objects' reports (O_t, 4, 4) at frame t."""
         if self.window is not None:
             start, frames, mode, speed = self.window
             if start < t < start + frames:
@@ -256,3 +246,31 @@ class LoopTracker:
         out = true.copy()
         out[self.objects] = reported
         return out, ~np.isnan(out[:, 0, 0])
+
+    def observe(self, t: int, true: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The poses (O, 4, 4) and validity (O,) at frame ``t`` of the true poses ``true`` (O, 4, 4): the tracked
+        objects as the tracker reports them (occlusion windows applied), the others exact."""
+        return observe_all([self], t, true[None])[0]
+
+
+def observe_all(trackers: list[LoopTracker], t: int, true: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``trackers[b].observe(t, true[b])`` for each of B episodes stepped in lockstep (``true`` (B, O, 4, 4)),
+    the constant-velocity extrapolations of them all in one call: the same poses as one call each (the
+    extrapolation is row by row)."""
+    selected = [tr._select(t, pose) for tr, pose in zip(trackers, true, strict=True)]
+    rows = []  # per episode with objects to extrapolate: (b, j, pose_between_quat's arguments for them)
+    for b, (tr, (_, j, a, c)) in enumerate(zip(trackers, selected, strict=True)):
+        if len(j):
+            qa, pa, qc, pc = (
+                tr.captured_q[a, j],
+                tr.captured[a, j, :3, 3],
+                tr.captured_q[c, j],
+                tr.captured[c, j, :3, 3],
+            )
+            rows.append((b, j, (tr.times[a], qa, pa, tr.times[c], qc, pc, np.full(len(j), t * tr.dt))))
+    if rows:
+        poses = pose_between_quat(*(np.concatenate(arg) for arg in zip(*(r[2] for r in rows), strict=True)))
+        at = np.cumsum([0] + [len(j) for _, j, _ in rows])
+        for k, (b, j, _) in enumerate(rows):
+            selected[b][0][j] = poses[at[k] : at[k + 1]]
+    return [tr._report(t, pose, s[0]) for tr, pose, s in zip(trackers, true, selected, strict=True)]
