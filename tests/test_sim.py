@@ -677,7 +677,7 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
 
 
 @pytest.mark.parametrize(
-    "stem", ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread", "relocate_dp3"]
+    "stem", ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread", "relocate_dp3", "hammer_stall"]
 )
 def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies(stem: str, tmp_path: Path) -> None:
     """A benchmark file's recording is a valid request for its task, its dataset names every tracked body
@@ -706,10 +706,11 @@ def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies
         assert not scene or (
             spec["sim-record"]["scene_cloud"] and not row.get("set", {}).get("policy.geometry_condition")
         )
-    assert (
-        f"{name}-no-int-pc.zarr" in stage2
-        and stage1[stage2[f"{name}-no-int-pc.zarr"]["stage1"]]["cloud"] == "scene_cloud"
-    )
+    if stem != "hammer_stall":  # a file of the task's rows has the seed's w/o Int. PC; the stall file two rows
+        assert (
+            f"{name}-no-int-pc.zarr" in stage2
+            and stage1[stage2[f"{name}-no-int-pc.zarr"]["stage1"]]["cloud"] == "scene_cloud"
+        )
 
 
 def test_sampling_planner_drives_a_slider_to_its_target_and_replans_on_schedule() -> None:
