@@ -261,13 +261,9 @@ def observe_all(trackers: list[LoopTracker], t: int, true: np.ndarray) -> list[t
     rows = []  # per episode with objects to extrapolate: (b, j, pose_between_quat's arguments for them)
     for b, (tr, (_, j, a, c)) in enumerate(zip(trackers, selected, strict=True)):
         if len(j):
-            qa, pa, qc, pc = (
-                tr.captured_q[a, j],
-                tr.captured[a, j, :3, 3],
-                tr.captured_q[c, j],
-                tr.captured[c, j, :3, 3],
-            )
-            rows.append((b, j, (tr.times[a], qa, pa, tr.times[c], qc, pc, np.full(len(j), t * tr.dt))))
+            sample_a = (tr.times[a], tr.captured_q[a, j], tr.captured[a, j, :3, 3])
+            sample_c = (tr.times[c], tr.captured_q[c, j], tr.captured[c, j, :3, 3])
+            rows.append((b, j, (*sample_a, *sample_c, np.full(len(j), t * tr.dt))))
     if rows:
         poses = pose_between_quat(*(np.concatenate(arg) for arg in zip(*(r[2] for r in rows), strict=True)))
         at = np.cumsum([0] + [len(j) for _, j, _ in rows])
