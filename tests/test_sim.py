@@ -676,8 +676,13 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     assert r.exit_code == 2 and "needs one of 'hand'" in r.stderr
 
 
+# benchmark files that add rows to another file's folder, and that file
+ADDED_TO = {"hammer_stall": "hammer", "door_dp3": "door_spread"}
+
+
 @pytest.mark.parametrize(
-    "stem", ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread", "relocate_dp3", "hammer_stall"]
+    "stem",
+    ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread", "relocate_dp3", "hammer_stall", "door_dp3"],
 )
 def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies(stem: str, tmp_path: Path) -> None:
     """A benchmark file's recording is a valid request for its task, its dataset names every tracked body
@@ -706,7 +711,15 @@ def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies
         assert not scene or (
             spec["sim-record"]["scene_cloud"] and not row.get("set", {}).get("policy.geometry_condition")
         )
-    if stem != "hammer_stall":  # a file of the task's rows has the seed's w/o Int. PC; the stall file two rows
+    if stem in ADDED_TO:  # run into another file's folder: what it shares with that file is that file's, to the
+        # letter, so `pdx run` reuses it by digest
+        base = parse_toml(file.parent / f"{ADDED_TO[stem]}.toml")
+        assert spec["sim-record"] == base["sim-record"] and spec["build-dataset"] == base["build-dataset"]
+        for section in ("train-stage1", "train-stage2"):
+            theirs = {r["output"]: r for r in base[section]}
+            shared = [r for r in spec[section] if r["output"] in theirs]
+            assert shared and all(r == theirs[r["output"]] for r in shared), section
+    else:  # a file of the task's rows has the seed's w/o Int. PC
         assert (
             f"{name}-no-int-pc.zarr" in stage2
             and stage1[stage2[f"{name}-no-int-pc.zarr"]["stage1"]]["cloud"] == "scene_cloud"
