@@ -1,5 +1,5 @@
 """Stage-1 speed at the seed's sizes: training samples/s, batch-1 latencies, loader throughput,
-and the encoder against a plain DP3-style encoder of the same width.
+and the encoder against a plain DP3-style encoder of the same width, without and with a gradient.
 
     python benchmarks/stage1_speed.py DATASET.zarr [--steps 20]
 
@@ -21,8 +21,9 @@ from torch import nn
 from pipelines.artifacts import open_artifact
 from pipelines.learning.data import WindowDataset
 from pipelines.learning.models.point_encoder import PointEncoder
+from pipelines.learning.optim import AdamW
 from pipelines.learning.stage1 import Stage1Model, joint_step_loss, stage1_preset
-from pipelines.learning.training import fit_dataset_normalizer
+from pipelines.learning.training import fit_dataset_normalizer, loader
 
 
 class PlainDP3Encoder(nn.Module):
@@ -68,13 +69,11 @@ def main() -> None:
         fit_dataset_normalizer(data.store, data.train_frames()),
     )
     n_points = art.array("data/point_cloud").shape[1]
-    loader = torch.utils.data.DataLoader(
-        data, batch_size=cfg.optim.batch_size, shuffle=True, generator=torch.Generator().manual_seed(0)
-    )
+    batches_of = loader(data, cfg.optim.batch_size, True, torch.Generator().manual_seed(0))
 
     t0 = time.perf_counter()
     batches = []
-    for batch in loader:
+    for batch in batches_of:
         batches.append(batch)
         if len(batches) * cfg.optim.batch_size >= args.steps * cfg.optim.batch_size:
             break
@@ -82,7 +81,7 @@ def main() -> None:
     loaded = sum(len(b["valid"]) for b in batches)
     print(f"loader: {loaded / load_s:,.0f} windows/s ({n_points} points, batch {cfg.optim.batch_size})")
 
-    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=cfg.optim.lr)
+    opt = AdamW([p for p in model.parameters() if p.requires_grad], cfg.optim.lr, cfg.optim.weight_decay)
     g = torch.Generator().manual_seed(0)
     t0 = time.perf_counter()
     for batch in batches[: args.steps]:
@@ -107,7 +106,7 @@ def main() -> None:
         h1 = torch.ones(1, dtype=torch.long)
         for name, fn in (
             ("encoder", lambda: model.encode(cloud, state)),
-            ("IDM", lambda: model.idm(z - z)),
+            ("IDM", lambda: model.idm(z, z)),
             ("phase head", lambda: model.phase(z)),
             ("FDM prediction (1 step)", lambda: model.fdm.predict(z, act, h1)),
         ):
@@ -122,6 +121,17 @@ def main() -> None:
             f"{len(x) / t_plain:,.0f} clouds/s (ratio {t_plain / t_ours:.2f})"
         )
     assert isinstance(ours, PointEncoder)
+
+    def train_pass(encoder: nn.Module) -> None:
+        encoder.zero_grad(set_to_none=True)
+        encoder(x).sum().backward()
+
+    t_ours, t_plain = _time(lambda: train_pass(ours), 10), _time(lambda: train_pass(plain), 10)
+    print(
+        f"point encoder forward and backward (the backward on the pool's winners), batch {len(x)} x {n_points} "
+        f"points: pdx {len(x) / t_ours:,.0f} clouds/s, plain DP3 {len(x) / t_plain:,.0f} clouds/s "
+        f"(ratio {t_plain / t_ours:.2f})"
+    )
 
 
 if __name__ == "__main__":

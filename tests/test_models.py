@@ -11,7 +11,7 @@ from pipelines.errors import PdxError
 from pipelines.learning.config import flatten, override, parse_sets
 from pipelines.learning.models.fdm import ForwardDynamicsModel
 from pipelines.learning.models.heads import GeometryHead, InverseDifferentialModule, PhaseHead
-from pipelines.learning.models.point_encoder import ObservationEncoder, part_codes
+from pipelines.learning.models.point_encoder import ObservationEncoder, PointEncoder, part_codes, winning_points
 from pipelines.learning.models.vae import ProximityVAE, vae_loss
 
 PART = torch.tensor([0, 0, 1, 2, -1, -1, -2])
@@ -58,6 +58,41 @@ def test_point_pool_equals_relu_on_every_point_then_max() -> None:
     out.square().sum().backward()
     reference.square().sum().backward()
     assert torch.allclose(cloud.grad, cloud_ref.grad, atol=1e-5)
+
+
+def test_winning_points_are_each_rows_distinct_argmaxes() -> None:
+    h = torch.zeros(2, 5, 4)
+    h[0, 3, :2] = 1.0  # row 0: point 3 wins channels 0 and 1, point 1 channels 2 and 3
+    h[0, 1, 2:] = 1.0
+    h[1, 4] = 1.0  # row 1: point 4 wins every channel
+    keep = winning_points(h)
+    assert keep.shape == (2, 2)
+    assert keep[0].tolist() == [1, 3] and keep[1].tolist() == [4, 4]  # padded with its first winner
+
+
+@pytest.mark.parametrize("parts", [PART, None])
+def test_training_pass_on_the_winners_gives_the_full_clouds_gradients(parts) -> None:
+    """With a gradient to carry the encoder recomputes only the points that win the pool: its feature and
+    every parameter's gradient equal the computation over every point, with missing points and an empty
+    frame."""
+    torch.manual_seed(2)
+    enc = PointEncoder(parts, feature=6, hidden=(8, 16, 32))
+    cloud = torch.randn(4, 7, 3)
+    cloud[1, 4:] = float("nan")
+    cloud[2] = float("nan")
+    present = torch.isfinite(cloud).all(-1)
+    x = torch.where(present[..., None], cloud, torch.zeros_like(cloud))
+    first = enc.xyz(x) if parts is None else enc.xyz(x) + enc.code(enc.codes)
+    pts = enc.final(enc.point_mlp(first)).masked_fill(~present[..., None], float("-inf"))
+    pooled = torch.relu(pts).amax(dim=1)
+    reference = enc.project(torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled)))
+    weights = torch.randn(reference.shape)
+    reference_grads = torch.autograd.grad((reference * weights).sum(), list(enc.parameters()))
+    out = enc(cloud)
+    assert torch.allclose(out, reference, atol=1e-6)
+    grads = torch.autograd.grad((out * weights).sum(), list(enc.parameters()))
+    for (name, _), g, r in zip(enc.named_parameters(), grads, reference_grads, strict=True):
+        assert torch.allclose(g, r, atol=1e-5), name
 
 
 def test_vae_loss_analytic() -> None:

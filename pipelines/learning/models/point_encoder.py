@@ -34,11 +34,32 @@ def _max_over_points(h: torch.Tensor) -> torch.Tensor:
     return h.max(dim=1).values if h.requires_grad else h.amax(dim=1)
 
 
+def winning_points(h: torch.Tensor) -> torch.Tensor:
+    """Indices (B, K) of the points that hold some channel's maximum in per-point features (B, N, H): each
+    row's distinct winners, padded with its first one (a repeated point changes no maximum); K is the
+    largest count of distinct winners over the rows (at most min(N, H))."""
+    winners = h.argmax(dim=1).sort(dim=1).values  # (B, H)
+    distinct = torch.ones_like(winners, dtype=torch.bool)
+    distinct[:, 1:] = winners[:, 1:] != winners[:, :-1]
+    count = distinct.sum(dim=1, keepdim=True)
+    first = torch.sort((~distinct).to(torch.uint8), dim=1, stable=True).indices[:, : int(count.max())]
+    kept = winners.gather(1, first)
+    return torch.where(torch.arange(kept.shape[1], device=h.device) < count, kept, kept[:, :1])
+
+
 class PointEncoder(nn.Module):
     """(B, N, 3) cloud -> (B, feature): per-point MLP, masked max-pool, projection.
 
     The first layer acts on [xyz, part code]; its part-code half is the same for every frame, so it
-    is computed once per call as a per-point bias (N, hidden[0]) instead of concatenating codes."""
+    is computed as a per-point bias instead of concatenating codes.
+
+    With a gradient to carry, only the points that win some channel of the max-pool reach the pooled
+    feature, and every layer before the pool acts on each point alone, so the other points' gradients
+    are zero: the per-point MLP runs once on every point without a graph to find the winners
+    (:func:`winning_points`), then again with one on the winners alone. The feature and the gradients are
+    the full cloud's (up to float rounding); the backward pass, twice the forward's cost, runs on the
+    winners (about a third of DP3's 512 points, a quarter of pdx's interaction cloud) instead of every
+    point."""
 
     def __init__(
         self, point_part: torch.Tensor | None, feature: int = 128, hidden: tuple[int, ...] = (64, 128, 256)
@@ -54,17 +75,25 @@ class PointEncoder(nn.Module):
         self.final = nn.Sequential(nn.LayerNorm(hidden[-1]))  # its ReLU acts after the pool (see forward)
         self.project = nn.Sequential(nn.Linear(hidden[-1], feature), nn.LayerNorm(feature))
 
+    def _per_point(self, x: torch.Tensor, present: torch.Tensor, codes: torch.Tensor) -> torch.Tensor:
+        """Per-point features (B, N, H) of points x (B, N, 3) with part codes (N or (B, N), C); points not
+        ``present`` (B, N) are -inf."""
+        first = self.xyz(x) if self.code is None else self.xyz(x) + self.code(codes)
+        h = self.final(self.point_mlp(first))
+        return h if bool(present.all()) else h.masked_fill(~present[..., None], float("-inf"))
+
     def forward(self, cloud: torch.Tensor) -> torch.Tensor:
         present = torch.isfinite(cloud).all(dim=-1)  # (B, N)
-        complete = bool(present.all())
-        x = cloud if complete else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
-        first = self.xyz(x) if self.code is None else self.xyz(x) + self.code(self.codes)
-        h = self.final(self.point_mlp(first))  # (B, N, H)
+        x = cloud if bool(present.all()) else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
+        codes = self.codes
+        if torch.is_grad_enabled() and self.xyz.weight.requires_grad:
+            with torch.no_grad():
+                keep = winning_points(self._per_point(x, present, codes))  # (B, K)
+            x, present = x.gather(1, keep[..., None].expand(-1, -1, 3)), present.gather(1, keep)
+            codes = codes[keep] if self.code is not None else codes
         # max over points of ReLU(h) is ReLU of the max (ReLU is monotone): the ReLU runs on (B, H), not on
         # (B, N, H)
-        if not complete:
-            h = h.masked_fill(~present[..., None], float("-inf"))
-        h = _max_over_points(h)
+        h = _max_over_points(self._per_point(x, present, codes))
         h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))  # a frame with no point at all
         return self.project(torch.relu(h))
 
