@@ -58,8 +58,8 @@ class PointEncoder(nn.Module):
     are zero: the per-point MLP runs once on every point without a graph to find the winners
     (:func:`winning_points`), then again with one on the winners alone. The feature and the gradients are
     the full cloud's (up to float rounding); the backward pass, twice the forward's cost, runs on the
-    winners (about a third of DP3's 512 points, a quarter of pdx's interaction cloud) instead of every
-    point."""
+    winners (on Door: a seventh to a quarter of DP3's 512 scene points, a twelfth of the 1,536-point
+    interaction cloud at initialisation) instead of every point."""
 
     def __init__(
         self, point_part: torch.Tensor | None, feature: int = 128, hidden: tuple[int, ...] = (64, 128, 256)
