@@ -9,6 +9,7 @@ import torch
 
 from pipelines.errors import PdxError
 from pipelines.learning.config import flatten, override, parse_sets
+from pipelines.learning.models import point_encoder
 from pipelines.learning.models.fdm import ForwardDynamicsModel
 from pipelines.learning.models.heads import GeometryHead, InverseDifferentialModule, PhaseHead
 from pipelines.learning.models.point_encoder import ObservationEncoder, PointEncoder, part_codes, winning_points
@@ -65,16 +66,19 @@ def test_winning_points_are_each_rows_distinct_argmaxes() -> None:
     h[0, 3, :2] = 1.0  # row 0: point 3 wins channels 0 and 1, point 1 channels 2 and 3
     h[0, 1, 2:] = 1.0
     h[1, 4] = 1.0  # row 1: point 4 wins every channel
-    keep = winning_points(h)
+    keep = winning_points(h.argmax(dim=1))
     assert keep.shape == (2, 2)
     assert keep[0].tolist() == [1, 3] and keep[1].tolist() == [4, 4]  # padded with its first winner
 
 
+@pytest.mark.parametrize("chunk_values", [1, 1 << 19])  # one frame a chunk; every frame in one
 @pytest.mark.parametrize("parts", [PART, None])
-def test_training_pass_on_the_winners_gives_the_full_clouds_gradients(parts) -> None:
+def test_training_pass_on_the_winners_gives_the_full_clouds_gradients(parts, chunk_values, monkeypatch) -> None:
     """With a gradient to carry the encoder recomputes only the points that win the pool: its feature and
     every parameter's gradient equal the computation over every point, with missing points and an empty
-    frame."""
+    frame, whether the winners are searched a frame at a time or on the whole batch; so does its feature
+    without a gradient."""
+    monkeypatch.setattr(point_encoder, "CHUNK_VALUES", chunk_values)
     torch.manual_seed(2)
     enc = PointEncoder(parts, feature=6, hidden=(8, 16, 32))
     cloud = torch.randn(4, 7, 3)
@@ -93,6 +97,8 @@ def test_training_pass_on_the_winners_gives_the_full_clouds_gradients(parts) -> 
     grads = torch.autograd.grad((out * weights).sum(), list(enc.parameters()))
     for (name, _), g, r in zip(enc.named_parameters(), grads, reference_grads, strict=True):
         assert torch.allclose(g, r, atol=1e-5), name
+    with torch.no_grad():
+        assert torch.allclose(enc(cloud), reference, atol=1e-6)
 
 
 def test_vae_loss_analytic() -> None:

@@ -28,23 +28,31 @@ def part_codes(point_part: torch.Tensor) -> torch.Tensor:
     return codes
 
 
-def _max_over_points(h: torch.Tensor) -> torch.Tensor:
-    """Max over dim 1 of (B, N, H). With a gradient to carry, ``max`` with indices (its backward scatters one
-    value per channel; ``amax``'s compares every point with the maximum); without, ``amax`` (5x faster)."""
-    return h.max(dim=1).values if h.requires_grad else h.amax(dim=1)
+# A chunk of frames whose widest per-point activation holds about this many values (2 MB of float32) stays in a
+# CPU core's cache between the MLP's layers; the whole batch at once (64 frames x 512 points x 256 channels,
+# 32 MB) streams each layer through memory, twice as slow on one core (docs/training.md).
+CHUNK_VALUES = 1 << 19
 
 
-def winning_points(h: torch.Tensor) -> torch.Tensor:
-    """Indices (B, K) of the points that hold some channel's maximum in per-point features (B, N, H): each
-    row's distinct winners, padded with its first one (a repeated point changes no maximum); K is the
-    largest count of distinct winners over the rows (at most min(N, H))."""
-    winners = h.argmax(dim=1).sort(dim=1).values  # (B, H)
+def frames_per_chunk(frames: int, points: int, width: int, device: torch.device) -> int:
+    """How many frames of ``points`` points the per-point MLP (widest layer ``width``) runs on at once: all of
+    them on an accelerator, a cache-sized chunk (``CHUNK_VALUES``) on the CPU."""
+    if device.type != "cpu":
+        return max(1, frames)
+    return max(1, min(frames, CHUNK_VALUES // max(1, points * width)))
+
+
+def winning_points(winners: torch.Tensor) -> torch.Tensor:
+    """Indices (B, K) of the points that hold some channel's maximum, from each channel's argmax over the points
+    (B, H): each row's distinct winners, padded with its first one (a repeated point changes no maximum); K is
+    the largest count of distinct winners over the rows (at most min(N, H))."""
+    winners = winners.sort(dim=1).values
     distinct = torch.ones_like(winners, dtype=torch.bool)
     distinct[:, 1:] = winners[:, 1:] != winners[:, :-1]
     count = distinct.sum(dim=1, keepdim=True)
     first = torch.sort((~distinct).to(torch.uint8), dim=1, stable=True).indices[:, : int(count.max())]
     kept = winners.gather(1, first)
-    return torch.where(torch.arange(kept.shape[1], device=h.device) < count, kept, kept[:, :1])
+    return torch.where(torch.arange(kept.shape[1], device=winners.device) < count, kept, kept[:, :1])
 
 
 class PointEncoder(nn.Module):
@@ -82,19 +90,29 @@ class PointEncoder(nn.Module):
         h = self.final(self.point_mlp(first))
         return h if bool(present.all()) else h.masked_fill(~present[..., None], float("-inf"))
 
+    def _chunked(self, x: torch.Tensor, present: torch.Tensor, codes: torch.Tensor, reduce) -> torch.Tensor:
+        """``reduce`` (max values or argmax indices over dim 1) of the per-point features, computed a
+        cache-sized chunk of frames at a time (:func:`frames_per_chunk`); codes (N, C) are every frame's."""
+        step = frames_per_chunk(x.shape[0], x.shape[1], self.final[0].normalized_shape[0], x.device)
+        return torch.cat(
+            [reduce(self._per_point(x[s : s + step], present[s : s + step], codes)) for s in range(0, len(x), step)]
+        )
+
     def forward(self, cloud: torch.Tensor) -> torch.Tensor:
         present = torch.isfinite(cloud).all(dim=-1)  # (B, N)
         x = cloud if bool(present.all()) else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
-        codes = self.codes
         if torch.is_grad_enabled() and self.xyz.weight.requires_grad:
             with torch.no_grad():
-                keep = winning_points(self._per_point(x, present, codes))  # (B, K)
+                keep = winning_points(self._chunked(x, present, self.codes, lambda h: h.argmax(dim=1)))  # (B, K)
             x, present = x.gather(1, keep[..., None].expand(-1, -1, 3)), present.gather(1, keep)
-            codes = codes[keep] if self.code is not None else codes
+            codes = self.codes[keep] if self.code is not None else self.codes
+            # max with indices: its backward scatters one value per channel (amax's compares every point)
+            h = self._per_point(x, present, codes).max(dim=1).values
+        else:
+            h = self._chunked(x, present, self.codes, lambda h: h.amax(dim=1))
+        h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))  # a frame with no point at all
         # max over points of ReLU(h) is ReLU of the max (ReLU is monotone): the ReLU runs on (B, H), not on
         # (B, N, H)
-        h = _max_over_points(self._per_point(x, present, codes))
-        h = torch.where(torch.isfinite(h), h, torch.zeros_like(h))  # a frame with no point at all
         return self.project(torch.relu(h))
 
 
