@@ -23,7 +23,7 @@ from pipelines.learning.ema import EMA, ema_decay
 from pipelines.learning.latents import frame_latents
 from pipelines.learning.model_io import load_policy, load_stage1
 from pipelines.learning.models.transformer_denoiser import TransformerDenoiser, memory_mask
-from pipelines.learning.models.unet_denoiser import UnetDenoiser
+from pipelines.learning.models.unet_denoiser import Conv1d, UnetDenoiser, im2col_pays
 from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage2 import VARIANTS, GateConfig, gate_entropy_loss, gate_schedule, stage2_preset
 from pipelines.learning.train_stage2 import train_stage2, window_conditions
@@ -115,6 +115,29 @@ def test_unet_shapes_and_conditioning() -> None:
 
 
 # ---------------------------------------------------------------------------- schedules, EMA, diffusion
+
+
+@pytest.mark.parametrize(
+    ("channels", "length", "kernel", "stride", "padding"),
+    [(8, 1, 5, 1, 2), (8, 2, 5, 1, 2), (8, 16, 5, 1, 2), (128, 4, 5, 1, 2), (128, 4, 3, 2, 1), (8, 2, 1, 1, 0)],
+)
+def test_conv1d_equals_torchs_on_either_path(channels, length, kernel, stride, padding) -> None:
+    """The U-Net's Conv1d (one matrix product of the unfolded input where that pays, else torch's) gives
+    nn.Conv1d's output and gradients: at 1-2 steps and from 128 channels by im2col, otherwise by torch."""
+    out_len = (length + 2 * padding - kernel) // stride + 1
+    assert im2col_pays(channels, out_len) == (length != 16)  # every case but one takes the im2col path
+    torch.manual_seed(0)
+    ref = torch.nn.Conv1d(channels, 6, kernel, stride, padding)
+    conv = Conv1d(channels, 6, kernel, stride, padding)
+    conv.load_state_dict(ref.state_dict())
+    x = torch.randn(3, channels, length, requires_grad=True)
+    out, expected = conv(x), ref(x)
+    assert out.shape == expected.shape and torch.allclose(out, expected, atol=1e-5)
+    w = torch.randn(expected.shape)
+    got = torch.autograd.grad((out * w).sum(), [x, conv.weight, conv.bias])
+    want = torch.autograd.grad((expected * w).sum(), [x, ref.weight, ref.bias])
+    for g, r in zip(got, want, strict=True):
+        assert torch.allclose(g, r, atol=1e-4)
 
 
 def test_gate_schedule_values_at_chosen_steps() -> None:

@@ -9,16 +9,43 @@ Sequence length T must be divisible by 2^(levels-1) (T = 16 with three levels).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from pipelines.learning.models.fdm import timestep_embedding
+
+
+def im2col_pays(channels: int, length: int) -> bool:
+    """Whether a CPU convolution over ``channels`` input channels and ``length`` output steps is faster as one
+    matrix product of its unfolded input than by oneDNN: at 1-2 steps always (2-5x, forward and backward), and
+    from 128 channels (1.2-2.5x at 4-16 steps); narrower and longer, oneDNN (benchmarks/unet_speed.py)."""
+    return length <= 2 or channels >= 128
+
+
+class Conv1d(nn.Conv1d):
+    """``nn.Conv1d`` (zero padding, no dilation or groups) that on the CPU, where :func:`im2col_pays`, computes
+    its output as one matrix product of the unfolded input (im2col). A U-Net on DP3's 4-step horizon runs its
+    deepest levels on sequences of 1 and 2 steps, where oneDNN's backward costs milliseconds a call; the
+    parameters, the state dict and the result (to float rounding) are ``nn.Conv1d``'s."""
+
+    def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
+        length = (x.shape[-1] + 2 * pad - k) // stride + 1
+        if x.device.type != "cpu" or not im2col_pays(x.shape[1], length):
+            return super()._conv_forward(x, weight, bias)
+        batch = x.shape[0]
+        cols = F.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L, k)
+        cols = cols.permute(0, 2, 1, 3).reshape(batch * length, -1)  # (B L, C k), weight's (O, C, k) order
+        w = weight.reshape(weight.shape[0], -1).t()
+        out = cols @ w if bias is None else torch.addmm(bias, cols, w)
+        return out.reshape(batch, length, -1).transpose(1, 2)
 
 
 class ConvBlock(nn.Sequential):
     """Conv1d -> GroupNorm -> Mish."""
 
     def __init__(self, cin: int, cout: int, kernel: int, groups: int) -> None:
-        super().__init__(nn.Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
+        super().__init__(Conv1d(cin, cout, kernel, padding=kernel // 2), nn.GroupNorm(groups, cout), nn.Mish())
 
 
 class FiLMResBlock(nn.Module):
@@ -28,7 +55,7 @@ class FiLMResBlock(nn.Module):
         super().__init__()
         self.first, self.second = ConvBlock(cin, cout, kernel, groups), ConvBlock(cout, cout, kernel, groups)
         self.film = nn.Sequential(nn.Mish(), nn.Linear(cond, 2 * cout))
-        self.residual = nn.Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
+        self.residual = Conv1d(cin, cout, 1) if cin != cout else nn.Identity()
 
     def forward(self, x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
         scale, bias = self.film(c)[..., None].chunk(2, dim=1)
@@ -66,7 +93,7 @@ class UnetDenoiser(nn.Module):
                     [
                         FiLMResBlock(cin, cout, cond, kernel, groups),
                         FiLMResBlock(cout, cout, cond, kernel, groups),
-                        nn.Identity() if last else nn.Conv1d(cout, cout, 3, 2, 1),
+                        nn.Identity() if last else Conv1d(cout, cout, 3, 2, 1),
                     ]
                 )
             )
@@ -83,7 +110,7 @@ class UnetDenoiser(nn.Module):
                     ]
                 )
             )
-        self.final = nn.Sequential(ConvBlock(base, base, kernel, groups), nn.Conv1d(base, action_dim, 1))
+        self.final = nn.Sequential(ConvBlock(base, base, kernel, groups), Conv1d(base, action_dim, 1))
 
     def prepare(self, z_obs: torch.Tensor, z_prox: torch.Tensor | None) -> torch.Tensor:
         """The global condition (B, T_o D + L P) from z^obs (B, T_o, D) and gated z^prox (B, L, P) or None."""
