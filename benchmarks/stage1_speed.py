@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from machine import seconds_per_call
 from torch import nn
 
 from pipelines.artifacts import open_artifact
@@ -40,14 +41,6 @@ class PlainDP3Encoder(nn.Module):
 
     def forward(self, cloud: torch.Tensor) -> torch.Tensor:
         return self.project(self.mlp(cloud).amax(dim=1))
-
-
-def _time(fn, repeats: int) -> float:
-    fn()
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        fn()
-    return (time.perf_counter() - t0) / repeats
 
 
 def main() -> None:
@@ -110,12 +103,12 @@ def main() -> None:
             ("phase head", lambda: model.phase(z)),
             ("FDM prediction (1 step)", lambda: model.fdm.predict(z, act, h1)),
         ):
-            print(f"latency batch 1, {name}: {_time(fn, 200) * 1e3:.2f} ms")
+            print(f"latency batch 1, {name}: {seconds_per_call(fn, 200) * 1e3:.2f} ms")
         ours = model.encoder.points
         plain = PlainDP3Encoder(cfg.encoder.point_feature, (64, 128, 256))
         x = torch.nan_to_num(batches[0]["point_cloud"][:, 0])
-        t_ours = _time(lambda: ours(x), 20)
-        t_plain = _time(lambda: plain(x), 20)
+        t_ours = seconds_per_call(lambda: ours(x), 20)
+        t_plain = seconds_per_call(lambda: plain(x), 20)
         print(
             f"point encoder, batch {len(x)} x {n_points} points: pdx {len(x) / t_ours:,.0f} clouds/s, plain DP3 "
             f"{len(x) / t_plain:,.0f} clouds/s (ratio {t_plain / t_ours:.2f})"
@@ -126,7 +119,7 @@ def main() -> None:
         encoder.zero_grad(set_to_none=True)
         encoder(x).sum().backward()
 
-    t_ours, t_plain = _time(lambda: train_pass(ours), 10), _time(lambda: train_pass(plain), 10)
+    t_ours, t_plain = seconds_per_call(lambda: train_pass(ours), 10), seconds_per_call(lambda: train_pass(plain), 10)
     print(
         f"point encoder forward and backward (the backward on the pool's winners), batch {len(x)} x {n_points} "
         f"points: pdx {len(x) / t_ours:,.0f} clouds/s, plain DP3 {len(x) / t_plain:,.0f} clouds/s "

@@ -12,10 +12,9 @@ a shape with both times and their ratio, and the CPU.
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
-from machine import cpu_model
+from machine import cpu_model, seconds_per_call
 from torch import nn
 
 from pipelines.allocator import keep_freed_memory
@@ -48,11 +47,7 @@ def step_seconds(net: nn.Module, batch: int, horizon: int, obs: int, repeats: in
         net.zero_grad()
         net(x, k, cond)[0].square().mean().backward()
 
-    step()  # warm-up
-    t0 = time.perf_counter()
-    for _ in range(repeats):
-        step()
-    return (time.perf_counter() - t0) / repeats
+    return seconds_per_call(step, repeats)
 
 
 def main() -> None:
