@@ -114,9 +114,6 @@ def test_unet_shapes_and_conditioning() -> None:
     assert a.shape == (2, 16, 5) and none is None and not torch.allclose(a, b)
 
 
-# ---------------------------------------------------------------------------- schedules, EMA, diffusion
-
-
 @pytest.mark.parametrize(
     ("channels", "length", "kernel", "stride", "padding"),
     [(8, 1, 5, 1, 2), (8, 2, 5, 1, 2), (8, 16, 5, 1, 2), (128, 4, 5, 1, 2), (128, 4, 3, 2, 1), (8, 2, 1, 1, 0)],
@@ -138,6 +135,9 @@ def test_conv1d_equals_torchs_on_either_path(channels, length, kernel, stride, p
     want = torch.autograd.grad((expected * w).sum(), [x, ref.weight, ref.bias])
     for g, r in zip(got, want, strict=True):
         assert torch.allclose(g, r, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------- schedules, EMA, diffusion
 
 
 def test_gate_schedule_values_at_chosen_steps() -> None:

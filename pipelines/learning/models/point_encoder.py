@@ -30,7 +30,7 @@ def part_codes(point_part: torch.Tensor) -> torch.Tensor:
 
 # A chunk of frames whose widest per-point activation holds about this many values (2 MB of float32) stays in a
 # CPU core's cache between the MLP's layers; the whole batch at once (64 frames x 512 points x 256 channels,
-# 32 MB) streams each layer through memory, twice as slow on one core (docs/training.md).
+# 32 MB) streams each layer through memory, about 1.5x as slow on one core (docs/training.md).
 CHUNK_VALUES = 1 << 19
 
 

@@ -23,15 +23,18 @@ def im2col_pays(channels: int, length: int) -> bool:
 
 
 class Conv1d(nn.Conv1d):
-    """``nn.Conv1d`` (zero padding, no dilation or groups) that on the CPU, where :func:`im2col_pays`, computes
-    its output as one matrix product of the unfolded input (im2col). A U-Net on DP3's 4-step horizon runs its
+    """``nn.Conv1d`` that on the CPU, where :func:`im2col_pays` (zero padding, no dilation or groups), computes its
+    output as one matrix product of the unfolded input (im2col). A U-Net on DP3's 4-step horizon runs its
     deepest levels on sequences of 1 and 2 steps, where oneDNN's backward costs milliseconds a call; the
     parameters, the state dict and the result (to float rounding) are ``nn.Conv1d``'s."""
 
     def _conv_forward(self, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
+        plain = self.groups != 1 or self.dilation != (1,) or self.padding_mode != "zeros"
+        if plain or isinstance(self.padding, str) or x.device.type != "cpu":
+            return super()._conv_forward(x, weight, bias)
         (k,), (stride,), (pad,) = self.kernel_size, self.stride, self.padding
         length = (x.shape[-1] + 2 * pad - k) // stride + 1
-        if x.device.type != "cpu" or not im2col_pays(x.shape[1], length):
+        if not im2col_pays(x.shape[1], length):
             return super()._conv_forward(x, weight, bias)
         batch = x.shape[0]
         cols = F.pad(x, (pad, pad)).unfold(2, k, stride)  # (B, C, L, k)
