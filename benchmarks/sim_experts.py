@@ -3,7 +3,8 @@ for seeds S..S+N-1 (S = ``--first-seed``, 0 by default; seeds an expert was not 
 by both success rules.
 
     python benchmarks/sim_experts.py [--episodes 100] [--first-seed 100] [--tasks relocate] [--noise 0 0.01 0.02]
-    python benchmarks/sim_experts.py --tasks pen --episodes 8 --first-seed 100 --smooth 1 2 4
+    python benchmarks/sim_experts.py --tasks pen --episodes 100 --first-seed 100 [--expert-policy runs/pen-expert.zarr]
+    python benchmarks/sim_experts.py --tasks pen --pen-planner --episodes 8 --first-seed 100 --smooth 1 2 4
 
 Prints one line per task and noise level: success under the ``steps`` rule (goal achieved on more
 than 25 steps, mj_envs / VRL3) and the ``end`` rule (achieved after the last step, DP3), mean goal
@@ -11,7 +12,9 @@ steps, seconds per episode. ``--noise`` levels (rad) perturb the executed arm ta
 record --noise`` does: how wide the expert's tube of success is. An expert below 80 % is not used
 for training (``pdx sim record`` refuses one that solves fewer than half of its tries).
 
-``--smooth`` (experts that plan their episode ahead, Pen's): each episode's planned controls are also
+Pen's expert is the policy pdx ships (``--expert-policy``: another ``pdx sim train-expert`` artifact);
+``--pen-planner`` runs its former expert, the sampling planner that searches its episode ahead instead.
+``--smooth`` (experts that plan their episode ahead, the planner): each episode's planned controls are also
 replayed open loop after a Gaussian smoothing over time of each standard deviation given (control steps),
 and the success of those replays printed, with the mean step-to-step change of the controls: how much of
 the plan's motion a policy that does not reproduce it exactly could leave out.
@@ -21,11 +24,12 @@ from __future__ import annotations
 
 import argparse
 import time
+from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from pipelines.sim.experts import EXPERTS
+from pipelines.sim.experts import EXPERTS, PenPlannerExpert, make_expert
 from pipelines.sim.record import Rollout, expert_rollout
 from pipelines.sim.robot import SimRobot
 from pipelines.sim.tasks import task_spec
@@ -38,10 +42,14 @@ def main() -> None:
     ap.add_argument("--noise", nargs="+", type=float, default=[0.0])
     ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--smooth", nargs="+", type=float, default=[], metavar="STEPS")
+    ap.add_argument("--expert-policy", type=Path, default=None, help="Pen: an expert-policy artifact")
+    ap.add_argument("--pen-planner", action="store_true", help="Pen: the sampling planner instead of the policy")
     args = ap.parse_args()
     for task in args.tasks:
         spec = task_spec(task)
-        robot, expert = SimRobot(spec), EXPERTS[task]()
+        planner = task == "pen" and args.pen_planner
+        expert = PenPlannerExpert() if planner else make_expert(task, args.expert_policy if task == "pen" else None)
+        robot = SimRobot(spec)
         for noise in args.noise:
             start = time.perf_counter()
             runs = [

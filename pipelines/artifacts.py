@@ -99,13 +99,26 @@ SIM_EVALUATION = ArtifactKind(
     "sim-evaluation", 1, ("episodes/success", "episodes/goal_steps", "episodes/env_seed", "occlusion/success")
 )
 
+# a simulated task's expert trained by RL (sim/expert_policy.py): its policy and critic, per-iteration metrics
+EXPERT_POLICY = ArtifactKind("expert-policy", 1, ("metrics/iteration", "metrics/eval_success_steps"))
+
 DP3_EXPORT = ArtifactKind(
     "dp3-export", 1, ("data/state", "data/action", "data/point_cloud", "data/img", "data/valid", "meta/episode_ends")
 )
 
 KINDS: dict[str, ArtifactKind] = {
     k.name: k
-    for k in (CALIBRATED_OBJECT, EPISODES, DATASET, STAGE1_MODEL, POLICY, EVALUATION, SIM_EVALUATION, DP3_EXPORT)
+    for k in (
+        CALIBRATED_OBJECT,
+        EPISODES,
+        DATASET,
+        STAGE1_MODEL,
+        POLICY,
+        EVALUATION,
+        SIM_EVALUATION,
+        EXPERT_POLICY,
+        DP3_EXPORT,
+    )
 }
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import importlib.util
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -363,7 +364,8 @@ def test_a_recording_that_loses_a_worker_names_the_seeds_and_writes_nothing(tmp_
 
     out = tmp_path / "pen.zarr"
     pdx = str(Path(sys.executable).with_name("pdx"))
-    cmd = [pdx, "sim", "record", "pen", "-n", "4", "--workers", "2", "-o", str(out)]
+    # more episodes than two workers record before the kill (a Pen episode of its policy expert: under a second)
+    cmd = [pdx, "sim", "record", "pen", "-n", "1000", "--workers", "2", "-o", str(out)]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         workers: list[psutil.Process] = []
@@ -373,14 +375,14 @@ def test_a_recording_that_loses_a_worker_names_the_seeds_and_writes_nothing(tmp_
             kids = psutil.Process(proc.pid).children(recursive=True)
             workers = [k for k in kids if "spawn_main" in " ".join(k.cmdline())]
             time.sleep(0.2)
-        time.sleep(3.0)  # both are inside an episode (a Pen episode takes tens of seconds)
+        time.sleep(3.0)  # both are recording
         workers[0].kill()
         _, err = proc.communicate(timeout=180)
     finally:
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 2 and err.count("\n") == 1, err
-    assert "a worker process died" in err and "seed 0" in err and "seed 1" in err
+    assert "a worker process died" in err and re.search(r"while these ran: seed \d+, seed \d+", err), err
     assert not out.exists()
 
 
@@ -814,14 +816,14 @@ def test_episode_search_backtracks_past_an_overshoot_and_its_controls_replay_the
         np.testing.assert_allclose(replay.qpos, plan.qpos[t], rtol=0, atol=1e-12)
 
 
-def test_pen_expert_replays_its_planned_episode_and_plans_closed_loop_once_perturbed() -> None:
-    """The Pen expert plans its episode at reset (a small planner here, one episode's budget, for speed); the
+def test_pen_planner_replays_its_planned_episode_and_plans_closed_loop_once_perturbed() -> None:
+    """Pen's planner expert plans its episode at reset (a small planner here, one episode's budget, for speed); the
     environment stepped with its controls reaches the planned states at every step, so it replays to the end;
     with noise on what is executed the states differ from the first step and it plans closed loop."""
-    from pipelines.sim.experts import PenExpert
+    from pipelines.sim.experts import PenPlannerExpert
     from pipelines.sim.sampling_mpc import SamplingConfig, SearchConfig
 
-    class SmallPen(PenExpert):
+    class SmallPen(PenPlannerExpert):
         CONFIG = SamplingConfig(samples=4, horizon=4, knots=2, sigma=0.3, replan_every=2)
         SEARCH = SearchConfig(budget=1.0)
 

@@ -1,6 +1,7 @@
 """Privileged-state experts: they read simulator state and return joint targets for ``SimRobot.step``
-(Relocate, Door, Hammer: scripted phases; Pen: sampling MPC on copies of the simulator state, the episode
-planned ahead with backtracking).
+(Relocate, Door, Hammer: scripted phases; Pen: a policy trained by PPO, ``sim/expert_policy.py``; also Pen's
+former expert, sampling MPC on copies of the simulator state with the episode planned ahead by backtracking,
+whose demonstrations no policy learns: docs/sim.md).
 
 An expert is stateful per episode: ``reset(robot)`` after the robot's reset, then ``act(robot)``
 once per control step. Phases are timed in control steps (100 Hz). Measured success rates:
@@ -9,6 +10,8 @@ once per control step. Phases are timed in control steps (100 Hz). Measured succ
 
 from __future__ import annotations
 
+from functools import cache
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -258,7 +261,7 @@ class FreeBodyPose:
         return self.origin + slide @ self.rest.T, rot[..., :, axis]
 
 
-class PenExpert:
+class PenPlannerExpert:
     """Pen: predictive-sampling MPC (:mod:`pipelines.sim.sampling_mpc`) over the wrist and finger targets,
     privileged: it plans on copies of the full simulator state. The cost of a rollout, summed over its
     control steps: ``10 · |pen − goal ball centre| − ORIENTATION_WEIGHT · (pen axis · target axis) +
@@ -331,4 +334,36 @@ class PenExpert:
         return self.planner.plan(robot.data, self.cost, self.rng)
 
 
+SHIPPED_PEN_POLICY = Path(__file__).with_name("pen-expert.zarr")  # made by pdx sim train-expert pen (docs/sim.md)
+
+
+@cache
+def _policy(path: Path) -> Any:
+    from pipelines.sim.expert_policy import load_expert_policy
+
+    return load_expert_policy(path)
+
+
+class PenExpert:
+    """Pen: a feedback law, the mean action of a policy trained by PPO on the environment's dense reward
+    (``pdx sim train-expert pen``; by default the one shipped with pdx, ``SHIPPED_PEN_POLICY``). It reads the
+    environment's privileged observation (joint angles, the pen's pose and velocity, the target's axis)."""
+
+    def __init__(self, policy: Path | None = None) -> None:
+        self.path = Path(policy) if policy is not None else SHIPPED_PEN_POLICY
+
+    def reset(self, robot: SimRobot) -> None:
+        self.policy = _policy(self.path)
+
+    def act(self, robot: SimRobot) -> np.ndarray:
+        from pipelines.sim.pen_batch import targets_from_action
+
+        return targets_from_action(robot.sim, self.policy.act(robot.sim._get_obs()))
+
+
 EXPERTS = {"relocate": RelocateExpert, "door": DoorExpert, "hammer": HammerExpert, "pen": PenExpert}
+
+
+def make_expert(task: str, policy: Path | None = None) -> Any:
+    """A fresh expert of ``task``; ``policy``: another expert-policy artifact for a task whose expert is trained."""
+    return EXPERTS[task](policy) if policy is not None else EXPERTS[task]()

@@ -26,16 +26,27 @@ from typing import Any
 
 import numpy as np
 
-from pipelines.artifacts import EPISODES, SCENE_CLOUD, ArtifactWriter, file_input, plan_output
+from pipelines.artifacts import (
+    EPISODES,
+    EXPERT_POLICY,
+    SCENE_CLOUD,
+    ArtifactWriter,
+    InputRecord,
+    artifact_input,
+    file_input,
+    open_artifact,
+    plan_output,
+)
 from pipelines.errors import PdxError
 from pipelines.ingest.step import Episode, generated_episode, split_flags, write_episodes
-from pipelines.sim.experts import EXPERTS
+from pipelines.sim.expert_policy import TRAINABLE
+from pipelines.sim.experts import EXPERTS, SHIPPED_PEN_POLICY, make_expert
 from pipelines.sim.export import SAMPLE_ROOT, export_assets
 from pipelines.sim.robot import SimRobot
 from pipelines.sim.scene_camera import SceneCamera, scene_setup
 from pipelines.sim.tasks import SUCCESS_RULES, TaskSpec, simulator, task_spec
 from pipelines.sim.tracker import TRACKER_STREAM, TrackerModel, synchronised_poses
-from pipelines.step_params import OUTPUT, param, recipe_params
+from pipelines.step_params import INPUT, OUTPUT, param, recipe_params
 from pipelines.workers import Call, stream_calls
 
 Progress = Callable[[str], None]
@@ -82,6 +93,12 @@ class RecordRequest:
     tracker: TrackerModel = param(
         default_factory=TrackerModel, help="How the object poses are measured (docs/sim.md).", key=""
     )
+    expert_policy: Path | None = param(
+        None,
+        help="Pen: the expert-policy artifact to record with (pdx sim train-expert; default: the one pdx ships).",
+        relative_to=INPUT,
+        recipe=False,  # its digest is an input of the recording
+    )
     assets: Path | None = param(
         None,
         help="Folder for the exported hand model and object artifacts (default: TASK-assets beside the output).",
@@ -97,6 +114,9 @@ class RecordRequest:
         spec = task_spec(self.task)
         if self.task not in EXPERTS:
             raise PdxError(f"task '{self.task}' has no expert (experts: {', '.join(sorted(EXPERTS))})")
+        if self.expert_policy is not None and self.task not in TRAINABLE:
+            trained = ", ".join(TRAINABLE)
+            raise PdxError(f"--expert-policy: task '{self.task}' has a scripted expert (trained: {trained})")
         if self.episodes < 1:
             raise PdxError(f"-n must be 1 or more, got {self.episodes}")
         if not 0 <= self.val_fraction < 1:
@@ -107,6 +127,13 @@ class RecordRequest:
             raise PdxError(f"--noise must be in [0, 0.2] rad, got {self.noise}")
         self.tracker.check(spec.control_dt)
         return spec
+
+    def policy_input(self) -> list[InputRecord]:
+        """The expert policy the recording runs (a task whose expert is trained), checked, as an input record."""
+        if self.task not in TRAINABLE:
+            return []
+        path = self.expert_policy if self.expert_policy is not None else SHIPPED_PEN_POLICY
+        return [artifact_input("expert-policy", open_artifact(path, EXPERT_POLICY))]
 
     def params(self) -> dict[str, Any]:
         mujoco, _ = simulator()
@@ -170,15 +197,18 @@ def expert_rollout(
     return Rollout(np.array(q), np.array(a), np.array(poses), np.array(ok), clouds)
 
 
-_worker_sims: dict[tuple[str, bool], tuple[SimRobot, Any, SceneCamera | None]] = {}  # a worker's, per task
+_worker_sims: dict[tuple[str, Path | None, bool], tuple[SimRobot, Any, SceneCamera | None]] = {}  # a worker's, per task
 
 
-def _worker_rollout(task: str, seed: int, noise: float, scene: bool, progress: Progress) -> Rollout:
+def _worker_rollout(
+    task: str, policy: Path | None, seed: int, noise: float, scene: bool, progress: Progress
+) -> Rollout:
     """One expert episode in a ``--workers`` process; its robot, expert (and camera) are made once per process."""
-    if (task, scene) not in _worker_sims:
+    key = (task, policy, scene)
+    if key not in _worker_sims:
         robot = SimRobot(task_spec(task))
-        _worker_sims[task, scene] = (robot, EXPERTS[task](), robot.scene_camera() if scene else None)
-    robot, expert, camera = _worker_sims[task, scene]
+        _worker_sims[key] = (robot, make_expert(task, policy), robot.scene_camera() if scene else None)
+    robot, expert, camera = _worker_sims[key]
     return expert_rollout(robot, expert, seed, noise, camera)
 
 
@@ -188,11 +218,12 @@ def _rollouts(robot: SimRobot, req: RecordRequest, say: Progress) -> Iterator[tu
     episode depends only on its seed, so the results are what one process would give)."""
     seeds = itertools.count(req.seed)
     if req.workers == 1:
-        expert = EXPERTS[req.task]()
+        expert = make_expert(req.task, req.expert_policy)
         camera = robot.scene_camera() if req.scene_cloud else None
         for seed in seeds:
             yield seed, expert_rollout(robot, expert, seed, req.noise, camera)
-    calls = (Call(f"seed {s}", _worker_rollout, (req.task, s, req.noise, req.scene_cloud)) for s in seeds)
+    args = (req.task, req.expert_policy)
+    calls = (Call(f"seed {s}", _worker_rollout, (*args, s, req.noise, req.scene_cloud)) for s in seeds)
     yield from zip(itertools.count(req.seed), stream_calls(calls, req.workers, say))
 
 
@@ -233,7 +264,7 @@ def run_record(req: RecordRequest, out: Path, force: bool = False, progress: Pro
     say = progress or (lambda _m: None)
     robot = SimRobot(spec)
     try:
-        inputs = [file_input("task-model", Path(robot.sim.fullpath))]
+        inputs = [file_input("task-model", Path(robot.sim.fullpath)), *req.policy_input()]
         plan = plan_output(out, EPISODES, req.params(), inputs, force)
         paths = export_assets(robot, assets, force)
         if plan.up_to_date:
