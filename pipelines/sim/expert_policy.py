@@ -304,8 +304,6 @@ def train_expert(
 
 def write_expert(path: Path, req: TrainExpertRequest, cfg: PPOConfig, force: bool, progress: Progress | None = None):
     """Train (unless ``path`` is up to date) and write the ``expert-policy`` artifact; the outcome's plan."""
-    from pipelines.learning.training import write_tensors
-
     req.check()
     inputs = [artifact_input("init", open_artifact(req.init, EXPERT_POLICY))] if req.init is not None else []
     plan = plan_output(path, EXPERT_POLICY, {**recipe_params(req), "ppo": asdict(cfg)}, inputs, force)
@@ -313,8 +311,8 @@ def write_expert(path: Path, req: TrainExpertRequest, cfg: PPOConfig, force: boo
         return plan
     policy, critic, metrics = train_expert(req, cfg, progress)
     with ArtifactWriter(plan) as w:
-        write_tensors(w, "weights", policy.state_dict())
-        write_tensors(w, "critic", critic.state_dict())
+        for group, model in (("weights", policy), ("critic", critic)):
+            w.arrays(group, {n: t.detach().cpu().numpy() for n, t in model.state_dict().items()})
         keys = sorted({k for row in metrics for k in row})
         w.arrays("metrics", {k: np.array([row.get(k, np.nan) for row in metrics]) for k in keys})
         w.attrs(task=req.task, hidden=cfg.hidden, obs_dim=OBS_DIM, act_dim=ACT_DIM)
