@@ -14,6 +14,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -319,21 +320,23 @@ def write_expert(path: Path, req: TrainExpertRequest, cfg: PPOConfig, force: boo
     return plan
 
 
+def _tensors(art: Any, group: str) -> dict[str, torch.Tensor]:
+    """The tensors under ``group`` of an opened artifact (checked: one line on a bad one)."""
+    return {k: torch.as_tensor(v) for k, v in art.read_group(group).items()}
+
+
 def read_expert(path: Path | str) -> tuple[dict[str, torch.Tensor], dict[str, torch.Tensor]]:
-    """The policy's and the critic's tensors of an ``expert-policy`` artifact (checked: one line on a bad one)."""
+    """The policy's and the critic's tensors of an ``expert-policy`` artifact."""
     art = open_artifact(path, EXPERT_POLICY)
-    policy = {k: torch.as_tensor(v) for k, v in art.read_group("weights").items()}
-    critic = {k: torch.as_tensor(v) for k, v in art.read_group("critic").items()}
-    return policy, critic
+    return _tensors(art, "weights"), _tensors(art, "critic")
 
 
 def load_expert_policy(path: Path | str) -> GaussianPolicy:
     """The trained policy of an ``expert-policy`` artifact."""
     art = open_artifact(path, EXPERT_POLICY)
     policy = GaussianPolicy(int(art.attrs["hidden"]))
-    weights, _ = read_expert(path)
     try:
-        policy.load_state_dict(weights)
+        policy.load_state_dict(_tensors(art, "weights"))
     except RuntimeError as exc:
         raise PdxError(f"{path}: the weights do not fit Pen's expert policy ({str(exc).splitlines()[0]})") from None
     policy.eval()

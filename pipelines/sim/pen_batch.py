@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from pipelines.sim.tasks import task_spec
+from pipelines.sim.tasks import make_env, task_spec
 
 OBS_DIM = 45  # 24 hand joints, pen position (3), pen velocities (6), pen axis, target axis, their differences
 ACT_DIM = 24  # wrist and finger position servos, normalised to [-1, 1] by the actuators' ranges
@@ -45,8 +45,6 @@ class PenBatch:
     releases the GIL while it steps)."""
 
     def __init__(self, n: int, threads: int = 1) -> None:
-        from pipelines.sim.tasks import make_env
-
         self.env = make_env(task_spec("pen")).unwrapped
         self.env.reset(seed=0)
         import mujoco
