@@ -16,7 +16,13 @@ from test_cli_calibrate import _one_line_error
 from pipelines.artifacts import open_artifact
 from pipelines.errors import PdxError
 from pipelines.evaluation.controller import DreamController
-from pipelines.learning.cloud_features import cloud_geometry, geometry_dim, held_geometry, part_touches_hand
+from pipelines.learning.cloud_features import (
+    cloud_geometry,
+    geometry_dim,
+    held_geometry,
+    part_moments,
+    part_touches_hand,
+)
 from pipelines.learning.data import FrameStore
 from pipelines.learning.diffusion import NoiseSchedule
 from pipelines.learning.ema import EMA, ema_decay
@@ -452,6 +458,33 @@ def test_cloud_geometry_is_centroids_relative_to_the_hand() -> None:
     assert torch.isnan(g[3:6]).all() and torch.isfinite(g[:3]).all() and torch.isfinite(g[6:]).all()
 
 
+def test_part_moments_give_an_elongated_part_its_axis() -> None:
+    """A rod's second moments are (L²/12) a aᵀ for its axis a — its orientation, the same for -a — and
+    they do not move with the rod; ``shape`` appends them to the centroids, NaN for an untracked part."""
+    axis = torch.tensor([0.6, 0.0, 0.8])
+    s = torch.linspace(-0.1, 0.1, 201)  # a 20 cm rod, 201 points
+    rod = s[:, None] * axis + torch.tensor([0.3, -0.2, 0.5])
+    ball = torch.tensor([[1.0, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]]) * 0.05
+    hand = torch.zeros(2, 3)
+    part = torch.tensor([0, 0] + [-1] * 201 + [-2] * 6)
+    cloud = torch.cat([hand, rod, ball])[None]
+    m = part_moments(cloud, part)[0]
+    var = float((s**2).mean())  # about L² / 12
+    outer = var * torch.outer(axis, axis)
+    iu = torch.triu_indices(3, 3)
+    torch.testing.assert_close(m[0], outer[iu[0], iu[1]])
+    torch.testing.assert_close(m[1], torch.tensor([1.0, 0, 0, 1, 0, 1]) * 0.05**2 / 3)  # isotropic: no axis
+    flipped = torch.cat([hand, -s[:, None] * axis + 1.0, ball])[None]  # turned end over end and moved
+    torch.testing.assert_close(part_moments(flipped, part), part_moments(cloud, part))
+    g = cloud_geometry(cloud, part, shape=True)
+    assert g.shape == (1, geometry_dim(part, shape=True)) == (1, 21)
+    torch.testing.assert_close(g[0, :9], cloud_geometry(cloud, part)[0])
+    torch.testing.assert_close(g[0, 9:], m.flatten())
+    cloud[0, 2:203] = float("nan")
+    g = cloud_geometry(cloud, part, shape=True)[0]
+    assert torch.isnan(g[9:15]).all() and torch.isfinite(g[15:]).all()
+
+
 def test_held_geometry_moves_a_touching_part_with_the_hand() -> None:
     part = torch.tensor([0, 0, -1, -2])
     cloud = torch.tensor([[0.0, 0, 0], [0.1, 0, 0], [0.115, 0, 0], [1, 0, 0]])  # part 1 at 1.5 cm, part 2 at 0.9 m
@@ -465,6 +498,11 @@ def test_held_geometry_moves_a_touching_part_with_the_hand() -> None:
     hand = torch.tensor([0.05, 0.2, 0])
     g = held_geometry(hand, base, rel, torch.tensor([True, False]))
     torch.testing.assert_close(g, torch.tensor([0.05, 0.2, 0, 0.065, 0, 0, 0.95, -0.2, 0]))
+    moments = torch.arange(12.0).reshape(2, 6)  # a shape geometry's moments are held as they were
+    g = held_geometry(hand, base, rel, torch.tensor([True, False]), moments)
+    torch.testing.assert_close(
+        g, torch.cat([torch.tensor([0.05, 0.2, 0, 0.065, 0, 0, 0.95, -0.2, 0]), moments.flatten()])
+    )
 
 
 def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_stage1: Path, tmp_path: Path) -> None:
@@ -503,6 +541,56 @@ def test_geometry_conditioned_policy_sees_the_cloud_geometry(chain_stage1: Path,
         assert z_prox.shape[1] == policy.cfg.policy.horizon  # T_o observed + T - T_o predicted tokens
         ref = PolicyRunner(policy, seed=1).act(pad(z0), z_prox, geometry=pad(geometry[:1])).actions
     np.testing.assert_allclose(plan, ref, atol=1e-5)
+
+
+def test_shape_geometry_policy_sees_and_holds_the_part_moments(chain_stage1: Path, tmp_path: Path) -> None:
+    """``policy.geometry_shape``: the condition gains each part's moments (the normaliser fitted on them too),
+    the label says so, Dream mode holds the last trusted frame's moments; without the geometry condition it is
+    refused in one line."""
+    from pipelines.evaluation.controller import DREAM
+    from pipelines.evaluation.offline import EvalConfig, evaluation_label
+
+    cfg = _tiny(epochs=1, max_steps=3)
+    shaped = dataclasses.replace(cfg.policy, geometry_condition=True, geometry_shape=True)
+    path = tmp_path / "shape.zarr"
+    train_stage2(
+        chain_stage1 / "dataset.zarr",
+        path,
+        dataclasses.replace(cfg, policy=shaped),
+        chain_stage1 / "stage1.zarr",
+        "cpu",
+    )
+    policy = load_policy(path)
+    part = policy.geometry_part
+    dim = geometry_dim(part, shape=True)
+    assert dim == 3 + 9 * int(-part.min())
+    assert policy.denoiser.obs_in.in_features == policy.stage1.cfg.encoder.latent + dim
+    assert policy.normalizer.normalize("geometry", torch.zeros(dim)).shape == (dim,)
+    assert evaluation_label(open_artifact(path), EvalConfig()).startswith("proxidex + geometry + shape")
+    art = open_artifact(chain_stage1 / "dataset.zarr")
+    clouds = art.array("data/point_cloud")[20:26].astype(np.float32)
+    states, actions = art.array("data/state")[20:26], art.array("data/action")[20:26]
+    clouds[3:5, part.numpy() < 0] = np.nan  # the tracker lost the objects: Dream mode
+    ctrl = DreamController(policy, float("inf"))
+    seen = []
+    for t in range(6):
+        ctrl.step(clouds[t], states[t], executed=actions[t - 1] if t else None)
+        seen.append((ctrl.mode, ctrl._geometry[-1][0].clone()))
+    trusted = cloud_geometry(torch.as_tensor(clouds[2]), part, shape=True)
+    parts = int(-part.min())
+    for t in (3, 4):
+        assert seen[t][0] == DREAM
+        torch.testing.assert_close(seen[t][1][3 + 3 * parts :], trusted[3 + 3 * parts :])
+    torch.testing.assert_close(seen[5][1], cloud_geometry(torch.as_tensor(clouds[5]), part, shape=True))
+    with pytest.raises(PdxError, match="set policy.geometry_condition too"):
+        train_stage2(
+            chain_stage1 / "dataset.zarr",
+            tmp_path / "bad.zarr",
+            dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, geometry_shape=True)),
+            chain_stage1 / "stage1.zarr",
+            "cpu",
+        )
+    assert not (tmp_path / "bad.zarr").exists()
 
 
 def test_stage2_cli_and_bad_inputs(cli, chain_stage1: Path, tmp_path: Path) -> None:

@@ -25,7 +25,8 @@ other, so the check alone ended Dream mode inside such occlusions (measured, doc
 In Dream mode no input the policy reads comes from the untrusted cloud: z^in is the FDM's, the robot
 state is measured (the joints are not occluded), and a ``geometry_condition`` policy's part centroids
 are held from the last trusted frame (Normal mode, every point seen) — moving with the hand for a part
-that touched it then (within ``CONTACT_RADIUS_M``), fixed in the base frame otherwise (docs/evaluation.md).
+that touched it then (within ``CONTACT_RADIUS_M``), fixed in the base frame otherwise; with
+``policy.geometry_shape`` the parts' moments held as they were (docs/evaluation.md).
 
 Dream mode can be switched off (``dream=False``: the observation is always used, e^dyn is still
 measured — the seed's "w/o closed-loop" ablation). A policy without stage 1 (``no-pretrain``) has
@@ -43,7 +44,7 @@ import numpy as np
 import torch
 
 from pipelines.errors import PdxError
-from pipelines.learning.cloud_features import held_geometry, part_touches_hand
+from pipelines.learning.cloud_features import held_geometry, part_touches_hand, tracked_parts
 from pipelines.learning.latents import ENCODE_CHUNK
 from pipelines.learning.policy import PolicyRunner
 from pipelines.learning.stage1 import Stage1Model
@@ -213,21 +214,23 @@ class DreamController:
         if not hold.any():
             return geometry
         new = hold & self._held_stale
+        parts = tracked_parts(self.policy.geometry_part)
         if new.any():  # the cloud-wide work once a Dream period, not every dreaming frame
             last = self._trusted_cloud[new]
             if self._held is None:
                 self._held = (
                     torch.full_like(geometry, float("nan")),
-                    torch.zeros(len(geometry), (geometry.shape[-1] - 3) // 3, dtype=torch.bool, device=self.device),
+                    torch.zeros(len(geometry), parts, dtype=torch.bool, device=self.device),
                 )
             self._held[0][new] = self.policy.observation_geometry(last)
             self._held[1][new] = part_touches_hand(last, self.policy.geometry_part, CONTACT_RADIUS_M)
             self._held_stale &= ~new
         then, touching = self._held[0][hold], self._held[1][hold]
-        parts = then[:, 3:].reshape(len(then), -1, 3)  # relative to the hand's centroid then
+        centroids = then[:, 3 : 3 + 3 * parts].reshape(len(then), parts, 3)  # relative to the hand's centroid then
+        moments = then[:, 3 + 3 * parts :].reshape(len(then), parts, 6) if then.shape[1] > 3 + 3 * parts else None
         out = geometry.clone()
         hand = geometry[hold, :3]
-        out[hold] = held_geometry(hand, parts + then[:, None, :3], parts, touching)
+        out[hold] = held_geometry(hand, centroids + then[:, None, :3], centroids, touching, moments)
         return out
 
     @torch.inference_mode()

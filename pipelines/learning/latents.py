@@ -12,7 +12,8 @@ table holds about (D + P + S + 1) floats per frame.
   (no measured proximity exists there);
 - ``valid`` (T,);
 - ``state`` (T, S): the frame's robot state, raw (for policies conditioned on it);
-- ``geometry`` (T, G): the cloud's part centroids (``cloud_features.cloud_geometry``), raw metres.
+- ``geometry`` (T, G): the cloud's part centroids (and with ``shape`` their moments;
+  ``cloud_features.cloud_geometry``), raw metres.
 """
 
 from __future__ import annotations
@@ -52,7 +53,12 @@ def rollout_proximity(stage1: Stage1Model, z: torch.Tensor, steps: int) -> torch
 
 @torch.no_grad()
 def frame_latents(
-    stage1: Stage1Model, store: FrameStore, episode_ends: np.ndarray, device: torch.device, chunk: int = ENCODE_CHUNK
+    stage1: Stage1Model,
+    store: FrameStore,
+    episode_ends: np.ndarray,
+    device: torch.device,
+    chunk: int = ENCODE_CHUNK,
+    shape: bool = False,
 ) -> dict[str, torch.Tensor]:
     """The latent table of every frame (tensors on ``device``), encoded ``chunk`` frames at a time; ``store``
     reads the stage-1 encoder's cloud (``stage1.cfg.cloud``) besides the interaction cloud."""
@@ -67,7 +73,7 @@ def frame_latents(
         prox = torch.from_numpy(np.nan_to_num(f["prox"].astype(np.float32))).to(device)
         z_obs.append(stage1.encode(observed.float(), state))
         states.append(state)
-        geometry.append(cloud_geometry(cloud, stage1.point_part))
+        geometry.append(cloud_geometry(cloud, stage1.point_part, shape))
         z_vae.append(stage1.vae.posterior(prox)[0])
         valid.append(torch.from_numpy(f["valid"].astype(bool)).to(device))
     z = torch.cat(z_obs)

@@ -117,6 +117,7 @@ class PolicyConfig:
     state_condition: bool = False  # also condition the denoiser on the normalised robot state (docs/training.md)
     proximity_source: str = "idm"  # "idm": train on the IDM estimate the controller computes; "vae": the seed's
     geometry_condition: bool = False  # also condition on the cloud's part centroids (docs/training.md)
+    geometry_shape: bool = False  # with geometry_condition, also each part's second moments (docs/training.md)
     future_proximity: bool = False  # proximity tokens along the action horizon, FDM-predicted (docs/training.md)
     prediction: str = "epsilon"  # what the denoiser predicts: "epsilon" (the seed's L_stage2) or "sample" (x0, DP3)
 
@@ -284,9 +285,11 @@ class Stage2Policy(nn.Module):
         if p.state_condition:
             obs_dim += state_dim
         layout = torch.zeros(0, dtype=torch.long)  # the point parts the cloud geometry is computed over
+        if p.geometry_shape and not p.geometry_condition:
+            raise PdxError("policy.geometry_shape adds to the geometry condition: set policy.geometry_condition too")
         if p.geometry_condition:
             layout = (stage1.point_part if stage1 is not None else point_part).clone()
-            obs_dim += geometry_dim(layout)
+            obs_dim += geometry_dim(layout, p.geometry_shape)
         self.register_buffer("geometry_part", layout, persistent=False)
         if p.inference_spacing not in SPACINGS:
             raise PdxError(
@@ -373,7 +376,8 @@ class Stage2Policy(nn.Module):
 
     def observation_geometry(self, cloud: torch.Tensor) -> torch.Tensor | None:
         """The raw cloud geometry (..., G) a ``geometry_condition`` policy is conditioned on, else None."""
-        return cloud_geometry(cloud, self.geometry_part) if self.cfg.policy.geometry_condition else None
+        p = self.cfg.policy
+        return cloud_geometry(cloud, self.geometry_part, p.geometry_shape) if p.geometry_condition else None
 
     def proximity_from_idm(self, z: torch.Tensor, z_before: torch.Tensor) -> torch.Tensor:
         """The inference path: z^prox estimated by the stage-1 IDM from the latent difference."""

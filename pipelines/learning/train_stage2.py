@@ -213,7 +213,9 @@ def train_stage2(
     store = train.store or FrameStore(art, keys=frame_keys(observed))
     point_part = torch.as_tensor(art.array("meta/point_part")[...].astype(np.int64))
     geometry_part = None if observed != "point_cloud" else point_part  # a scene cloud has no parts
-    normalizer = fit_dataset_normalizer(store, split_frames(art, train.windows), point_part=geometry_part)
+    normalizer = fit_dataset_normalizer(
+        store, split_frames(art, train.windows), point_part=geometry_part, shape=p.geometry_shape
+    )
     state_dim, action_dim = art.array("data/state").shape[1], art.array("data/action").shape[1]
     # after the seed: building the stage-1 modules draws from torch's generator before the policy's own init
     stage1 = load_stage1(stage1_path, str(device)) if s1_art is not None else None
@@ -222,7 +224,7 @@ def train_stage2(
     policy.action_fixed.copy_(torch.as_tensor(np.ptp(moved, axis=0) <= 1e-9))
     latents = None
     if stage1 is not None:
-        latents = frame_latents(stage1, store, art.array("meta/episode_ends")[...], device)
+        latents = frame_latents(stage1, store, art.array("meta/episode_ends")[...], device, shape=p.geometry_shape)
         if policy.future_steps:  # the FDM-predicted proximity after each frame, once (stage 1 is frozen)
             latents["z_future"] = rollout_proximity(stage1, latents["z_obs"], policy.future_steps)
     step_model, sampler = wrap_distributed(_Step(policy), train, dist_info, cfg.optim.seed)

@@ -149,12 +149,17 @@ STATE_MIN_HALF_RANGE = 0.05  # rad or m: the state normaliser's smallest half-ra
 
 
 def fit_dataset_normalizer(
-    store: FrameStore, frames: np.ndarray, chunk: int = 256, point_part: torch.Tensor | None = None
+    store: FrameStore,
+    frames: np.ndarray,
+    chunk: int = 256,
+    point_part: torch.Tensor | None = None,
+    shape: bool = False,
 ) -> Normalizer:
     """Point clouds: the interaction cloud gaussian per coordinate over all points, a scene cloud (when the
     store reads one) limits -> [-1, 1] per coordinate (DP3's); state and action: limits -> [-1, 1] (the
     state's half-ranges at least ``STATE_MIN_HALF_RANGE``);
-    with ``point_part`` also the cloud geometry (stage1.cloud_geometry): gaussian per feature.
+    with ``point_part`` also the cloud geometry (``cloud_features.cloud_geometry``, its part moments with
+    ``shape``): gaussian per feature.
     ``frames``: boolean mask (T,) of the frames to fit on (the valid training frames)."""
     index = np.flatnonzero(frames)
     clouds = {k: mode for k, mode in CLOUD_MODES.items() if k in store.arrays}
@@ -162,11 +167,12 @@ def fit_dataset_normalizer(
     stats["state"] = StreamingStats(store.arrays["state"].shape[1])
     stats["action"] = StreamingStats(store.arrays["action"].shape[1])
     if point_part is not None:
-        stats["geometry"] = StreamingStats(geometry_dim(point_part))
+        stats["geometry"] = StreamingStats(geometry_dim(point_part, shape))
     for s in range(0, len(index), chunk):
         f = store.frames(index[s : s + chunk])
         if point_part is not None:
-            f["geometry"] = cloud_geometry(torch.from_numpy(f["point_cloud"].astype(np.float32)), point_part).numpy()
+            cloud = torch.from_numpy(f["point_cloud"].astype(np.float32))
+            f["geometry"] = cloud_geometry(cloud, point_part, shape).numpy()
         for key, st in stats.items():
             st.update(f[key])
     norm = Normalizer()
