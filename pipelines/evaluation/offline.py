@@ -175,9 +175,8 @@ def evaluation_label(policy_art: Artifact, cfg: EvalConfig) -> str:
     """The row a policy belongs to in an ablation table: its variant, plus the stage-1 losses it was
     trained without (w/o FDM: ``loss.forward = 0``; w/o IDM: ``loss.inverse = 0``), + state (conditioned
     on the robot state, ``policy.state_condition``), + geometry (``policy.geometry_condition``; + shape with
-    ``policy.geometry_shape``), (x0) (the
-    denoiser predicts the clean chunk, ``policy.prediction = "sample"``, but for dp3, whose recipe it is),
-    w/o Int. PC (a stage 1 of the depth camera's scene cloud) and w/o closed-loop."""
+    ``policy.geometry_shape``), (x0) (the denoiser predicts the clean chunk, ``policy.prediction = "sample"``,
+    but for dp3, whose recipe it is), w/o Int. PC (a stage 1 of the depth camera's scene cloud) and w/o closed-loop."""
     label = str(policy_art.attrs["variant"])
     config = policy_art.attrs.get("config") or {}
     if config.get("policy.state_condition", False):
