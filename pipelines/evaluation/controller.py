@@ -227,7 +227,8 @@ class DreamController:
             self._held_stale &= ~new
         then, touching = self._held[0][hold], self._held[1][hold]
         centroids = then[:, 3 : 3 + 3 * parts].reshape(len(then), parts, 3)  # relative to the hand's centroid then
-        moments = then[:, 3 + 3 * parts :].reshape(len(then), parts, 6) if then.shape[1] > 3 + 3 * parts else None
+        shaped = self.policy.cfg.policy.geometry_shape
+        moments = then[:, 3 + 3 * parts :].reshape(len(then), parts, 6) if shaped else None
         out = geometry.clone()
         hand = geometry[hold, :3]
         out[hold] = held_geometry(hand, centroids + then[:, None, :3], centroids, touching, moments)
