@@ -442,3 +442,11 @@ def test_a_gap_smaller_than_its_spread_is_marked_as_no_gap(tmp_path: Path) -> No
     table = _write_tables(rows, tmp_path, ("success",), gap="success").read_text()
     assert "| success | success gap to proxidex |" in table
     assert "| no-prox | 2 | 75 ± 8 | -5 (within ±10: no gap) |" in table and "| dp3 | 2 | 40 ± 5 | -40 |" in table
+    # three seeds' 80 % averaged in floats: the table says 80 ± 0 and a gap of +0, not 1e-14
+    noisy = [
+        {"variant": "proxidex", "artifacts": 1, "success": 80.0, "success_std": 1.1e-14},
+        {"variant": "dp3", "artifacts": 1, "success": 80.0 - 1.4e-14, "success_std": 4.1},
+    ]
+    mark_gaps(noisy, "success")
+    table = _write_tables(noisy, tmp_path, ("success",), always_std=("success",), gap="success").read_text()
+    assert "| proxidex | 1 | 80 ± 0 | — |" in table and "| dp3 | 1 | 80 ± 4.1 | +0 (within ±4.1: no gap) |" in table

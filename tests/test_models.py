@@ -12,7 +12,13 @@ from pipelines.learning.config import flatten, override, parse_sets
 from pipelines.learning.models import point_encoder
 from pipelines.learning.models.fdm import ForwardDynamicsModel
 from pipelines.learning.models.heads import GeometryHead, InverseDifferentialModule, PhaseHead
-from pipelines.learning.models.point_encoder import ObservationEncoder, PointEncoder, part_codes, winning_points
+from pipelines.learning.models.point_encoder import (
+    ObservationEncoder,
+    PointEncoder,
+    part_codes,
+    pool_winners,
+    winning_points,
+)
 from pipelines.learning.models.vae import ProximityVAE, vae_loss
 
 PART = torch.tensor([0, 0, 1, 2, -1, -1, -2])
@@ -62,13 +68,18 @@ def test_point_pool_equals_relu_on_every_point_then_max() -> None:
 
 
 def test_winning_points_are_each_rows_distinct_argmaxes() -> None:
-    h = torch.zeros(2, 5, 4)
+    h = torch.zeros(3, 5, 4)
     h[0, 3, :2] = 1.0  # row 0: point 3 wins channels 0 and 1, point 1 channels 2 and 3
     h[0, 1, 2:] = 1.0
     h[1, 4] = 1.0  # row 1: point 4 wins every channel
-    keep = winning_points(h.argmax(dim=1))
-    assert keep.shape == (2, 2)
+    h[1, 2] = 0.5
+    h[2] = float("-inf")  # row 2: no point present, no winner
+    winners = pool_winners(h.clone())
+    assert winners.tolist() == [[False, True, False, True, False], [False, False, False, False, True], [False] * 5]
+    keep = winning_points(winners)
+    assert keep.shape == (3, 2)
     assert keep[0].tolist() == [1, 3] and keep[1].tolist() == [4, 4]  # padded with its first winner
+    assert keep[2].tolist() == [0, 0]  # a placeholder point: not present, it pools to -inf as before
 
 
 @pytest.mark.parametrize("chunk_values", [1, 1 << 19])  # one frame a chunk; every frame in one

@@ -335,6 +335,12 @@ def _evaluate_one(
     return evaluate_sim(policy, out, cfg, force=force, progress=progress, strips_dir=strips).headline
 
 
+def _tidy(x: float) -> float:
+    """``x`` without float rounding noise, for the table's text: three seeds' 80 % have a std of 1e-14, not 0;
+    and -0 is 0."""
+    return round(x, 9) + 0.0
+
+
 def _write_tables(
     rows: list[dict[str, Any]],
     out_dir: Path,
@@ -351,13 +357,15 @@ def _write_tables(
     replace_atomic(out_dir / "table.csv", lambda p: p.write_text(buf.getvalue()))
 
     def cell(r: dict[str, Any], k: str) -> str:
-        return f"{r[k]:.4g}" + (f" ± {r[k + '_std']:.2g}" if r["artifacts"] > 1 or k in always_std else "")
+        std = f" ± {_tidy(r[k + '_std']):.2g}" if r["artifacts"] > 1 or k in always_std else ""
+        return f"{_tidy(r[k]):.4g}" + std
 
     def gap_cell(r: dict[str, Any]) -> str:
         if r is rows[0]:
             return "—"
-        text = f"{r[gap + '_gap']:+.3g}"
-        return text + (f" (within ±{r[gap + '_gap_spread']:.2g}: no gap)" if r[gap + "_gap_within_spread"] else "")
+        text = f"{_tidy(r[gap + '_gap']):+.3g}"
+        within = f" (within ±{_tidy(r[gap + '_gap_spread']):.2g}: no gap)" if r[gap + "_gap_within_spread"] else ""
+        return text + within
 
     head = list(columns) + ([f"{gap} gap to {rows[0]['variant']}"] if gap else [])
     lines = ["| variant | n | " + " | ".join(head) + " |", "| --- | --- |" + " --- |" * len(head)]

@@ -42,17 +42,22 @@ def frames_per_chunk(frames: int, points: int, width: int, device: torch.device)
     return max(1, min(frames, CHUNK_VALUES // max(1, points * width)))
 
 
+def pool_winners(h: torch.Tensor) -> torch.Tensor:
+    """Which points (B, N) hold some channel's maximum over the points of per-point features h (B, N, H),
+    overwriting h (no gradient): h minus each channel's maximum is 0 exactly where that point holds it, so a
+    point's own maximum over its channels is 0 for a winner and negative otherwise (about 6x as fast on the CPU
+    as an argmax over the points, a strided reduction). A frame with no point present (every value -inf) has
+    none."""
+    return h.sub_(h.amax(dim=1, keepdim=True)).amax(dim=2) >= 0
+
+
 def winning_points(winners: torch.Tensor) -> torch.Tensor:
-    """Indices (B, K) of the points that hold some channel's maximum, from each channel's argmax over the points
-    (B, H): each row's distinct winners, padded with its first one (a repeated point changes no maximum); K is
-    the largest count of distinct winners over the rows (at most min(N, H))."""
-    winners = winners.sort(dim=1).values
-    distinct = torch.ones_like(winners, dtype=torch.bool)
-    distinct[:, 1:] = winners[:, 1:] != winners[:, :-1]
-    count = distinct.sum(dim=1, keepdim=True)
-    first = torch.sort((~distinct).to(torch.uint8), dim=1, stable=True).indices[:, : int(count.max())]
-    kept = winners.gather(1, first)
-    return torch.where(torch.arange(kept.shape[1], device=winners.device) < count, kept, kept[:, :1])
+    """Indices (B, K) of the points flagged in ``winners`` (B, N), each row's in order, padded with its first
+    index (a repeated point changes no maximum); K is the largest count over the rows, at least 1."""
+    count = winners.sum(dim=1, keepdim=True)
+    k = max(1, int(count.max()))
+    order = torch.sort((~winners).to(torch.uint8), dim=1, stable=True).indices[:, :k]
+    return torch.where(torch.arange(k, device=winners.device) < count, order, order[:, :1])
 
 
 class PointEncoder(nn.Module):
@@ -91,7 +96,7 @@ class PointEncoder(nn.Module):
         return h if bool(present.all()) else h.masked_fill(~present[..., None], float("-inf"))
 
     def _chunked(self, x: torch.Tensor, present: torch.Tensor, codes: torch.Tensor, reduce) -> torch.Tensor:
-        """``reduce`` (max values or argmax indices over dim 1) of the per-point features, computed a
+        """``reduce`` (max values or winners over dim 1) of the per-point features, computed a
         cache-sized chunk of frames at a time (:func:`frames_per_chunk`); codes (N, C) are every frame's."""
         step = frames_per_chunk(x.shape[0], x.shape[1], self.final[0].normalized_shape[0], x.device)
         return torch.cat(
@@ -103,7 +108,7 @@ class PointEncoder(nn.Module):
         x = cloud if bool(present.all()) else torch.where(present[..., None], cloud, torch.zeros_like(cloud))
         if torch.is_grad_enabled() and self.xyz.weight.requires_grad:
             with torch.no_grad():
-                keep = winning_points(self._chunked(x, present, self.codes, lambda h: h.argmax(dim=1)))  # (B, K)
+                keep = winning_points(self._chunked(x, present, self.codes, pool_winners))  # (B, K)
             x, present = x.gather(1, keep[..., None].expand(-1, -1, 3)), present.gather(1, keep)
             codes = self.codes[keep] if self.code is not None else self.codes
             # max with indices: its backward scatters one value per channel (amax's compares every point)
