@@ -679,12 +679,23 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
 
 
 # benchmark files that add rows to another file's folder, and that file
-ADDED_TO = {"hammer_stall": "hammer", "door_dp3": "door_spread"}
+ADDED_TO = {"hammer_stall": "hammer", "door_dp3": "door_spread", "pen_spread": "pen"}
 
 
 @pytest.mark.parametrize(
     "stem",
-    ["relocate", "door", "hammer", "pen", "relocate_spread", "door_spread", "relocate_dp3", "hammer_stall", "door_dp3"],
+    [
+        "relocate",
+        "door",
+        "hammer",
+        "pen",
+        "relocate_spread",
+        "door_spread",
+        "relocate_dp3",
+        "hammer_stall",
+        "door_dp3",
+        "pen_spread",
+    ],
 )
 def test_each_benchmark_file_records_its_task_and_builds_with_its_tracked_bodies(stem: str, tmp_path: Path) -> None:
     """A benchmark file's recording is a valid request for its task, its dataset names every tracked body
