@@ -14,7 +14,7 @@ from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pipelines.calibration.method import Progress
 from pipelines.dataset.build import run_build_dataset
@@ -24,6 +24,9 @@ from pipelines.ingest.step import IngestRequest, run_ingest
 from pipelines.parsing import parse_toml
 from pipelines.step_params import check_keys, file_keys, request_from_table
 from pipelines.workers import Call, run_calls
+
+if TYPE_CHECKING:  # the closed loop imports the simulator: only where a step needs it
+    from pipelines.evaluation.closed_loop import SimEvalConfig
 
 STEP_ORDER = (
     "calibrate",
@@ -237,12 +240,11 @@ _COMPARE_SIM_KEYS = {
 }
 
 
-def _compare_sim(
-    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
-) -> StepResult:
-    """``pdx eval compare POLICIES --task TASK``: closed loop for each policy, one table (``output`` folder)."""
+def _compare_sim_plan(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path
+) -> tuple[list[Path], Path, SimEvalConfig, int]:
+    """A ``[compare-sim]`` table's policies, table folder, evaluation settings and workers."""
     from pipelines.evaluation.closed_loop import SimEvalConfig
-    from pipelines.evaluation.compare import compare_sim
     from pipelines.sim.tracker import TrackerModel
 
     check_keys(table, "compare-sim", _COMPARE_SIM_KEYS | file_keys(TrackerModel), ("output", "policies", "task"), file)
@@ -267,16 +269,33 @@ def _compare_sim(
         denoise_steps=int(table["denoise_steps"]) if "denoise_steps" in table else None,
         denoise_spacing=str(table["denoise_spacing"]) if "denoise_spacing" in table else None,
     )
-    folder = out_dir / table["output"]
-    _, files = compare_sim(
-        [out_dir / p for p in _paths(table["policies"], Path(), "policies", file)],
-        folder,
-        cfg,
-        force=force,
-        progress=progress,
-        workers=int(table.get("workers", 1)),
-    )
+    policies = [out_dir / p for p in _paths(table["policies"], Path(), "policies", file)]
+    return policies, out_dir / table["output"], cfg, int(table.get("workers", 1))
+
+
+def _compare_sim(
+    table: dict[str, Any], base: Path, out_dir: Path, file: Path, force: bool, progress: Progress | None
+) -> StepResult:
+    """``pdx eval compare POLICIES --task TASK``: closed loop for each policy, one table (``output`` folder)."""
+    from pipelines.evaluation.compare import compare_sim
+
+    policies, folder, cfg, workers = _compare_sim_plan(table, base, out_dir, file)
+    _, files = compare_sim(policies, folder, cfg, force=force, progress=progress, workers=workers)
     return StepResult("compare-sim", folder, False, tuple(files))
+
+
+def _evaluate_compared(
+    policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None, progress: Progress
+) -> dict:
+    """A ``[compare-sim]`` evaluation run beside the trainings; a stale one (found before any work) is made again,
+    saying why, as :func:`_run_step` does."""
+    from pipelines.evaluation.compare import evaluate_compared
+
+    try:
+        return evaluate_compared(policy, out, cfg, force, strips, progress)
+    except StaleArtifact as stale:
+        progress(f"[compare-sim] {stale.path} is stale ({stale.reason}): rebuilding")
+        return evaluate_compared(policy, out, cfg, True, strips, progress)
 
 
 RUNNERS: dict[str, Callable[..., StepResult]] = {
@@ -357,13 +376,20 @@ def run_pipeline(
     out_dir.mkdir(parents=True, exist_ok=True)
     base = file.parent
     say = progress or (lambda _msg: None)
+    # with jobs > 1 the comparison's evaluations run beside the trainings, each once its policy is trained, so
+    # no core waits for the longest training; the compare step then finds them made and writes the table
+    at_once = jobs > 1 and len(trainings) > 1
+    compared = (
+        _compare_sim_plan(steps["compare-sim"][0], base, out_dir, file) if at_once and "compare-sim" in steps else None
+    )
     for step, tables in steps.items():
-        if jobs > 1 and len(trainings) > 1 and step in REPEATABLE:
+        if at_once and step in REPEATABLE:
             if step == REPEATABLE[0] or REPEATABLE[0] not in steps:  # all the trainings, once
-                yield from _train_at_once(trainings, base, out_dir, file, force, say, jobs)
+                yield from _train_at_once(trainings, base, out_dir, file, force, say, jobs, compared)
             continue
+        made = step == "compare-sim" and compared is not None  # its evaluations were made beside the trainings
         for table in tables:
-            yield _run_step(step, table, base, out_dir, file, force, say)
+            yield _run_step(step, table, base, out_dir, file, force and not made, say)
 
 
 def _train_at_once(
@@ -374,17 +400,52 @@ def _train_at_once(
     force: bool,
     say: Progress,
     jobs: int,
+    compared: tuple[list[Path], Path, SimEvalConfig, int] | None = None,
 ) -> list[StepResult]:
     """Every ``[[train-stage1]]`` and ``[[train-stage2]]`` table, ``jobs`` at once, each in its own process with
-    an equal share of the cores; a stage-2 training starts once the stage-1 training it reads has ended."""
-    names = [str(t.get("output", step)) for step, t in trainings]
+    an equal share of the cores; a stage-2 training starts once the stage-1 training it reads has ended.
+    The trainings that train their own point encoder (dp3, no-pretrain) start first: they are the longest and
+    nothing waits for them. With ``compared`` (a ``[compare-sim]`` plan) each of its evaluations runs in the
+    same queue, once the training of its policy has ended (one thread each, its own setting)."""
+    from pipelines.learning.stage2 import variant
+
+    names = [str(t.get("output", step)).removesuffix(".zarr") for step, t in trainings]
     calls = [
         Call(
-            name.removesuffix(".zarr"),
+            name,
             _run_step,
             (step, table, base, out_dir, file, force),
-            after=(str(table["stage1"]).removesuffix(".zarr"),) if table.get("stage1") in names else (),
+            after=(str(table["stage1"]).removesuffix(".zarr"),)
+            if table.get("stage1") in [f"{n}.zarr" for n in names]
+            else (),
         )
         for name, (step, table) in zip(names, trainings, strict=True)
     ]
-    return run_calls(calls, jobs, say, threads=max(1, (os.cpu_count() or 1) // jobs))
+    first = [
+        c.name
+        for c, (step, table) in zip(calls, trainings, strict=True)
+        if step == "train-stage2" and variant(str(table.get("variant", "proxidex"))).trains_encoder
+    ]
+    queue = [c for c in calls if c.name in first] + [c for c in calls if c.name not in first]
+    if compared is not None:
+        from pipelines.evaluation.compare import compared_evaluations
+
+        policies, folder, cfg, _ = compared
+        outputs = {out_dir / f"{n}.zarr": n for n in names}
+        queue += [
+            Call(
+                f"eval {c.name}",
+                _evaluate_compared,
+                (c.policy, c.output, cfg, force, c.strips),
+                after=(outputs[c.policy],) if c.policy in outputs else (),
+            )
+            for c in compared_evaluations(policies, folder, cfg)
+        ]
+    results = dict(
+        zip(
+            [c.name for c in queue],
+            run_calls(queue, jobs, say, threads=max(1, (os.cpu_count() or 1) // jobs)),
+            strict=True,
+        )
+    )
+    return [results[n] for n in names]

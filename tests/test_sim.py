@@ -623,6 +623,45 @@ def test_a_table_of_evaluations_made_earlier_is_the_comparison_of_them(
         assert "Traceback" not in r.stderr and not (tmp_path / "bad").exists()
 
 
+def test_a_run_starts_the_end_to_end_trainings_first_and_each_evaluation_once_its_policy_is_trained(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """With jobs > 1 the trainings and the comparison's evaluations share one queue: a training that trains
+    its own point encoder (dp3) first, a stage 2 after the stage 1 it reads, each evaluation after the
+    training of its policy (one trained elsewhere at once); the results come back in the file's order."""
+    from pipelines import run
+
+    queued: list = []
+
+    def fake_run_calls(calls, workers, say, threads=None):
+        queued.extend(calls)
+        return [c.name for c in calls]
+
+    monkeypatch.setattr(run, "run_calls", fake_run_calls)
+    trainings = [
+        ("train-stage1", {"dataset": "d.zarr", "output": "stage1.zarr"}),
+        ("train-stage2", {"dataset": "d.zarr", "stage1": "stage1.zarr", "output": "proxidex.zarr"}),
+        ("train-stage2", {"dataset": "d.zarr", "variant": "lowdim", "output": "lowdim.zarr"}),
+        ("train-stage2", {"dataset": "d.zarr", "variant": "dp3", "output": "dp3.zarr"}),
+    ]
+    file = tmp_path / "bench.toml"
+    table = {"task": "relocate", "policies": ["proxidex.zarr", "dp3.zarr", "elsewhere.zarr"], "output": "table"}
+    compared = run._compare_sim_plan(table, tmp_path, tmp_path / "out", file)
+    results = run._train_at_once(trainings, tmp_path, tmp_path / "out", file, False, print, 2, compared)
+    assert results == ["stage1", "proxidex", "lowdim", "dp3"]
+    assert [(c.name, c.after) for c in queued] == [
+        ("dp3", ()),
+        ("stage1", ()),
+        ("proxidex", ("stage1",)),
+        ("lowdim", ()),
+        ("eval proxidex", ("proxidex",)),
+        ("eval dp3", ("dp3",)),
+        ("eval elsewhere", ()),
+    ]
+    assert queued[-1].args[1] == tmp_path / "out" / "table" / "elsewhere.zarr"
+    assert not (tmp_path / "out" / "table").exists()  # made by the first evaluation, not before
+
+
 def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> None:
     """sim-record -> build-dataset (goal marker, hand from the recording) -> stage 1 -> two [[train-stage2]]
     -> compare-sim, from one file; a second run finds every artifact up to date."""
@@ -654,6 +693,13 @@ def test_a_pipeline_file_runs_the_closed_loop_benchmark(cli, tmp_path: Path) -> 
     assert "proxidex: epoch 1/1" in r.stderr and "lowdim: epoch 1/1" in r.stderr
     # proxidex needs stage 1: it starts once stage 1 is written (which of stage1 and lowdim prints first is a race)
     assert r.stderr.rindex("stage1: ") < r.stderr.index("proxidex: ")
+    # each evaluation of the comparison runs in the same queue once its policy is trained; the compare step
+    # then finds it made and writes the table
+    assert r.stderr.rindex("proxidex: epoch") < r.stderr.index("eval proxidex: evaluating")
+    assert (
+        "eval lowdim: evaluating" in r.stderr
+        and "lowdim + state + geometry" in (out / "table" / "table.md").read_text()
+    )
     for name, v in val.items():
         assert v and validation(name) == pytest.approx(v, rel=1e-4, abs=1e-7), name
     for text, message in (

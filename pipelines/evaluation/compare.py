@@ -191,26 +191,51 @@ def compare_sim(
     ``workers`` > 1 evaluates that many policies at once, one process each with ``cfg.threads`` torch
     threads; each evaluation is the same as on its own (its seeds fix it), so the table does not depend
     on ``workers``."""
-    if not policies:
-        raise PdxError("--compare: name at least one policy artifact")
     if workers < 1:
         raise PdxError(f"--workers must be 1 or more, got {workers}")
+    say = progress or (lambda _m: None)
+    calls = [
+        Call(c.name, evaluate_compared, (c.policy, c.output, cfg, force, c.strips))
+        for c in compared_evaluations(policies, out_dir, cfg)
+    ]
+    out_dir.mkdir(parents=True, exist_ok=True)
+    headlines = run_calls(calls, workers, say)
+    return _sim_table([sim_row_values(h) for h in headlines], [str(h["label"]) for h in headlines], out_dir, cfg)
+
+
+@dataclasses.dataclass(frozen=True)
+class ComparedEvaluation:
+    """One policy's evaluation in a comparison: its name (the policy's file name), the policy, the evaluation
+    artifact in the table's folder and its frame strips (None without kept frames)."""
+
+    name: str
+    policy: Path
+    output: Path
+    strips: Path | None
+
+
+def compared_evaluations(policies: list[Path], out_dir: Path, cfg: SimEvalConfig) -> list[ComparedEvaluation]:
+    """The evaluations :func:`compare_sim` makes into ``out_dir``, after checking the policies and ``cfg``: every
+    one can be made on its own (``pdx run`` starts each once its policy is trained)."""
+    if not policies:
+        raise PdxError("--compare: name at least one policy artifact")
     names = [p.name.removesuffix(".zarr") for p in policies]
     if len(set(names)) != len(names):
         raise PdxError("--compare: two policy artifacts share a name; their evaluations would overwrite each other")
     cfg.check()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [
-        (policy, out_dir / f"{name}.zarr", out_dir / f"{name}_frames" if cfg.frames > 0 else None)
+    return [
+        ComparedEvaluation(name, policy, out_dir / f"{name}.zarr", out_dir / f"{name}_frames" if cfg.frames else None)
         for policy, name in zip(policies, names, strict=True)
     ]
-    say = progress or (lambda _m: None)
-    calls = [
-        Call(name, _evaluate_one, (policy, out, cfg, force, strips))
-        for name, (policy, out, strips) in zip(names, jobs, strict=True)
-    ]
-    headlines = run_calls(calls, workers, say)
-    return _sim_table([sim_row_values(h) for h in headlines], [str(h["label"]) for h in headlines], out_dir, cfg)
+
+
+def evaluate_compared(
+    policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None, progress: Progress
+) -> dict:
+    """One policy's closed-loop evaluation for a comparison (:func:`compared_evaluations`); its headline."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    progress(f"evaluating {policy} in {cfg.task}")
+    return evaluate_sim(policy, out, cfg, force=force, progress=progress, strips_dir=strips).headline
 
 
 def _sim_table(
@@ -326,13 +351,6 @@ def mark_gaps(rows: list[dict[str, Any]], key: str) -> None:
         r[f"{key}_gap"] = float(r[key] - first[key])
         r[f"{key}_gap_spread"] = float(np.hypot(r[f"{key}_std"], first[f"{key}_std"]))
         r[f"{key}_gap_within_spread"] = bool(abs(r[f"{key}_gap"]) <= r[f"{key}_gap_spread"])
-
-
-def _evaluate_one(
-    policy: Path, out: Path, cfg: SimEvalConfig, force: bool, strips: Path | None, progress: Progress
-) -> dict:
-    progress(f"evaluating {policy} in {cfg.task}")
-    return evaluate_sim(policy, out, cfg, force=force, progress=progress, strips_dir=strips).headline
 
 
 def _tidy(x: float) -> float:

@@ -53,6 +53,13 @@ class Variant:
         interaction cloud."""
         return self.cloud != "point_cloud"
 
+    @property
+    def trains_encoder(self) -> bool:
+        """Whether the policy trains its own point encoder end to end (no stage 1): every optimiser step encodes
+        its windows' clouds, which makes it the longest training of a benchmark file (dp3: about five times a
+        pre-trained row's step at the tiny preset)."""
+        return self.point_encoder and not self.pretrained
+
 
 VARIANTS: dict[str, Variant] = {
     "proxidex": Variant(
