@@ -407,37 +407,38 @@ def _train_at_once(
     The trainings that train their own point encoder (dp3, no-pretrain) start first: they are the longest and
     nothing waits for them. With ``compared`` (a ``[compare-sim]`` plan) each of its evaluations runs in the
     same queue, once the training of its policy has ended (one thread each, its own setting)."""
-    from pipelines.learning.stage2 import variant
+    from pipelines.learning.stage2 import VARIANTS
 
-    names = [str(t.get("output", step)).removesuffix(".zarr") for step, t in trainings]
+    outputs = [str(t.get("output", step)) for step, t in trainings]
+    names = [o.removesuffix(".zarr") for o in outputs]
     calls = [
         Call(
             name,
             _run_step,
             (step, table, base, out_dir, file, force),
-            after=(str(table["stage1"]).removesuffix(".zarr"),)
-            if table.get("stage1") in [f"{n}.zarr" for n in names]
-            else (),
+            after=(str(table["stage1"]).removesuffix(".zarr"),) if table.get("stage1") in outputs else (),
         )
         for name, (step, table) in zip(names, trainings, strict=True)
     ]
+    # an unknown variant is not first: its training says what is wrong with it
     first = [
         c.name
         for c, (step, table) in zip(calls, trainings, strict=True)
-        if step == "train-stage2" and variant(str(table.get("variant", "proxidex"))).trains_encoder
+        if step == "train-stage2"
+        and getattr(VARIANTS.get(str(table.get("variant", "proxidex"))), "trains_encoder", False)
     ]
     queue = [c for c in calls if c.name in first] + [c for c in calls if c.name not in first]
     if compared is not None:
         from pipelines.evaluation.compare import compared_evaluations
 
         policies, folder, cfg, _ = compared
-        outputs = {out_dir / f"{n}.zarr": n for n in names}
+        trained = {out_dir / o: n for o, n in zip(outputs, names, strict=True)}
         queue += [
             Call(
                 f"eval {c.name}",
                 _evaluate_compared,
                 (c.policy, c.output, cfg, force, c.strips),
-                after=(outputs[c.policy],) if c.policy in outputs else (),
+                after=(trained[c.policy],) if c.policy in trained else (),
             )
             for c in compared_evaluations(policies, folder, cfg)
         ]
