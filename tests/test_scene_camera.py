@@ -15,6 +15,7 @@ import torch
 from conftest import record_relocate
 
 from pipelines.errors import PdxError
+from pipelines.geometry.point_sampling import farthest_point_indices
 from pipelines.learning.normalizer import Normalizer, StreamingStats
 from pipelines.learning.stage2 import Stage2Policy, stage2_preset
 from pipelines.sim.scene_camera import (
@@ -77,6 +78,10 @@ def test_crop_keeps_the_box_and_repeats_a_small_crop() -> None:
     assert cloud.shape == (512, 3) and cloud.dtype == np.float32
     assert ((cloud >= lo - 1e-6) & (cloud <= hi + 1e-6)).all()
     assert len(np.unique(cloud, axis=0)) == 512
+    # the crop's farthest-point sample from its first point (continuous points: no ties), in the crop's order
+    inside = points[((points >= lo) & (points <= hi)).all(axis=1)]
+    taken = np.sort(farthest_point_indices(inside[None], 512)[0])
+    np.testing.assert_allclose(cloud, inside[taken], atol=1e-7)
     few = crop_and_sample(points[:3] * 0 + 0.1, lo, hi, 8)  # three equal points inside: repeated to 8
     assert few.shape == (8, 3)
     assert crop_and_sample(points, np.array([5.0, 5, 5]), np.array([6.0, 6, 6]), 512) is None
@@ -170,6 +175,8 @@ def test_dp3_at_the_default_preset_has_dp3s_layer_sizes() -> None:
     film = policy.denoiser.down[0][0].film[1]
     assert film.in_features == 128 + 2 * (64 + 64)  # step embedding + 2 frames of [point, state] features
     assert policy.stage1 is None and not policy.variant.proximity and not policy.variant.gate
+    # pdx's choice: it validates with its DDIM samples, every sample_every epochs (train_stage2's val_every)
+    assert (policy.cfg.optim.val_every, stage2_preset("default").optim.val_every) == (10, 1)
 
 
 def test_dp3_refuses_the_geometry_condition() -> None:
@@ -248,13 +255,17 @@ def test_a_recorded_scene_cloud_sees_the_ball_inside_the_workspace(scene_chain: 
     reaching = np.flatnonzero(poses[:, 0, 2, 3] < 0.04)  # the ball still on the table (its centre 3.5 cm up)
     on_ball = (np.linalg.norm(cloud[reaching] - poses[reaching, None, 0, :3, 3], axis=2) < 0.05).sum(axis=1)
     assert len(reaching) > 50 and (on_ball >= 3).mean() > 0.9, (on_ball >= 3).mean()
-    # the goal: the target site (a 7 cm sphere, translucent in the scene) is drawn opaque for the depth camera
+    # the goal: the target site (a 7 cm sphere, translucent in the scene) is drawn opaque for the depth camera,
+    # its points on its surface
     assert dataset.array(SCENE_CLOUD).attrs["opaque_sites"] == ["target"]
     starts = np.r_[0, episodes.read("meta/episode_ends")[:-1]]
     for s in starts:
         target = episodes.read("data/object_pose")[s, 1, :3, 3]
-        on_sphere = np.abs(np.linalg.norm(cloud[s] - target, axis=1) - 0.07) < 0.01
-        assert on_sphere.sum() >= 20, s
+        off = np.abs(np.linalg.norm(cloud[s] - target, axis=1) - 0.07)
+        assert (off < 0.01).sum() >= 20, s
+        # one depth sample at each pixel's centre, where the back-projection puts it: on the sphere to a
+        # fraction of a millimetre (a multisampled render's off-centre samples: 1-2 mm)
+        assert np.median(off[off < 0.02]) < 7e-4, (s, np.median(off[off < 0.02]))
 
 
 def test_hammers_placed_camera_keeps_the_hammer_in_view_while_the_hand_grips_it() -> None:

@@ -304,6 +304,24 @@ def test_resume_is_bit_identical(chain_stage1: Path, tmp_path: Path) -> None:
     assert sorted(float(p.stem.split("val_loss=")[1]) for p in kept) == pytest.approx(losses, abs=1e-6)
 
 
+def test_validating_every_other_epoch_trains_the_same_weights(chain_stage1: Path, tmp_path: Path) -> None:
+    """optim.val_every 2 over 3 epochs: val_loss at epochs 2 and 3 (the last) only, the top-k checkpoints from
+    those epochs, and the same weights as validating every epoch (validation draws on no training generator)."""
+    ds, s1 = chain_stage1 / "dataset.zarr", chain_stage1 / "stage1.zarr"
+    cfg = _tiny(epochs=3, warmup_steps=5, alpha_steps=10, tau_steps=20)
+    every = train_stage2(ds, tmp_path / "a.zarr", cfg, s1, "cpu")
+    sparse = dataclasses.replace(cfg, optim=dataclasses.replace(cfg.optim, val_every=2))
+    other = train_stage2(ds, tmp_path / "b.zarr", sparse, s1, "cpu")
+    assert ["val_loss" in m for m in other.metrics] == [False, True, True]
+    assert [m["val_loss"] for m in other.metrics[1:]] == [m["val_loss"] for m in every.metrics[1:]]
+    assert {int(p.name[6:10]) for p in (tmp_path / "b.zarr.topk").iterdir()} == {1, 2}
+    a, b = load_policy(tmp_path / "a.zarr").state_dict(), load_policy(tmp_path / "b.zarr").state_dict()
+    for key in a:
+        if isinstance(a[key], torch.Tensor):
+            assert torch.equal(a[key], b[key]), key
+    assert np.isnan(open_artifact(tmp_path / "b.zarr").read("metrics/val_loss")[0])
+
+
 def test_training_and_inference_take_the_same_proximity_path(chain_outputs: Path) -> None:
     art = open_artifact(chain_outputs / "dataset.zarr")
     stage1 = load_stage1(chain_outputs / "stage1.zarr")
@@ -610,6 +628,7 @@ def test_stage2_cli_and_bad_inputs(cli, chain_stage1: Path, tmp_path: Path) -> N
     )
     _one_line_error(cli("train", "stage2", ds, "--stage1", ds, "-o", bad), "stage1-model")
     _one_line_error(cli(*base, "--set", "optim.sample_every=0", "-o", bad), "optim.sample_every must be 1 or more")
+    _one_line_error(cli(*base, "--set", "optim.val_every=0", "-o", bad), "optim.val_every must be 1 or more")
     _one_line_error(
         cli(*base, "--set", "policy.prediction=x0", "-o", bad), "policy.prediction must be 'epsilon' or 'sample'"
     )

@@ -151,6 +151,7 @@ class PolicyOptimConfig(OptimConfig):
     ema_power: float = 0.75
     top_k: int = 3  # checkpoints kept by validation loss
     sample_every: int = 10  # epochs between val_action_mse (DDIM samples); always at the last epoch
+    val_every: int = 1  # epochs between validations (val_loss, top-k); always at the last epoch
     episode_fraction: float = 1.0  # share of the training episodes used (data-scalability sweeps)
 
 
@@ -194,7 +195,12 @@ def stage2_preset(name: str, variant: str | None = None) -> Stage2Config:
         raise ValueError(f"unknown preset '{name}' (default, tiny)")
     if variant == "dp3":
         unet = {"policy.unet_base": DP3_UNET_BASE} if name == "default" else {}
-        cfg = override(cfg, {"policy.variant": "dp3", **DP3_RECIPE, **unet}, source=f"the dp3 recipe ({name} preset)")
+        # pdx's choice, not DP3's: its validation encodes every validation cloud (a tenth of an epoch's time on
+        # Pen), so it validates with its DDIM samples, every sample_every epochs; no weight changes
+        val = {"optim.val_every": cfg.optim.sample_every}
+        cfg = override(
+            cfg, {"policy.variant": "dp3", **DP3_RECIPE, **unet, **val}, source=f"the dp3 recipe ({name} preset)"
+        )
     return cfg
 
 

@@ -6,7 +6,9 @@ the ``no-pretrain`` variant reads the T_o clouds of each window and trains its e
 in stage 1. Validation uses the EMA weights: ``val_loss`` is the denoising loss (fixed noise) and
 ``val_action_mse`` the mean squared error, in normalised units ([-1, 1] per joint), of the T_a
 executed actions DDIM samples against the expert's, every ``optim.sample_every`` epochs and at the
-last (ten DDIM passes over 256 windows cost more than a training epoch on a small dataset).
+last (ten DDIM passes over 256 windows cost more than a training epoch on a small dataset). Validation runs
+every ``optim.val_every`` epochs and at the last: it changes no weight (its noise and data order are its own),
+so a policy that encodes every validation cloud each epoch (dp3) may validate less often and train the same.
 """
 
 from __future__ import annotations
@@ -168,8 +170,9 @@ def train_stage2(
     ``tracking``: where the scalars go besides ``OUT.metrics.csv`` (:mod:`pipelines.learning.tracking`)."""
     say = progress or (lambda _m: None)
     var = variant(cfg.policy.variant)
-    if cfg.optim.sample_every < 1:
-        raise PdxError(f"optim.sample_every must be 1 or more, got {cfg.optim.sample_every}")
+    for name in ("sample_every", "val_every"):
+        if getattr(cfg.optim, name) < 1:
+            raise PdxError(f"optim.{name} must be 1 or more, got {getattr(cfg.optim, name)}")
     if not var.point_encoder:  # lowdim: its only conditions
         cfg = dataclasses.replace(
             cfg, policy=dataclasses.replace(cfg.policy, state_condition=True, geometry_condition=True)
@@ -304,15 +307,17 @@ def train_stage2(
                 "sched_lr": opt.lr,
             }
             row.update({f"train_{k}": v for k, v in means.means().items()})
-            if dist_info.main:
-                last = epoch + 1 >= cfg.optim.epochs or bool(cfg.optim.max_steps and step >= cfg.optim.max_steps)
+            last = epoch + 1 >= cfg.optim.epochs or bool(cfg.optim.max_steps and step >= cfg.optim.max_steps)
+            validated = dist_info.main and (last or (epoch + 1) % cfg.optim.val_every == 0)
+            if validated:
                 sampled = 256 if last or (epoch + 1) % cfg.optim.sample_every == 0 else 0
                 row.update({f"val_{k}": v for k, v in validate(ema.model, val, latents, device, sampled).items()})
+            if dist_info.main:
                 say(epoch_line(epoch, cfg.optim.epochs, cfg.policy.variant, row))
             metrics.append(row)
             tracker.epoch(row, step)
             epoch += 1
-            if dist_info.main:
+            if validated:
                 top.offer(row["val_loss"], epoch - 1, checkpoint_state)
             if checkpoint_every and epoch % checkpoint_every == 0:
                 save_checkpoint()

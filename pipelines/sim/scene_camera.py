@@ -1,11 +1,11 @@
 """A simulated depth camera's scene cloud, the observation DP3 is built for (Ze et al. 2024, Sec. 3.1).
 
 Each frame MuJoCo renders the depth image of one of the task's cameras (``SCENE_PX`` square, the camera's
-own vertical field of view); its pixels are back-projected into the simulator world (= robot base frame,
-metres), cropped to the task's workspace box (which leaves the table and the floor out) and farthest-point
-sampled to ``points``. A crop with fewer points than that repeats its points (a max-pooling encoder gives
-the same feature), and one with none is an error: the camera sees nothing of the workspace. Everything in
-view is in the cloud, the arm and hand included: DP3 does not segment the scene.
+own vertical field of view, one depth sample at each pixel's centre); its pixels are back-projected into the
+simulator world (= robot base frame, metres), cropped to the task's workspace box (which leaves the table and
+the floor out) and farthest-point sampled to ``points``. A crop with fewer points than that repeats its points
+(a max-pooling encoder gives the same feature), and one with none is an error: the camera sees nothing of the
+workspace. Everything in view is in the cloud, the arm and hand included: DP3 does not segment the scene.
 """
 
 from __future__ import annotations
@@ -126,12 +126,20 @@ def depth_to_world(
 
 
 def crop_and_sample(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, count: int) -> np.ndarray | None:
-    """The ``count`` farthest-point samples (count, 3) float32 of the points inside the box [lo, hi]; None when
-    no point is inside."""
+    """The ``count`` farthest-point samples (count, 3) float32 of the points inside the box [lo, hi], in the
+    crop's order; None when no point is inside. The sampling is open3d's (from the crop's first point, as
+    :func:`~pipelines.geometry.point_sampling.farthest_point_indices`, in C++: 5x as fast on a frame's crop of
+    500-2,000 points, where a Python loop over the 512 picks dominates); a crop of at most ``count`` points
+    is every point, repeated from the start."""
     inside = points[((points >= lo) & (points <= hi)).all(axis=1)]
     if not len(inside):
         return None
-    return inside[farthest_point_indices(inside[None], count)[0]].astype(np.float32)
+    if len(inside) <= count:
+        return inside[farthest_point_indices(inside[None], count)[0]].astype(np.float32)
+    import open3d as o3d  # here: the loop's other rows never load it
+
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(inside))
+    return np.asarray(cloud.farthest_point_down_sample(count).points, dtype=np.float32)
 
 
 class SceneCamera:
@@ -152,10 +160,16 @@ class SceneCamera:
         if self.camera < 0 and not placed:
             names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam)]
             raise PdxError(f"scene camera '{setup.camera}': no such camera (cameras: {', '.join(names) or 'none'})")
+        # one depth sample at each pixel's centre, where the back-projection puts it: no multisampling (the
+        # model's offsamples, 8 by default, would resolve an off-centre sample, and twice the render time)
+        quality = model.vis.quality
+        samples, quality.offsamples = int(quality.offsamples), 0
         try:  # gymnasium's off-screen viewer makes its own GL context (MUJOCO_GL, default egl)
             self.viewer = OffScreenViewer(model, data, setup.pixels, setup.pixels)
         except Exception as exc:  # the GL back-ends raise many types
             raise rendering_error(exc) from None
+        finally:  # the model's other renderers (RGB frames) keep theirs
+            quality.offsamples = samples
         self.sites = [mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, name) for name in setup.opaque_sites]
         if min(self.sites, default=0) < 0:
             raise PdxError(f"scene camera: no site '{setup.opaque_sites[self.sites.index(-1)]}' to draw opaque")
