@@ -128,7 +128,7 @@ def depth_to_world(
 def crop_and_sample(points: np.ndarray, lo: np.ndarray, hi: np.ndarray, count: int) -> np.ndarray | None:
     """The ``count`` farthest-point samples (count, 3) float32 of the points inside the box [lo, hi], in the
     crop's order; None when no point is inside. The sampling is open3d's (from the crop's first point, as
-    :func:`~pipelines.geometry.point_sampling.farthest_point_indices`, in C++: 5x as fast on a frame's crop of
+    :func:`~pipelines.geometry.point_sampling.farthest_point_indices`, in C++: 2-7x as fast on a frame's crop of
     500-2,000 points, where a Python loop over the 512 picks dominates); a crop of at most ``count`` points
     is every point, repeated from the start."""
     inside = points[((points >= lo) & (points <= hi)).all(axis=1)]
